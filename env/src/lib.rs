@@ -14,6 +14,7 @@
 //! The crate depends on no ML or network crate.
 
 mod error;
+pub mod geodesic;
 pub mod grid;
 pub mod scene;
 

@@ -1,0 +1,273 @@
+//! Geodesic distance fields by any-angle (Lazy Theta*) propagation.
+//!
+//! [`DistanceField::new`] runs a Dijkstra sweep from the goal over a
+//! [`NavMask`] in which every cell keeps a *parent* — the goal itself or a
+//! cell it sees in a straight line — and its distance is the length of the
+//! straight segment to that parent plus the parent's own distance. The
+//! result is the length of a taut path through cell centres, so it is
+//! Euclidean in open rooms and wraps around corners the way the true
+//! shortest path does. (8-connected Dijkstra overestimates off-axis
+//! distances by up to 8 %; first-order fast marching is within 1–2 % in the
+//! open but degrades to the 4-connected metric along staircase boundaries,
+//! which is exactly where shortest paths run — measured 5–7 % around a wall
+//! end, hence this method.) Line-of-sight checks are lazy: a cell's parent
+//! is verified once, when the cell is settled.
+
+use std::cmp::Ordering;
+use std::collections::BinaryHeap;
+
+use glam::Vec2;
+
+use crate::grid::{Grid, NavMask};
+
+/// Distance (metres) from every navigable cell to one goal point.
+#[derive(Debug, Clone)]
+pub struct DistanceField {
+    pub grid: Grid,
+    pub goal: Vec2,
+    /// Per cell; `f32::INFINITY` where unreachable or not navigable.
+    pub dist: Vec<f32>,
+}
+
+#[derive(Debug, PartialEq)]
+struct Entry(f32, u32);
+impl Eq for Entry {}
+impl Ord for Entry {
+    fn cmp(&self, o: &Self) -> Ordering {
+        o.0.total_cmp(&self.0).then(o.1.cmp(&self.1)) // min-heap on distance
+    }
+}
+impl PartialOrd for Entry {
+    fn partial_cmp(&self, o: &Self) -> Option<Ordering> {
+        Some(self.cmp(o))
+    }
+}
+
+/// Parent marker for "the goal point itself".
+const GOAL: u32 = u32::MAX;
+
+/// Whether the straight segment `a`–`b` crosses only navigable cells
+/// (every cell the segment touches, by a grid traversal).
+pub fn line_of_sight(nav: &NavMask, a: Vec2, b: Vec2) -> bool {
+    let g = &nav.grid;
+    let pa = (a - g.origin) / g.resolution;
+    let pb = (b - g.origin) / g.resolution;
+    let (mut x, mut y) = (pa.x.floor() as i64, pa.y.floor() as i64);
+    let (xe, ye) = (pb.x.floor() as i64, pb.y.floor() as i64);
+    let ok = |x: i64, y: i64| x >= 0 && y >= 0 && (x as usize) < g.width && (y as usize) < g.height && nav.nav[y as usize * g.width + x as usize];
+    if !ok(x, y) {
+        return false;
+    }
+    let d = pb - pa;
+    let (sx, sy) = (if d.x > 0.0 { 1 } else { -1 }, if d.y > 0.0 { 1 } else { -1 });
+    let tdx = if d.x != 0.0 { (1.0 / d.x).abs() } else { f32::INFINITY };
+    let tdy = if d.y != 0.0 { (1.0 / d.y).abs() } else { f32::INFINITY };
+    let frac = |p: f32, s: i64| if s > 0 { p.floor() + 1.0 - p } else { p - p.floor() };
+    let mut tx = if d.x != 0.0 { frac(pa.x, sx) * tdx } else { f32::INFINITY };
+    let mut ty = if d.y != 0.0 { frac(pa.y, sy) * tdy } else { f32::INFINITY };
+    let steps = (xe - x).abs() + (ye - y).abs();
+    for _ in 0..steps {
+        if (tx - ty).abs() < 1e-6 {
+            // Through a corner exactly: both side cells must be free.
+            if !ok(x + sx, y) || !ok(x, y + sy) {
+                return false;
+            }
+            x += sx;
+            y += sy;
+            tx += tdx;
+            ty += tdy;
+        } else if tx < ty {
+            x += sx;
+            tx += tdx;
+        } else {
+            y += sy;
+            ty += tdy;
+        }
+        if !ok(x, y) {
+            return false;
+        }
+        if x == xe && y == ye {
+            break;
+        }
+    }
+    true
+}
+
+impl DistanceField {
+    /// Any-angle distance field from `goal` over `nav`.
+    pub fn new(nav: &NavMask, goal: Vec2) -> DistanceField {
+        let g = nav.grid;
+        let n = g.len();
+        let mut dist = vec![f32::INFINITY; n];
+        let mut parent = vec![GOAL; n];
+        let mut done = vec![false; n];
+        let mut heap = BinaryHeap::new();
+        let pos = |p: u32| if p == GOAL { goal } else { g.center_of(p as usize) };
+        if let Some((gx, gy)) = g.cell(goal) {
+            // Seed the goal cell and its navigable neighbours that see the goal.
+            let gi = g.index(gx, gy);
+            for j in std::iter::once(gi).chain(g.neighbours8(gi).map(|(j, _)| j)) {
+                if nav.nav[j] {
+                    dist[j] = (g.center_of(j) - goal).length();
+                    heap.push(Entry(dist[j], j as u32));
+                }
+            }
+        }
+        while let Some(Entry(d, i)) = heap.pop() {
+            let i = i as usize;
+            if done[i] || d > dist[i] {
+                continue;
+            }
+            let c = g.center_of(i);
+            // Lazy Theta*: verify the assumed line of sight now; otherwise take
+            // the best settled neighbour as the parent.
+            if parent[i] != GOAL || (c - goal).length() > g.resolution * 1.5 {
+                let p = pos(parent[i]);
+                if !line_of_sight(nav, p, c) {
+                    let mut best = (f32::INFINITY, GOAL);
+                    for (j, w) in g.neighbours8(i) {
+                        if done[j] {
+                            let cand = dist[j] + w * g.resolution;
+                            if cand < best.0 {
+                                best = (cand, j as u32);
+                            }
+                        }
+                    }
+                    dist[i] = best.0;
+                    parent[i] = best.1;
+                }
+            }
+            done[i] = true;
+            let pi = parent[i];
+            let (pp, pd) = if pi == GOAL { (goal, 0.0) } else { (pos(pi), dist[pi as usize]) };
+            for (j, _) in g.neighbours8(i) {
+                if done[j] || !nav.nav[j] {
+                    continue;
+                }
+                let cand = pd + (g.center_of(j) - pp).length();
+                if cand < dist[j] {
+                    dist[j] = cand;
+                    parent[j] = pi;
+                    heap.push(Entry(cand, j as u32));
+                }
+            }
+        }
+        DistanceField { grid: g, goal, dist }
+    }
+
+    /// Geodesic distance from `p` to the goal: bilinear between the four
+    /// nearest cell centres when all are reachable, otherwise the best of
+    /// `T(c) + |p − c|` over them; infinite when none is reachable.
+    pub fn distance(&self, p: Vec2) -> f32 {
+        let g = &self.grid;
+        let c = (p - g.origin) / g.resolution - 0.5;
+        let (x0, y0) = (c.x.floor(), c.y.floor());
+        let (fx, fy) = (c.x - x0, c.y - y0);
+        let mut vals = [f32::INFINITY; 4];
+        let mut any = false;
+        let mut best = f32::INFINITY;
+        for (k, (dx, dy)) in [(0, 0), (1, 0), (0, 1), (1, 1)].into_iter().enumerate() {
+            let (x, y) = (x0 as i64 + dx, y0 as i64 + dy);
+            if x < 0 || y < 0 || x >= g.width as i64 || y >= g.height as i64 {
+                continue;
+            }
+            let v = self.dist[g.index(x as usize, y as usize)];
+            if v.is_finite() {
+                vals[k] = v;
+                any = true;
+                best = best.min(v + (g.center(x as usize, y as usize) - p).length());
+            }
+        }
+        if !any {
+            return f32::INFINITY;
+        }
+        if vals.iter().all(|v| v.is_finite()) {
+            let top = vals[0] * (1.0 - fx) + vals[1] * fx;
+            let bot = vals[2] * (1.0 - fx) + vals[3] * fx;
+            return (top * (1.0 - fy) + bot * fy).min(best);
+        }
+        best
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::grid::FreeMask;
+    use crate::scene::{Family, Prism, PrismKind, Scene, SceneId, Split};
+
+    fn scene(prisms: Vec<Prism>, size: Vec2) -> Scene {
+        Scene {
+            id: SceneId { family: Family::Hm3dLike, split: Split::Test, index: 0 },
+            min: Vec2::ZERO,
+            max: size,
+            ceiling_height: 2.5,
+            prisms,
+            rooms: vec![],
+            doors: vec![],
+        }
+    }
+
+    #[test]
+    fn open_room_matches_euclidean_within_one_percent() {
+        let s = scene(vec![], Vec2::new(12.0, 12.0));
+        let m = FreeMask::new(&s, 0.05, 0.25);
+        let goal = Vec2::new(1.03, 1.07);
+        let f = DistanceField::new(&m.component(goal).unwrap(), goal);
+        let mut worst: f32 = 0.0;
+        for k in 0..200 {
+            let a = k as f32 * 0.0314159;
+            let r = 1.0 + (k % 20) as f32 * 0.5;
+            let p = goal + Vec2::new(a.cos().abs(), a.sin().abs()) * r;
+            if !m.is_free(p) {
+                continue;
+            }
+            let e = (f.distance(p) - r).abs() / r;
+            worst = worst.max(e);
+        }
+        assert!(worst < 0.002, "worst relative error {worst}");
+    }
+
+    /// Shortest path from `a` to `b` around the far side of a disc (centre
+    /// `c`, radius `r`) at the end of a wall: two tangents plus the arc.
+    fn around_disc(a: Vec2, b: Vec2, c: Vec2, r: f32) -> f32 {
+        let (da, db) = ((a - c).length(), (b - c).length());
+        let (ta, tb) = ((da * da - r * r).sqrt(), (db * db - r * r).sqrt());
+        let ang = std::f32::consts::TAU - (a - c).angle_to(b - c).abs();
+        let arc = ang - (r / da).acos() - (r / db).acos();
+        ta + tb + r * arc.max(0.0)
+    }
+
+    #[test]
+    fn around_a_wall_end_matches_the_exact_path_within_two_percent() {
+        // A thin wall from y = 0 to y = 6 at x = 5; the free space wraps around its end
+        // (a disc of radius 0.25 + 0.05 around the end point after inflation).
+        let wall = Prism::aabb(Vec2::new(4.95, 0.0), Vec2::new(5.05, 6.0), 2.5, PrismKind::Wall);
+        let s = scene(vec![wall], Vec2::new(10.0, 10.0));
+        let m = FreeMask::new(&s, 0.05, 0.25);
+        let goal = Vec2::new(8.0, 1.0);
+        let f = DistanceField::new(&m.component(goal).unwrap(), goal);
+        let mut worst: f32 = 0.0;
+        for &start in &[Vec2::new(2.0, 1.0), Vec2::new(1.0, 4.0), Vec2::new(3.0, 2.5), Vec2::new(4.5, 0.6)] {
+            // The inflated wall is a stadium; its top end is a half disc at (5, 6).
+            let exact_thin = around_disc(start, goal, Vec2::new(5.0, 6.0), 0.25);
+            let exact_thick = around_disc(start, goal, Vec2::new(5.0, 6.0), 0.30);
+            let d = f.distance(start);
+            // The real obstacle end is a 0.1 m wide box corner pair: the exact length lies between the two discs.
+            let e = if d < exact_thin { (exact_thin - d) / exact_thin } else if d > exact_thick { (d - exact_thick) / exact_thick } else { 0.0 };
+            worst = worst.max(e);
+        }
+        assert!(worst < 0.01, "worst relative error {worst}");
+    }
+
+    #[test]
+    fn unreachable_is_infinite() {
+        let wall = Prism::aabb(Vec2::new(4.9, 0.0), Vec2::new(5.1, 10.0), 2.5, PrismKind::Wall);
+        let s = scene(vec![wall], Vec2::new(10.0, 10.0));
+        let m = FreeMask::new(&s, 0.05, 0.25);
+        let goal = Vec2::new(8.0, 1.0);
+        let f = DistanceField::new(&m.component(goal).unwrap(), goal);
+        assert!(f.distance(Vec2::new(2.0, 2.0)).is_infinite());
+        assert!(f.distance(Vec2::new(8.0, 5.0)).is_finite());
+    }
+}
