@@ -1,1 +1,59 @@
-fn main() {}
+//! `navthinker`: the command-line front end. Parses arguments and calls the
+//! libraries; all behaviour lives in the crates.
+
+mod commands;
+mod config;
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Debug, Parser)]
+#[command(name = "navthinker", version, about = "Social-navigation training and evaluation (DD-PPO + action-conditioned world model)")]
+struct Cli {
+    /// TOML config layered on the embedded defaults (then NAVTHINKER__SECTION__KEY variables).
+    #[arg(long, global = true)]
+    config: Option<PathBuf>,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Evaluate controllers on an episode set and print SR, SPL, PSC, H-Coll (T-SR, T-SPL).
+    Eval(commands::EvalArgs),
+    /// Generate episode datasets.
+    #[command(subcommand)]
+    Episodes(commands::EpisodesCmd),
+    /// Export or describe procedural scenes.
+    #[command(subcommand)]
+    Scene(commands::SceneCmd),
+    /// Render one depth frame of a static scene to .npy and .png.
+    Render(commands::RenderArgs),
+    /// Throughput benchmarks.
+    #[command(subcommand)]
+    Bench(commands::BenchCmd),
+}
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()))
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    let result = config::AppConfig::load(cli.config.as_deref()).and_then(|cfg| match cli.command {
+        Command::Eval(a) => commands::eval(&cfg, a),
+        Command::Episodes(c) => commands::episodes(&cfg, c),
+        Command::Scene(c) => commands::scene(&cfg, c),
+        Command::Render(a) => commands::render(&cfg, a),
+        Command::Bench(c) => commands::bench(&cfg, c),
+    });
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -48,13 +48,12 @@ const GOAL: u32 = u32::MAX;
 
 /// Whether the straight segment `a`–`b` crosses only navigable cells
 /// (every cell the segment touches, by a grid traversal).
-pub fn line_of_sight(nav: &NavMask, a: Vec2, b: Vec2) -> bool {
-    let g = &nav.grid;
+pub fn line_of_sight(g: &Grid, mask: &[bool], a: Vec2, b: Vec2) -> bool {
     let pa = (a - g.origin) / g.resolution;
     let pb = (b - g.origin) / g.resolution;
     let (mut x, mut y) = (pa.x.floor() as i64, pa.y.floor() as i64);
     let (xe, ye) = (pb.x.floor() as i64, pb.y.floor() as i64);
-    let ok = |x: i64, y: i64| x >= 0 && y >= 0 && (x as usize) < g.width && (y as usize) < g.height && nav.nav[y as usize * g.width + x as usize];
+    let ok = |x: i64, y: i64| x >= 0 && y >= 0 && (x as usize) < g.width && (y as usize) < g.height && mask[y as usize * g.width + x as usize];
     if !ok(x, y) {
         return false;
     }
@@ -123,7 +122,7 @@ impl DistanceField {
             // the best settled neighbour as the parent.
             if parent[i] != GOAL || (c - goal).length() > g.resolution * 1.5 {
                 let p = pos(parent[i]);
-                if !line_of_sight(nav, p, c) {
+                if !line_of_sight(&g, &nav.nav, p, c) {
                     let mut best = (f32::INFINITY, GOAL);
                     for (j, w) in g.neighbours8(i) {
                         if done[j] {

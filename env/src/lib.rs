@@ -14,9 +14,30 @@
 //! The crate depends on no ML or network crate.
 
 mod error;
+
+pub mod assets;
+pub mod baselines;
+pub mod bench;
+pub mod collide;
+pub mod config;
+pub mod episode;
+pub mod eval;
+pub mod export;
 pub mod geodesic;
 pub mod grid;
+pub mod metrics;
+pub mod orca;
+pub mod plan;
+pub mod render;
 pub mod scene;
+pub mod sim;
+pub mod vec_env;
 
+pub use assets::{AssetCache, SceneAssets};
+pub use config::EnvConfig;
+pub use episode::{Dataset, Episode};
 pub use error::EnvError;
 pub use glam::Vec2;
+pub use metrics::{EpisodeRecord, Summary};
+pub use sim::{Action, Env, StepResult};
+pub use vec_env::VecEnv;

@@ -1,0 +1,81 @@
+//! Throughput measurements behind `navthinker bench env` and the criterion benches.
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+
+use crate::EnvError;
+use crate::assets::AssetCache;
+use crate::config::EnvConfig;
+use crate::episode::{GenerateConfig, generate};
+use crate::scene::{Family, Split};
+use crate::sim::Action;
+use crate::vec_env::VecEnv;
+
+/// Result of [`bench_env`].
+#[derive(Debug, Clone, Serialize)]
+pub struct EnvBench {
+    pub robot_steps_per_s: f64,
+    pub threads: usize,
+    pub humans: usize,
+    pub resolution: usize,
+    pub envs: usize,
+    pub robots: usize,
+    pub steps: usize,
+    /// Median over repeats of the per-repeat rate.
+    pub repeats: usize,
+}
+
+/// Steps a [`VecEnv`] of `envs` hm3d-like training environments with
+/// `humans` humans each and random actions (no STOP), depth rendered every
+/// step, auto-reset included; reports the median robot-steps/s over
+/// `repeats` runs of `steps` steps on a pool of `threads` threads.
+pub fn bench_env(cfg: &EnvConfig, threads: usize, envs: usize, humans: usize, steps: usize, repeats: usize) -> Result<EnvBench, EnvError> {
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().map_err(|e| EnvError::config("threads", e.to_string()))?;
+    pool.install(|| {
+        let assets = Arc::new(AssetCache::new(cfg.clone()));
+        let spec = GenerateConfig { humans: [humans, humans], scenes: 4, ..Default::default() };
+        let data = Arc::new(generate(&assets, Family::Hm3dLike, Split::Train, 64, 1, 11, &spec)?);
+        let mut v = VecEnv::new(assets, data, envs, 5)?;
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let n = envs * v.robots_per_env();
+        let mut actions = vec![Action::Forward; n];
+        let mut pick = |actions: &mut [Action]| {
+            for a in actions.iter_mut() {
+                *a = match rng.random_range(0..10) {
+                    0..6 => Action::Forward,
+                    6..8 => Action::TurnLeft,
+                    _ => Action::TurnRight,
+                };
+            }
+        };
+        // Warm-up: fills the per-scene caches (fields, human paths).
+        for _ in 0..steps.min(200) {
+            pick(&mut actions);
+            v.step(&actions, None)?;
+        }
+        let mut rates = Vec::with_capacity(repeats);
+        for _ in 0..repeats {
+            let t = Instant::now();
+            for _ in 0..steps {
+                pick(&mut actions);
+                v.step(&actions, None)?;
+            }
+            rates.push((steps * n) as f64 / t.elapsed().as_secs_f64());
+        }
+        rates.sort_by(f64::total_cmp);
+        Ok(EnvBench {
+            robot_steps_per_s: rates[rates.len() / 2],
+            threads,
+            humans,
+            resolution: cfg.depth.resolution,
+            envs,
+            robots: v.robots_per_env(),
+            steps,
+            repeats,
+        })
+    })
+}

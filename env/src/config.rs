@@ -1,0 +1,204 @@
+//! Simulator configuration: one validated tree with documented defaults.
+//!
+//! Defaults follow Falcon's Social-HM3D task (Gong et al., "From Cognition to
+//! Precognition: A Future-Aware Framework for Social Navigation", ICRA 2025,
+//! built on Habitat 3.0): robot radius 0.25 m, 0.25 m forward step, 10° turns,
+//! success = STOP within 0.2 m, 500 steps, humanoid/robot linear speeds 10 vs
+//! 25 (ratio 0.4), depth 90° hfov at 1.25 m clipped to 10 m. Every struct
+//! denies unknown keys, so a misspelt key is an error, not a silent default.
+
+use serde::{Deserialize, Serialize};
+
+use crate::EnvError;
+
+/// The whole simulator configuration (`[env]` in the TOML configs).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EnvConfig {
+    pub robot: RobotConfig,
+    pub humans: HumanConfig,
+    pub depth: DepthConfig,
+    pub reward: RewardConfig,
+    /// Occupancy grid cell size, metres.
+    pub grid_resolution: f32,
+    /// Simulated seconds per step (humans move `speed · step_seconds` per step).
+    pub step_seconds: f32,
+}
+
+impl Default for EnvConfig {
+    fn default() -> Self {
+        EnvConfig {
+            robot: RobotConfig::default(),
+            humans: HumanConfig::default(),
+            depth: DepthConfig::default(),
+            reward: RewardConfig::default(),
+            grid_resolution: 0.05,
+            step_seconds: 0.25,
+        }
+    }
+}
+
+/// The robot: a cylinder with Habitat's discrete actions.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RobotConfig {
+    /// Cylinder radius, metres (Falcon: 0.25).
+    pub radius: f32,
+    /// Cylinder height, metres (how other robots see it in depth).
+    pub height: f32,
+    /// MOVE_FORWARD distance, metres (Falcon: 0.25).
+    pub forward_step: f32,
+    /// TURN_LEFT / TURN_RIGHT angle, degrees (Falcon: 10).
+    pub turn_degrees: f32,
+    /// STOP within this geodesic distance of the goal is a success (0.2 m).
+    pub success_distance: f32,
+    /// Steps before a timeout (500).
+    pub max_steps: u32,
+}
+
+impl Default for RobotConfig {
+    fn default() -> Self {
+        RobotConfig { radius: 0.25, height: 1.3, forward_step: 0.25, turn_degrees: 10.0, success_distance: 0.2, max_steps: 500 }
+    }
+}
+
+/// Humans: cylinders walking waypoint routes, steered by ORCA.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct HumanConfig {
+    pub radius: f32,
+    pub height: f32,
+    /// Base speed as a fraction of the robot's forward step per step (Falcon: 10/25 = 0.4).
+    pub speed_ratio: f32,
+    /// Per-human speed scale range, drawn at episode generation.
+    pub speed_scale: [f32; 2],
+    /// Whether humans see the robot as an agent to avoid (false: the robot is invisible to them, as in Falcon).
+    pub react_to_robot: bool,
+    /// ORCA neighbour distance, metres.
+    pub neighbor_dist: f32,
+    pub max_neighbors: usize,
+    /// ORCA time horizons (agents, obstacles), seconds.
+    pub time_horizon: f32,
+    pub time_horizon_obst: f32,
+    /// Future positions given as privileged information (T = 5).
+    pub future_steps: usize,
+    /// Most humans an episode may hold (the privileged arrays' size).
+    pub max_count: usize,
+}
+
+impl Default for HumanConfig {
+    fn default() -> Self {
+        HumanConfig {
+            radius: 0.3,
+            height: 1.7,
+            speed_ratio: 0.4,
+            speed_scale: [0.8, 1.2],
+            react_to_robot: false,
+            neighbor_dist: 5.0,
+            max_neighbors: 10,
+            time_horizon: 2.0,
+            time_horizon_obst: 1.0,
+            future_steps: 5,
+            max_count: 6,
+        }
+    }
+}
+
+/// The egocentric depth camera.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DepthConfig {
+    /// Square image side, pixels (32–256).
+    pub resolution: usize,
+    pub hfov_degrees: f32,
+    /// Camera height above the floor, metres.
+    pub height: f32,
+    /// Depth is clipped to `[0, max_depth]` metres and normalised by it.
+    pub max_depth: f32,
+}
+
+impl Default for DepthConfig {
+    fn default() -> Self {
+        DepthConfig { resolution: 128, hfov_degrees: 90.0, height: 1.25, max_depth: 10.0 }
+    }
+}
+
+/// Reward weights: `R = progress·Δgeo + slack + success·S − proximity·[near] − contact·[contact] − scene·[bump] + extra`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RewardConfig {
+    /// Weight of the decrease in geodesic distance to the goal per step (Falcon: 1.5).
+    pub progress: f32,
+    /// Per-step constant (Falcon/Habitat slack: −0.002).
+    pub slack: f32,
+    /// Terminal bonus on success (10).
+    pub success: f32,
+    /// Penalty per step on which a human is closer than `proximity_distance`.
+    pub proximity: f32,
+    pub proximity_distance: f32,
+    /// Penalty on human contact (the episode ends).
+    pub contact: f32,
+    /// Penalty when a forward step is blocked by the scene (slides or stops).
+    pub scene_collision: f32,
+}
+
+impl Default for RewardConfig {
+    fn default() -> Self {
+        RewardConfig { progress: 1.5, slack: -0.002, success: 10.0, proximity: 0.025, proximity_distance: 1.0, contact: 1.0, scene_collision: 0.1 }
+    }
+}
+
+fn check(ok: bool, field: &str, message: impl Into<String>) -> Result<(), EnvError> {
+    if ok { Ok(()) } else { Err(EnvError::config(field, message)) }
+}
+
+impl EnvConfig {
+    /// Checks every range; the error names the field.
+    pub fn validate(&self) -> Result<(), EnvError> {
+        let r = &self.robot;
+        check(r.radius > 0.0 && r.radius < 1.0, "env.robot.radius", format!("{} must be in (0, 1) m", r.radius))?;
+        check(r.height > 0.0, "env.robot.height", "must be > 0")?;
+        check(r.forward_step > 0.0 && r.forward_step <= 1.0, "env.robot.forward_step", format!("{} must be in (0, 1] m", r.forward_step))?;
+        check(r.turn_degrees > 0.0 && r.turn_degrees <= 90.0, "env.robot.turn_degrees", format!("{} must be in (0, 90]", r.turn_degrees))?;
+        check(r.success_distance > 0.0, "env.robot.success_distance", "must be > 0")?;
+        check(r.max_steps > 0, "env.robot.max_steps", "must be > 0")?;
+        let h = &self.humans;
+        check(h.radius > 0.0 && h.radius < 1.0, "env.humans.radius", format!("{} must be in (0, 1) m", h.radius))?;
+        check(h.speed_ratio > 0.0, "env.humans.speed_ratio", "must be > 0")?;
+        check(h.speed_scale[0] > 0.0 && h.speed_scale[0] <= h.speed_scale[1], "env.humans.speed_scale", "must be [lo, hi] with 0 < lo <= hi")?;
+        check(h.neighbor_dist > 0.0 && h.time_horizon > 0.0 && h.time_horizon_obst > 0.0, "env.humans.neighbor_dist", "ORCA distances and horizons must be > 0")?;
+        check(h.max_count <= 64, "env.humans.max_count", "must be <= 64")?;
+        check(h.future_steps >= 1 && h.future_steps <= 50, "env.humans.future_steps", "must be in 1..=50")?;
+        let d = &self.depth;
+        check((32..=256).contains(&d.resolution), "env.depth.resolution", format!("{} must be in 32..=256", d.resolution))?;
+        check(d.hfov_degrees > 10.0 && d.hfov_degrees < 170.0, "env.depth.hfov_degrees", "must be in (10, 170)")?;
+        check(d.height > 0.0, "env.depth.height", "must be > 0")?;
+        check(d.max_depth > 0.0, "env.depth.max_depth", "must be > 0")?;
+        check(self.grid_resolution >= 0.01 && self.grid_resolution <= 0.25, "env.grid_resolution", format!("{} must be in [0.01, 0.25] m", self.grid_resolution))?;
+        check(self.step_seconds > 0.0, "env.step_seconds", "must be > 0")?;
+        Ok(())
+    }
+
+    /// Human base speed, m/s.
+    pub fn human_speed(&self) -> f32 {
+        self.humans.speed_ratio * self.robot.forward_step / self.step_seconds
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_validate_and_bad_values_name_their_field() {
+        EnvConfig::default().validate().unwrap();
+        let mut c = EnvConfig::default();
+        c.depth.resolution = 512;
+        let e = c.validate().unwrap_err().to_string();
+        assert!(e.contains("env.depth.resolution"), "{e}");
+        let mut c = EnvConfig::default();
+        c.robot.radius = -1.0;
+        assert!(c.validate().unwrap_err().to_string().contains("env.robot.radius"));
+        assert!((EnvConfig::default().human_speed() - 0.4).abs() < 1e-6);
+    }
+}

@@ -1,0 +1,196 @@
+//! Episode generation, seeded and deterministic: the same arguments give a
+//! byte-identical file.
+
+use glam::Vec2;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::{Dataset, Episode, HumanTask, RobotTask};
+use crate::EnvError;
+use crate::assets::AssetCache;
+use crate::geodesic::DistanceField;
+use crate::grid::NavMask;
+use crate::scene::{Family, SceneId, Split};
+
+/// How episodes are drawn.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GenerateConfig {
+    /// Scenes of the split that episodes are spread over (round robin).
+    pub scenes: u32,
+    /// Start–goal geodesic distance range, metres.
+    pub min_geodesic: f32,
+    pub max_geodesic: f32,
+    /// Habitat's trivial-episode rule: pairs with geodesic/euclidean below
+    /// this ratio are kept only with probability `trivial_keep`.
+    pub min_ratio: f32,
+    pub trivial_keep: f64,
+    /// Humans per episode, uniform in `[lo, hi]`.
+    pub humans: [usize; 2],
+    /// Waypoints per human route after its start (Social-HM3D: 2).
+    pub waypoints: usize,
+    /// Least distance between a human's start and any robot start, metres.
+    pub human_clearance: f32,
+}
+
+impl Default for GenerateConfig {
+    fn default() -> Self {
+        GenerateConfig {
+            scenes: 10,
+            min_geodesic: 1.0,
+            max_geodesic: 15.0,
+            min_ratio: 1.1,
+            trivial_keep: 0.02,
+            humans: [0, 6],
+            waypoints: 2,
+            human_clearance: 2.0,
+        }
+    }
+}
+
+impl GenerateConfig {
+    pub fn validate(&self) -> Result<(), EnvError> {
+        let c = |ok: bool, f: &str, m: &str| if ok { Ok(()) } else { Err(EnvError::config(f, m)) };
+        c(self.scenes >= 1, "episodes.scenes", "must be >= 1")?;
+        c(self.min_geodesic > 0.0 && self.min_geodesic < self.max_geodesic, "episodes.min_geodesic", "need 0 < min_geodesic < max_geodesic")?;
+        c(self.humans[0] <= self.humans[1], "episodes.humans", "must be [lo, hi] with lo <= hi")?;
+        c((0.0..=1.0).contains(&self.trivial_keep), "episodes.trivial_keep", "must be in [0, 1]")?;
+        Ok(())
+    }
+}
+
+fn random_cell(rng: &mut ChaCha8Rng, nav: &NavMask, cells: &[usize]) -> Vec2 {
+    let i = cells[rng.random_range(0..cells.len())];
+    // Jitter inside the cell so positions are not on a lattice.
+    let r = nav.grid.resolution * 0.45;
+    nav.grid.center_of(i) + Vec2::new(rng.random_range(-r..r), rng.random_range(-r..r))
+}
+
+/// Generates `count` episodes with `robots` robots each on scenes
+/// `family/split/0..cfg.scenes`.
+pub fn generate(
+    assets: &AssetCache,
+    family: Family,
+    split: Split,
+    count: usize,
+    robots: usize,
+    seed: u64,
+    cfg: &GenerateConfig,
+) -> Result<Dataset, EnvError> {
+    cfg.validate()?;
+    if robots == 0 {
+        return Err(EnvError::config("robots", "must be >= 1"));
+    }
+    let max_h = assets.config().humans.max_count;
+    if cfg.humans[1] > max_h {
+        return Err(EnvError::config("episodes.humans", format!("at most env.humans.max_count = {max_h}")));
+    }
+    let speed = assets.config().humans.speed_scale;
+    let mut episodes = Vec::with_capacity(count);
+    for k in 0..count {
+        let id = SceneId { family, split, index: k as u32 % cfg.scenes };
+        let a = assets.get(id);
+        // One stream per episode: episodes do not depend on each other.
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ (k as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15));
+        let rcells: Vec<usize> = (0..a.robot_nav.nav.len()).filter(|&i| a.robot_nav.nav[i]).collect();
+        let hcells: Vec<usize> = (0..a.human_nav.nav.len()).filter(|&i| a.human_nav.nav[i]).collect();
+        if rcells.is_empty() || hcells.is_empty() {
+            return Err(EnvError::config("episodes.scenes", format!("scene {id} has no navigable floor")));
+        }
+        let mut tasks: Vec<RobotTask> = Vec::with_capacity(robots);
+        let mut tries = 0;
+        while tasks.len() < robots {
+            tries += 1;
+            if tries > 200 * robots {
+                return Err(EnvError::config("episodes.max_geodesic", format!("no start/goal pair found in {id} for the geodesic range")));
+            }
+            let start = random_cell(&mut rng, &a.robot_nav, &rcells);
+            if tasks.iter().any(|t| (t.start - start).length() < 1.0) {
+                continue;
+            }
+            let field = DistanceField::new(&a.robot_nav, start);
+            let mut found = None;
+            for _ in 0..40 {
+                let goal = random_cell(&mut rng, &a.robot_nav, &rcells);
+                let geo = field.distance(goal);
+                let euc = (goal - start).length();
+                if !(geo >= cfg.min_geodesic && geo <= cfg.max_geodesic) {
+                    continue;
+                }
+                if geo / euc.max(1e-6) < cfg.min_ratio && !rng.random_bool(cfg.trivial_keep) {
+                    continue;
+                }
+                if tasks.iter().any(|t| (t.goal - goal).length() < 1.0) {
+                    continue;
+                }
+                found = Some((goal, geo));
+                break;
+            }
+            if let Some((goal, geodesic)) = found {
+                let yaw = rng.random_range(-std::f32::consts::PI..std::f32::consts::PI);
+                tasks.push(RobotTask { start, yaw, goal, geodesic });
+            }
+        }
+        let n_humans = rng.random_range(cfg.humans[0]..=cfg.humans[1]);
+        let mut humans: Vec<HumanTask> = Vec::with_capacity(n_humans);
+        let mut tries = 0;
+        while humans.len() < n_humans && tries < 500 {
+            tries += 1;
+            let start = random_cell(&mut rng, &a.human_nav, &hcells);
+            if tasks.iter().any(|t| (t.start - start).length() < cfg.human_clearance)
+                || humans.iter().any(|h| (h.route[0] - start).length() < 1.0)
+            {
+                continue;
+            }
+            let mut route = vec![start];
+            while route.len() <= cfg.waypoints {
+                let w = random_cell(&mut rng, &a.human_nav, &hcells);
+                if route.last().is_some_and(|&l| (w - l).length() >= 2.0) {
+                    route.push(w);
+                }
+            }
+            humans.push(HumanTask { route, speed_scale: rng.random_range(speed[0]..=speed[1]) });
+        }
+        episodes.push(Episode { episode_id: k.to_string(), scene: id, robots: tasks, humans });
+    }
+    Ok(Dataset { episodes })
+}
+
+/// A fixed default episode set, regenerated bit-identically from its seed.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DefaultSet {
+    pub name: &'static str,
+    pub family: Family,
+    pub split: Split,
+    pub count: usize,
+    pub robots: usize,
+    pub scenes: u32,
+    pub seed: u64,
+}
+
+/// The shipped default sets: `hm3d-like/train`, `hm3d-like/val` (300),
+/// `mp3d-like/val` (300, zero-shot) and their 3-robot variants.
+pub const DEFAULT_SETS: [DefaultSet; 6] = [
+    DefaultSet { name: "hm3d-like/train", family: Family::Hm3dLike, split: Split::Train, count: 2000, robots: 1, scenes: 50, seed: 1 },
+    DefaultSet { name: "hm3d-like/val", family: Family::Hm3dLike, split: Split::Val, count: 300, robots: 1, scenes: 10, seed: 2 },
+    DefaultSet { name: "mp3d-like/val", family: Family::Mp3dLike, split: Split::Val, count: 300, robots: 1, scenes: 10, seed: 3 },
+    DefaultSet { name: "hm3d-like/train-multi", family: Family::Hm3dLike, split: Split::Train, count: 1000, robots: 3, scenes: 50, seed: 4 },
+    DefaultSet { name: "hm3d-like/val-multi", family: Family::Hm3dLike, split: Split::Val, count: 100, robots: 3, scenes: 10, seed: 5 },
+    DefaultSet { name: "mp3d-like/val-multi", family: Family::Mp3dLike, split: Split::Val, count: 100, robots: 3, scenes: 10, seed: 6 },
+];
+
+impl DefaultSet {
+    pub fn find(name: &str) -> Result<DefaultSet, EnvError> {
+        DEFAULT_SETS.iter().copied().find(|d| d.name == name).ok_or_else(|| {
+            let names: Vec<&str> = DEFAULT_SETS.iter().map(|d| d.name).collect();
+            EnvError::config("episodes", format!("unknown default set `{name}` (known: {})", names.join(", ")))
+        })
+    }
+
+    /// Generates the set with `cfg` (its `scenes` replaced by the set's).
+    pub fn generate(&self, assets: &AssetCache, cfg: &GenerateConfig) -> Result<Dataset, EnvError> {
+        let cfg = GenerateConfig { scenes: self.scenes, ..cfg.clone() };
+        generate(assets, self.family, self.split, self.count, self.robots, self.seed, &cfg)
+    }
+}

@@ -1,0 +1,572 @@
+//! One social-navigation environment: K robots and a crowd in one scene.
+//!
+//! Step order: every active robot executes its action (forward steps slide
+//! along walls and are blocked by other robots, as on Habitat's navmesh);
+//! then the humans take one ORCA step along their routes (seeing the robots
+//! only when `react_to_robot`); then contacts, rewards and metrics are
+//! evaluated. A robot's episode ends on STOP, human contact or timeout; the
+//! environment's episode ends when every robot's has.
+
+use std::sync::Arc;
+
+use glam::Vec2;
+
+use crate::EnvError;
+use crate::assets::SceneAssets;
+use crate::config::EnvConfig;
+use crate::episode::{Episode, wrap_angle};
+use crate::geodesic::DistanceField;
+use crate::metrics::{EpisodeRecord, RobotRecord};
+use crate::orca::{AgentParams, Crowd};
+use crate::render::{Cylinder, RenderScratch};
+
+/// PSC's personal-space radius (Falcon): a step is compliant when every
+/// human is at least this far (centre to centre) from the robot.
+pub const PSC_DISTANCE: f32 = 1.0;
+
+/// Habitat's discrete actions, in Habitat's order.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Action {
+    Stop = 0,
+    Forward = 1,
+    TurnLeft = 2,
+    TurnRight = 3,
+}
+
+impl Action {
+    pub const ALL: [Action; 4] = [Action::Stop, Action::Forward, Action::TurnLeft, Action::TurnRight];
+    pub const COUNT: usize = 4;
+
+    pub fn from_index(i: usize) -> Option<Action> {
+        Action::ALL.get(i).copied()
+    }
+}
+
+/// Why a robot's episode ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Outcome {
+    Success,
+    /// STOP farther than the success distance.
+    StoppedEarly,
+    HumanCollision,
+    Timeout,
+}
+
+/// The reward of one robot on one step, term by term.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct RewardTerms {
+    pub progress: f32,
+    pub slack: f32,
+    pub success: f32,
+    pub proximity: f32,
+    pub contact: f32,
+    pub scene: f32,
+    /// The term supplied from outside (e.g. a world-model trajectory cost).
+    pub extra: f32,
+}
+
+impl RewardTerms {
+    pub fn total(&self) -> f32 {
+        self.progress + self.slack + self.success + self.proximity + self.contact + self.scene + self.extra
+    }
+}
+
+/// What one robot got from one step.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct StepResult {
+    pub reward: f32,
+    pub terms: RewardTerms,
+    /// The robot's episode ended on this step.
+    pub done: bool,
+    /// The robot was already done before this step (its action was ignored).
+    pub inactive: bool,
+}
+
+/// A robot's state and running metrics.
+#[derive(Debug, Clone)]
+pub struct Robot {
+    pub position: Vec2,
+    pub yaw: f32,
+    pub goal: Vec2,
+    /// Displacement of the last step divided by the step time.
+    pub velocity: Vec2,
+    pub active: bool,
+    pub outcome: Option<Outcome>,
+    field: Arc<DistanceField>,
+    geodesic_start: f32,
+    geo: f32,
+    path_length: f32,
+    steps: u32,
+    compliant_steps: u32,
+    scene_collisions: u32,
+    human_contact: bool,
+    min_human_distance: f32,
+}
+
+impl Robot {
+    /// Current geodesic distance to the goal.
+    pub fn geodesic_to_goal(&self) -> f32 {
+        self.geo
+    }
+    pub fn field(&self) -> &DistanceField {
+        &self.field
+    }
+}
+
+/// A human walking its route in a loop (start → waypoints → start …).
+#[derive(Debug, Clone)]
+pub struct Human {
+    pub route: Vec<Vec2>,
+    /// Index in `route` of the waypoint being walked to.
+    pub target: usize,
+    /// Path of the current leg and the index of its next vertex.
+    path: Option<Arc<Vec<Vec2>>>,
+    next: usize,
+    /// Preferred speed, m/s.
+    pub speed: f32,
+    /// Position 20 steps ago (stuck detection).
+    anchor: Vec2,
+    anchor_step: u32,
+}
+
+/// One environment.
+#[derive(Debug)]
+pub struct Env {
+    cfg: Arc<EnvConfig>,
+    assets: Arc<SceneAssets>,
+    episode: Episode,
+    robots: Vec<Robot>,
+    humans: Vec<Human>,
+    crowd: Crowd,
+    /// Crowd index of each robot when humans react to robots.
+    robot_agents: Vec<usize>,
+    step: u32,
+    cylinders: Vec<Cylinder>,
+}
+
+fn check_point(what: &str, p: Vec2, ok: bool) -> Result<(), EnvError> {
+    if ok {
+        Ok(())
+    } else {
+        Err(EnvError::BadPose { what: what.into(), x: p.x, y: p.y, problem: "not on the navigable floor of its scene".into() })
+    }
+}
+
+impl Env {
+    /// An environment running `episode` in the scene of `assets`. Fails
+    /// when a start, goal or waypoint is not navigable.
+    pub fn new(cfg: Arc<EnvConfig>, assets: Arc<SceneAssets>, episode: Episode) -> Result<Env, EnvError> {
+        let crowd = Crowd::new(assets.obstacles.clone());
+        let mut env = Env { cfg, assets, episode: episode.clone(), robots: Vec::new(), humans: Vec::new(), crowd, robot_agents: Vec::new(), step: 0, cylinders: Vec::new() };
+        env.reset(episode)?;
+        Ok(env)
+    }
+
+    /// Starts `episode` (which must be in the same scene).
+    pub fn reset(&mut self, episode: Episode) -> Result<(), EnvError> {
+        if episode.scene != self.assets.scene.id {
+            return Err(EnvError::config("episode.scene_id", format!("{} given to an environment of scene {}", episode.scene, self.assets.scene.id)));
+        }
+        let a = &self.assets;
+        for (k, r) in episode.robots.iter().enumerate() {
+            check_point(&format!("episode {} robot {k} start", episode.episode_id), r.start, a.robot_nav.is_navigable(r.start))?;
+            check_point(&format!("episode {} robot {k} goal", episode.episode_id), r.goal, a.robot_nav.is_navigable(r.goal))?;
+        }
+        for (k, h) in episode.humans.iter().enumerate() {
+            for &w in &h.route {
+                check_point(&format!("episode {} human {k} waypoint", episode.episode_id), w, a.human_free.is_free(w))?;
+            }
+        }
+        self.robots = episode
+            .robots
+            .iter()
+            .map(|t| {
+                let field = a.goal_field(t.goal);
+                let geo = field.distance(t.start);
+                Robot {
+                    position: t.start,
+                    yaw: wrap_angle(t.yaw),
+                    goal: t.goal,
+                    velocity: Vec2::ZERO,
+                    active: true,
+                    outcome: None,
+                    geodesic_start: if t.geodesic > 0.0 { t.geodesic } else { geo },
+                    geo,
+                    field,
+                    path_length: 0.0,
+                    steps: 0,
+                    compliant_steps: 0,
+                    scene_collisions: 0,
+                    human_contact: false,
+                    min_human_distance: f32::INFINITY,
+                }
+            })
+            .collect();
+        let base = self.cfg.human_speed();
+        self.humans = episode
+            .humans
+            .iter()
+            .map(|h| Human { route: h.route.clone(), target: 1 % h.route.len(), path: None, next: 0, speed: base * h.speed_scale, anchor: h.route[0], anchor_step: 0 })
+            .collect();
+        self.crowd.clear();
+        let hc = &self.cfg.humans;
+        for h in &self.humans {
+            let params = AgentParams {
+                neighbor_dist: hc.neighbor_dist,
+                max_neighbors: hc.max_neighbors,
+                time_horizon: hc.time_horizon,
+                time_horizon_obst: hc.time_horizon_obst,
+                radius: hc.radius,
+                max_speed: h.speed,
+            };
+            self.crowd.add_agent(h.route[0], Vec2::ZERO, params);
+        }
+        self.robot_agents.clear();
+        if hc.react_to_robot {
+            for r in &self.robots {
+                let params = AgentParams {
+                    neighbor_dist: hc.neighbor_dist,
+                    max_neighbors: hc.max_neighbors,
+                    time_horizon: hc.time_horizon,
+                    time_horizon_obst: hc.time_horizon_obst,
+                    radius: self.cfg.robot.radius,
+                    max_speed: self.cfg.robot.forward_step / self.cfg.step_seconds,
+                };
+                let i = self.crowd.add_agent(r.position, Vec2::ZERO, params);
+                // The robot is moved by its policy, and does not run ORCA:
+                // humans take the whole avoidance on themselves.
+                self.crowd.set_driven(i, true);
+                self.crowd.set_cooperative(i, false);
+                self.robot_agents.push(i);
+            }
+        }
+        for i in 0..self.humans.len() {
+            self.plan_leg(i);
+        }
+        self.step = 0;
+        self.episode = episode;
+        for k in 0..self.robots.len() {
+            let d = self.nearest_human(self.robots[k].position);
+            self.robots[k].min_human_distance = d;
+        }
+        Ok(())
+    }
+
+    pub fn config(&self) -> &EnvConfig {
+        &self.cfg
+    }
+    pub fn assets(&self) -> &Arc<SceneAssets> {
+        &self.assets
+    }
+    pub fn episode(&self) -> &Episode {
+        &self.episode
+    }
+    pub fn robots(&self) -> &[Robot] {
+        &self.robots
+    }
+    pub fn humans(&self) -> &[Human] {
+        &self.humans
+    }
+    pub fn crowd(&self) -> &Crowd {
+        &self.crowd
+    }
+    /// Steps taken in this episode.
+    pub fn elapsed(&self) -> u32 {
+        self.step
+    }
+    pub fn human_position(&self, i: usize) -> Vec2 {
+        self.crowd.position(i)
+    }
+    pub fn human_velocity(&self, i: usize) -> Vec2 {
+        self.crowd.velocity(i)
+    }
+    /// Every robot's episode has ended.
+    pub fn done(&self) -> bool {
+        self.robots.iter().all(|r| !r.active)
+    }
+
+    fn plan_leg(&mut self, i: usize) {
+        let from = self.crowd.position(i);
+        let h = &mut self.humans[i];
+        let to = h.route[h.target];
+        h.path = self.assets.human_path(from, to);
+        h.next = 1;
+    }
+
+    fn nearest_human(&self, p: Vec2) -> f32 {
+        (0..self.humans.len()).map(|i| (self.crowd.position(i) - p).length()).fold(f32::INFINITY, f32::min)
+    }
+
+    /// Whether a robot disc at `p` is clear of the scene and of the other robots.
+    fn robot_free(&self, k: usize, p: Vec2) -> bool {
+        let r = self.cfg.robot.radius;
+        self.assets.geometry.disc_free(p, r)
+            && self.robots.iter().enumerate().all(|(j, o)| j == k || (o.position - p).length_squared() >= 4.0 * r * r)
+    }
+
+    /// Moves robot `k` by `delta`, sliding along whatever blocks it.
+    /// Returns the new position and whether the motion was obstructed.
+    fn slide(&self, k: usize, delta: Vec2) -> (Vec2, bool) {
+        let from = self.robots[k].position;
+        if self.robot_free(k, from + delta) {
+            return (from + delta, false);
+        }
+        let farthest = |start: Vec2, d: Vec2| {
+            let (mut lo, mut hi) = (0.0f32, 1.0f32);
+            for _ in 0..10 {
+                let mid = 0.5 * (lo + hi);
+                if self.robot_free(k, start + d * mid) { lo = mid } else { hi = mid }
+            }
+            start + d * lo
+        };
+        let contact = farthest(from, delta);
+        let rest = from + delta - contact;
+        // Normal of what blocked us: the nearest wall, or the other robot.
+        let r = self.cfg.robot.radius;
+        let robot_normal = self
+            .robots
+            .iter()
+            .enumerate()
+            .filter(|&(j, o)| j != k && (o.position - contact).length() < 2.0 * r + 0.02)
+            .map(|(_, o)| (contact - o.position).normalize_or_zero())
+            .next();
+        let normal = robot_normal.or_else(|| self.assets.geometry.nearest_normal(contact));
+        let Some(n) = normal else { return (contact, true) };
+        let along = rest - n * rest.dot(n).min(0.0);
+        if along.length_squared() < 1e-10 {
+            return (contact, true);
+        }
+        (farthest(contact, along), true)
+    }
+
+    /// Advances one step. `actions[k]` is robot k's action (ignored for
+    /// robots already done); `extra[k]`, when given, is added to robot k's
+    /// reward (the outside hook, e.g. a predicted-trajectory cost).
+    pub fn step(&mut self, actions: &[Action], extra: Option<&[f32]>, out: &mut [StepResult]) {
+        let rc = self.cfg.robot.clone();
+        let w = self.cfg.reward.clone();
+        let dt = self.cfg.step_seconds;
+        let mut stopped = [false; 64];
+        let mut bumped = [false; 64];
+        // 1. Robots act.
+        for k in 0..self.robots.len() {
+            if !self.robots[k].active {
+                self.robots[k].velocity = Vec2::ZERO;
+                continue;
+            }
+            let before = self.robots[k].position;
+            match actions.get(k).copied().unwrap_or(Action::Stop) {
+                Action::Stop => stopped[k] = true,
+                Action::TurnLeft => self.robots[k].yaw = wrap_angle(self.robots[k].yaw + rc.turn_degrees.to_radians()),
+                Action::TurnRight => self.robots[k].yaw = wrap_angle(self.robots[k].yaw - rc.turn_degrees.to_radians()),
+                Action::Forward => {
+                    let yaw = self.robots[k].yaw;
+                    let (p, blocked) = self.slide(k, Vec2::new(yaw.cos(), yaw.sin()) * rc.forward_step);
+                    self.robots[k].position = p;
+                    bumped[k.min(63)] = blocked;
+                }
+            }
+            let r = &mut self.robots[k];
+            r.velocity = (r.position - before) / dt;
+            r.path_length += (r.position - before).length();
+        }
+        // 2. Humans walk.
+        for (k, &i) in self.robot_agents.iter().enumerate() {
+            self.crowd.set_position(i, self.robots[k].position);
+            self.crowd.set_velocity(i, self.robots[k].velocity);
+        }
+        self.steer_humans();
+        self.crowd.step(dt);
+        self.step += 1;
+        // 3. Contacts, rewards, metrics.
+        let contact = rc.radius + self.cfg.humans.radius;
+        for k in 0..self.robots.len() {
+            let res = &mut out[k];
+            *res = StepResult::default();
+            if !self.robots[k].active {
+                res.inactive = true;
+                continue;
+            }
+            let near = self.nearest_human(self.robots[k].position);
+            let extra_k = extra.and_then(|e| e.get(k)).copied().unwrap_or(0.0);
+            let r = &mut self.robots[k];
+            let geo = r.field.distance(r.position);
+            let mut t = RewardTerms { slack: w.slack, extra: extra_k, ..Default::default() };
+            if geo.is_finite() && r.geo.is_finite() {
+                t.progress = w.progress * (r.geo - geo);
+            }
+            r.geo = geo;
+            r.steps += 1;
+            r.min_human_distance = r.min_human_distance.min(near);
+            if near >= PSC_DISTANCE {
+                r.compliant_steps += 1;
+            }
+            if near < w.proximity_distance {
+                t.proximity = -w.proximity;
+            }
+            if bumped[k.min(63)] {
+                r.scene_collisions += 1;
+                t.scene = -w.scene_collision;
+            }
+            if near < contact {
+                r.human_contact = true;
+                t.contact = -w.contact;
+                r.outcome = Some(Outcome::HumanCollision);
+            } else if stopped[k] {
+                if geo < rc.success_distance {
+                    t.success = w.success;
+                    r.outcome = Some(Outcome::Success);
+                } else {
+                    r.outcome = Some(Outcome::StoppedEarly);
+                }
+            } else if self.step >= rc.max_steps {
+                r.outcome = Some(Outcome::Timeout);
+            }
+            if r.outcome.is_some() {
+                r.active = false;
+                res.done = true;
+            }
+            res.terms = t;
+            res.reward = t.total();
+        }
+    }
+
+    /// Sets each human's preferred velocity towards the next vertex of its
+    /// path, advancing along the route and re-planning when stuck.
+    fn steer_humans(&mut self) {
+        for i in 0..self.humans.len() {
+            let pos = self.crowd.position(i);
+            let reach = self.humans[i].speed * self.cfg.step_seconds;
+            // Stuck for 20 steps (a jam or a corner): re-plan the leg from here.
+            if self.step >= self.humans[i].anchor_step + 20 {
+                if (pos - self.humans[i].anchor).length() < 0.1 {
+                    self.plan_leg(i);
+                }
+                self.humans[i].anchor = pos;
+                self.humans[i].anchor_step = self.step;
+            }
+            let mut target = None;
+            for _ in 0..4 {
+                let h = &self.humans[i];
+                let Some(path) = h.path.clone() else { break };
+                if h.next < path.len() && (path[h.next] - pos).length() > reach.max(0.15) {
+                    target = Some(path[h.next]);
+                    break;
+                }
+                if h.next + 1 < path.len() {
+                    self.humans[i].next += 1;
+                    continue;
+                }
+                // Leg finished: on to the next waypoint of the loop.
+                let h = &mut self.humans[i];
+                h.target = (h.target + 1) % h.route.len();
+                self.plan_leg(i);
+            }
+            let v = match target {
+                Some(t) => {
+                    let d = t - pos;
+                    let s = self.humans[i].speed;
+                    d.normalize_or_zero() * s.min(d.length() / self.cfg.step_seconds)
+                }
+                None => Vec2::ZERO,
+            };
+            self.crowd.set_pref_velocity(i, v);
+        }
+    }
+
+    /// Goal in polar coordinates relative to robot `k`: `[ρ, φ]`, φ
+    /// counter-clockwise from the heading (Habitat's `pointgoal_with_gps_compass`).
+    pub fn gps_compass(&self, k: usize) -> [f32; 2] {
+        let r = &self.robots[k];
+        let d = r.goal - r.position;
+        [d.length(), wrap_angle(d.y.atan2(d.x) - r.yaw)]
+    }
+
+    /// Renders robot `k`'s depth (metres) into `out`; humans and the other
+    /// robots are cylinders in it.
+    pub fn render_depth(&mut self, k: usize, scratch: &mut RenderScratch, out: &mut [f32]) {
+        self.cylinders.clear();
+        let hc = &self.cfg.humans;
+        for i in 0..self.humans.len() {
+            self.cylinders.push(Cylinder { center: self.crowd.position(i), radius: hc.radius, height: hc.height });
+        }
+        for (j, r) in self.robots.iter().enumerate() {
+            if j != k {
+                self.cylinders.push(Cylinder { center: r.position, radius: self.cfg.robot.radius, height: self.cfg.robot.height });
+            }
+        }
+        let r = &self.robots[k];
+        self.assets.renderer.render(r.position, r.yaw, &self.cylinders, scratch, out);
+    }
+
+    /// Privileged information for robot `k` (training only, never a policy
+    /// input): for each human slot, its current position and next
+    /// `future_steps` positions along its planned path at its preferred
+    /// speed, in the robot frame (x forward, y left), written to `pos` as
+    /// `[max_count][future_steps + 1][2]`, with `mask[slot] = 1` for real
+    /// humans. Returns the human count.
+    pub fn privileged(&self, k: usize, pos: &mut [f32], mask: &mut [f32]) -> usize {
+        let t = self.cfg.humans.future_steps + 1;
+        let r = &self.robots[k];
+        let (s, c) = r.yaw.sin_cos();
+        let to_robot = |p: Vec2| {
+            let d = p - r.position;
+            [c * d.x + s * d.y, -s * d.x + c * d.y]
+        };
+        pos.fill(0.0);
+        mask.fill(0.0);
+        let n = self.humans.len().min(mask.len());
+        for i in 0..n {
+            mask[i] = 1.0;
+            let h = &self.humans[i];
+            let p0 = self.crowd.position(i);
+            let step = h.speed * self.cfg.step_seconds;
+            // The remaining path of the current leg from the current position.
+            let mut cur = p0;
+            let mut next = h.next;
+            let path = h.path.clone();
+            for j in 0..t {
+                let q = to_robot(cur);
+                pos[(i * t + j) * 2] = q[0];
+                pos[(i * t + j) * 2 + 1] = q[1];
+                let mut left = step;
+                while let Some(pth) = path.as_ref().filter(|p| next < p.len()) {
+                    let d = (pth[next] - cur).length();
+                    if d > left {
+                        cur += (pth[next] - cur) * (left / d);
+                        break;
+                    }
+                    cur = pth[next];
+                    left -= d;
+                    next += 1;
+                }
+            }
+        }
+        self.humans.len()
+    }
+
+    /// The finished episode's record (valid once [`Env::done`]).
+    pub fn record(&self) -> EpisodeRecord {
+        let robots = self
+            .robots
+            .iter()
+            .map(|r| {
+                let success = r.outcome == Some(Outcome::Success);
+                let l = r.geodesic_start;
+                RobotRecord {
+                    success,
+                    spl: if success { l / l.max(r.path_length).max(1e-9) } else { 0.0 },
+                    psc: if r.steps == 0 { 1.0 } else { r.compliant_steps as f32 / r.steps as f32 },
+                    h_coll: r.human_contact,
+                    steps: r.steps,
+                    path_length: r.path_length,
+                    geodesic: l,
+                    scene_collisions: r.scene_collisions,
+                    min_human_distance: r.min_human_distance,
+                    outcome: r.outcome.map(|o| format!("{o:?}")).unwrap_or_else(|| "Running".into()),
+                }
+            })
+            .collect();
+        EpisodeRecord { episode_id: self.episode.episode_id.clone(), scene_id: self.episode.scene.to_string(), robots, humans: self.humans.len() }
+    }
+}
