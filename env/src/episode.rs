@@ -115,9 +115,10 @@ pub fn from_habitat(p: [f32; 3]) -> Vec2 {
 
 /// World yaw → Habitat quaternion `[x, y, z, w]` about +y.
 pub fn yaw_to_habitat(yaw: f32) -> [f32; 4] {
-    let theta = yaw - std::f32::consts::FRAC_PI_2;
+    // In f64 so a write–read round trip changes the yaw by at most an ulp or two.
+    let theta = yaw as f64 - std::f64::consts::FRAC_PI_2;
     let (s, c) = (theta * 0.5).sin_cos();
-    [0.0, s, 0.0, c]
+    [0.0, s as f32, 0.0, c as f32]
 }
 
 /// Habitat quaternion → world yaw, or why it is not a rotation about +y.
@@ -129,8 +130,8 @@ pub fn yaw_from_habitat(q: [f32; 4]) -> Result<f32, String> {
     if q[0].abs() > 1e-3 * n.max(1.0) + 1e-3 || q[2].abs() > 1e-3 * n.max(1.0) + 1e-3 {
         return Err(format!("quaternion {q:?} is not a rotation about the vertical (+y) axis"));
     }
-    let theta = 2.0 * q[1].atan2(q[3]);
-    Ok(wrap_angle(theta + std::f32::consts::FRAC_PI_2))
+    let theta = 2.0 * (q[1] as f64).atan2(q[3] as f64);
+    Ok(wrap_angle((theta + std::f64::consts::FRAC_PI_2) as f32))
 }
 
 /// Wraps an angle to (−π, π].

@@ -83,8 +83,11 @@ impl Camera {
 /// A dynamic vertical cylinder (a human, a robot) standing on the floor.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Cylinder {
+    /// Axis position on the floor, metres.
     pub center: Vec2,
+    /// Radius, metres (humans 0.3).
     pub radius: f32,
+    /// Height above the floor, metres (humans 1.7); clipped to the ceiling.
     pub height: f32,
 }
 
@@ -259,9 +262,13 @@ impl DepthRenderer {
             });
             if overlap {
                 skyline(hits, &mut scratch.events, &mut scratch.segs);
-                self.shade_column(&scratch.segs, s_void, &mut scratch.cols[u * n..(u + 1) * n]);
+                let col = &mut scratch.cols[u * n..(u + 1) * n];
+                col.copy_from_slice(&self.row_base);
+                self.shade_column(&scratch.segs, s_void, col);
             } else {
-                self.shade_column(hits, s_void, &mut scratch.cols[u * n..(u + 1) * n]);
+                let col = &mut scratch.cols[u * n..(u + 1) * n];
+                col.copy_from_slice(&self.row_base);
+                self.shade_column(hits, s_void, col);
             }
         }
         transpose(&scratch.cols, out, n);
@@ -378,19 +385,24 @@ impl DepthRenderer {
                 if num < 0.0 {
                     return None;
                 }
-            } else if den < 0.0 {
-                t0 = t0.max(num / den);
             } else {
-                t1 = t1.min(num / den);
+                let t = num / den;
+                if den < 0.0 {
+                    if t > t0 {
+                        t0 = t;
+                    }
+                } else if t < t1 {
+                    t1 = t;
+                }
             }
         }
         (t0 <= t1 && t1 > 0.0).then_some((t0, t1))
     }
 
-    /// Shades one column (`col`, top to bottom) from the sorted `hits` and the
-    /// void beyond the bounds at `s_void`.
+    /// Shades one column (`col`, top to bottom, already holding the floor
+    /// and ceiling) from the sorted `hits` and the void beyond the bounds
+    /// at `s_void`.
     fn shade_column(&self, hits: &[Hit], s_void: f32, col: &mut [f32]) {
-        col.copy_from_slice(&self.row_base);
         let n = self.camera.resolution;
         let (c, f, md) = (self.camera.height, self.focal, self.camera.max_depth);
         let half = n as f32 * 0.5 - 0.5;
@@ -398,19 +410,20 @@ impl DepthRenderer {
         // Rows `>= vtop` are final.
         let mut vtop = n;
         for h in hits {
-            let s0 = h.s_in.max(1e-6);
+            let s0 = if h.s_in > 1e-6 { h.s_in } else { 1e-6 };
             let rise = h.height - c;
             // Rows v ≤ vb have not met the floor before s0.
-            let vb = (half + c * f / s0).floor().min(last);
+            let vb = floor(half + c * f / s0);
             let upper = if rise < 0.0 { rise / h.s_out } else { rise / s0 };
-            let v_start = (half - upper * f).ceil().clamp(0.0, n as f32) as usize;
+            let v_start = ceil(half - upper * f).clamp(0.0, n as f32) as usize;
             if vb >= 0.0 {
-                let v_end = (vb as usize + 1).min(vtop); // exclusive
+                let v_end = ((if vb < last { vb } else { last }) as usize + 1).min(vtop); // exclusive
                 if v_start < v_end {
-                    let v_side = ((half - rise / s0 * f).ceil().max(0.0) as usize).clamp(v_start, v_end);
-                    col[v_side..v_end].fill(s0.min(md));
+                    let v_side = (ceil(half - rise / s0 * f).max(0.0) as usize).clamp(v_start, v_end);
+                    col[v_side..v_end].fill(if s0 < md { s0 } else { md });
                     for (d, inv_y) in col[v_start..v_side].iter_mut().zip(&self.row_inv_y[v_start..v_side]) {
-                        *d = (rise * inv_y).min(md);
+                        let t = rise * inv_y;
+                        *d = if t < md { t } else { md };
                     }
                 }
             }
@@ -421,10 +434,10 @@ impl DepthRenderer {
         }
         if s_void < md {
             let s = s_void.max(1e-6);
-            let v_start = (half - (self.ceiling - c) / s * f).ceil().clamp(0.0, n as f32) as usize;
-            let vb = (half + c * f / s).floor().min(last);
+            let v_start = ceil(half - (self.ceiling - c) / s * f).clamp(0.0, n as f32) as usize;
+            let vb = floor(half + c * f / s);
             if vb >= 0.0 {
-                let v_end = (vb as usize + 1).min(vtop);
+                let v_end = ((if vb < last { vb } else { last }) as usize + 1).min(vtop);
                 if v_start < v_end {
                     col[v_start..v_end].fill(md);
                 }
@@ -433,19 +446,41 @@ impl DepthRenderer {
     }
 }
 
-/// `out[v·n + u] = cols[u·n + v]`, in cache-sized tiles.
+/// `x.floor()` without a libm call (|x| < 2³¹; NaN gives 0).
+fn floor(x: f32) -> f32 {
+    let t = x as i32 as f32;
+    if t > x { t - 1.0 } else { t }
+}
+
+/// `x.ceil()` without a libm call (|x| < 2³¹; NaN gives 0).
+fn ceil(x: f32) -> f32 {
+    let t = x as i32 as f32;
+    if t < x { t + 1.0 } else { t }
+}
+
+/// `out[v·n + u] = cols[u·n + v]`, in 16×16 tiles (one cache line a side).
 fn transpose(cols: &[f32], out: &mut [f32], n: usize) {
     const T: usize = 16;
-    for v0 in (0..n).step_by(T) {
-        let v1 = (v0 + T).min(n);
-        for u0 in (0..n).step_by(T) {
-            let u1 = (u0 + T).min(n);
-            for v in v0..v1 {
-                let row = &mut out[v * n + u0..v * n + u1];
-                for (k, o) in row.iter_mut().enumerate() {
-                    *o = cols[(u0 + k) * n + v];
+    let nb = n - n % T;
+    for u0 in (0..nb).step_by(T) {
+        for v0 in (0..nb).step_by(T) {
+            let mut tile = [[0.0f32; T]; T];
+            for (k, t) in tile.iter_mut().enumerate() {
+                t.copy_from_slice(&cols[(u0 + k) * n + v0..][..T]);
+            }
+            for j in 0..T {
+                let row: &mut [f32; T] = (&mut out[(v0 + j) * n + u0..][..T]).try_into().expect("T floats");
+                for k in 0..T {
+                    row[k] = tile[k][j];
                 }
             }
+        }
+    }
+    // The ragged right and bottom edges.
+    for u in 0..n {
+        let vs = if u < nb { nb } else { 0 };
+        for v in vs..n {
+            out[v * n + u] = cols[u * n + v];
         }
     }
 }

@@ -15,7 +15,7 @@ use crate::EnvError;
 use crate::assets::SceneAssets;
 use crate::config::EnvConfig;
 use crate::episode::{Episode, wrap_angle};
-use crate::geodesic::DistanceField;
+use crate::geodesic::{DistanceField, line_of_sight};
 use crate::metrics::{EpisodeRecord, RobotRecord};
 use crate::orca::{AgentParams, Crowd};
 use crate::render::{Cylinder, RenderScratch};
@@ -285,10 +285,17 @@ impl Env {
         self.robots.iter().all(|r| !r.active)
     }
 
+    /// Plans the leg to the current target waypoint. A leg that starts at
+    /// the previous waypoint is planned between the two waypoints, so the
+    /// scene's path cache serves every later lap; a re-plan from elsewhere
+    /// (a human pushed off its path) starts where the human is.
     fn plan_leg(&mut self, i: usize) {
-        let from = self.crowd.position(i);
+        let pos = self.crowd.position(i);
         let h = &mut self.humans[i];
+        let n = h.route.len();
         let to = h.route[h.target];
+        let prev = h.route[(h.target + n - 1) % n];
+        let from = if (prev - pos).length() < 0.5 { prev } else { pos };
         h.path = self.assets.human_path(from, to);
         h.next = 1;
     }
@@ -437,9 +444,16 @@ impl Env {
         for i in 0..self.humans.len() {
             let pos = self.crowd.position(i);
             let reach = self.humans[i].speed * self.cfg.step_seconds;
-            // Stuck for 20 steps (a jam or a corner): re-plan the leg from here.
+            // Stuck for 20 steps: if the path's next vertex is out of sight
+            // (pushed around a corner), re-plan the leg from here; a plain
+            // jam in the open is left to ORCA.
             if self.step >= self.humans[i].anchor_step + 20 {
-                if (pos - self.humans[i].anchor).length() < 0.1 {
+                let h = &self.humans[i];
+                let lost = h.path.as_ref().and_then(|p| p.get(h.next)).is_none_or(|&v| {
+                    let m = &self.assets.human_free;
+                    !line_of_sight(&m.grid, &m.free, pos, v)
+                });
+                if (pos - h.anchor).length() < 0.1 && lost {
                     self.plan_leg(i);
                 }
                 self.humans[i].anchor = pos;

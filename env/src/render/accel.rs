@@ -90,7 +90,7 @@ impl CellGrid {
         loop {
             let c = iy as usize * self.nx + ix as usize;
             let s_stop = visit(&self.items[self.start[c] as usize..self.start[c + 1] as usize]);
-            let s_exit = tx.min(ty);
+            let s_exit = if tx < ty { tx } else { ty };
             if s_exit >= s_stop || s_exit >= s1 {
                 return;
             }

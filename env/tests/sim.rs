@@ -1,0 +1,250 @@
+//! Dynamics, observations and the vectorized environment.
+
+use std::sync::Arc;
+
+use navthinker_env::episode::{Episode, GenerateConfig, HumanTask, RobotTask, generate};
+use navthinker_env::scene::{Family, Split};
+use navthinker_env::sim::{Outcome, PSC_DISTANCE};
+use navthinker_env::{Action, AssetCache, Dataset, Env, EnvConfig, StepResult, Vec2, VecEnv};
+
+fn small_cfg() -> EnvConfig {
+    let mut c = EnvConfig::default();
+    c.depth.resolution = 32;
+    c
+}
+
+fn dataset(assets: &AssetCache, n: usize, robots: usize, humans: [usize; 2], seed: u64) -> Dataset {
+    generate(assets, Family::Hm3dLike, Split::Val, n, robots, seed, &GenerateConfig { humans, scenes: 3, ..Default::default() }).unwrap()
+}
+
+#[test]
+fn vec_env_results_do_not_depend_on_the_thread_count() {
+    let run = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        pool.install(|| {
+            let assets = Arc::new(AssetCache::new(small_cfg()));
+            let data = Arc::new(dataset(&assets, 12, 2, [2, 4], 9));
+            let mut v = VecEnv::new(assets, data, 5, 42).unwrap();
+            let mut trace = Vec::new();
+            let mut rng = 12345u64;
+            for _ in 0..300 {
+                let acts: Vec<Action> = (0..10)
+                    .map(|_| {
+                        rng = rng.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                        Action::from_index([1, 1, 1, 2, 3, 0][((rng >> 33) % 6) as usize]).unwrap()
+                    })
+                    .collect();
+                v.step(&acts, None).unwrap();
+                trace.extend_from_slice(&v.buffers.reward);
+                trace.push(v.buffers.depth.iter().sum::<f32>());
+                trace.extend(v.buffers.gps_compass.iter().copied());
+            }
+            let recs = v.take_finished();
+            (trace, recs)
+        })
+    };
+    let (a, ra) = run(1);
+    let (b, rb) = run(2);
+    assert!(!ra.is_empty(), "no episode finished: the test would not exercise resets");
+    assert_eq!(ra, rb);
+    assert_eq!(a.len(), b.len());
+    assert!(a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()));
+}
+
+fn one_robot_episode(assets: &AssetCache, humans: Vec<HumanTask>) -> (Env, Episode) {
+    let data = dataset(assets, 1, 1, [0, 0], 3);
+    let mut ep = data.episodes[0].clone();
+    ep.humans = humans;
+    let env = Env::new(Arc::new(assets.config().clone()), assets.get(ep.scene), ep.clone()).unwrap();
+    (env, ep)
+}
+
+#[test]
+fn forward_steps_slide_along_walls_and_never_enter_them() {
+    let assets = AssetCache::new(small_cfg());
+    let (mut env, _) = one_robot_episode(&assets, vec![]);
+    let mut out = [StepResult::default()];
+    let mut bumps = 0;
+    let mut slid = 0;
+    for t in 0..400 {
+        let a = if t % 37 == 0 { Action::TurnLeft } else { Action::Forward };
+        let before = env.robots()[0].position;
+        env.step(&[a], None, &mut out);
+        let r = &env.robots()[0];
+        assert!(env.assets().geometry.disc_free(r.position, 0.2499), "robot inside an obstacle at {}", r.position);
+        let moved = (r.position - before).length();
+        assert!(moved <= 0.25 + 1e-5);
+        if out[0].terms.scene < 0.0 {
+            bumps += 1;
+            slid += (moved > 0.01) as u32;
+        }
+        if env.done() {
+            break;
+        }
+    }
+    assert!(bumps > 5, "the walk never hit a wall");
+    assert!(slid > 0, "blocked steps never slid");
+}
+
+#[test]
+fn stop_at_the_goal_succeeds_and_human_contact_ends_the_episode() {
+    let assets = AssetCache::new(small_cfg());
+    let (mut env, mut ep) = one_robot_episode(&assets, vec![]);
+    // Start at the goal: STOP succeeds with the full bonus.
+    ep.robots[0].start = ep.robots[0].goal;
+    env.reset(ep.clone()).unwrap();
+    let mut out = [StepResult::default()];
+    env.step(&[Action::Stop], None, &mut out);
+    assert!(out[0].done);
+    assert_eq!(env.robots()[0].outcome, Some(Outcome::Success));
+    assert_eq!(out[0].terms.success, 10.0);
+    let rec = env.record();
+    assert!(rec.robots[0].success && rec.robots[0].psc == 1.0);
+    // A human standing on the robot's route: walking into it is a human collision.
+    let a = env.assets().clone();
+    let mut ep2 = ep.clone();
+    let p0 = ep2.robots[0].start;
+    let yaw = (0..36).map(|k| k as f32 * 10f32.to_radians()).find(|&y| {
+        let dir = Vec2::new(y.cos(), y.sin());
+        (1..=10).all(|s| a.geometry.disc_free(p0 + dir * (0.1 * s as f32), 0.31))
+    });
+    let yaw = yaw.expect("no free direction around the goal");
+    ep2.robots[0].yaw = yaw;
+    let ahead = p0 + Vec2::new(yaw.cos(), yaw.sin()) * 0.7;
+    assert!(a.human_free.is_free(ahead));
+    {
+        ep2.humans = vec![HumanTask { route: vec![ahead], speed_scale: 1.0 }];
+        env.reset(ep2).unwrap();
+        env.step(&[Action::Forward], None, &mut out);
+        assert!(out[0].done && out[0].terms.contact < 0.0, "{:?}", out[0]);
+        assert_eq!(env.robots()[0].outcome, Some(Outcome::HumanCollision));
+        assert!(env.record().robots[0].h_coll);
+        assert!(env.record().robots[0].psc < 1.0);
+        assert!(PSC_DISTANCE > 0.55);
+    }
+}
+
+#[test]
+fn humans_follow_their_routes_without_overlapping_or_entering_walls() {
+    let assets = AssetCache::new(small_cfg());
+    let data = dataset(&assets, 4, 1, [6, 6], 21);
+    for ep in &data.episodes {
+        let mut env = Env::new(Arc::new(assets.config().clone()), assets.get(ep.scene), ep.clone()).unwrap();
+        let start: Vec<Vec2> = (0..env.humans().len()).map(|i| env.human_position(i)).collect();
+        let mut out = [StepResult::default()];
+        let mut max_travel: f32 = 0.0;
+        for _ in 0..300 {
+            env.step(&[Action::TurnLeft], None, &mut out);
+            for i in 0..env.humans().len() {
+                let p = env.human_position(i);
+                assert!(env.assets().geometry.disc_free(p, 0.2), "human {i} in a wall at {p}");
+                for j in 0..i {
+                    let d = (p - env.human_position(j)).length();
+                    assert!(d > 0.45, "humans {i} and {j} overlap: {d}");
+                }
+                max_travel = max_travel.max((p - start[i]).length());
+            }
+            if env.done() {
+                break;
+            }
+        }
+        assert!(max_travel > 2.0, "humans did not walk their routes");
+    }
+}
+
+#[test]
+fn react_to_robot_makes_humans_avoid_a_standing_robot() {
+    let near_misses = |react: bool| {
+        let mut cfg = small_cfg();
+        cfg.humans.react_to_robot = react;
+        let assets = AssetCache::new(cfg);
+        let data = dataset(&assets, 12, 1, [6, 6], 77);
+        let mut contacts = 0;
+        for ep in &data.episodes {
+            let mut env = Env::new(Arc::new(assets.config().clone()), assets.get(ep.scene), ep.clone()).unwrap();
+            let mut out = [StepResult::default()];
+            for _ in 0..400 {
+                // Turning in place: the robot stands still.
+                env.step(&[Action::TurnLeft], None, &mut out);
+                if env.done() {
+                    break;
+                }
+            }
+            contacts += env.record().robots[0].h_coll as u32;
+        }
+        contacts
+    };
+    let (blind, seeing) = (near_misses(false), near_misses(true));
+    assert!(blind > 0, "no human ever walked into the invisible robot");
+    assert!(seeing < blind, "humans that see the robot hit it {seeing} times, blind {blind}");
+}
+
+#[test]
+fn multi_robot_robots_block_and_see_each_other() {
+    let assets = AssetCache::new(small_cfg());
+    let data = dataset(&assets, 1, 3, [0, 0], 5);
+    let mut ep = data.episodes[0].clone();
+    // Robot 1 directly ahead of robot 0, 0.6 m away.
+    let a = assets.get(ep.scene);
+    let r0 = ep.robots[0].clone();
+    let yaw = (0..36).map(|k| k as f32 * 10f32.to_radians()).find(|&y| {
+        let dir = Vec2::new(y.cos(), y.sin());
+        (1..=8).all(|s| a.geometry.disc_free(r0.start + dir * (0.1 * s as f32), 0.26))
+    });
+    let yaw = yaw.expect("no free direction around the start");
+    let ahead = r0.start + Vec2::new(yaw.cos(), yaw.sin()) * 0.6;
+    assert!(a.robot_nav.is_navigable(ahead));
+    ep.robots[0].yaw = yaw;
+    ep.robots[1] = RobotTask { start: ahead, ..ep.robots[1].clone() };
+    let mut env = Env::new(Arc::new(assets.config().clone()), assets.get(ep.scene), ep).unwrap();
+    let n = 32;
+    let mut depth = vec![0.0; n * n];
+    let mut scratch = navthinker_env::render::RenderScratch::new();
+    env.render_depth(0, &mut scratch, &mut depth);
+    // Centre pixel just below the horizon sees robot 1's body at 0.6 − 0.25 = 0.35 m.
+    let c = depth[(n / 2) * n + n / 2];
+    assert!((c - 0.35).abs() < 0.02, "centre depth {c}");
+    let mut out = vec![StepResult::default(); 3];
+    env.step(&[Action::Forward, Action::TurnLeft, Action::TurnLeft], None, &mut out);
+    let d = (env.robots()[0].position - env.robots()[1].position).length();
+    assert!(d >= 0.5 - 1e-4, "robots overlap: {d}");
+    assert!(out[0].terms.scene < 0.0, "blocked by a robot counts as a bump");
+    // Each robot ends on its own.
+    env.step(&[Action::Stop, Action::TurnLeft, Action::TurnLeft], None, &mut out);
+    assert!(out[0].done && !out[1].done && !env.done());
+    env.step(&[Action::Forward, Action::Stop, Action::Stop], None, &mut out);
+    assert!(out[0].inactive && out[1].done && out[2].done && env.done());
+    assert_eq!(env.record().robots.len(), 3);
+}
+
+#[test]
+fn privileged_future_positions_follow_the_route_in_the_robot_frame() {
+    let assets = AssetCache::new(small_cfg());
+    let data = dataset(&assets, 3, 1, [3, 3], 8);
+    let ep = data.episodes[0].clone();
+    let mut env = Env::new(Arc::new(assets.config().clone()), assets.get(ep.scene), ep).unwrap();
+    let mut out = [StepResult::default()];
+    for _ in 0..5 {
+        env.step(&[Action::TurnLeft], None, &mut out);
+    }
+    let (max, t) = (env.config().humans.max_count, env.config().humans.future_steps + 1);
+    let mut pos = vec![0.0; max * t * 2];
+    let mut mask = vec![0.0; max];
+    assert_eq!(env.privileged(0, &mut pos, &mut mask), 3);
+    assert_eq!(mask.iter().sum::<f32>(), 3.0);
+    let r = &env.robots()[0];
+    for i in 0..3 {
+        // Slot 0 is the current position, rotated into the robot frame.
+        let d = env.human_position(i) - r.position;
+        let q = Vec2::new(pos[i * t * 2], pos[i * t * 2 + 1]);
+        assert!((q.length() - d.length()).abs() < 1e-4);
+        let expect = Vec2::new(r.yaw.cos(), r.yaw.sin()).dot(d);
+        assert!((q.x - expect).abs() < 1e-4);
+        // Successive predictions are at most one step of walking apart.
+        for j in 1..t {
+            let a = Vec2::new(pos[(i * t + j - 1) * 2], pos[(i * t + j - 1) * 2 + 1]);
+            let b = Vec2::new(pos[(i * t + j) * 2], pos[(i * t + j) * 2 + 1]);
+            assert!((b - a).length() <= env.humans()[i].speed * 0.25 + 1e-4);
+        }
+    }
+}
