@@ -43,6 +43,9 @@ impl PartialOrd for Entry {
     }
 }
 
+/// Longest line-of-sight check, in cells.
+const MAX_SIGHT: f32 = 24.0;
+
 /// Parent marker for "the goal point itself".
 const GOAL: u32 = u32::MAX;
 
@@ -122,7 +125,13 @@ impl DistanceField {
             // the best settled neighbour as the parent.
             if parent[i] != GOAL || (c - goal).length() > g.resolution * 1.5 {
                 let p = pos(parent[i]);
-                if !line_of_sight(&g, &nav.nav, p, c) {
+                // Sight lines longer than MAX_SIGHT cells are not checked:
+                // the cell takes a neighbour as parent instead, which breaks
+                // a long straight segment into shorter ones through cell
+                // centres next to it (costing < 0.5 % per break) and bounds
+                // the work per cell.
+                let far = (p - c).length() > MAX_SIGHT * g.resolution;
+                if far || !line_of_sight(&g, &nav.nav, p, c) {
                     let mut best = (f32::INFINITY, GOAL);
                     for (j, w) in g.neighbours8(i) {
                         if done[j] {
@@ -257,6 +266,21 @@ mod tests {
             worst = worst.max(e);
         }
         assert!(worst < 0.01, "worst relative error {worst}");
+    }
+
+    #[test]
+    fn long_open_distances_stay_exact_with_bounded_sight_lines() {
+        // 20 m across an open hall: many MAX_SIGHT breaks along the way.
+        let s = scene(vec![], Vec2::new(22.0, 16.0));
+        let m = FreeMask::new(&s, 0.05, 0.25);
+        let goal = Vec2::new(0.61, 0.73);
+        let t = std::time::Instant::now();
+        let f = DistanceField::new(&m.component(goal).unwrap(), goal);
+        eprintln!("field over {} cells in {:?}", m.grid.len(), t.elapsed());
+        for &p in &[Vec2::new(21.0, 15.0), Vec2::new(21.0, 1.0), Vec2::new(8.0, 15.2), Vec2::new(15.0, 9.0)] {
+            let e = (f.distance(p) - (p - goal).length()).abs() / (p - goal).length();
+            assert!(e < 0.005, "{p}: relative error {e}");
+        }
     }
 
     #[test]

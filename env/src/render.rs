@@ -9,10 +9,11 @@
 //! floor, one 2-D ray per column along `d_u = forward + x_u·right` (not
 //! normalised, so its parameter `s` *is* the z-depth) finds everything the
 //! column can see: the intervals `[s_in, s_out]` where it crosses solids,
-//! front to back. A pixel ray of slope `y` rises as `c + s·y`; every solid
-//! covers one contiguous run of rows adjacent to the rows already covered
-//! (its vertical face, then its top), so each pixel is written at most
-//! twice. Prisms are found with a uniform grid walked by DDA, stopping at the
+//! front to back (overlapping solids are merged into their skyline). A
+//! pixel ray of slope `y` rises as `c + s·y`; every solid covers one
+//! contiguous run of rows adjacent to the rows already covered (its vertical
+//! face, then its top), so a column costs O(N + hits). Columns are shaded
+//! into a column-major scratch frame and transposed in tiles. Prisms are found with a uniform grid walked by DDA, stopping at the
 //! first prism that reaches the ceiling; cylinders are culled per frame to
 //! the columns they can cover.
 //!
@@ -27,7 +28,7 @@ use crate::scene::Scene;
 
 mod accel;
 
-use accel::{CellGrid, Hit, skyline};
+use accel::{CellGrid, Hit, ceil, floor, skyline, transpose};
 
 /// The depth camera (DESIGN §3): square image, pinhole, horizontal axis.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -442,45 +443,6 @@ impl DepthRenderer {
                     col[v_start..v_end].fill(md);
                 }
             }
-        }
-    }
-}
-
-/// `x.floor()` without a libm call (|x| < 2³¹; NaN gives 0).
-fn floor(x: f32) -> f32 {
-    let t = x as i32 as f32;
-    if t > x { t - 1.0 } else { t }
-}
-
-/// `x.ceil()` without a libm call (|x| < 2³¹; NaN gives 0).
-fn ceil(x: f32) -> f32 {
-    let t = x as i32 as f32;
-    if t < x { t + 1.0 } else { t }
-}
-
-/// `out[v·n + u] = cols[u·n + v]`, in 16×16 tiles (one cache line a side).
-fn transpose(cols: &[f32], out: &mut [f32], n: usize) {
-    const T: usize = 16;
-    let nb = n - n % T;
-    for u0 in (0..nb).step_by(T) {
-        for v0 in (0..nb).step_by(T) {
-            let mut tile = [[0.0f32; T]; T];
-            for (k, t) in tile.iter_mut().enumerate() {
-                t.copy_from_slice(&cols[(u0 + k) * n + v0..][..T]);
-            }
-            for j in 0..T {
-                let row: &mut [f32; T] = (&mut out[(v0 + j) * n + u0..][..T]).try_into().expect("T floats");
-                for k in 0..T {
-                    row[k] = tile[k][j];
-                }
-            }
-        }
-    }
-    // The ragged right and bottom edges.
-    for u in 0..n {
-        let vs = if u < nb { nb } else { 0 };
-        for v in vs..n {
-            out[v * n + u] = cols[u * n + v];
         }
     }
 }

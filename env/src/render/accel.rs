@@ -176,3 +176,42 @@ fn polygon_overlaps_box(poly: &[Vec2], lo: Vec2, hi: Vec2) -> bool {
         corners.iter().any(|&q| nrm.dot(q) <= o + eps)
     })
 }
+
+/// `x.floor()` without a libm call (|x| < 2³¹; NaN gives 0).
+pub(super) fn floor(x: f32) -> f32 {
+    let t = x as i32 as f32;
+    if t > x { t - 1.0 } else { t }
+}
+
+/// `x.ceil()` without a libm call (|x| < 2³¹; NaN gives 0).
+pub(super) fn ceil(x: f32) -> f32 {
+    let t = x as i32 as f32;
+    if t < x { t + 1.0 } else { t }
+}
+
+/// `out[v·n + u] = cols[u·n + v]`, in 16×16 tiles (one cache line a side).
+pub(super) fn transpose(cols: &[f32], out: &mut [f32], n: usize) {
+    const T: usize = 16;
+    let nb = n - n % T;
+    for u0 in (0..nb).step_by(T) {
+        for v0 in (0..nb).step_by(T) {
+            let mut tile = [[0.0f32; T]; T];
+            for (k, t) in tile.iter_mut().enumerate() {
+                t.copy_from_slice(&cols[(u0 + k) * n + v0..][..T]);
+            }
+            for j in 0..T {
+                let row: &mut [f32; T] = (&mut out[(v0 + j) * n + u0..][..T]).try_into().expect("T floats");
+                for k in 0..T {
+                    row[k] = tile[k][j];
+                }
+            }
+        }
+    }
+    // The ragged right and bottom edges.
+    for u in 0..n {
+        let vs = if u < nb { nb } else { 0 };
+        for v in vs..n {
+            out[v * n + u] = cols[u * n + v];
+        }
+    }
+}
