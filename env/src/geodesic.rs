@@ -46,9 +46,6 @@ impl PartialOrd for Entry {
 /// Longest line-of-sight check, in cells.
 const MAX_SIGHT: f32 = 24.0;
 
-/// Parent marker for "the goal point itself".
-const GOAL: u32 = u32::MAX;
-
 /// Whether the straight segment `a`–`b` crosses only navigable cells
 /// (every cell the segment touches, by a grid traversal).
 pub fn line_of_sight(g: &Grid, mask: &[bool], a: Vec2, b: Vec2) -> bool {
@@ -95,72 +92,100 @@ pub fn line_of_sight(g: &Grid, mask: &[bool], a: Vec2, b: Vec2) -> bool {
     true
 }
 
+/// The result of an any-angle sweep from a source point.
+#[derive(Debug)]
+pub(crate) struct Sweep {
+    pub dist: Vec<f32>,
+    /// Parent cell of each settled cell, or [`SOURCE`] for the source point.
+    pub parent: Vec<u32>,
+    /// The target's cell, when a target was given and reached.
+    pub reached: Option<usize>,
+}
+
+/// Parent marker for "the source point itself".
+pub(crate) const SOURCE: u32 = u32::MAX;
+
+/// Lazy Theta* over the cells of `mask` from `source`. Without a target it
+/// settles every reachable cell (Dijkstra order); with one it runs as A*
+/// (Euclidean heuristic, consistent) and stops when the target's cell is
+/// settled.
+pub(crate) fn sweep(g: &Grid, mask: &[bool], source: Vec2, target: Option<Vec2>) -> Sweep {
+    let n = g.len();
+    let mut dist = vec![f32::INFINITY; n];
+    let mut parent = vec![SOURCE; n];
+    let mut done = vec![false; n];
+    let mut heap = BinaryHeap::new();
+    let pos = |p: u32| if p == SOURCE { source } else { g.center_of(p as usize) };
+    let h = |c: Vec2| target.map_or(0.0, |t| (c - t).length());
+    let goal_cell = target.and_then(|t| g.cell_index(t));
+    if let Some(si) = g.cell_index(source) {
+        // Seed the source cell and its free neighbours (which see the source).
+        for j in std::iter::once(si).chain(g.neighbours8(si).map(|(j, _)| j)) {
+            if mask[j] {
+                let c = g.center_of(j);
+                dist[j] = (c - source).length();
+                heap.push(Entry(dist[j] + h(c), j as u32));
+            }
+        }
+    }
+    let mut reached = None;
+    while let Some(Entry(key, i)) = heap.pop() {
+        let i = i as usize;
+        let c = g.center_of(i);
+        if done[i] || key > dist[i] + h(c) + 1e-5 {
+            continue;
+        }
+        // Lazy Theta*: verify the assumed line of sight now; otherwise take
+        // the best settled neighbour as the parent.
+        if parent[i] != SOURCE || (c - source).length() > g.resolution * 1.5 {
+            let p = pos(parent[i]);
+            // Sight lines longer than MAX_SIGHT cells are not checked: the
+            // cell takes a neighbour as parent instead, which breaks a long
+            // straight segment into shorter ones through cell centres next
+            // to it (costing < 0.5 % per break) and bounds the work per cell.
+            let far = (p - c).length() > MAX_SIGHT * g.resolution;
+            if far || !line_of_sight(g, mask, p, c) {
+                let mut best = (f32::INFINITY, SOURCE);
+                for (j, w) in g.neighbours8(i) {
+                    if done[j] {
+                        let cand = dist[j] + w * g.resolution;
+                        if cand < best.0 {
+                            best = (cand, j as u32);
+                        }
+                    }
+                }
+                dist[i] = best.0;
+                parent[i] = best.1;
+            }
+        }
+        done[i] = true;
+        if Some(i) == goal_cell {
+            reached = Some(i);
+            break;
+        }
+        let pi = parent[i];
+        let (pp, pd) = if pi == SOURCE { (source, 0.0) } else { (pos(pi), dist[pi as usize]) };
+        for (j, _) in g.neighbours8(i) {
+            if done[j] || !mask[j] {
+                continue;
+            }
+            let cj = g.center_of(j);
+            let cand = pd + (cj - pp).length();
+            if cand < dist[j] {
+                dist[j] = cand;
+                parent[j] = pi;
+                heap.push(Entry(cand + h(cj), j as u32));
+            }
+        }
+    }
+    Sweep { dist, parent, reached }
+}
+
 impl DistanceField {
     /// Any-angle distance field from `goal` over `nav`.
     pub fn new(nav: &NavMask, goal: Vec2) -> DistanceField {
-        let g = nav.grid;
-        let n = g.len();
-        let mut dist = vec![f32::INFINITY; n];
-        let mut parent = vec![GOAL; n];
-        let mut done = vec![false; n];
-        let mut heap = BinaryHeap::new();
-        let pos = |p: u32| if p == GOAL { goal } else { g.center_of(p as usize) };
-        if let Some((gx, gy)) = g.cell(goal) {
-            // Seed the goal cell and its navigable neighbours that see the goal.
-            let gi = g.index(gx, gy);
-            for j in std::iter::once(gi).chain(g.neighbours8(gi).map(|(j, _)| j)) {
-                if nav.nav[j] {
-                    dist[j] = (g.center_of(j) - goal).length();
-                    heap.push(Entry(dist[j], j as u32));
-                }
-            }
-        }
-        while let Some(Entry(d, i)) = heap.pop() {
-            let i = i as usize;
-            if done[i] || d > dist[i] {
-                continue;
-            }
-            let c = g.center_of(i);
-            // Lazy Theta*: verify the assumed line of sight now; otherwise take
-            // the best settled neighbour as the parent.
-            if parent[i] != GOAL || (c - goal).length() > g.resolution * 1.5 {
-                let p = pos(parent[i]);
-                // Sight lines longer than MAX_SIGHT cells are not checked:
-                // the cell takes a neighbour as parent instead, which breaks
-                // a long straight segment into shorter ones through cell
-                // centres next to it (costing < 0.5 % per break) and bounds
-                // the work per cell.
-                let far = (p - c).length() > MAX_SIGHT * g.resolution;
-                if far || !line_of_sight(&g, &nav.nav, p, c) {
-                    let mut best = (f32::INFINITY, GOAL);
-                    for (j, w) in g.neighbours8(i) {
-                        if done[j] {
-                            let cand = dist[j] + w * g.resolution;
-                            if cand < best.0 {
-                                best = (cand, j as u32);
-                            }
-                        }
-                    }
-                    dist[i] = best.0;
-                    parent[i] = best.1;
-                }
-            }
-            done[i] = true;
-            let pi = parent[i];
-            let (pp, pd) = if pi == GOAL { (goal, 0.0) } else { (pos(pi), dist[pi as usize]) };
-            for (j, _) in g.neighbours8(i) {
-                if done[j] || !nav.nav[j] {
-                    continue;
-                }
-                let cand = pd + (g.center_of(j) - pp).length();
-                if cand < dist[j] {
-                    dist[j] = cand;
-                    parent[j] = pi;
-                    heap.push(Entry(cand, j as u32));
-                }
-            }
-        }
-        DistanceField { grid: g, goal, dist }
+        let s = sweep(&nav.grid, &nav.nav, goal, None);
+        DistanceField { grid: nav.grid, goal, dist: s.dist }
     }
 
     /// Geodesic distance from `p` to the goal: bilinear between the four

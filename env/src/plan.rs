@@ -1,11 +1,12 @@
-//! Global path planning on occupancy grids: A* (the `pathfinding` crate)
-//! over 8-connected free cells, then string pulling with line-of-sight
-//! checks so the path is a short polyline of corner points.
+//! Global path planning on occupancy grids: Lazy Theta* (an any-angle A*)
+//! over the free cells, so paths are taut polylines through corner points
+//! rather than 8-connected staircases. (A grid A* such as the `pathfinding`
+//! crate's, followed by greedy string pulling, measured 5 % longer than the
+//! true shortest path around a wall end; Theta* is within 1 %.)
 
 use glam::Vec2;
-use pathfinding::prelude::astar;
 
-use crate::geodesic::line_of_sight;
+use crate::geodesic::{SOURCE, line_of_sight, sweep};
 use crate::grid::FreeMask;
 
 /// Plans a path from `from` to `to` over the free cells of `mask`; the
@@ -13,29 +14,16 @@ use crate::grid::FreeMask;
 /// free or no path exists.
 pub fn plan_path(mask: &FreeMask, from: Vec2, to: Vec2) -> Option<Vec<Vec2>> {
     let g = &mask.grid;
-    let s = g.cell_index(from).filter(|&i| mask.free[i])?;
-    let t = g.cell_index(to).filter(|&i| mask.free[i])?;
-    let (tx, ty) = g.coords(t);
-    // Costs in millimetres so they are integers (A* needs Ord).
-    let (cells, _) = astar(
-        &s,
-        |&i| {
-            g.neighbours8(i)
-                .filter(|&(j, _)| mask.free[j] && mask.diagonal_ok(i, j))
-                .map(|(j, w)| (j, (w * g.resolution * 1000.0) as u32))
-                .collect::<Vec<_>>()
-        },
-        |&i| {
-            let (x, y) = g.coords(i);
-            let (dx, dy) = ((x as f32 - tx as f32).abs(), (y as f32 - ty as f32).abs());
-            // Octile distance: admissible on the 8-connected grid.
-            ((dx.max(dy) + (std::f32::consts::SQRT_2 - 1.0) * dx.min(dy)) * g.resolution * 1000.0 * 0.999) as u32
-        },
-        |&i| i == t,
-    )?;
-    let mut pts: Vec<Vec2> = Vec::with_capacity(cells.len());
-    pts.push(from);
-    pts.extend(cells.iter().skip(1).take(cells.len().saturating_sub(2)).map(|&i| g.center_of(i)));
+    g.cell_index(from).filter(|&i| mask.free[i])?;
+    g.cell_index(to).filter(|&i| mask.free[i])?;
+    // Sweep from the goal towards the start, so parents lead to the goal.
+    let s = sweep(g, &mask.free, to, Some(from));
+    let mut i = s.reached?;
+    let mut pts = vec![from];
+    while s.parent[i] != SOURCE {
+        i = s.parent[i] as usize;
+        pts.push(g.center_of(i));
+    }
     pts.push(to);
     Some(string_pull(mask, &pts))
 }
@@ -98,9 +86,9 @@ mod tests {
         assert_eq!(*p.last().unwrap(), Vec2::new(8.0, 1.0));
         assert!(p.iter().any(|q| q.y > 6.2), "{p:?}");
         let l = path_length(&p);
-        // The taut path is about 12.2 m (tangents and a 0.3 m cap); a grid path would be ~13.
-        assert!(l > 12.1 && l < 12.5, "length {l}");
-        assert!(p.len() <= 5);
+        // The taut path is 12.19–12.30 m (tangents around the inflated wall end); a grid path is ~13.
+        assert!(l > 12.15 && l < 12.4, "length {l}");
+        assert!(p.len() <= 12, "{} vertices", p.len());
         assert!(plan_path(&m, Vec2::new(2.0, 1.0), Vec2::new(5.0, 3.0)).is_none());
     }
 }
