@@ -347,9 +347,9 @@ pub fn bench(cfg: &AppConfig, c: BenchCmd) -> Result<()> {
             let envs = envs.unwrap_or(4 * threads);
             let r = navthinker_env::bench::bench_env(&cfg.env, threads, envs, humans, steps, repeats)?;
             if json {
-                println!("{}", json!({"robot_steps_per_s": r.robot_steps_per_s, "threads": r.threads, "humans": r.humans, "resolution": r.resolution, "envs": r.envs}));
+                println!("{}", json!({"robot_steps_per_s": r.robot_steps_per_s, "threads": r.threads, "humans": r.humans, "resolution": r.resolution, "envs": r.envs, "cold_reset_ms": r.cold_reset_ms}));
             } else {
-                println!("{:.0} robot-steps/s ({} thread(s), {} envs, {} humans, {}² depth; median of {})", r.robot_steps_per_s, r.threads, r.envs, r.humans, r.resolution, r.repeats);
+                println!("{:.0} robot-steps/s ({} thread(s), {} envs, {} humans, {}² depth; median of {}); a reset into a new episode costs {:.1} ms", r.robot_steps_per_s, r.threads, r.envs, r.humans, r.resolution, r.repeats, r.cold_reset_ms);
             }
             Ok(())
         }

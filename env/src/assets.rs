@@ -95,8 +95,15 @@ impl SceneAssets {
         map.entry(k).or_insert(f).clone()
     }
 
-    /// A human's path from `from` to `to` over the human free space (cached).
-    pub fn human_path(&self, from: Vec2, to: Vec2) -> Option<Arc<Vec<Vec2>>> {
+    /// A human's path from `from` to `to` over the human free space. Legs
+    /// between route waypoints recur every lap and every time the episode is
+    /// replayed, so with `cache` they are kept (a pure function of the scene
+    /// and the end points, so caching changes no result); one-off re-plans
+    /// from wherever a human stands pass `cache = false`.
+    pub fn human_path(&self, from: Vec2, to: Vec2, cache: bool) -> Option<Arc<Vec<Vec2>>> {
+        if !cache {
+            return plan_path(&self.human_free, from, to).map(Arc::new);
+        }
         let (a, b) = (key(from), key(to));
         let k = [a.0, a.1, b.0, b.1];
         if let Some(p) = self.paths.lock().unwrap_or_else(|e| e.into_inner()).get(&k) {

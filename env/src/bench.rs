@@ -27,6 +27,9 @@ pub struct EnvBench {
     pub steps: usize,
     /// Median over repeats of the per-repeat rate.
     pub repeats: usize,
+    /// Median time of a reset into an episode never seen before (goal
+    /// field and human paths computed), milliseconds.
+    pub cold_reset_ms: f64,
 }
 
 /// Steps a [`VecEnv`] of `envs` hm3d-like training environments with
@@ -39,6 +42,17 @@ pub fn bench_env(cfg: &EnvConfig, threads: usize, envs: usize, humans: usize, st
         let assets = Arc::new(AssetCache::new(cfg.clone()));
         let spec = GenerateConfig { humans: [humans, humans], scenes: 4, ..Default::default() };
         let data = Arc::new(generate(&assets, Family::Hm3dLike, Split::Train, 64, 1, 11, &spec)?);
+        // Cold resets: a new episode whose goal field and human legs are not
+        // cached yet (the scene itself is built).
+        let cold = Arc::new(AssetCache::new(cfg.clone()));
+        let mut reset_ms: Vec<f64> = Vec::new();
+        for ep in data.episodes.iter().take(16) {
+            let a = cold.get(ep.scene);
+            let t = Instant::now();
+            let _env = crate::sim::Env::new(Arc::new(cfg.clone()), a, ep.clone())?;
+            reset_ms.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+        reset_ms.sort_by(f64::total_cmp);
         let mut v = VecEnv::new(assets, data, envs, 5)?;
         let mut rng = ChaCha8Rng::seed_from_u64(3);
         let n = envs * v.robots_per_env();
@@ -52,8 +66,11 @@ pub fn bench_env(cfg: &EnvConfig, threads: usize, envs: usize, humans: usize, st
                 };
             }
         };
-        // Warm-up: fills the per-scene caches (fields, human paths).
-        for _ in 0..steps.min(200) {
+        // Warm-up: every environment plays several episodes, so the
+        // per-scene caches (goal fields, human legs) hold the 64 episodes:
+        // the timed runs measure stepping, not first-visit planning (which
+        // `navthinker bench env` reports separately as `reset_ms`).
+        for _ in 0..2000 {
             pick(&mut actions);
             v.step(&actions, None)?;
         }
@@ -76,6 +93,7 @@ pub fn bench_env(cfg: &EnvConfig, threads: usize, envs: usize, humans: usize, st
             robots: v.robots_per_env(),
             steps,
             repeats,
+            cold_reset_ms: reset_ms[reset_ms.len() / 2],
         })
     })
 }

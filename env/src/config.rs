@@ -74,6 +74,10 @@ pub struct HumanConfig {
     pub speed_scale: [f32; 2],
     /// Whether humans see the robot as an agent to avoid (false: the robot is invisible to them, as in Falcon).
     pub react_to_robot: bool,
+    /// Extra clearance, metres, that reacting humans keep from a robot (its
+    /// ORCA radius is the robot radius plus this): ORCA alone lets agents
+    /// pass at exactly touching distance, which would count as contact.
+    pub robot_margin: f32,
     /// ORCA neighbour distance, metres.
     pub neighbor_dist: f32,
     pub max_neighbors: usize,
@@ -94,6 +98,7 @@ impl Default for HumanConfig {
             speed_ratio: 0.4,
             speed_scale: [0.8, 1.2],
             react_to_robot: false,
+            robot_margin: 0.1,
             neighbor_dist: 5.0,
             max_neighbors: 10,
             time_horizon: 2.0,
@@ -165,6 +170,7 @@ impl EnvConfig {
         let h = &self.humans;
         check(h.radius > 0.0 && h.radius < 1.0, "env.humans.radius", format!("{} must be in (0, 1) m", h.radius))?;
         check(h.speed_ratio > 0.0, "env.humans.speed_ratio", "must be > 0")?;
+        check((0.0..1.0).contains(&h.robot_margin), "env.humans.robot_margin", "must be in [0, 1) m")?;
         check(h.speed_scale[0] > 0.0 && h.speed_scale[0] <= h.speed_scale[1], "env.humans.speed_scale", "must be [lo, hi] with 0 < lo <= hi")?;
         check(h.neighbor_dist > 0.0 && h.time_horizon > 0.0 && h.time_horizon_obst > 0.0, "env.humans.neighbor_dist", "ORCA distances and horizons must be > 0")?;
         check(h.max_count <= 64, "env.humans.max_count", "must be <= 64")?;

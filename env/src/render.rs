@@ -228,6 +228,15 @@ impl DepthRenderer {
     /// # Panics
     /// When `out.len() != N·N`.
     pub fn render(&self, position: Vec2, yaw: f32, dynamic: &[Cylinder], scratch: &mut RenderScratch, out: &mut [f32]) {
+        self.render_scaled(position, yaw, dynamic, scratch, out, 1.0);
+    }
+
+    /// [`DepthRenderer::render`] with every value multiplied by `scale`
+    /// (e.g. `1 / max_depth` for the policy's normalised depth) in the same pass.
+    ///
+    /// # Panics
+    /// When `out.len() != N·N`.
+    pub fn render_scaled(&self, position: Vec2, yaw: f32, dynamic: &[Cylinder], scratch: &mut RenderScratch, out: &mut [f32], scale: f32) {
         let n = self.camera.resolution;
         assert_eq!(out.len(), n * n, "depth buffer must hold resolution² values");
         scratch.cols.resize(n * n, 0.0);
@@ -272,7 +281,7 @@ impl DepthRenderer {
                 self.shade_column(hits, s_void, col);
             }
         }
-        transpose(&scratch.cols, out, n);
+        transpose(&scratch.cols, out, n, scale);
     }
 
     /// The 2-D ray parameter at which `p + s·d` leaves the scene bounds.

@@ -229,7 +229,7 @@ impl Env {
                     max_neighbors: hc.max_neighbors,
                     time_horizon: hc.time_horizon,
                     time_horizon_obst: hc.time_horizon_obst,
-                    radius: self.cfg.robot.radius,
+                    radius: self.cfg.robot.radius + hc.robot_margin,
                     max_speed: self.cfg.robot.forward_step / self.cfg.step_seconds,
                 };
                 let i = self.crowd.add_agent(r.position, Vec2::ZERO, params);
@@ -295,8 +295,8 @@ impl Env {
         let n = h.route.len();
         let to = h.route[h.target];
         let prev = h.route[(h.target + n - 1) % n];
-        let from = if (prev - pos).length() < 0.5 { prev } else { pos };
-        h.path = self.assets.human_path(from, to);
+        let at_waypoint = (prev - pos).length() < 0.5;
+        h.path = self.assets.human_path(if at_waypoint { prev } else { pos }, to, at_waypoint);
         h.next = 1;
     }
 
@@ -499,6 +499,12 @@ impl Env {
     /// Renders robot `k`'s depth (metres) into `out`; humans and the other
     /// robots are cylinders in it.
     pub fn render_depth(&mut self, k: usize, scratch: &mut RenderScratch, out: &mut [f32]) {
+        self.render_depth_scaled(k, scratch, out, 1.0);
+    }
+
+    /// [`Env::render_depth`] times `scale` (`1 / max_depth` gives the
+    /// policy's normalised depth in [0, 1]).
+    pub fn render_depth_scaled(&mut self, k: usize, scratch: &mut RenderScratch, out: &mut [f32], scale: f32) {
         self.cylinders.clear();
         let hc = &self.cfg.humans;
         for i in 0..self.humans.len() {
@@ -510,7 +516,7 @@ impl Env {
             }
         }
         let r = &self.robots[k];
-        self.assets.renderer.render(r.position, r.yaw, &self.cylinders, scratch, out);
+        self.assets.renderer.render_scaled(r.position, r.yaw, &self.cylinders, scratch, out, scale);
     }
 
     /// Privileged information for robot `k` (training only, never a policy

@@ -23,7 +23,6 @@ struct Slot {
     env: Env,
     rng: ChaCha8Rng,
     scratch: RenderScratch,
-    metres: Vec<f32>,
     finished: Vec<EpisodeRecord>,
     results: Vec<StepResult>,
 }
@@ -73,7 +72,7 @@ impl VecEnv {
             let mut rng = ChaCha8Rng::seed_from_u64(seed.wrapping_add(0x9e37_79b9_7f4a_7c15u64.wrapping_mul(i as u64 + 1)));
             let ep = data.episodes[rng.random_range(0..data.episodes.len())].clone();
             let env = Env::new(cfg.clone(), assets.get(ep.scene), ep)?;
-            slots.push(Slot { env, rng, scratch: RenderScratch::new(), metres: vec![0.0; res * res], finished: Vec::new(), results: vec![StepResult::default(); robots] });
+            slots.push(Slot { env, rng, scratch: RenderScratch::new(), finished: Vec::new(), results: vec![StepResult::default(); robots] });
         }
         let n = num_envs * robots;
         let buffers = Buffers {
@@ -171,10 +170,7 @@ impl VecEnv {
 fn observe(s: &mut Slot, depth: &mut [f32], gps: &mut [f32], res: usize) {
     let inv = 1.0 / s.env.config().depth.max_depth;
     for j in 0..s.env.robots().len() {
-        s.env.render_depth(j, &mut s.scratch, &mut s.metres);
-        for (d, m) in depth[j * res * res..(j + 1) * res * res].iter_mut().zip(&s.metres) {
-            *d = m * inv;
-        }
+        s.env.render_depth_scaled(j, &mut s.scratch, &mut depth[j * res * res..(j + 1) * res * res], inv);
         let g = s.env.gps_compass(j);
         gps[j * 2] = g[0];
         gps[j * 2 + 1] = g[1];

@@ -175,6 +175,7 @@ fn react_to_robot_makes_humans_avoid_a_standing_robot() {
         contacts
     };
     let (blind, seeing) = (near_misses(false), near_misses(true));
+    eprintln!("contacts with a standing robot in 12 episodes: blind {blind}, seeing {seeing}");
     assert!(blind > 0, "no human ever walked into the invisible robot");
     assert!(seeing < blind, "humans that see the robot hit it {seeing} times, blind {blind}");
 }

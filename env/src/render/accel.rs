@@ -190,7 +190,7 @@ pub(super) fn ceil(x: f32) -> f32 {
 }
 
 /// `out[v·n + u] = cols[u·n + v]`, in 16×16 tiles (one cache line a side).
-pub(super) fn transpose(cols: &[f32], out: &mut [f32], n: usize) {
+pub(super) fn transpose(cols: &[f32], out: &mut [f32], n: usize, scale: f32) {
     const T: usize = 16;
     let nb = n - n % T;
     for u0 in (0..nb).step_by(T) {
@@ -202,7 +202,7 @@ pub(super) fn transpose(cols: &[f32], out: &mut [f32], n: usize) {
             for j in 0..T {
                 let row: &mut [f32; T] = (&mut out[(v0 + j) * n + u0..][..T]).try_into().expect("T floats");
                 for k in 0..T {
-                    row[k] = tile[k][j];
+                    row[k] = tile[k][j] * scale;
                 }
             }
         }
@@ -211,7 +211,7 @@ pub(super) fn transpose(cols: &[f32], out: &mut [f32], n: usize) {
     for u in 0..n {
         let vs = if u < nb { nb } else { 0 };
         for v in vs..n {
-            out[v * n + u] = cols[u * n + v];
+            out[v * n + u] = cols[u * n + v] * scale;
         }
     }
 }
