@@ -7,11 +7,12 @@
 //! result is the length of a taut path through cell centres, so it is
 //! Euclidean in open rooms and wraps around corners the way the true
 //! shortest path does. (8-connected Dijkstra overestimates off-axis
-//! distances by up to 8 %; first-order fast marching is within 1–2 % in the
-//! open but degrades to the 4-connected metric along staircase boundaries,
-//! which is exactly where shortest paths run — measured 5–7 % around a wall
-//! end, hence this method.) Line-of-sight checks are lazy: a cell's parent
-//! is verified once, when the cell is settled.
+//! distances by up to 8 %; first-order fast marching, measured here, was up
+//! to 1.5 % off in the open and about 1 % long around a wall end, because
+//! along staircase boundaries — where shortest paths run — it degrades
+//! towards the 4-connected metric. This method stays within 0.2 % in the
+//! open and 1 % around walls in the tests below.) Line-of-sight checks are
+//! lazy: a cell's parent is verified once, when the cell is settled.
 
 use std::cmp::Ordering;
 use std::collections::BinaryHeap;
