@@ -72,6 +72,7 @@ mod tests {
         std::fs::write(&p, "[env.depth]\nresolution = 1000\n").unwrap();
         let e = format!("{:#}", AppConfig::load(Some(&p)).unwrap_err());
         assert!(e.contains("env.depth.resolution") && e.contains("bad.toml"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
         let small = AppConfig::load(Some(std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/configs/test-2core.toml")))).unwrap();
         assert_eq!(small.env.depth.resolution, 64);
     }

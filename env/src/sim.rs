@@ -142,6 +142,9 @@ pub struct Env {
     robot_agents: Vec<usize>,
     step: u32,
     cylinders: Vec<Cylinder>,
+    /// Per-step scratch: which robots stopped, which bumped.
+    stopped: Vec<bool>,
+    bumped: Vec<bool>,
 }
 
 fn check_point(what: &str, p: Vec2, ok: bool) -> Result<(), EnvError> {
@@ -157,7 +160,7 @@ impl Env {
     /// when a start, goal or waypoint is not navigable.
     pub fn new(cfg: Arc<EnvConfig>, assets: Arc<SceneAssets>, episode: Episode) -> Result<Env, EnvError> {
         let crowd = Crowd::new(assets.obstacles.clone());
-        let mut env = Env { cfg, assets, episode: episode.clone(), robots: Vec::new(), humans: Vec::new(), crowd, robot_agents: Vec::new(), step: 0, cylinders: Vec::new() };
+        let mut env = Env { cfg, assets, episode: episode.clone(), robots: Vec::new(), humans: Vec::new(), crowd, robot_agents: Vec::new(), step: 0, cylinders: Vec::new(), stopped: Vec::new(), bumped: Vec::new() };
         env.reset(episode)?;
         Ok(env)
     }
@@ -353,8 +356,12 @@ impl Env {
         let rc = self.cfg.robot.clone();
         let w = self.cfg.reward.clone();
         let dt = self.cfg.step_seconds;
-        let mut stopped = [false; 64];
-        let mut bumped = [false; 64];
+        let mut stopped = std::mem::take(&mut self.stopped);
+        let mut bumped = std::mem::take(&mut self.bumped);
+        stopped.clear();
+        stopped.resize(self.robots.len(), false);
+        bumped.clear();
+        bumped.resize(self.robots.len(), false);
         // 1. Robots act.
         for k in 0..self.robots.len() {
             if !self.robots[k].active {
@@ -370,7 +377,7 @@ impl Env {
                     let yaw = self.robots[k].yaw;
                     let (p, blocked) = self.slide(k, Vec2::new(yaw.cos(), yaw.sin()) * rc.forward_step);
                     self.robots[k].position = p;
-                    bumped[k.min(63)] = blocked;
+                    bumped[k] = blocked;
                 }
             }
             let r = &mut self.robots[k];
@@ -411,7 +418,7 @@ impl Env {
             if near < w.proximity_distance {
                 t.proximity = -w.proximity;
             }
-            if bumped[k.min(63)] {
+            if bumped[k] {
                 r.scene_collisions += 1;
                 t.scene = -w.scene_collision;
             }
@@ -436,6 +443,8 @@ impl Env {
             res.terms = t;
             res.reward = t.total();
         }
+        self.stopped = stopped;
+        self.bumped = bumped;
     }
 
     /// Sets each human's preferred velocity towards the next vertex of its

@@ -117,7 +117,7 @@ impl VecEnv {
         if actions.len() != self.slots.len() * k {
             return Err(EnvError::config("actions", format!("got {} actions for {} robots", actions.len(), self.slots.len() * k)));
         }
-        let (data, assets) = (&self.data, &self.assets);
+        let (data, assets, cfg) = (&self.data, &self.assets, &self.cfg);
         let b = &mut self.buffers;
         let errors: Vec<EnvError> = self
             .slots
@@ -144,7 +144,7 @@ impl VecEnv {
                     let r = if ep.scene == s.env.episode().scene {
                         s.env.reset(ep)
                     } else {
-                        Env::new(Arc::new(s.env.config().clone()), assets.get(ep.scene), ep).map(|env| s.env = env)
+                        Env::new(cfg.clone(), assets.get(ep.scene), ep).map(|env| s.env = env)
                     };
                     if let Err(err) = r {
                         return Some(err);

@@ -235,11 +235,27 @@ fn a_low_table_shows_its_top_and_a_high_shelf_hides_behind_its_face() {
     assert!(top_rows > 3, "the table top covers {top_rows} rows");
 }
 
-fn out_dir(name: &str) -> PathBuf {
+/// A scratch directory removed when the test ends.
+struct OutDir(PathBuf);
+
+impl Drop for OutDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+impl std::ops::Deref for OutDir {
+    type Target = std::path::Path;
+    fn deref(&self) -> &std::path::Path {
+        &self.0
+    }
+}
+
+fn out_dir(name: &str) -> OutDir {
     let d = std::env::temp_dir().join(format!("navthinker-depth-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).expect("temp dir");
-    d
+    OutDir(d)
 }
 
 #[test]

@@ -8,10 +8,24 @@ use navthinker_env::scene::{Family, Split};
 use navthinker_env::{AssetCache, Dataset, EnvConfig};
 use proptest::prelude::*;
 
-fn tmp(name: &str) -> std::path::PathBuf {
-    let d = std::env::temp_dir().join(format!("navthinker-ep-{}", std::process::id()));
-    std::fs::create_dir_all(&d).unwrap();
-    d.join(name)
+/// A scratch file path in a per-test directory that is removed when the test ends.
+struct Scratch(std::path::PathBuf);
+
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+impl Scratch {
+    fn new(test: &str) -> Scratch {
+        let d = std::env::temp_dir().join(format!("navthinker-ep-{}-{test}", std::process::id()));
+        std::fs::create_dir_all(&d).unwrap();
+        Scratch(d)
+    }
+    fn file(&self, name: &str) -> std::path::PathBuf {
+        self.0.join(name)
+    }
 }
 
 #[test]
@@ -23,7 +37,8 @@ fn generation_is_bit_identical_and_round_trips() {
     assert_eq!(a.to_json(), b.to_json());
     let c = generate(&assets, Family::Mp3dLike, Split::Val, 20, 3, 18, &cfg).unwrap();
     assert_ne!(a.to_json(), c.to_json());
-    let p = tmp("a.json.gz");
+    let dir = Scratch::new("roundtrip");
+    let p = dir.file("a.json.gz");
     a.write(&p).unwrap();
     let back = Dataset::read(&p).unwrap();
     // Positions and distances come back bit-exact; yaws through the quaternion to float rounding.
@@ -35,7 +50,7 @@ fn generation_is_bit_identical_and_round_trips() {
             assert!(navthinker_env::episode::wrap_angle(r.yaw - s.yaw).abs() < 1e-6, "{} vs {}", r.yaw, s.yaw);
         }
     }
-    assert_eq!(std::fs::read(&p).unwrap(), { a.write(&tmp("b.json.gz")).unwrap(); std::fs::read(tmp("b.json.gz")).unwrap() });
+    assert_eq!(std::fs::read(&p).unwrap(), { a.write(&dir.file("b.json.gz")).unwrap(); std::fs::read(dir.file("b.json.gz")).unwrap() });
 }
 
 #[test]
@@ -77,10 +92,11 @@ fn the_default_sets_exist_with_their_sizes() {
 fn truncated_and_corrupt_files_are_clear_errors() {
     let assets = AssetCache::new(EnvConfig::default());
     let d = generate(&assets, Family::Hm3dLike, Split::Val, 3, 1, 1, &GenerateConfig::default()).unwrap();
-    let p = tmp("t.json.gz");
+    let dir = Scratch::new("corrupt");
+    let p = dir.file("t.json.gz");
     d.write(&p).unwrap();
     let bytes = std::fs::read(&p).unwrap();
-    let cut = tmp("cut.json.gz");
+    let cut = dir.file("cut.json.gz");
     std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
     let e = Dataset::read(&cut).unwrap_err().to_string();
     assert!(e.contains("cut.json.gz") && e.contains("gzip"), "{e}");

@@ -372,9 +372,9 @@ pub fn generate(id: SceneId) -> Scene {
             b.walls.push(WallLine { vertical: false, at: y1, from: lo.x, to: hi.x, openings: vec![] });
             let (south_wall, north_wall) = (b.walls.len() - 2, b.walls.len() - 1);
             rooms.push((Rect { min: Vec2::new(lo.x, y0), max: Vec2::new(hi.x, y1) }, true));
-            for (block, wall, edge_y) in [
-                (Rect { min: lo, max: Vec2::new(hi.x, y0) }, south_wall, y0),
-                (Rect { min: Vec2::new(lo.x, y1), max: hi }, north_wall, y1),
+            for (block, wall) in [
+                (Rect { min: lo, max: Vec2::new(hi.x, y0) }, south_wall),
+                (Rect { min: Vec2::new(lo.x, y1), max: hi }, north_wall),
             ] {
                 // Cut the block into strips along the corridor, then partition some strips further.
                 let strips = ((block.size().x / b.range((4.0, 6.5))).round() as usize).max(2);
@@ -395,7 +395,6 @@ pub fn generate(id: SceneId) -> Scene {
                         rooms.push((r, false));
                     }
                 }
-                let _ = edge_y;
             }
         }
     }
