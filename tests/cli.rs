@@ -1,6 +1,8 @@
 //! The `navthinker` binary end to end: outputs, and bad input rejected with
 //! a clear error, a non-zero exit code and nothing half-written.
 
+#![allow(clippy::unwrap_used)] // tests unwrap: a failure is the test failing
+
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
@@ -27,7 +29,7 @@ impl std::ops::Deref for Scratch {
 fn dir(name: &str) -> Scratch {
     let d = std::env::temp_dir().join(format!("navthinker-cli-{}-{name}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
+    std::fs::create_dir_all(&d).expect("scratch dir");
     Scratch(d)
 }
 
@@ -40,7 +42,7 @@ fn stderr(o: &Output) -> String {
 }
 
 fn p(x: &Path) -> &str {
-    x.to_str().unwrap()
+    x.to_str().expect("utf-8 path")
 }
 
 #[test]

@@ -31,8 +31,11 @@ pub struct SceneAssets {
     pub obstacles: Arc<Obstacles>,
     pub renderer: DepthRenderer,
     fields: Mutex<HashMap<(u32, u32), Arc<DistanceField>>>,
-    paths: Mutex<HashMap<[u32; 4], Option<Arc<Vec<Vec2>>>>>,
+    paths: Mutex<HashMap<[u32; 4], Option<Path>>>,
 }
+
+/// A planned polyline, shared between the environments that walk it.
+type Path = Arc<Vec<Vec2>>;
 
 /// Bounds of the per-scene caches (fields are up to ~1 MB each).
 const MAX_FIELDS: usize = 64;

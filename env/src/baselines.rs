@@ -160,17 +160,16 @@ impl Agent for OrcaAgent {
         self.followers = (0..env.robots().len()).map(|k| PathFollower::plan(env, k)).collect();
         let mut crowd = Crowd::new(Arc::clone(&env.assets().obstacles));
         let cfg = env.config();
-        let vmax = cfg.robot.forward_step / cfg.step_seconds;
+        let vmax = cfg.robot_speed();
         let hc = &cfg.humans;
         for i in 0..env.humans().len() {
-            let p = AgentParams { neighbor_dist: hc.neighbor_dist, max_neighbors: hc.max_neighbors, time_horizon: hc.time_horizon, time_horizon_obst: hc.time_horizon_obst, radius: hc.radius, max_speed: env.humans()[i].speed };
-            let a = crowd.add_agent(env.human_position(i), env.human_velocity(i), p);
+            let a = crowd.add_agent(env.human_position(i), env.human_velocity(i), hc.orca_params(hc.radius, env.humans()[i].speed));
             crowd.set_driven(a, true);
             // Humans that ignore the robot leave all the avoiding to it.
             crowd.set_cooperative(a, hc.react_to_robot);
         }
         for r in env.robots() {
-            let p = AgentParams { neighbor_dist: hc.neighbor_dist, max_neighbors: hc.max_neighbors, time_horizon: 2.0, time_horizon_obst: 0.5, radius: cfg.robot.radius + Self::MARGIN, max_speed: vmax };
+            let p = AgentParams { time_horizon_obst: 0.5, ..hc.orca_params(cfg.robot.radius + Self::MARGIN, vmax) };
             let a = crowd.add_agent(r.position, r.velocity, p);
             crowd.set_driven(a, true);
         }
@@ -186,7 +185,7 @@ impl Agent for OrcaAgent {
         let Some(crowd) = self.crowd.as_mut() else { return Action::Stop };
         let cfg = env.config();
         let dt = cfg.step_seconds;
-        let vmax = cfg.robot.forward_step / dt;
+        let vmax = cfg.robot_speed();
         let nh = env.humans().len();
         for i in 0..nh {
             crowd.set_position(i, env.human_position(i));

@@ -10,6 +10,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::EnvError;
+use crate::orca::AgentParams;
 
 /// The whole simulator configuration (`[env]` in the TOML configs).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -187,7 +188,26 @@ impl EnvConfig {
 
     /// Human base speed, m/s.
     pub fn human_speed(&self) -> f32 {
-        self.humans.speed_ratio * self.robot.forward_step / self.step_seconds
+        self.humans.speed_ratio * self.robot_speed()
+    }
+
+    /// Robot speed when moving forward every step, m/s.
+    pub fn robot_speed(&self) -> f32 {
+        self.robot.forward_step / self.step_seconds
+    }
+}
+
+impl HumanConfig {
+    /// ORCA parameters of an agent of `radius` and `max_speed` in this crowd.
+    pub fn orca_params(&self, radius: f32, max_speed: f32) -> AgentParams {
+        AgentParams {
+            neighbor_dist: self.neighbor_dist,
+            max_neighbors: self.max_neighbors,
+            time_horizon: self.time_horizon,
+            time_horizon_obst: self.time_horizon_obst,
+            radius,
+            max_speed,
+        }
     }
 }
 

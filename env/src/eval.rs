@@ -13,6 +13,7 @@ use crate::EnvError;
 use crate::assets::AssetCache;
 use crate::baselines::Agent;
 use crate::episode::Dataset;
+use crate::grid::Grid;
 use crate::metrics::EpisodeRecord;
 use crate::sim::{Action, Env, StepResult};
 
@@ -97,10 +98,6 @@ pub fn top_down(env: &Env, tracks: &Tracks) -> RgbImage {
     let g = &a.robot_free.grid;
     let (w, h) = (g.width as u32, g.height as u32);
     let mut img = RgbImage::from_pixel(w, h, Rgb([255, 255, 255]));
-    let px = |p: Vec2| -> Option<(u32, u32)> {
-        let (x, y) = g.cell(p)?;
-        Some((x as u32, h - 1 - y as u32))
-    };
     for i in 0..g.len() {
         let (x, y) = g.coords(i);
         let c = g.center(x, y);
@@ -113,43 +110,48 @@ pub fn top_down(env: &Env, tracks: &Tracks) -> RgbImage {
         };
         img.put_pixel(x as u32, h - 1 - y as u32, col);
     }
-    let mut dot = |img: &mut RgbImage, p: Vec2, r: i32, col: Rgb<u8>| {
-        if let Some((x, y)) = px(p) {
-            for dy in -r..=r {
-                for dx in -r..=r {
-                    let (xx, yy) = (x as i32 + dx, y as i32 + dy);
-                    if xx >= 0 && yy >= 0 && (xx as u32) < w && (yy as u32) < h && dx * dx + dy * dy <= r * r {
-                        img.put_pixel(xx as u32, yy as u32, col);
-                    }
-                }
-            }
-        }
-    };
-    let line = |img: &mut RgbImage, pts: &[Vec2], col: Rgb<u8>, dot: &mut dyn FnMut(&mut RgbImage, Vec2, i32, Rgb<u8>)| {
-        for s in pts.windows(2) {
-            let n = ((s[1] - s[0]).length() / (g.resolution * 0.5)).ceil().max(1.0) as usize;
-            for j in 0..=n {
-                dot(img, s[0].lerp(s[1], j as f32 / n as f32), 0, col);
-            }
-        }
-    };
     for t in &tracks.humans {
-        line(&mut img, t, Rgb([220, 40, 40]), &mut dot);
+        polyline(&mut img, g, t, Rgb([220, 40, 40]));
         if let Some(&p) = t.last() {
-            dot(&mut img, p, (0.3 / g.resolution) as i32, Rgb([220, 40, 40]));
+            dot(&mut img, g, p, (0.3 / g.resolution) as i32, Rgb([220, 40, 40]));
         }
     }
     let r_succ = (env.config().robot.success_distance / g.resolution) as i32;
     for (k, r) in env.robots().iter().enumerate() {
         let shade = [Rgb([30, 80, 230]), Rgb([0, 160, 200]), Rgb([120, 60, 200]), Rgb([0, 100, 120])][k % 4];
-        dot(&mut img, r.goal, r_succ.max(2), Rgb([30, 170, 60]));
+        dot(&mut img, g, r.goal, r_succ.max(2), Rgb([30, 170, 60]));
         if let Some(t) = tracks.robots.get(k) {
-            line(&mut img, t, shade, &mut dot);
+            polyline(&mut img, g, t, shade);
             if let Some(&s) = t.first() {
-                dot(&mut img, s, 3, shade);
+                dot(&mut img, g, s, 3, shade);
             }
         }
-        dot(&mut img, r.position, (env.config().robot.radius / g.resolution) as i32, shade);
+        dot(&mut img, g, r.position, (env.config().robot.radius / g.resolution) as i32, shade);
     }
     img
+}
+
+/// A filled disc of `r` pixels at world point `p` (row 0 = max y).
+fn dot(img: &mut RgbImage, g: &Grid, p: Vec2, r: i32, col: Rgb<u8>) {
+    let Some((x, y)) = g.cell(p) else { return };
+    let (w, h) = (img.width() as i32, img.height() as i32);
+    let (x, y) = (x as i32, h - 1 - y as i32);
+    for dy in -r..=r {
+        for dx in -r..=r {
+            let (xx, yy) = (x + dx, y + dy);
+            if xx >= 0 && yy >= 0 && xx < w && yy < h && dx * dx + dy * dy <= r * r {
+                img.put_pixel(xx as u32, yy as u32, col);
+            }
+        }
+    }
+}
+
+/// A one-pixel polyline through world points.
+fn polyline(img: &mut RgbImage, g: &Grid, pts: &[Vec2], col: Rgb<u8>) {
+    for s in pts.windows(2) {
+        let n = ((s[1] - s[0]).length() / (g.resolution * 0.5)).ceil().max(1.0) as usize;
+        for j in 0..=n {
+            dot(img, g, s[0].lerp(s[1], j as f32 / n as f32), 0, col);
+        }
+    }
 }

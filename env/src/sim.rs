@@ -17,7 +17,7 @@ use crate::config::EnvConfig;
 use crate::episode::{Episode, wrap_angle};
 use crate::geodesic::{DistanceField, line_of_sight};
 use crate::metrics::{EpisodeRecord, RobotRecord};
-use crate::orca::{AgentParams, Crowd};
+use crate::orca::Crowd;
 use crate::render::{Cylinder, RenderScratch};
 
 /// PSC's personal-space radius (Falcon): a step is compliant when every
@@ -214,27 +214,12 @@ impl Env {
         self.crowd.clear();
         let hc = &self.cfg.humans;
         for h in &self.humans {
-            let params = AgentParams {
-                neighbor_dist: hc.neighbor_dist,
-                max_neighbors: hc.max_neighbors,
-                time_horizon: hc.time_horizon,
-                time_horizon_obst: hc.time_horizon_obst,
-                radius: hc.radius,
-                max_speed: h.speed,
-            };
-            self.crowd.add_agent(h.route[0], Vec2::ZERO, params);
+            self.crowd.add_agent(h.route[0], Vec2::ZERO, hc.orca_params(hc.radius, h.speed));
         }
         self.robot_agents.clear();
         if hc.react_to_robot {
             for r in &self.robots {
-                let params = AgentParams {
-                    neighbor_dist: hc.neighbor_dist,
-                    max_neighbors: hc.max_neighbors,
-                    time_horizon: hc.time_horizon,
-                    time_horizon_obst: hc.time_horizon_obst,
-                    radius: self.cfg.robot.radius + hc.robot_margin,
-                    max_speed: self.cfg.robot.forward_step / self.cfg.step_seconds,
-                };
+                let params = hc.orca_params(self.cfg.robot.radius + hc.robot_margin, self.cfg.robot_speed());
                 let i = self.crowd.add_agent(r.position, Vec2::ZERO, params);
                 // The robot is moved by its policy, and does not run ORCA:
                 // humans take the whole avoidance on themselves.

@@ -151,8 +151,8 @@ impl VecEnv {
                     }
                     *reset = true;
                 }
-                for j in 0..k {
-                    active[j] = s.env.robots()[j].active;
+                for (a, r) in active.iter_mut().zip(s.env.robots()) {
+                    *a = r.active;
                 }
                 observe(s, depth, gps, res);
                 None

@@ -1,5 +1,7 @@
 //! Sanity bars of the baselines on the default hm3d-like validation episodes.
 
+#![allow(clippy::unwrap_used)] // tests unwrap: a failure is the test failing
+
 use std::sync::Arc;
 
 use navthinker_env::baselines::Baseline;

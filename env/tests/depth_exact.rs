@@ -2,6 +2,8 @@
 //! against the exported triangle mesh (parry3d) and analytic cylinders;
 //! plus analytic cases and exporter round trips.
 
+#![allow(clippy::unwrap_used)] // tests unwrap: a failure is the test failing
+
 use std::path::PathBuf;
 
 use navthinker_env::Vec2;
@@ -338,7 +340,7 @@ fn ros_map_round_trips_and_matches_free_space() {
             }
         }
     }
-    let names: Vec<_> = std::fs::read_dir(&dir).expect("dir").map(|e| e.expect("entry").file_name()).collect();
+    let names: Vec<_> = std::fs::read_dir(&*dir).expect("dir").map(|e| e.expect("entry").file_name()).collect();
     assert_eq!(names.len(), 2, "only the map files remain: {names:?}");
 }
 

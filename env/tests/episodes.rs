@@ -1,5 +1,7 @@
 //! Episode files: determinism, round trips, and hostile input.
 
+#![allow(clippy::unwrap_used)] // tests unwrap: a failure is the test failing
+
 use std::path::Path;
 
 use navthinker_env::episode::{DefaultSet, GenerateConfig, generate};

@@ -1,10 +1,12 @@
 //! Dynamics, observations and the vectorized environment.
 
+#![allow(clippy::unwrap_used)] // tests unwrap: a failure is the test failing
+
 use std::sync::Arc;
 
 use navthinker_env::episode::{Episode, GenerateConfig, HumanTask, RobotTask, generate};
 use navthinker_env::scene::{Family, Split};
-use navthinker_env::sim::{Outcome, PSC_DISTANCE};
+use navthinker_env::sim::Outcome;
 use navthinker_env::{Action, AssetCache, Dataset, Env, EnvConfig, StepResult, Vec2, VecEnv};
 
 fn small_cfg() -> EnvConfig {
@@ -120,7 +122,6 @@ fn stop_at_the_goal_succeeds_and_human_contact_ends_the_episode() {
         assert_eq!(env.robots()[0].outcome, Some(Outcome::HumanCollision));
         assert!(env.record().robots[0].h_coll);
         assert!(env.record().robots[0].psc < 1.0);
-        assert!(PSC_DISTANCE > 0.55);
     }
 }
 
@@ -135,14 +136,14 @@ fn humans_follow_their_routes_without_overlapping_or_entering_walls() {
         let mut max_travel: f32 = 0.0;
         for _ in 0..300 {
             env.step(&[Action::TurnLeft], None, &mut out);
-            for i in 0..env.humans().len() {
+            for (i, s0) in start.iter().enumerate() {
                 let p = env.human_position(i);
                 assert!(env.assets().geometry.disc_free(p, 0.2), "human {i} in a wall at {p}");
                 for j in 0..i {
                     let d = (p - env.human_position(j)).length();
                     assert!(d > 0.45, "humans {i} and {j} overlap: {d}");
                 }
-                max_travel = max_travel.max((p - start[i]).length());
+                max_travel = max_travel.max((p - *s0).length());
             }
             if env.done() {
                 break;
