@@ -144,9 +144,12 @@ pub fn generate(
                 continue;
             }
             let mut route = vec![start];
+            let mut draws = 0;
             while route.len() <= cfg.waypoints {
                 let w = random_cell(&mut rng, &a.human_nav, &hcells);
-                if route.last().is_some_and(|&l| (w - l).length() >= 2.0) {
+                draws += 1;
+                // Consecutive waypoints at least 2 m apart (any, in a floor too small for that).
+                if draws > 1000 || route.last().is_some_and(|&l| (w - l).length() >= 2.0) {
                     route.push(w);
                 }
             }
