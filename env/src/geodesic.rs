@@ -231,15 +231,7 @@ mod tests {
     use crate::scene::{Family, Prism, PrismKind, Scene, SceneId, Split};
 
     fn scene(prisms: Vec<Prism>, size: Vec2) -> Scene {
-        Scene {
-            id: SceneId { family: Family::Hm3dLike, split: Split::Test, index: 0 },
-            min: Vec2::ZERO,
-            max: size,
-            ceiling_height: 2.5,
-            prisms,
-            rooms: vec![],
-            doors: vec![],
-        }
+        Scene::custom(SceneId { family: Family::Hm3dLike, split: Split::Test, index: 0 }, size, 2.5, prisms)
     }
 
     #[test]

@@ -226,15 +226,9 @@ mod tests {
     use crate::scene::{Family, Prism, PrismKind, SceneId, Split};
 
     fn room_with_pillar() -> Scene {
-        Scene {
-            id: SceneId { family: Family::Hm3dLike, split: Split::Test, index: 0 },
-            min: Vec2::ZERO,
-            max: Vec2::new(4.0, 4.0),
-            ceiling_height: 2.5,
-            prisms: vec![Prism::aabb(Vec2::new(1.5, 1.5), Vec2::new(2.5, 2.5), 1.0, PrismKind::Furniture)],
-            rooms: vec![],
-            doors: vec![],
-        }
+        let id = SceneId { family: Family::Hm3dLike, split: Split::Test, index: 0 };
+        let pillar = Prism::aabb(Vec2::new(1.5, 1.5), Vec2::new(2.5, 2.5), 1.0, PrismKind::Furniture);
+        Scene::custom(id, Vec2::new(4.0, 4.0), 2.5, vec![pillar])
     }
 
     #[test]

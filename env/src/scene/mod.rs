@@ -228,6 +228,12 @@ impl Scene {
         generate(id)
     }
 
+    /// A hand-made scene: `prisms` on the floor `[0, size]`, one room
+    /// covering it all (tests and custom layouts; `id` only names it).
+    pub fn custom(id: SceneId, size: Vec2, ceiling_height: f32, prisms: Vec<Prism>) -> Scene {
+        Scene { id, min: Vec2::ZERO, max: size, ceiling_height, prisms, rooms: vec![Room { min: Vec2::ZERO, max: size }], doors: vec![] }
+    }
+
     pub fn extent(&self) -> Vec2 {
         self.max - self.min
     }
