@@ -538,19 +538,19 @@ impl Env {
             // The remaining path of the current leg from the current position.
             let mut cur = p0;
             let mut next = h.next;
-            let path = h.path.clone();
+            let path: &[Vec2] = h.path.as_deref().map_or(&[], |p| p.as_slice());
             for j in 0..t {
                 let q = to_robot(cur);
                 pos[(i * t + j) * 2] = q[0];
                 pos[(i * t + j) * 2 + 1] = q[1];
                 let mut left = step;
-                while let Some(pth) = path.as_ref().filter(|p| next < p.len()) {
-                    let d = (pth[next] - cur).length();
+                while let Some(&v) = path.get(next) {
+                    let d = (v - cur).length();
                     if d > left {
-                        cur += (pth[next] - cur) * (left / d);
+                        cur += (v - cur) * (left / d);
                         break;
                     }
-                    cur = pth[next];
+                    cur = v;
                     left -= d;
                     next += 1;
                 }

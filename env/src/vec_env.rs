@@ -34,14 +34,56 @@ pub struct Buffers {
     pub depth: Vec<f32>,
     /// Goal as `[ρ, φ]`, `[N·K, 2]`.
     pub gps_compass: Vec<f32>,
+    /// World pose `[x, y, yaw]`, `[N·K, 3]` (privileged: for world-model
+    /// targets and logging, not a policy input).
+    pub pose: Vec<f32>,
+    /// Privileged human positions now and along their plans, robot frame,
+    /// `[N·K, max_count, future_steps + 1, 2]` (see [`Env::privileged`]).
+    pub human_future: Vec<f32>,
+    /// 1 for a real human in the slot, `[N·K, max_count]`.
+    pub human_mask: Vec<f32>,
     pub reward: Vec<f32>,
     /// The robot's episode ended on the last step.
     pub done: Vec<bool>,
     /// The robot is in a running episode (false for a robot that finished
     /// while others of its environment go on).
     pub active: Vec<bool>,
-    /// The environment was reset on the last step (the row holds the new episode's first observation).
+    /// Per environment: it was reset on the last step (its rows hold the new episode's first observation).
     pub reset: Vec<bool>,
+}
+
+/// One environment's rows of every buffer.
+struct Rows<'a> {
+    depth: &'a mut [f32],
+    gps: &'a mut [f32],
+    pose: &'a mut [f32],
+    future: &'a mut [f32],
+    mask: &'a mut [f32],
+    reward: &'a mut [f32],
+    done: &'a mut [bool],
+    active: &'a mut [bool],
+    reset: &'a mut bool,
+}
+
+impl Buffers {
+    /// Splits the buffers into per-environment rows (`k` robots each).
+    fn rows(&mut self, k: usize) -> Vec<Rows<'_>> {
+        let envs = self.reset.len();
+        let per = |v: usize| v / envs.max(1);
+        let (d, f, m) = (per(self.depth.len()), per(self.human_future.len()), per(self.human_mask.len()));
+        self.depth
+            .chunks_mut(d)
+            .zip(self.gps_compass.chunks_mut(2 * k))
+            .zip(self.pose.chunks_mut(3 * k))
+            .zip(self.human_future.chunks_mut(f))
+            .zip(self.human_mask.chunks_mut(m))
+            .zip(self.reward.chunks_mut(k))
+            .zip(self.done.chunks_mut(k))
+            .zip(self.active.chunks_mut(k))
+            .zip(self.reset.iter_mut())
+            .map(|((((((((depth, gps), pose), future), mask), reward), done), active), reset)| Rows { depth, gps, pose, future, mask, reward, done, active, reset })
+            .collect()
+    }
 }
 
 /// The vectorized environment.
@@ -75,9 +117,13 @@ impl VecEnv {
             slots.push(Slot { env, rng, scratch: RenderScratch::new(), finished: Vec::new(), results: vec![StepResult::default(); robots] });
         }
         let n = num_envs * robots;
+        let (m, t) = (cfg.humans.max_count, cfg.humans.future_steps + 1);
         let buffers = Buffers {
             depth: vec![0.0; n * res * res],
             gps_compass: vec![0.0; n * 2],
+            pose: vec![0.0; n * 3],
+            human_future: vec![0.0; n * m * t * 2],
+            human_mask: vec![0.0; n * m],
             reward: vec![0.0; n],
             done: vec![false; n],
             active: vec![true; n],
@@ -99,62 +145,55 @@ impl VecEnv {
     }
 
     fn observe_all(&mut self) {
-        let res = self.cfg.depth.resolution;
         let k = self.robots;
-        let b = &mut self.buffers;
-        self.slots
-            .par_iter_mut()
-            .zip(b.depth.par_chunks_mut(k * res * res))
-            .zip(b.gps_compass.par_chunks_mut(k * 2))
-            .for_each(|((s, depth), gps)| observe(s, depth, gps, res));
+        let mut rows = self.buffers.rows(k);
+        self.slots.par_iter_mut().zip(rows.par_iter_mut()).for_each(|(s, r)| observe(s, r));
     }
 
     /// Steps every environment with `actions` (`[N·K]`, robot-major) and the
     /// optional extra reward per robot; environments whose episode ended are
     /// reset with a new episode of their own stream.
     pub fn step(&mut self, actions: &[Action], extra: Option<&[f32]>) -> Result<(), EnvError> {
-        let (k, res) = (self.robots, self.cfg.depth.resolution);
+        let k = self.robots;
         if actions.len() != self.slots.len() * k {
             return Err(EnvError::config("actions", format!("got {} actions for {} robots", actions.len(), self.slots.len() * k)));
         }
+        if let Some(x) = extra.filter(|x| x.len() != actions.len()) {
+            return Err(EnvError::config("extra", format!("got {} extra rewards for {} robots", x.len(), actions.len())));
+        }
         let (data, assets, cfg) = (&self.data, &self.assets, &self.cfg);
-        let b = &mut self.buffers;
+        let mut rows = self.buffers.rows(k);
         let errors: Vec<EnvError> = self
             .slots
             .par_iter_mut()
+            .zip(rows.par_iter_mut())
             .enumerate()
-            .zip(b.depth.par_chunks_mut(k * res * res))
-            .zip(b.gps_compass.par_chunks_mut(k * 2))
-            .zip(b.reward.par_chunks_mut(k))
-            .zip(b.done.par_chunks_mut(k))
-            .zip(b.active.par_chunks_mut(k))
-            .zip(b.reset.par_iter_mut())
-            .filter_map(|((((((( e, s), depth), gps), reward), done), active), reset)| {
+            .filter_map(|(e, (s, r))| {
                 let acts = &actions[e * k..(e + 1) * k];
                 let ex = extra.map(|x| &x[e * k..(e + 1) * k]);
                 s.env.step(acts, ex, &mut s.results);
-                for j in 0..k {
-                    reward[j] = s.results[j].reward;
-                    done[j] = s.results[j].done;
+                for (j, res) in s.results.iter().enumerate() {
+                    r.reward[j] = res.reward;
+                    r.done[j] = res.done;
                 }
-                *reset = false;
+                *r.reset = false;
                 if s.env.done() {
                     s.finished.push(s.env.record());
                     let ep = data.episodes[s.rng.random_range(0..data.episodes.len())].clone();
-                    let r = if ep.scene == s.env.episode().scene {
+                    let result = if ep.scene == s.env.episode().scene {
                         s.env.reset(ep)
                     } else {
                         Env::new(cfg.clone(), assets.get(ep.scene), ep).map(|env| s.env = env)
                     };
-                    if let Err(err) = r {
+                    if let Err(err) = result {
                         return Some(err);
                     }
-                    *reset = true;
+                    *r.reset = true;
                 }
-                for (a, r) in active.iter_mut().zip(s.env.robots()) {
-                    *a = r.active;
+                for (a, robot) in r.active.iter_mut().zip(s.env.robots()) {
+                    *a = robot.active;
                 }
-                observe(s, depth, gps, res);
+                observe(s, r);
                 None
             })
             .collect();
@@ -167,12 +206,17 @@ impl VecEnv {
     }
 }
 
-fn observe(s: &mut Slot, depth: &mut [f32], gps: &mut [f32], res: usize) {
+fn observe(s: &mut Slot, r: &mut Rows<'_>) {
     let inv = 1.0 / s.env.config().depth.max_depth;
-    for j in 0..s.env.robots().len() {
-        s.env.render_depth_scaled(j, &mut s.scratch, &mut depth[j * res * res..(j + 1) * res * res], inv);
+    let k = s.env.robots().len();
+    let (px, mx) = (r.depth.len() / k, r.mask.len() / k);
+    let fx = r.future.len() / k;
+    for j in 0..k {
+        s.env.render_depth_scaled(j, &mut s.scratch, &mut r.depth[j * px..(j + 1) * px], inv);
         let g = s.env.gps_compass(j);
-        gps[j * 2] = g[0];
-        gps[j * 2 + 1] = g[1];
+        r.gps[j * 2..j * 2 + 2].copy_from_slice(&g);
+        let robot = &s.env.robots()[j];
+        r.pose[j * 3..j * 3 + 3].copy_from_slice(&[robot.position.x, robot.position.y, robot.yaw]);
+        s.env.privileged(j, &mut r.future[j * fx..(j + 1) * fx], &mut r.mask[j * mx..(j + 1) * mx]);
     }
 }

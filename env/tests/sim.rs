@@ -40,6 +40,17 @@ fn vec_env_results_do_not_depend_on_the_thread_count() {
                 trace.extend_from_slice(&v.buffers.reward);
                 trace.push(v.buffers.depth.iter().sum::<f32>());
                 trace.extend(v.buffers.gps_compass.iter().copied());
+                trace.extend(v.buffers.pose.iter().copied());
+                trace.push(v.buffers.human_future.iter().sum::<f32>());
+                // The pose rows are the environments' robots, robot-major.
+                for e in 0..5 {
+                    for (j, r) in v.env(e).robots().iter().enumerate() {
+                        let row = &v.buffers.pose[(e * 2 + j) * 3..][..3];
+                        assert_eq!(row, &[r.position.x, r.position.y, r.yaw]);
+                    }
+                    let humans = v.env(e).humans().len() as f32;
+                    assert_eq!(v.buffers.human_mask[e * 2 * 6..][..6].iter().sum::<f32>(), humans);
+                }
             }
             let recs = v.take_finished();
             (trace, recs)
