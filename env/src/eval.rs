@@ -98,10 +98,11 @@ pub fn top_down(env: &Env, tracks: &Tracks) -> RgbImage {
     let g = &a.robot_free.grid;
     let (w, h) = (g.width as u32, g.height as u32);
     let mut img = RgbImage::from_pixel(w, h, Rgb([255, 255, 255]));
-    for i in 0..g.len() {
+    // The same raster as the exported ROS map (cell centre inside a footprint).
+    let (_, occupied) = crate::export::occupancy(&a.scene, g.resolution);
+    for (i, &occ) in occupied.iter().enumerate() {
         let (x, y) = g.coords(i);
-        let c = g.center(x, y);
-        let col = if a.scene.prisms.iter().any(|p| p.contains(c)) {
+        let col = if occ {
             Rgb([60, 60, 60])
         } else if !a.robot_nav.nav[i] {
             Rgb([200, 200, 200])
