@@ -1,0 +1,239 @@
+//! The DD-PPO actor-critic.
+//!
+//! `e_t = GRU([ResNet(d_t), Embed(a_{t−1}), Linear(ρ, cos φ, sin φ)], h_{t−1})`;
+//! with lookahead, `f_t = ReLU(Linear([LN(e_t), LN(l_t)]))`, else `f_t = e_t`;
+//! actor `Linear(f_t) → 4 logits`, critic `Linear(f_t) → value`.
+//! Falcon's auxiliary heads read the recurrent state `e_t`.
+
+use burn::config::Config;
+use burn::module::Module;
+use burn::nn::{Embedding, EmbeddingConfig, LayerNorm, LayerNormConfig, Linear, LinearConfig};
+use burn::tensor::activation::relu;
+use burn::tensor::{Device, Int, Tensor};
+
+use crate::gru::{GruCell, GruCellConfig};
+use crate::resnet::{ResNetEncoder, ResNetEncoderConfig};
+
+/// Configuration of [`Policy`].
+#[derive(Config, Debug)]
+pub struct PolicyConfig {
+    /// Depth encoder.
+    #[config(default = "ResNetEncoderConfig::cpu_default()")]
+    pub encoder: ResNetEncoderConfig,
+    /// GRU hidden size.
+    #[config(default = 512)]
+    pub hidden: usize,
+    /// Previous-action embedding size (5 entries: 4 actions + "none").
+    #[config(default = 32)]
+    pub action_embed: usize,
+    /// Goal embedding size.
+    #[config(default = 32)]
+    pub goal_embed: usize,
+    /// Actions `|A|`.
+    #[config(default = 4)]
+    pub num_actions: usize,
+    /// Size of the lookahead input `l_t` (`|A| · d_l`); 0 for none.
+    #[config(default = 0)]
+    pub lookahead_dim: usize,
+}
+
+impl PolicyConfig {
+    /// The GPU configuration: ResNet-18-like at 256×256.
+    pub fn gpu() -> Self {
+        Self::new().with_encoder(ResNetEncoderConfig::resnet18_256())
+    }
+
+    /// Build the policy on `device`.
+    pub fn init(&self, device: &Device) -> Policy {
+        let d_in = self.encoder.output_dim + self.action_embed + self.goal_embed;
+        Policy {
+            encoder: self.encoder.init(device),
+            action_embed: EmbeddingConfig::new(self.num_actions + 1, self.action_embed).init(device),
+            goal_embed: LinearConfig::new(3, self.goal_embed).init(device),
+            gru: GruCellConfig::new(d_in, self.hidden).init(device),
+            fusion: (self.lookahead_dim > 0).then(|| Fusion {
+                norm_e: LayerNormConfig::new(self.hidden).init(device),
+                norm_l: LayerNormConfig::new(self.lookahead_dim).init(device),
+                fc: LinearConfig::new(self.hidden + self.lookahead_dim, self.hidden).init(device),
+            }),
+            actor: LinearConfig::new(self.hidden, self.num_actions).init(device),
+            critic: LinearConfig::new(self.hidden, 1).init(device),
+            hidden: self.hidden,
+            num_actions: self.num_actions,
+        }
+    }
+}
+
+/// LayerNorm + concat + linear fusion of `e_t` with the lookahead `l_t`.
+#[derive(Module, Debug)]
+pub struct Fusion {
+    norm_e: LayerNorm,
+    norm_l: LayerNorm,
+    fc: Linear,
+}
+
+/// DD-PPO actor-critic; see [`PolicyConfig`].
+#[derive(Module, Debug)]
+pub struct Policy {
+    encoder: ResNetEncoder,
+    action_embed: Embedding,
+    goal_embed: Linear,
+    gru: GruCell,
+    fusion: Option<Fusion>,
+    actor: Linear,
+    critic: Linear,
+    hidden: usize,
+    num_actions: usize,
+}
+
+/// The observation of a batch of robots at one step (or `steps · batch` flattened).
+#[derive(Debug, Clone)]
+pub struct PolicyInput {
+    /// `[n, 1, S, S]`, depth normalized to [0, 1].
+    pub depth: Tensor<4>,
+    /// `[n, 3]`: (ρ, cos φ, sin φ) of the goal in the robot frame.
+    pub goal: Tensor<2>,
+    /// `[n]`: the previous action, `|A|` ("none") at an episode start.
+    pub prev_action: Tensor<1, Int>,
+    /// `[n, |A|·d_l]`, the detached lookahead feature (lookahead policies only).
+    pub lookahead: Option<Tensor<2>>,
+}
+
+/// What the policy returns.
+#[derive(Debug, Clone)]
+pub struct PolicyOutput {
+    /// `[n, |A|]` action logits.
+    pub logits: Tensor<2>,
+    /// `[n]` state values.
+    pub value: Tensor<1>,
+    /// `[n, hidden]` recurrent state after this step (the input of Falcon's heads).
+    pub hidden: Tensor<2>,
+}
+
+impl Policy {
+    /// GRU hidden size.
+    pub fn hidden_size(&self) -> usize {
+        self.hidden
+    }
+
+    /// Whether this policy takes a lookahead input.
+    pub fn has_lookahead(&self) -> bool {
+        self.fusion.is_some()
+    }
+
+    fn gru_input(&self, obs: &PolicyInput) -> Tensor<2> {
+        let n = obs.depth.dims()[0];
+        let v = self.encoder.forward(obs.depth.clone()); // [n, 512]
+        let a = self.action_embed.forward(obs.prev_action.clone().reshape([n, 1])); // [n, 1, E_a]
+        let a = a.reshape([n, self.action_embed.weight.dims()[1]]);
+        let g = self.goal_embed.forward(obs.goal.clone()); // [n, E_g]
+        Tensor::cat(vec![v, a, g], 1) // [n, 512 + E_a + E_g]
+    }
+
+    fn heads(&self, e: Tensor<2>, lookahead: Option<Tensor<2>>) -> (Tensor<2>, Tensor<1>) {
+        let f = match (&self.fusion, lookahead) {
+            (Some(fu), Some(l)) => {
+                relu(fu.fc.forward(Tensor::cat(vec![fu.norm_e.forward(e), fu.norm_l.forward(l)], 1)))
+            }
+            (Some(_), None) => panic!("this policy was configured with a lookahead input"),
+            (None, _) => e,
+        };
+        let n = f.dims()[0];
+        (self.actor.forward(f.clone()), self.critic.forward(f).reshape([n]))
+    }
+
+    /// One acting step with an explicit hidden state.
+    ///
+    /// # Shapes
+    /// - `obs`: batch `n` (see [`PolicyInput`])
+    /// - `h`: `[n, hidden]`
+    /// - `keep`: `[n]`, 0.0 where an episode starts (the state is reset), else 1.0
+    pub fn step(&self, obs: &PolicyInput, h: Tensor<2>, keep: Tensor<1>) -> PolicyOutput {
+        let n = h.dims()[0];
+        let x = self.gru_input(obs);
+        let h = self.gru.step(x, h * keep.reshape([n, 1])); // [n, hidden]
+        let (logits, value) = self.heads(h.clone(), obs.lookahead.clone());
+        PolicyOutput { logits, value, hidden: h }
+    }
+
+    /// A whole rollout segment: the encoder runs on all `steps · batch`
+    /// frames at once, the GRU steps through time resetting where `keep` is 0.
+    ///
+    /// # Shapes
+    /// - `obs`: `steps · batch` rows, time-major (row `t·batch + i`)
+    /// - `h0`: `[batch, hidden]`, `keep`: `[steps, batch]`
+    /// - output: every row's logits / values / hidden state, and the last hidden state `[batch, hidden]`
+    pub fn forward_seq(&self, obs: &PolicyInput, h0: Tensor<2>, keep: Tensor<2>) -> (PolicyOutput, Tensor<2>) {
+        let [steps, batch] = keep.dims();
+        let x = self.gru_input(obs); // [steps·batch, d_in]
+        let d_in = x.dims()[1];
+        let (hs, h_last) = self.gru.forward_seq(x.reshape([steps, batch, d_in]), h0, keep);
+        let hs = hs.reshape([steps * batch, self.hidden]);
+        let (logits, value) = self.heads(hs.clone(), obs.lookahead.clone());
+        (PolicyOutput { logits, value, hidden: hs }, h_last)
+    }
+}
+
+/// Configuration of [`FalconHeads`].
+#[derive(Config, Debug)]
+pub struct FalconHeadsConfig {
+    /// Policy hidden size (input).
+    #[config(default = 512)]
+    pub hidden: usize,
+    /// Humans tracked (count classes are `0 ..= humans`).
+    #[config(default = 6)]
+    pub humans: usize,
+    /// Future positions per human.
+    #[config(default = 5)]
+    pub horizon: usize,
+}
+
+/// Falcon's auxiliary heads on the policy's recurrent state: human count
+/// (classification `0 ..= N_h`), current positions (`N_h × 2`) and future
+/// trajectories (`N_h × T × 2`), in the robot frame.
+#[derive(Module, Debug)]
+pub struct FalconHeads {
+    count: Linear,
+    positions: Linear,
+    futures: Linear,
+    humans: usize,
+    horizon: usize,
+}
+
+/// Output of [`FalconHeads::forward`].
+#[derive(Debug, Clone)]
+pub struct FalconOutput {
+    /// `[n, N_h + 1]` logits of the number of humans.
+    pub count_logits: Tensor<2>,
+    /// `[n, N_h, 2]` current positions.
+    pub positions: Tensor<3>,
+    /// `[n, N_h, T, 2]` future positions.
+    pub futures: Tensor<4>,
+}
+
+impl FalconHeadsConfig {
+    /// Build the heads on `device`.
+    pub fn init(&self, device: &Device) -> FalconHeads {
+        let n = self.humans;
+        FalconHeads {
+            count: LinearConfig::new(self.hidden, n + 1).init(device),
+            positions: LinearConfig::new(self.hidden, n * 2).init(device),
+            futures: LinearConfig::new(self.hidden, n * self.horizon * 2).init(device),
+            humans: n,
+            horizon: self.horizon,
+        }
+    }
+}
+
+impl FalconHeads {
+    /// # Shapes
+    /// - `hidden`: `[n, hidden]` (the policy's [`PolicyOutput::hidden`])
+    pub fn forward(&self, hidden: Tensor<2>) -> FalconOutput {
+        let n = hidden.dims()[0];
+        FalconOutput {
+            count_logits: self.count.forward(hidden.clone()),
+            positions: self.positions.forward(hidden.clone()).reshape([n, self.humans, 2]),
+            futures: self.futures.forward(hidden).reshape([n, self.humans, self.horizon, 2]),
+        }
+    }
+}

@@ -1,0 +1,162 @@
+//! The observation model `z = enc(d)`: a ViT patch encoder over depth.
+//!
+//! Trained once by self-supervised depth reconstruction (masked patches or
+//! plain), then frozen: the world model and the policy only ever see its
+//! output, computed on a non-autodiff copy, and no optimizer is handed its
+//! parameters. The layout follows DINOv2 (patch conv, optional class token,
+//! learned positions, pre-norm blocks with fused qkv and optional LayerScale,
+//! final LayerNorm), so [`PatchEncoderConfig::depth_anything_v2_vits`] has
+//! the shape of Depth Anything V2's ViT-S encoder.
+
+use burn::config::Config;
+use burn::module::{Module, Param};
+use burn::nn::conv::{Conv2d, Conv2dConfig};
+use burn::nn::{Initializer, LayerNorm, LayerNormConfig};
+use burn::tensor::{Bool, Device, Tensor};
+
+use crate::transformer::{Block, BlockConfig};
+
+/// Configuration of [`PatchEncoder`].
+#[derive(Config, Debug)]
+pub struct PatchEncoderConfig {
+    /// Input height and width (square).
+    #[config(default = 64)]
+    pub image_size: usize,
+    /// Patch side; `image_size` must be a multiple.
+    #[config(default = 8)]
+    pub patch_size: usize,
+    /// Input channels (1: depth; 3 for RGB-trained weights such as Depth Anything).
+    #[config(default = 1)]
+    pub in_channels: usize,
+    /// Token width `D`.
+    #[config(default = 128)]
+    pub d_model: usize,
+    /// Transformer blocks.
+    #[config(default = 4)]
+    pub layers: usize,
+    /// Attention heads.
+    #[config(default = 4)]
+    pub heads: usize,
+    /// MLP hidden width as a multiple of `d_model`.
+    #[config(default = 4)]
+    pub mlp_ratio: usize,
+    /// A learned class token in front (DINOv2); it is dropped from the output.
+    #[config(default = false)]
+    pub class_token: bool,
+    /// LayerScale initial value (DINOv2: 1e-5), `None` for none.
+    #[config(default = "None")]
+    pub layer_scale: Option<f64>,
+}
+
+impl PatchEncoderConfig {
+    /// The tiny default: 64×64 depth, 8×8 patches → P = 64 tokens of D = 128, 4 blocks.
+    pub fn tiny() -> Self {
+        Self::new()
+    }
+
+    /// The shape of Depth Anything V2 ViT-S (DINOv2-S/14): 518×518 RGB, patch 14
+    /// (37×37 = 1369 tokens), D 384, 12 blocks, 6 heads, class token, LayerScale.
+    pub fn depth_anything_v2_vits() -> Self {
+        Self::new()
+            .with_image_size(518)
+            .with_patch_size(14)
+            .with_in_channels(3)
+            .with_d_model(384)
+            .with_layers(12)
+            .with_heads(6)
+            .with_class_token(true)
+            .with_layer_scale(Some(1e-5))
+    }
+
+    /// Patches per side.
+    pub fn grid(&self) -> usize {
+        self.image_size / self.patch_size
+    }
+
+    /// Patch tokens `P`.
+    pub fn num_patches(&self) -> usize {
+        self.grid() * self.grid()
+    }
+
+    /// Check the sizes.
+    pub fn check(&self) -> Result<(), String> {
+        if self.patch_size == 0 || self.image_size % self.patch_size != 0 {
+            return Err(format!(
+                "image_size {} is not a multiple of patch_size {}",
+                self.image_size, self.patch_size
+            ));
+        }
+        if self.heads == 0 || self.d_model % self.heads != 0 {
+            return Err(format!("d_model {} is not a multiple of heads {}", self.d_model, self.heads));
+        }
+        Ok(())
+    }
+
+    /// Build the encoder on `device`.
+    pub fn init(&self, device: &Device) -> PatchEncoder {
+        let d = self.d_model;
+        let tokens = self.num_patches() + usize::from(self.class_token);
+        let normal = Initializer::Normal { mean: 0.0, std: 0.02 };
+        let block = BlockConfig::new(d, self.heads, d * self.mlp_ratio).with_layer_scale(self.layer_scale);
+        PatchEncoder {
+            patch_embed: Conv2dConfig::new([self.in_channels, d], [self.patch_size; 2])
+                .with_stride([self.patch_size; 2])
+                .init(device),
+            class_token: self.class_token.then(|| normal.init([1, 1, d], device)),
+            pos_embed: normal.init([1, tokens, d], device),
+            blocks: (0..self.layers).map(|_| block.init(device)).collect(),
+            norm: LayerNormConfig::new(d).with_epsilon(1e-6).init(device),
+        }
+    }
+}
+
+/// ViT patch encoder; see [`PatchEncoderConfig`].
+#[derive(Module, Debug)]
+pub struct PatchEncoder {
+    patch_embed: Conv2d,
+    class_token: Option<Param<Tensor<3>>>,
+    pos_embed: Param<Tensor<3>>,
+    blocks: Vec<Block>,
+    norm: LayerNorm,
+}
+
+impl PatchEncoder {
+    /// Encode a batch of images into patch features.
+    ///
+    /// # Shapes
+    /// - `image`: `[batch, in_channels, image_size, image_size]`
+    /// - output: `[batch, P, D]`, patches in row-major order
+    pub fn forward(&self, image: Tensor<4>) -> Tensor<3> {
+        self.forward_masked(image, None)
+    }
+
+    /// As [`PatchEncoder::forward`], with the patches where `drop` is true
+    /// replaced by a zero token before the blocks (masked-reconstruction
+    /// pre-training: the decoder must fill them in from the rest).
+    ///
+    /// # Shapes
+    /// - `drop`: `[batch, P]`
+    pub fn forward_masked(&self, image: Tensor<4>, drop: Option<Tensor<2, Bool>>) -> Tensor<3> {
+        let x = self.patch_embed.forward(image); // [b, D, g, g]
+        let [b, d, gh, gw] = x.dims();
+        let mut x = x.reshape([b, d, gh * gw]).swap_dims(1, 2); // [b, P, D]
+        if let Some(drop) = drop {
+            x = x.mask_fill(drop.unsqueeze_dim::<3>(2).expand([b, gh * gw, d]), 0.0);
+        }
+        let has_cls = self.class_token.is_some();
+        if let Some(cls) = &self.class_token {
+            x = Tensor::cat(vec![cls.val().expand([b, 1, d]), x], 1); // [b, 1+P, D]
+        }
+        x = x + self.pos_embed.val(); // broadcast over the batch
+        for block in &self.blocks {
+            x = block.forward(x, None, None).0;
+        }
+        let x = self.norm.forward(x);
+        if has_cls {
+            let l = x.dims()[1];
+            x.slice_dim(1, 1..l)
+        } else {
+            x
+        }
+    }
+}
