@@ -327,6 +327,19 @@ pub enum BenchCmd {
         #[arg(long)]
         json: bool,
     },
+    /// Policy, encoder and world-model timings, and the PyTorch-comparable reference net.
+    Model {
+        /// Backend: flex (default), tch, tch-cuda[:N], cuda[:N] (the last three need their cargo feature).
+        #[arg(long, default_value = "flex")]
+        backend: String,
+        /// Timed repetitions per figure (medians are reported).
+        #[arg(long, default_value_t = 10)]
+        iters: usize,
+        #[arg(long, default_value_t = 2)]
+        warmup: usize,
+        #[arg(long)]
+        json: bool,
+    },
     /// RVO2's Circle example through our ORCA.
     OrcaCircle {
         #[arg(long, default_value_t = 250)]
@@ -350,6 +363,32 @@ pub fn bench(cfg: &AppConfig, c: BenchCmd) -> Result<()> {
                 println!("{}", json!({"robot_steps_per_s": r.robot_steps_per_s, "threads": r.threads, "humans": r.humans, "resolution": r.resolution, "envs": r.envs, "cold_reset_ms": r.cold_reset_ms}));
             } else {
                 println!("{:.0} robot-steps/s ({} thread(s), {} envs, {} humans, {}² depth; median of {}); a reset into a new episode costs {:.1} ms", r.robot_steps_per_s, r.threads, r.envs, r.humans, r.resolution, r.repeats, r.cold_reset_ms);
+            }
+            Ok(())
+        }
+        BenchCmd::Model { backend, iters, warmup, json } => {
+            if iters == 0 {
+                bail!("--iters must be >= 1");
+            }
+            let backend: navthinker_model::Backend = backend.parse()?;
+            let opts = navthinker_model::bench::BenchOptions { backend, iters, warmup, ..Default::default() };
+            let r = navthinker_model::bench::bench_model(&opts)?;
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                println!("backend {} ({} threads), medians of {} (ms):", r.backend, r.threads, r.iters);
+                for (name, v) in [
+                    ("policy inference, batch 8", r.policy_infer_ms_b8),
+                    ("policy inference, batch 32", r.policy_infer_ms_b32),
+                    ("policy PPO step, batch 256", r.policy_train_ms_b256),
+                    ("imagine 4 actions, batch 8", r.wm_imagine_ms_b8),
+                    ("world-model step", r.wm_train_ms),
+                    ("patch encoder, batch 8", r.encoder_ms_b8),
+                    ("reference PPO step, batch 256", r.ref_train_ms_b256),
+                    ("reference inference, batch 256", r.ref_infer_ms_b256),
+                ] {
+                    println!("  {name:32} {v:9.2}");
+                }
             }
             Ok(())
         }
