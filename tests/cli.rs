@@ -157,3 +157,18 @@ fn bad_configs_name_the_field() {
     let o = run(&["--config", p(&d.join("missing.toml")), "scene", "stats", "--family", "hm3d-like"]);
     assert!(!o.status.success() && stderr(&o).contains("missing.toml"));
 }
+
+#[test]
+fn bench_model_rejects_unknown_and_unbuilt_backends() {
+    let o = run(&["bench", "model", "--backend", "metal"]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("unknown backend `metal`"), "{}", stderr(&o));
+    if !cfg!(feature = "tch") {
+        let o = run(&["bench", "model", "--backend", "tch"]);
+        assert!(!o.status.success());
+        assert!(stderr(&o).contains("--features tch"), "{}", stderr(&o));
+    }
+    let o = run(&["bench", "model", "--iters", "0"]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("--iters"), "{}", stderr(&o));
+}

@@ -26,10 +26,10 @@ pub struct DepthDecoderConfig {
     #[config(default = 64)]
     pub output_size: usize,
     /// Channels of the four reassembled maps (DPT: 96, 192, 384, 768 for ViT-B).
-    #[config(default = "[32, 64, 96, 128]")]
+    #[config(default = "[16, 32, 64, 64]")]
     pub reassemble: [usize; 4],
-    /// Channels of the fusion path (DPT: 256).
-    #[config(default = 64)]
+    /// Channels of the fusion path (DPT: 256; 32 keeps the 64×64 CPU default cheap).
+    #[config(default = 32)]
     pub features: usize,
 }
 

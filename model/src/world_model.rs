@@ -29,8 +29,9 @@ pub struct TransitionModelConfig {
     /// Patch tokens per frame `P` (the encoder's).
     #[config(default = 64)]
     pub patches: usize,
-    /// Transformer blocks.
-    #[config(default = 4)]
+    /// Transformer blocks (2 on the CPU default: imagination runs at every
+    /// environment step, and its cost is linear in the depth).
+    #[config(default = 2)]
     pub layers: usize,
     /// Attention heads.
     #[config(default = 4)]

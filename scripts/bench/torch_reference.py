@@ -10,7 +10,9 @@ Same net, same step, same timing rule as `ref_train_ms_b256` /
   PPO step at batch 256: clipped surrogate (0.2) + 0.5 * value MSE
   - 0.01 * entropy, backward, clip_grad_norm_ 0.5, Adam(lr 2.5e-4, eps 1e-5)
 
-Usage:  python3 scripts/bench/torch_reference.py [--threads 2] [--iters 10] [--batch 256]
+Usage:  python3 scripts/bench/torch_reference.py [--threads 2] [--iters 10] [--batch 256] [--layers]
+        --layers adds the per-layer forward/backward medians that
+        `cargo run --release -p navthinker-model --example profile_reference` prints.
 Needs:  pip install torch   (the CUDA wheel from PyPI runs on the CPU too)
 Prints one JSON object.
 """
@@ -54,11 +56,46 @@ def median_ms(f, iters):
     return ts[n // 2] if n % 2 else 0.5 * (ts[n // 2 - 1] + ts[n // 2])
 
 
+def layer_profile(n):
+    """Per-layer forward / backward medians (ms), as the Rust profile example."""
+    def run(name, make_input, layer):
+        x = make_input()
+
+        def fwd():
+            with torch.no_grad():
+                layer(x).sum()
+
+        def bwd_only():
+            loss = layer(x).sum()
+            t0 = time.perf_counter()
+            loss.backward()
+            return (time.perf_counter() - t0) * 1e3
+
+        f = median_ms(fwd, 7)
+        bwd_only()
+        b = sorted(bwd_only() for _ in range(7))[3]
+        return {"layer": name, "forward_ms": round(f, 1), "backward_ms": round(b, 1)}
+
+    rows = []
+    for cin, cout, s in [(1, 32, 64), (32, 64, 32), (64, 64, 16)]:
+        conv = nn.Sequential(nn.Conv2d(cin, cout, 3, stride=2, padding=1), nn.ReLU())
+        rows.append(run("conv %d->%d 3x3/2 on %dx%d + ReLU" % (cin, cout, s, s),
+                        lambda: torch.rand(n, cin, s, s, requires_grad=True), conv))
+    fc = nn.Sequential(nn.Linear(4096, 512), nn.ReLU())
+    rows.append(run("linear 4096->512 + ReLU", lambda: torch.rand(n, 4096, requires_grad=True), fc))
+    gru = nn.GRUCell(512, 512)
+    h = torch.zeros(n, 512)
+    rows.append(run("GRU cell 512 (hidden zeros)", lambda: torch.rand(n, 512, requires_grad=True),
+                    lambda x: gru(x, h)))
+    return rows
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--iters", type=int, default=10)
     ap.add_argument("--batch", type=int, default=256)
+    ap.add_argument("--layers", action="store_true", help="also time each layer alone")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     torch.manual_seed(0)
@@ -88,14 +125,17 @@ def main():
     train = median_ms(step, a.iters)
     with torch.no_grad():
         infer = median_ms(lambda: net(depth, h0), a.iters)
-    print(json.dumps({
+    out = {
         "torch": torch.__version__,
         "threads": torch.get_num_threads(),
         "iters": a.iters,
         "params": sum(p.numel() for p in net.parameters()),
         "torch_ref_train_ms_b%d" % n: round(train, 2),
         "torch_ref_infer_ms_b%d" % n: round(infer, 2),
-    }))
+    }
+    if a.layers:
+        out["layers"] = layer_profile(n)
+    print(json.dumps(out))
 
 
 if __name__ == "__main__":
