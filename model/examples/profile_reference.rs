@@ -64,6 +64,19 @@ fn main() {
     let h = Tensor::<2>::zeros([n, 512], &ad);
     layer("GRU cell 512 (hidden zeros)", &|| gru.step(x.clone(), h.clone()).sum());
 
+    // Raw matrix products (the transformer's and the linear layers' kernel).
+    println!("\nmatmul (inference device)              ms   GFLOP/s");
+    for (m, k, nn) in [(512usize, 128usize, 384usize), (2048, 128, 384), (1024, 1024, 1024)] {
+        let a = Tensor::<2>::random([m, k], Distribution::Normal(0.0, 1.0), &inner);
+        let b = Tensor::<2>::random([k, nn], Distribution::Normal(0.0, 1.0), &inner);
+        let t = median(|| {
+            let t0 = Instant::now();
+            let _ = a.clone().matmul(b.clone()).into_data();
+            ms(t0)
+        });
+        println!("{:38} {t:6.2} {:9.1}", format!("{m}x{k} · {k}x{nn}"), 2.0 * (m * k * nn) as f64 / t / 1e6);
+    }
+
     // The whole step, part by part.
     let mut net = ReferenceNetConfig::new().init(&ad);
     let mut optim = AdamConfig::new().with_epsilon(1e-5).init();

@@ -87,6 +87,11 @@ def layer_profile(n):
     h = torch.zeros(n, 512)
     rows.append(run("GRU cell 512 (hidden zeros)", lambda: torch.rand(n, 512, requires_grad=True),
                     lambda x: gru(x, h)))
+    for m, k, nn_ in [(512, 128, 384), (2048, 128, 384), (1024, 1024, 1024)]:
+        a, b = torch.randn(m, k), torch.randn(k, nn_)
+        t = median_ms(lambda: a @ b, 7)
+        rows.append({"matmul": "%dx%d . %dx%d" % (m, k, k, nn_), "ms": round(t, 3),
+                     "gflops": round(2 * m * k * nn_ / t / 1e6, 1)})
     return rows
 
 
