@@ -17,7 +17,6 @@
 //!   one flat buffer with a global-norm clip.
 //! * [`ReferenceNet`]: the fixed net benchmarked against PyTorch; [`bench`].
 
-#![allow(missing_debug_implementations)]
 
 pub mod backend;
 pub mod bench;
