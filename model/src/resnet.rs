@@ -127,12 +127,12 @@ impl ResNetEncoderConfig {
         }
         for stage in 0..4 {
             let c = self.base_planes << stage;
-            if c % self.num_groups.min(c) != 0 {
+            if !c.is_multiple_of(self.num_groups.min(c)) {
                 return Err(format!("num_groups {} does not divide width {c}", self.num_groups));
             }
         }
         let cc = self.compression_channels();
-        if cc % self.num_groups.min(cc) != 0 {
+        if !cc.is_multiple_of(self.num_groups.min(cc)) {
             return Err(format!(
                 "num_groups {} does not divide the {cc} compression channels",
                 self.num_groups

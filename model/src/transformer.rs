@@ -72,7 +72,7 @@ impl KeyValues {
 impl BlockConfig {
     /// Build the block on `device`.
     pub fn init(&self, device: &Device) -> Block {
-        assert!(self.d_model % self.heads == 0, "d_model must be a multiple of heads");
+        assert!(self.d_model.is_multiple_of(self.heads), "d_model must be a multiple of heads");
         let ls = |d: usize| {
             self.layer_scale.map(|v| Initializer::Constant { value: v }.init([d], device))
         };

@@ -53,7 +53,7 @@ pub struct TransitionModelConfig {
 impl TransitionModelConfig {
     /// Check the sizes.
     pub fn check(&self) -> Result<(), String> {
-        if self.heads == 0 || self.d_model % self.heads != 0 {
+        if self.heads == 0 || !self.d_model.is_multiple_of(self.heads) {
             return Err(format!("d_model {} is not a multiple of heads {}", self.d_model, self.heads));
         }
         if self.history == 0 {

@@ -339,7 +339,7 @@ fn frozen_encoder_and_detached_lookahead() {
     let tm_grads = GradientsParams::from_module(&mut raw, &wm.transition);
     assert_eq!(tm_grads.len(), 0, "the policy loss reached the transition model");
     let look_grads = GradientsParams::from_module(&mut raw, &look);
-    assert!(look_grads.len() > 0, "the lookahead projection is trained by the policy loss");
+    assert!(!look_grads.is_empty(), "the lookahead projection is trained by the policy loss");
     let pg = GradientsParams::from_module(&mut raw, &policy);
     let mut policy_optim = AdamConfig::new().init();
     let _policy = policy_optim.step(1e-3, policy, pg);
