@@ -77,18 +77,6 @@ impl Backend {
             Backend::Cuda(_) => "cuda",
         }
     }
-
-    /// Backends compiled into this binary.
-    pub fn available() -> Vec<Backend> {
-        let mut out = vec![Backend::Flex];
-        if cfg!(feature = "tch") {
-            out.extend([Backend::Tch, Backend::TchCuda(0)]);
-        }
-        if cfg!(feature = "cuda") {
-            out.push(Backend::Cuda(0));
-        }
-        out
-    }
 }
 
 impl fmt::Display for Backend {
