@@ -347,8 +347,17 @@ impl LookaheadProjection {
     /// - output: `[batch, |A| · d_l]`
     pub fn forward(&self, imagined: Tensor<4>) -> Tensor<2> {
         let [b, a, _, d] = imagined.dims();
-        let pooled = imagined.detach().mean_dim(2).reshape([b * a, d]); // [b·|A|, D]
-        let l = silu(self.norm.forward(self.fc.forward(pooled))); // [b·|A|, d_l]
+        self.forward_pooled(imagined.mean_dim(2).reshape([b, a, d]))
+    }
+
+    /// The same from the mean-pooled features (what a rollout stores).
+    ///
+    /// # Shapes
+    /// - `pooled`: `[batch, |A|, D]` (the mean over patches of `ẑ^{(a)}_{t+1}`)
+    /// - output: `[batch, |A| · d_l]`
+    pub fn forward_pooled(&self, pooled: Tensor<3>) -> Tensor<2> {
+        let [b, a, d] = pooled.dims();
+        let l = silu(self.norm.forward(self.fc.forward(pooled.detach().reshape([b * a, d])))); // [b·|A|, d_l]
         let dl = l.dims()[1];
         l.reshape([b, a * dl])
     }

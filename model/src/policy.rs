@@ -116,6 +116,11 @@ impl Policy {
         self.hidden
     }
 
+    /// Actions `|A|`.
+    pub fn num_actions(&self) -> usize {
+        self.num_actions
+    }
+
     /// Whether this policy takes a lookahead input.
     pub fn has_lookahead(&self) -> bool {
         self.fusion.is_some()

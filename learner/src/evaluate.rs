@@ -1,0 +1,126 @@
+//! Running a learned policy on an episode dataset: every episode once, to its
+//! end, several at a time so the networks see a batch. On a multi-robot
+//! episode every robot runs the same policy independently (its own hidden
+//! state and world-model context, no communication).
+//!
+//! Action sampling draws from a stream seeded per episode, so an episode's
+//! result does not depend on which other episodes share its batch.
+
+use std::sync::Arc;
+
+use navthinker_env::render::RenderScratch;
+use navthinker_env::sim::StepResult;
+use navthinker_env::{Action, AssetCache, Dataset, Env, EpisodeRecord};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+
+use crate::LearnerError;
+use crate::nets::{ActingNets, ActionChoice, Context, Observation};
+
+struct Slot {
+    env: Option<Env>,
+    episode: usize,
+    rng: ChaCha8Rng,
+    scratch: RenderScratch,
+    out: Vec<StepResult>,
+}
+
+/// Run every episode of `data` with `nets`; records in dataset order.
+/// `batch` episodes run at once.
+pub fn run_episodes(
+    nets: &ActingNets,
+    assets: &AssetCache,
+    data: &Dataset,
+    batch: usize,
+    choice: ActionChoice,
+    seed: u64,
+    progress: &(dyn Fn() + Sync),
+) -> Result<Vec<EpisodeRecord>, LearnerError> {
+    let Some(first) = data.episodes.first() else { return Ok(Vec::new()) };
+    let k = first.robots.len();
+    if let Some(e) = data.episodes.iter().find(|e| e.robots.len() != k) {
+        return Err(LearnerError::config("episodes", format!("episode {} has {} robots, the first has {k}", e.episode_id, e.robots.len())));
+    }
+    let cfg = Arc::new(assets.config().clone());
+    let side = cfg.depth.resolution;
+    let px = side * side;
+    let inv = 1.0 / cfg.depth.max_depth;
+    let b = batch.clamp(1, data.episodes.len());
+    let rows = b * k;
+    let hs = nets.ac.policy.hidden_size();
+    let mut next = 0usize;
+    let start = |i: usize| -> Result<Env, LearnerError> {
+        let ep = data.episodes[i].clone();
+        Ok(Env::new(cfg.clone(), assets.get(ep.scene), ep)?)
+    };
+    let mut slots: Vec<Slot> = Vec::with_capacity(b);
+    for _ in 0..b {
+        let env = Some(start(next)?);
+        slots.push(Slot { env, episode: next, rng: episode_rng(seed, next), scratch: RenderScratch::new(), out: vec![StepResult::default(); k] });
+        next += 1;
+    }
+    let mut records: Vec<Option<EpisodeRecord>> = vec![None; data.episodes.len()];
+    let mut hidden = vec![0.0f32; rows * hs];
+    let mut prev = vec![Action::COUNT as i64; rows];
+    let mut keep = vec![0.0f32; rows];
+    let mut depth = vec![0.0f32; rows * px];
+    let mut gps = vec![0.0f32; rows * 2];
+    let mut ctx = nets.encoder.as_ref().map(|_| Context::new(rows, nets.history, nets.frame));
+    let mut u = vec![0.0f32; rows];
+    while slots.iter().any(|s| s.env.is_some()) {
+        slots.par_iter_mut().zip(depth.par_chunks_mut(k * px)).zip(gps.par_chunks_mut(k * 2)).for_each(|((s, d), g)| {
+            if let Some(env) = s.env.as_mut() {
+                for j in 0..k {
+                    env.render_depth_scaled(j, &mut s.scratch, &mut d[j * px..(j + 1) * px], inv);
+                    g[j * 2..j * 2 + 2].copy_from_slice(&env.gps_compass(j));
+                }
+            }
+        });
+        for (i, s) in slots.iter_mut().enumerate() {
+            for j in 0..k {
+                u[i * k + j] = s.rng.random::<f32>();
+            }
+        }
+        let obs = Observation { depth: &depth, gps: &gps, prev_action: &prev, keep: &keep };
+        let acted = nets.act(&obs, &hidden, ctx.as_mut(), choice, None, &u);
+        hidden.copy_from_slice(&acted.hidden);
+        keep.iter_mut().for_each(|x| *x = 1.0);
+        let mut restarted = Vec::new();
+        for (i, s) in slots.iter_mut().enumerate() {
+            let Some(env) = s.env.as_mut() else { continue };
+            let acts: Vec<Action> = (0..k)
+                .map(|j| if env.robots()[j].active { Action::from_index(acted.actions[i * k + j] as usize).unwrap_or(Action::Stop) } else { Action::Stop })
+                .collect();
+            env.step(&acts, None, &mut s.out);
+            for j in 0..k {
+                prev[i * k + j] = acted.actions[i * k + j];
+            }
+            if env.done() {
+                records[s.episode] = Some(env.record());
+                progress();
+                if next < data.episodes.len() {
+                    s.env = Some(start(next)?);
+                    s.episode = next;
+                    s.rng = episode_rng(seed, next);
+                    next += 1;
+                } else {
+                    s.env = None;
+                }
+                restarted.push(i);
+            }
+        }
+        for i in restarted {
+            for j in i * k..(i + 1) * k {
+                keep[j] = 0.0;
+                prev[j] = Action::COUNT as i64;
+                hidden[j * hs..(j + 1) * hs].iter_mut().for_each(|x| *x = 0.0);
+            }
+        }
+    }
+    Ok(records.into_iter().flatten().collect())
+}
+
+fn episode_rng(seed: u64, episode: usize) -> ChaCha8Rng {
+    ChaCha8Rng::seed_from_u64(seed ^ (episode as u64 + 1).wrapping_mul(0x9e37_79b9_7f4a_7c15))
+}

@@ -1,0 +1,28 @@
+//! The NavThinker learner: rollouts, GAE and PPO, the world model trained
+//! from replay, the lookahead and the predicted-trajectory social reward,
+//! runs with MCAP metrics and checkpoints, and checkpoint evaluation.
+//!
+//! Distribution is a seam, not a fork: every gradient goes through a
+//! [`GradientReducer`] (here [`LocalReducer`], the identity), and the
+//! preemption rule is its own type ([`StragglerPolicy`]).
+
+mod error;
+
+pub mod config;
+pub mod evaluate;
+pub mod nets;
+pub mod ppo;
+pub mod reducer;
+pub mod replay;
+pub mod rollout;
+pub mod runfiles;
+pub mod straggler;
+pub mod trainer;
+pub mod world;
+
+pub use config::{Method, TrainConfig};
+pub use error::LearnerError;
+pub use reducer::{GradientReducer, LocalReducer, reduce_clip_step};
+pub use rollout::RolloutStorage;
+pub use straggler::StragglerPolicy;
+pub use trainer::{Progress, RunOutcome, RunSpec, train};

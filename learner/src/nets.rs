@@ -1,0 +1,309 @@
+//! The trainable networks of a method and the acting step shared by
+//! training rollouts and checkpoint evaluation.
+
+use burn::module::Module;
+use burn::tensor::activation::{sigmoid, softmax};
+use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
+use navthinker_model::{
+    DepthDecoder, FalconHeads, LookaheadProjection, NetworksConfig, PatchEncoder, Policy, PolicyInput, WorldModel,
+};
+use std::time::Instant;
+
+use crate::config::{Method, TrajRewardConfig};
+
+/// What the PPO optimizer steps: the policy, the lookahead projection (LookH
+/// methods) and Falcon's heads (falcon), as one module with one flat gradient layout.
+#[derive(Module, Debug)]
+pub struct ActorCritic {
+    pub policy: Policy,
+    pub lookahead: Option<LookaheadProjection>,
+    pub falcon: Option<FalconHeads>,
+}
+
+impl ActorCritic {
+    pub fn init(method: Method, net: &NetworksConfig, device: &Device) -> ActorCritic {
+        let look = method.uses_world_model();
+        ActorCritic {
+            policy: if look { net.lookahead_policy().init(device) } else { net.policy.init(device) },
+            lookahead: look.then(|| net.lookahead.init(device)),
+            falcon: method.uses_falcon_heads().then(|| net.falcon.init(device)),
+        }
+    }
+}
+
+/// The patch encoder with the depth decoder it is pre-trained through.
+#[derive(Module, Debug)]
+pub struct EncoderPretrainer {
+    pub encoder: PatchEncoder,
+    pub decoder: DepthDecoder,
+}
+
+/// Floats to a tensor of the given shape.
+pub fn tensor<const D: usize>(v: Vec<f32>, shape: [usize; D], device: &Device) -> Tensor<D> {
+    Tensor::from_data(TensorData::new(v, shape), device)
+}
+
+pub fn int_tensor<const D: usize>(v: Vec<i64>, shape: [usize; D], device: &Device) -> Tensor<D, Int> {
+    Tensor::from_data(TensorData::new(v, shape), device)
+}
+
+pub fn bool_tensor<const D: usize>(v: Vec<bool>, shape: [usize; D], device: &Device) -> Tensor<D, Bool> {
+    Tensor::from_data(TensorData::new(v, shape), device)
+}
+
+pub fn to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data().convert::<f32>().try_into_vec::<f32>().unwrap_or_default()
+}
+
+/// `(ρ, φ)` rows to the policy's `(ρ, cos φ, sin φ)`.
+pub fn goal_features(gps: &[f32]) -> Vec<f32> {
+    gps.chunks_exact(2).flat_map(|g| [g[0], g[1].cos(), g[1].sin()]).collect()
+}
+
+/// Per-row world-model context: the last `H` frames' features and actions.
+#[derive(Debug, Clone)]
+pub struct Context {
+    pub rows: usize,
+    pub history: usize,
+    /// `P · D` floats per frame.
+    pub frame: usize,
+    /// `[rows, H, P·D]`, oldest first.
+    pub z: Vec<f32>,
+    /// `[rows, H − 1]`: the action taken after each of the first `H − 1` frames.
+    pub actions: Vec<i64>,
+    /// `[rows, H]`: the frame belongs to the current episode.
+    pub valid: Vec<bool>,
+}
+
+impl Context {
+    pub fn new(rows: usize, history: usize, frame: usize) -> Context {
+        Context { rows, history, frame, z: vec![0.0; rows * history * frame], actions: vec![0; rows * history.saturating_sub(1)], valid: vec![false; rows * history] }
+    }
+
+    /// Push the newest frame of every row; `prev_action[i]` is the action
+    /// taken after the frame that was newest before (ignored at an episode
+    /// start, `keep[i] == 0`, which clears the row's history).
+    pub fn push(&mut self, z: &[f32], prev_action: &[i64], keep: &[f32]) {
+        let (h, f) = (self.history, self.frame);
+        for i in 0..self.rows {
+            let zs = &mut self.z[i * h * f..(i + 1) * h * f];
+            zs.copy_within(f.., 0);
+            zs[(h - 1) * f..].copy_from_slice(&z[i * f..(i + 1) * f]);
+            let vs = &mut self.valid[i * h..(i + 1) * h];
+            vs.copy_within(1.., 0);
+            vs[h - 1] = true;
+            if h > 1 {
+                let a = &mut self.actions[i * (h - 1)..(i + 1) * (h - 1)];
+                a.copy_within(1.., 0);
+                a[h - 2] = prev_action[i];
+            }
+            if keep[i] == 0.0 {
+                vs[..h - 1].iter_mut().for_each(|v| *v = false);
+            }
+        }
+    }
+}
+
+/// One acting step's inputs for `rows` robots.
+#[derive(Debug)]
+pub struct Observation<'a> {
+    /// `[rows, S·S]` depth in [0, 1].
+    pub depth: &'a [f32],
+    /// `[rows, 2]` `(ρ, φ)`.
+    pub gps: &'a [f32],
+    pub prev_action: &'a [i64],
+    pub keep: &'a [f32],
+}
+
+/// What one acting step produced (host copies).
+#[derive(Debug, Clone, Default)]
+pub struct Acted {
+    pub actions: Vec<i64>,
+    pub log_probs: Vec<f32>,
+    pub values: Vec<f32>,
+    /// Recurrent state after the step, `[rows, hidden]`.
+    pub hidden: Vec<f32>,
+    /// Pooled imagined features `[rows, |A|, D]` (lookahead methods).
+    pub pooled: Vec<f32>,
+    /// Encoded current frames `[rows, P·D]` (world-model methods).
+    pub z: Vec<f32>,
+    /// `−c_soc · max(0, m − min_i ‖p̂_i‖)` per row (TrajR only; else zeros).
+    pub social: Vec<f32>,
+    /// Seconds spent in the encoder, imagination and trajectory decoding.
+    pub world_seconds: f64,
+    /// Seconds spent in the policy (and sampling).
+    pub policy_seconds: f64,
+}
+
+/// Inference copies of the networks a method acts with.
+#[derive(Debug)]
+pub struct ActingNets {
+    pub ac: ActorCritic,
+    pub encoder: Option<PatchEncoder>,
+    pub world: Option<WorldModel>,
+    /// The transition model's `H` and `P · D` (for [`Context`]).
+    pub history: usize,
+    pub frame: usize,
+    pub device: Device,
+}
+
+/// How actions are chosen.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ActionChoice {
+    Sample,
+    Greedy,
+}
+
+impl ActingNets {
+    /// One step for all rows: encode, imagine every action, lookahead, policy, sample, social cost.
+    pub fn act(
+        &self,
+        obs: &Observation<'_>,
+        hidden: &[f32],
+        ctx: Option<&mut Context>,
+        choice: ActionChoice,
+        traj: Option<&TrajRewardConfig>,
+        uniforms: &[f32],
+    ) -> Acted {
+        let t0 = Instant::now();
+        let dev = &self.device;
+        let n = obs.keep.len();
+        let side = ((obs.depth.len() / n.max(1)) as f64).sqrt() as usize;
+        let depth = tensor(obs.depth.to_vec(), [n, 1, side, side], dev);
+        let mut out = Acted::default();
+        let mut imagined = None;
+        let lookahead = match (&self.encoder, &self.world, ctx) {
+            (Some(enc), Some(wm), Some(ctx)) => {
+                let z = enc.forward(depth.clone()); // [n, P, D]
+                let [_, p, d] = z.dims();
+                out.z = to_vec(z);
+                ctx.push(&out.z, obs.prev_action, obs.keep);
+                let h = ctx.history;
+                let zc = tensor(ctx.z.clone(), [n, h, p, d], dev);
+                let pa = (h > 1).then(|| int_tensor(ctx.actions.clone(), [n, h - 1], dev));
+                let valid = bool_tensor(ctx.valid.clone(), [n, h], dev);
+                let im = wm.transition.imagine(zc, pa, Some(valid)); // [n, |A|, P, D]
+                let na = im.dims()[1];
+                let pooled = im.clone().mean_dim(2).reshape([n, na, d]);
+                out.pooled = to_vec(pooled.clone());
+                imagined = Some(im);
+                self.ac.lookahead.as_ref().map(|l| l.forward_pooled(pooled))
+            }
+            _ => None,
+        };
+        out.world_seconds = t0.elapsed().as_secs_f64();
+        let t1 = Instant::now();
+        let input = PolicyInput {
+            depth,
+            goal: tensor(goal_features(obs.gps), [n, 3], dev),
+            prev_action: int_tensor(obs.prev_action.to_vec(), [n], dev),
+            lookahead,
+        };
+        let hs = self.ac.policy.hidden_size();
+        let o = self.ac.policy.step(&input, tensor(hidden.to_vec(), [n, hs], dev), tensor(obs.keep.to_vec(), [n], dev));
+        let probs = to_vec(softmax(o.logits, 1));
+        let na = probs.len() / n.max(1);
+        out.values = to_vec(o.value);
+        out.hidden = to_vec(o.hidden);
+        out.actions = Vec::with_capacity(n);
+        out.log_probs = Vec::with_capacity(n);
+        for (row, &u) in probs.chunks_exact(na).zip(uniforms) {
+            let a = match choice {
+                ActionChoice::Greedy => row.iter().enumerate().fold(0, |b, (i, &p)| if p > row[b] { i } else { b }),
+                ActionChoice::Sample => sample(row, u),
+            };
+            out.actions.push(a as i64);
+            out.log_probs.push(row[a].max(1e-30).ln());
+        }
+        out.policy_seconds = t1.elapsed().as_secs_f64();
+        out.social = vec![0.0; n];
+        let t2 = Instant::now();
+        if let (Some(cfg), Some(im), Some(wm)) = (traj, imagined, &self.world) {
+            let [_, na, p, d] = im.dims();
+            // ẑ^{(a_t)}_{t+1} of the executed action, per row.
+            let idx: Vec<i64> = out.actions.iter().enumerate().map(|(i, &a)| (i * na) as i64 + a).collect();
+            let chosen = im.reshape([n * na, p, d]).select(0, int_tensor(idx, [n], dev));
+            let pred = wm.trajectory.forward(chosen);
+            out.social = social_cost(&to_vec(pred.positions), &to_vec(sigmoid(pred.presence)), n, cfg);
+        }
+        out.world_seconds += t2.elapsed().as_secs_f64();
+        out
+    }
+}
+
+/// Inverse-CDF sampling of one categorical row with a uniform `u` in [0, 1).
+pub fn sample(probs: &[f32], u: f32) -> usize {
+    let mut acc = 0.0;
+    for (i, &p) in probs.iter().enumerate() {
+        acc += p;
+        if u < acc {
+            return i;
+        }
+    }
+    probs.len() - 1
+}
+
+/// The TrajR term per row: `−c_soc · max(0, m − min_i ‖p̂_i‖)` over the
+/// humans predicted present, where `p̂_i` is human `i`'s position at the
+/// last predicted step, in the frame of the robot after the executed action
+/// (so `‖p̂_i‖` is the predicted robot–human centre distance). `positions`
+/// is `[rows, N_h, T, 2]`, `presence` (probabilities) `[rows, N_h]`.
+pub fn social_cost(positions: &[f32], presence: &[f32], rows: usize, cfg: &TrajRewardConfig) -> Vec<f32> {
+    let nh = presence.len() / rows.max(1);
+    let t = positions.len() / (rows * nh * 2).max(1);
+    (0..rows)
+        .map(|r| {
+            let mut dmin = f32::INFINITY;
+            for h in 0..nh {
+                if presence[r * nh + h] < cfg.presence_threshold {
+                    continue;
+                }
+                let o = ((r * nh + h) * t + t - 1) * 2;
+                dmin = dmin.min(positions[o].hypot(positions[o + 1]));
+            }
+            if dmin.is_finite() { -cfg.c_soc * (cfg.margin - dmin).max(0.0) } else { 0.0 }
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn social_cost_uses_the_nearest_present_human_at_the_last_step() {
+        let cfg = TrajRewardConfig { c_soc: 0.1, margin: 0.5, presence_threshold: 0.5 };
+        // 1 row, 2 humans, T = 2: human 0 ends 0.2 m away, human 1 (absent) ends at 0.
+        let pos = [5.0, 0.0, 0.2, 0.0, 0.0, 0.0, 0.0, 0.0];
+        let c = social_cost(&pos, &[0.9, 0.1], 1, &cfg);
+        assert!((c[0] - (-0.1 * 0.3)).abs() < 1e-6, "{c:?}");
+        // Nobody within the margin, or nobody present: no cost.
+        assert_eq!(social_cost(&[0.0, 0.0, 0.0, 0.6], &[0.9], 1, &cfg), vec![0.0]);
+        assert_eq!(social_cost(&[0.0, 0.0, 0.0, 0.0], &[0.2], 1, &cfg), vec![0.0]);
+    }
+
+    #[test]
+    fn context_shifts_and_resets() {
+        let mut c = Context::new(1, 3, 1);
+        c.push(&[1.0], &[9], &[0.0]);
+        c.push(&[2.0], &[1], &[1.0]);
+        assert_eq!(c.z, vec![0.0, 1.0, 2.0]);
+        assert_eq!(c.valid, vec![false, true, true]);
+        assert_eq!(c.actions, vec![9, 1]);
+        c.push(&[3.0], &[2], &[1.0]);
+        assert_eq!(c.z, vec![1.0, 2.0, 3.0]);
+        assert_eq!(c.valid, vec![true, true, true]);
+        assert_eq!(c.actions[1], 2);
+        c.push(&[4.0], &[3], &[0.0]); // a new episode: only the newest frame counts
+        assert_eq!(c.valid, vec![false, false, true]);
+    }
+
+    #[test]
+    fn sampling_follows_the_cdf() {
+        let p = [0.1, 0.6, 0.3, 0.0];
+        assert_eq!(sample(&p, 0.05), 0);
+        assert_eq!(sample(&p, 0.5), 1);
+        assert_eq!(sample(&p, 0.95), 2);
+        assert_eq!(sample(&p, 0.99999), 2);
+    }
+}

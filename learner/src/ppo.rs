@@ -1,0 +1,265 @@
+//! The PPO update (CleanRL's order, habitat-baselines' DD-PPO defaults):
+//! GAE over the rollout, then `epochs` passes of `minibatches` recurrent
+//! minibatches split by environment; each minibatch replays its rows' whole
+//! rollout through the GRU from the stored initial state, computes the
+//! clipped surrogate, clipped value loss and entropy (plus Falcon's
+//! auxiliary losses for `falcon`), and steps Adam through the gradient
+//! reducer with a global-norm clip.
+
+use burn::module::Module;
+use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::tensor::activation::sigmoid;
+use burn::tensor::{Device, Tensor};
+use navthinker_model::PolicyInput;
+use navthinker_model::losses::{PpoCoefficients, cross_entropy, ppo_losses, scalar, trajectory_l2};
+use rand::Rng;
+use rand::seq::SliceRandom;
+use serde::Serialize;
+
+use crate::LearnerError;
+use crate::config::PpoConfig;
+use crate::nets::{ActorCritic, int_tensor, tensor};
+use crate::reducer::{GradientReducer, reduce_clip_step};
+use crate::rollout::RolloutStorage;
+
+/// Means over the minibatches of one update (`/train/stats`).
+#[derive(Debug, Clone, Copy, Default, Serialize)]
+pub struct PpoStats {
+    pub policy: f32,
+    pub value: f32,
+    pub entropy: f32,
+    pub approx_kl: f32,
+    pub clipfrac: f32,
+    pub explained_variance: f32,
+    pub grad_norm: f32,
+    /// Falcon's auxiliary losses before the `0.1·sigmoid` weighting (0 for other methods).
+    pub aux_count: f32,
+    pub aux_position: f32,
+    pub aux_future: f32,
+}
+
+/// The actor-critic with its Adam state.
+pub struct PpoTrainer {
+    ac: Option<ActorCritic>,
+    optim: ModuleOptimizer,
+    device: Device,
+    inner: Device,
+    cfg: PpoConfig,
+    aux_coef: f32,
+}
+
+impl std::fmt::Debug for PpoTrainer {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("PpoTrainer").field("cfg", &self.cfg).finish_non_exhaustive()
+    }
+}
+
+impl PpoTrainer {
+    /// `ac` on the autodiff `device`; `aux_coef` weights Falcon's losses (if the heads exist).
+    pub fn new(ac: ActorCritic, cfg: &PpoConfig, aux_coef: f32, device: &Device) -> PpoTrainer {
+        PpoTrainer {
+            ac: Some(ac),
+            optim: AdamConfig::new().with_epsilon(cfg.eps).init(),
+            device: device.clone(),
+            inner: device.clone().inner(),
+            cfg: cfg.clone(),
+            aux_coef,
+        }
+    }
+
+    pub fn model(&self) -> &ActorCritic {
+        self.ac.as_ref().expect("the actor-critic is present between updates")
+    }
+
+    /// An inference copy for acting.
+    pub fn inference(&self) -> ActorCritic {
+        self.model().valid()
+    }
+
+    pub fn optimizer(&self) -> &ModuleOptimizer {
+        &self.optim
+    }
+
+    pub fn restore(&mut self, ac: ActorCritic, optim: ModuleOptimizer) {
+        self.ac = Some(ac);
+        self.optim = optim;
+    }
+
+    /// The learning rate of update `update` of `total` (linear decay to 0 if configured).
+    pub fn lr(&self, update: u64, total: u64) -> f64 {
+        if self.cfg.linear_lr_decay && total > 0 {
+            self.cfg.lr * (1.0 - update.min(total) as f64 / total as f64)
+        } else {
+            self.cfg.lr
+        }
+    }
+
+    /// GAE and the PPO epochs over `st`, splitting its rows into minibatches by
+    /// environment (`robots` rows per environment).
+    pub fn update(
+        &mut self,
+        st: &mut RolloutStorage,
+        robots: usize,
+        lr: f64,
+        reducer: &mut dyn GradientReducer,
+        rng: &mut impl Rng,
+    ) -> Result<PpoStats, LearnerError> {
+        let c = self.cfg.clone();
+        st.compute_gae(c.gamma, c.gae_lambda);
+        let mut stats = PpoStats { explained_variance: st.explained_variance(), ..Default::default() };
+        if c.normalize_advantage {
+            st.normalize_advantages();
+        }
+        let envs = st.rows / robots.max(1);
+        let mb = c.minibatches.min(envs).max(1);
+        let mut count = 0.0f32;
+        for _ in 0..c.epochs {
+            let mut order: Vec<usize> = (0..envs).collect();
+            order.shuffle(rng);
+            for chunk in 0..mb {
+                let lo = chunk * envs / mb;
+                let hi = (chunk + 1) * envs / mb;
+                let rows: Vec<usize> = order[lo..hi].iter().flat_map(|&e| e * robots..(e + 1) * robots).collect();
+                if let Some(s) = self.minibatch(st, &rows, lr, reducer)? {
+                    stats.policy += s.policy;
+                    stats.value += s.value;
+                    stats.entropy += s.entropy;
+                    stats.approx_kl += s.approx_kl;
+                    stats.clipfrac += s.clipfrac;
+                    stats.grad_norm += s.grad_norm;
+                    stats.aux_count += s.aux_count;
+                    stats.aux_position += s.aux_position;
+                    stats.aux_future += s.aux_future;
+                    count += 1.0;
+                }
+            }
+        }
+        if count > 0.0 {
+            for v in [
+                &mut stats.policy,
+                &mut stats.value,
+                &mut stats.entropy,
+                &mut stats.approx_kl,
+                &mut stats.clipfrac,
+                &mut stats.grad_norm,
+                &mut stats.aux_count,
+                &mut stats.aux_position,
+                &mut stats.aux_future,
+            ] {
+                *v /= count;
+            }
+        }
+        Ok(stats)
+    }
+
+    fn minibatch(&mut self, st: &RolloutStorage, rows: &[usize], lr: f64, reducer: &mut dyn GradientReducer) -> Result<Option<PpoStats>, LearnerError> {
+        let (t_len, m, dev) = (st.len, rows.len(), self.device.clone());
+        let n = t_len * m;
+        let px = st.side * st.side;
+        let mut depth = Vec::with_capacity(n * px);
+        let mut goal = Vec::with_capacity(n * 3);
+        let (mut prev, mut keep, mut acts) = (Vec::with_capacity(n), Vec::with_capacity(n), Vec::with_capacity(n));
+        let (mut logp, mut adv, mut ret, mut val) = (Vec::with_capacity(n), Vec::with_capacity(n), Vec::with_capacity(n), Vec::with_capacity(n));
+        let mut look = Vec::with_capacity(n * st.lookahead_dim);
+        let mut active = Vec::new();
+        for t in 0..t_len {
+            for (k, &r) in rows.iter().enumerate() {
+                let j = t * st.rows + r;
+                depth.extend_from_slice(&st.depth[j * px..(j + 1) * px]);
+                goal.extend_from_slice(&st.goal[j * 3..j * 3 + 3]);
+                look.extend_from_slice(&st.lookahead[j * st.lookahead_dim..(j + 1) * st.lookahead_dim]);
+                prev.push(st.prev_action[j]);
+                keep.push(st.keep[j]);
+                acts.push(st.actions[j]);
+                logp.push(st.log_probs[j]);
+                adv.push(st.advantages[j]);
+                ret.push(st.returns[j]);
+                val.push(st.values[j]);
+                if st.active[j] {
+                    active.push((t * m + k) as i64);
+                }
+            }
+        }
+        if active.is_empty() {
+            return Ok(None);
+        }
+        let hs = st.hidden_size;
+        let h0: Vec<f32> = rows.iter().flat_map(|&r| st.hidden[r * hs..(r + 1) * hs].iter().copied()).collect();
+        let ac = self.ac.take().expect("the actor-critic is present between updates");
+        let lookahead = match (&ac.lookahead, st.lookahead_dim) {
+            (Some(l), dim) if dim > 0 => {
+                let d = dim / ac.policy.num_actions();
+                Some(l.forward_pooled(tensor(look, [n, ac.policy.num_actions(), d], &dev)))
+            }
+            _ => None,
+        };
+        let obs = PolicyInput {
+            depth: tensor(depth, [n, 1, st.side, st.side], &dev),
+            goal: tensor(goal, [n, 3], &dev),
+            prev_action: int_tensor(prev, [n], &dev),
+            lookahead,
+        };
+        let (out, _) = ac.policy.forward_seq(&obs, tensor(h0, [m, hs], &dev), tensor(keep, [t_len, m], &dev));
+        let na = active.len();
+        let idx = int_tensor(active.clone(), [na], &dev);
+        let pick = |v: Vec<f32>| tensor(v, [n], &dev).select(0, idx.clone());
+        let coefs = PpoCoefficients {
+            clip: self.cfg.clip,
+            value_clip: self.cfg.clipped_value_loss.then_some(self.cfg.clip),
+            value_coef: self.cfg.value_coef,
+            entropy_coef: self.cfg.entropy_coef,
+        };
+        let l = ppo_losses(
+            out.logits.select(0, idx.clone()),
+            out.value.select(0, idx.clone()),
+            int_tensor(acts, [n], &dev).select(0, idx.clone()),
+            pick(logp),
+            pick(adv),
+            pick(ret),
+            Some(pick(val)),
+            coefs,
+        );
+        let mut s = PpoStats {
+            policy: scalar(l.policy.clone()),
+            value: scalar(l.value.clone()),
+            entropy: scalar(l.entropy.clone()),
+            approx_kl: scalar(l.approx_kl.clone()),
+            clipfrac: scalar(l.clipfrac.clone()),
+            ..Default::default()
+        };
+        let mut total = l.total;
+        if let Some(heads) = &ac.falcon {
+            let (nh, hz) = (st.humans, st.horizon);
+            let fo = heads.forward(out.hidden.select(0, idx.clone()));
+            let (mut pos, mut fut, mut mask, mut cnt) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+            for &a in &active {
+                let (t, k) = (a as usize / m, a as usize % m);
+                let j = t * st.rows + rows[k];
+                let hf = &st.human_future[j * nh * (hz + 1) * 2..(j + 1) * nh * (hz + 1) * 2];
+                let hm = &st.human_mask[j * nh..(j + 1) * nh];
+                for h in 0..nh {
+                    let o = h * (hz + 1) * 2;
+                    pos.extend_from_slice(&hf[o..o + 2]);
+                    fut.extend_from_slice(&hf[o + 2..o + (hz + 1) * 2]);
+                }
+                mask.extend_from_slice(hm);
+                cnt.push(hm.iter().filter(|&&x| x > 0.5).count() as i64);
+            }
+            let mk = tensor(mask, [na, nh], &dev);
+            let count = cross_entropy(fo.count_logits, int_tensor(cnt, [na], &dev));
+            let position = trajectory_l2(fo.positions.reshape([na, nh, 1, 2]), tensor(pos, [na, nh, 1, 2], &dev), mk.clone().reshape([na, nh, 1]));
+            let future = trajectory_l2(fo.futures, tensor(fut, [na, nh, hz, 2], &dev), mk.unsqueeze_dim::<3>(2).expand([na, nh, hz]));
+            s.aux_count = scalar(count.clone());
+            s.aux_position = scalar(position.clone());
+            s.aux_future = scalar(future.clone());
+            // Falcon: each auxiliary loss enters as aux_coef · sigmoid(loss).
+            let aux: Tensor<1> = sigmoid(count) + sigmoid(position) + sigmoid(future);
+            total = total + aux.mul_scalar(self.aux_coef);
+        }
+        let grads = GradientsParams::from_grads(total.backward(), &ac);
+        let (ac, info) = reduce_clip_step(ac, &grads, reducer, na as f32, self.cfg.max_grad_norm, &mut self.optim, lr, &self.inner)?;
+        self.ac = Some(ac);
+        s.grad_norm = info.grad_norm;
+        Ok(Some(s))
+    }
+}

@@ -1,0 +1,65 @@
+//! The seam between the single-process learner and the cluster: every
+//! gradient goes through one flat `f32` buffer, a [`GradientReducer`]
+//! (local: identity; the cluster: a ring all-reduce), a clip by the *global*
+//! norm of that buffer, and then the optimizer.
+//!
+//! burn's `GradientClipping::Norm` clips each tensor on its own, which is not
+//! PPO's rule; the clip here is PyTorch's `clip_grad_norm_` over everything.
+
+use burn::module::Module;
+use burn::optim::{GradientsParams, ModuleOptimizer};
+use burn::tensor::Device;
+use navthinker_model::grads::{clip_global_norm, flatten_grads, unflatten_grads};
+
+use crate::LearnerError;
+
+/// Reduces one flat gradient buffer across the ranks of a job.
+pub trait GradientReducer: Send {
+    /// Ranks taking part (1 for a single process).
+    fn world_size(&self) -> usize;
+    /// Replace `flat` (same length and layout on every rank) by the mean
+    /// over ranks. `weight` is this rank's share (e.g. steps collected),
+    /// for reducers that weight; the local reducer ignores it.
+    fn all_reduce_mean(&mut self, flat: &mut [f32], weight: f32) -> Result<(), LearnerError>;
+}
+
+/// The single-process reducer: the identity.
+#[derive(Debug, Default, Clone, Copy)]
+pub struct LocalReducer;
+
+impl GradientReducer for LocalReducer {
+    fn world_size(&self) -> usize {
+        1
+    }
+    fn all_reduce_mean(&mut self, _flat: &mut [f32], _weight: f32) -> Result<(), LearnerError> {
+        Ok(())
+    }
+}
+
+/// What one optimizer step saw.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepInfo {
+    /// Global gradient norm after the reduction, before clipping.
+    pub grad_norm: f32,
+}
+
+/// Flatten `grads` of `module`, reduce, clip to `max_norm` by the global
+/// norm, rebuild the gradients on `inner` (the non-autodiff device) and take
+/// one optimizer step with learning rate `lr`.
+#[allow(clippy::too_many_arguments)]
+pub fn reduce_clip_step<M: Module>(
+    module: M,
+    grads: &GradientsParams,
+    reducer: &mut dyn GradientReducer,
+    weight: f32,
+    max_norm: f32,
+    optim: &mut ModuleOptimizer,
+    lr: f64,
+    inner: &Device,
+) -> Result<(M, StepInfo), LearnerError> {
+    let mut flat = flatten_grads(&module, grads);
+    reducer.all_reduce_mean(&mut flat, weight)?;
+    let grad_norm = clip_global_norm(&mut flat, max_norm);
+    let g = unflatten_grads(&module, &flat, inner);
+    Ok((optim.step(lr, module, g), StepInfo { grad_norm }))
+}
