@@ -17,9 +17,12 @@ use crate::config::AppConfig;
 
 #[derive(Debug, Args)]
 pub struct EvalArgs {
-    /// Controllers, comma separated: astar, orca, random.
+    /// Controllers, comma separated: astar, orca, random, checkpoint:PATH (a training checkpoint; its own config decides networks and simulator settings).
     #[arg(long, default_value = "astar,orca")]
     agent: String,
+    /// Checkpoint agents take the most likely action instead of sampling.
+    #[arg(long)]
+    greedy: bool,
     /// Episode file (.json.gz), or `default:NAME` for a default set (hm3d-like/val, mp3d-like/val, hm3d-like/val-multi, …).
     #[arg(long, default_value = "default:hm3d-like/val")]
     episodes: String,
@@ -53,8 +56,31 @@ fn bar(len: usize, quiet: bool, what: &str) -> ProgressBar {
     b
 }
 
+enum AgentSpec {
+    Baseline(Baseline),
+    Checkpoint(PathBuf),
+}
+
+impl AgentSpec {
+    fn name(&self) -> String {
+        match self {
+            AgentSpec::Baseline(b) => b.name().to_string(),
+            AgentSpec::Checkpoint(p) => format!("checkpoint:{}", p.display()),
+        }
+    }
+}
+
 pub fn eval(cfg: &AppConfig, a: EvalArgs) -> Result<()> {
-    let agents: Vec<Baseline> = a.agent.split(',').map(|s| s.trim().parse()).collect::<Result<_, _>>()?;
+    let agents: Vec<AgentSpec> = a
+        .agent
+        .split(',')
+        .map(|s| s.trim())
+        .filter(|s| !s.is_empty())
+        .map(|s| match s.strip_prefix("checkpoint:") {
+            Some(p) => Ok(AgentSpec::Checkpoint(PathBuf::from(p))),
+            None => s.parse().map(AgentSpec::Baseline),
+        })
+        .collect::<Result<_, _>>()?;
     if agents.is_empty() {
         bail!("--agent: give at least one controller");
     }
@@ -67,12 +93,18 @@ pub fn eval(cfg: &AppConfig, a: EvalArgs) -> Result<()> {
     let mut rows = Vec::new();
     let mut all_records = serde_json::Map::new();
     for agent in agents {
-        let b = bar(data.episodes.len(), a.json, agent.name());
-        let viz = a.viz.as_ref().map(|d| d.join(agent.name()));
-        let recs = evaluate(&assets, &data, &|| agent.make(), viz.as_deref(), &|| b.inc(1))?;
+        let name = agent.name();
+        let b = bar(data.episodes.len(), a.json, if matches!(agent, AgentSpec::Checkpoint(_)) { "policy" } else { &name });
+        let recs = match &agent {
+            AgentSpec::Baseline(bl) => {
+                let viz = a.viz.as_ref().map(|d| d.join(bl.name()));
+                evaluate(&assets, &data, &|| bl.make(), viz.as_deref(), &|| b.inc(1))?
+            }
+            AgentSpec::Checkpoint(p) => crate::train::eval_checkpoint(p, &data, a.greedy, &|| b.inc(1))?,
+        };
         b.finish_and_clear();
-        all_records.insert(agent.name().into(), serde_json::to_value(&recs)?);
-        rows.push((agent, Summary::of(&recs)));
+        all_records.insert(name.clone(), serde_json::to_value(&recs)?);
+        rows.push((name, Summary::of(&recs)));
     }
     if let Some(p) = &a.records {
         let text = serde_json::to_string_pretty(&all_records)?;
@@ -81,7 +113,7 @@ pub fn eval(cfg: &AppConfig, a: EvalArgs) -> Result<()> {
     if a.json {
         let objs: Vec<_> = rows
             .iter()
-            .map(|(ag, s)| json!({"agent": ag.name(), "sr": s.sr, "spl": s.spl, "psc": s.psc, "h_coll": s.h_coll, "t_sr": s.t_sr, "t_spl": s.t_spl, "episodes": s.episodes}))
+            .map(|(ag, s)| json!({"agent": ag, "sr": s.sr, "spl": s.spl, "psc": s.psc, "h_coll": s.h_coll, "t_sr": s.t_sr, "t_spl": s.t_spl, "episodes": s.episodes}))
             .collect();
         let v = if objs.len() == 1 { objs.into_iter().next().unwrap_or_default() } else { serde_json::Value::Array(objs) };
         println!("{v}");
@@ -96,9 +128,9 @@ pub fn eval(cfg: &AppConfig, a: EvalArgs) -> Result<()> {
     for (ag, s) in rows {
         let pct = |x: f64| format!("{:.1}", 100.0 * x);
         if multi {
-            println!("{:<8} {:>6} {:>6} {:>6} {:>7} {:>6} {:>6}", ag.name(), pct(s.sr), pct(s.spl), pct(s.psc), pct(s.h_coll), pct(s.t_sr), pct(s.t_spl));
+            println!("{:<8} {:>6} {:>6} {:>6} {:>7} {:>6} {:>6}", ag, pct(s.sr), pct(s.spl), pct(s.psc), pct(s.h_coll), pct(s.t_sr), pct(s.t_spl));
         } else {
-            println!("{:<8} {:>6} {:>6} {:>6} {:>7}", ag.name(), pct(s.sr), pct(s.spl), pct(s.psc), pct(s.h_coll));
+            println!("{:<8} {:>6} {:>6} {:>6} {:>7}", ag, pct(s.sr), pct(s.spl), pct(s.psc), pct(s.h_coll));
         }
     }
     println!("(percent; SR, SPL, PSC higher is better, H-Coll lower is better)");

@@ -6,6 +6,7 @@ use anyhow::{Context, Result};
 use config::{Config, Environment, File, FileFormat};
 use navthinker_env::EnvConfig;
 use navthinker_env::episode::GenerateConfig;
+use navthinker_learner::TrainConfig;
 use serde::{Deserialize, Serialize};
 
 /// The embedded default configuration.
@@ -17,19 +18,35 @@ pub const DEFAULT_TOML: &str = include_str!("../configs/default.toml");
 pub struct AppConfig {
     pub env: EnvConfig,
     pub episodes: GenerateConfig,
+    pub train: TrainConfig,
 }
 
 impl AppConfig {
-    /// Loads the layers; `file` is an optional TOML file on top of the defaults.
-    pub fn load(file: Option<&std::path::Path>) -> Result<AppConfig> {
+    /// Loads the layers; `files` are TOML files applied in order on top of the defaults.
+    pub fn load(files: &[std::path::PathBuf]) -> Result<AppConfig> {
         let mut b = Config::builder().add_source(File::from_str(DEFAULT_TOML, FileFormat::Toml));
-        if let Some(p) = file {
+        for p in files {
             if !p.exists() {
                 anyhow::bail!("config file {} does not exist", p.display());
             }
-            b = b.add_source(File::from(p).format(FileFormat::Toml));
+            b = b.add_source(File::from(p.as_path()).format(FileFormat::Toml));
         }
-        b = b.add_source(
+        let where_ = if files.is_empty() {
+            "the embedded defaults".to_string()
+        } else {
+            files.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(" + ")
+        };
+        Self::finish(b, &where_)
+    }
+
+    /// Loads a resolved configuration text (a run's `config.toml`) over the defaults.
+    pub fn from_toml(text: &str, origin: &str) -> Result<AppConfig> {
+        let b = Config::builder().add_source(File::from_str(DEFAULT_TOML, FileFormat::Toml)).add_source(File::from_str(text, FileFormat::Toml));
+        Self::finish(b, origin)
+    }
+
+    fn finish(b: config::ConfigBuilder<config::builder::DefaultState>, where_: &str) -> Result<AppConfig> {
+        let b = b.add_source(
             Environment::with_prefix("NAVTHINKER")
                 .prefix_separator("__")
                 .separator("__")
@@ -38,7 +55,6 @@ impl AppConfig {
                 .with_list_parse_key("env.humans.speed_scale")
                 .with_list_parse_key("episodes.humans"),
         );
-        let where_ = file.map(|p| p.display().to_string()).unwrap_or_else(|| "the embedded defaults".into());
         let cfg: AppConfig = b
             .build()
             .with_context(|| format!("reading configuration ({where_})"))?
@@ -46,7 +62,13 @@ impl AppConfig {
             .with_context(|| format!("invalid configuration ({where_})"))?;
         cfg.env.validate().with_context(|| format!("invalid configuration ({where_})"))?;
         cfg.episodes.validate().with_context(|| format!("invalid configuration ({where_})"))?;
+        cfg.train.validate().with_context(|| format!("invalid configuration ({where_})"))?;
         Ok(cfg)
+    }
+
+    /// The resolved configuration as TOML.
+    pub fn to_toml(&self) -> Result<String> {
+        Ok(toml::to_string(self).context("serializing the configuration")?)
     }
 }
 
@@ -57,7 +79,7 @@ mod tests {
     #[test]
     fn embedded_defaults_equal_the_code_defaults() {
         // Guards against the TOML and the Rust defaults drifting apart.
-        let cfg = AppConfig::load(None).unwrap();
+        let cfg = AppConfig::load(&[]).unwrap();
         assert_eq!(cfg, AppConfig::default());
     }
 
@@ -67,13 +89,33 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         let p = dir.join("bad.toml");
         std::fs::write(&p, "[env.robot]\nradius_m = 0.3\n").unwrap();
-        let e = format!("{:#}", AppConfig::load(Some(&p)).unwrap_err());
+        let e = format!("{:#}", AppConfig::load(std::slice::from_ref(&p)).unwrap_err());
         assert!(e.contains("radius_m"), "{e}");
         std::fs::write(&p, "[env.depth]\nresolution = 1000\n").unwrap();
-        let e = format!("{:#}", AppConfig::load(Some(&p)).unwrap_err());
+        let e = format!("{:#}", AppConfig::load(std::slice::from_ref(&p)).unwrap_err());
         assert!(e.contains("env.depth.resolution") && e.contains("bad.toml"), "{e}");
         let _ = std::fs::remove_dir_all(&dir);
-        let small = AppConfig::load(Some(std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/configs/test-2core.toml")))).unwrap();
+        let small = AppConfig::load(&[std::path::PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/configs/test-2core.toml"))]).unwrap();
         assert_eq!(small.env.depth.resolution, 64);
+    }
+
+    #[test]
+    fn resolved_toml_reads_back_identically() {
+        let mut cfg = AppConfig::load(&[]).unwrap();
+        cfg.train.method = navthinker_learner::Method::Falcon;
+        cfg.train.ppo.num_steps = 17;
+        let text = cfg.to_toml().unwrap();
+        assert_eq!(AppConfig::from_toml(&text, "test").unwrap(), cfg);
+    }
+
+    #[test]
+    fn method_files_layer_on_the_base() {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+        for m in navthinker_learner::Method::ALL {
+            let files = [root.join("configs/test-2core.toml"), root.join(format!("configs/methods/{}.toml", m.name()))];
+            let cfg = AppConfig::load(&files).unwrap();
+            assert_eq!(cfg.train.method, m);
+            assert_eq!(cfg.env.depth.resolution, 64, "the base is kept");
+        }
     }
 }

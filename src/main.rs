@@ -3,6 +3,7 @@
 
 mod commands;
 mod config;
+mod train;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -12,9 +13,10 @@ use clap::{Parser, Subcommand};
 #[derive(Debug, Parser)]
 #[command(name = "navthinker", version, about = "Social-navigation training and evaluation (DD-PPO + action-conditioned world model)")]
 struct Cli {
-    /// TOML config layered on the embedded defaults (then NAVTHINKER__SECTION__KEY variables).
+    /// TOML config layered on the embedded defaults; repeat to layer several in order
+    /// (e.g. a base then configs/methods/ppo.toml); then NAVTHINKER__SECTION__KEY variables.
     #[arg(long, global = true)]
-    config: Option<PathBuf>,
+    config: Vec<PathBuf>,
     #[command(subcommand)]
     command: Command,
 }
@@ -31,6 +33,8 @@ enum Command {
     Scene(commands::SceneCmd),
     /// Render one depth frame of a static scene to .npy and .png.
     Render(commands::RenderArgs),
+    /// Train a policy (and world model): encoder pre-training, world model, PPO; MCAP metrics and checkpoints.
+    Train(train::TrainArgs),
     /// Throughput benchmarks.
     #[command(subcommand)]
     Bench(commands::BenchCmd),
@@ -42,13 +46,21 @@ fn main() -> ExitCode {
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
-    let result = config::AppConfig::load(cli.config.as_deref()).and_then(|cfg| match cli.command {
+    if let Command::Train(a) = cli.command {
+        return finish(train::run(&cli.config, a));
+    }
+    let result = config::AppConfig::load(&cli.config).and_then(|cfg| match cli.command {
         Command::Eval(a) => commands::eval(&cfg, a),
         Command::Episodes(c) => commands::episodes(&cfg, c),
         Command::Scene(c) => commands::scene(&cfg, c),
         Command::Render(a) => commands::render(&cfg, a),
         Command::Bench(c) => commands::bench(&cfg, c),
+        Command::Train(_) => unreachable!("handled above"),
     });
+    finish(result)
+}
+
+fn finish(result: anyhow::Result<()>) -> ExitCode {
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

@@ -536,6 +536,7 @@ pub fn train(spec: &RunSpec, reducer: &mut dyn GradientReducer, stop: &AtomicBoo
             o.insert("worldmodel/grad_norm".into(), json!(s.grad_norm));
         }
         metrics.json("/train/stats", &stats)?;
+        tracing::info!("update {update} done: {env_steps} env steps, {sps:.1} SPS, collect {collect_s:.2} s, PPO {ppo_s:.2} s, world model {wm_s:.2} s");
 
         // Held-out world-model metrics and pictures.
         if let Some(w) = world.as_ref() {

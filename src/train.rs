@@ -1,0 +1,112 @@
+//! `navthinker train` and the checkpoint agent of `navthinker eval`.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
+
+use anyhow::{Context, Result, bail};
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+use navthinker_env::{AssetCache, Dataset, EpisodeRecord};
+use navthinker_learner::evaluate::run_episodes;
+use navthinker_learner::nets::ActionChoice;
+use navthinker_learner::runfiles::read_checkpoint;
+use navthinker_learner::trainer::load_acting;
+use navthinker_learner::{LocalReducer, Progress, RunSpec, train};
+
+use crate::config::AppConfig;
+
+#[derive(Debug, Args)]
+pub struct TrainArgs {
+    /// Run directory (default: runs/<train.run_name>).
+    #[arg(long)]
+    run_dir: Option<PathBuf>,
+    /// Number of PPO updates (overrides train.updates).
+    #[arg(long)]
+    updates: Option<u64>,
+    /// Continue the run in DIR from its newest readable checkpoint (its config.toml is the configuration).
+    #[arg(long, value_name = "DIR", conflicts_with = "run_dir")]
+    resume: Option<PathBuf>,
+    /// Print the outcome as one JSON object.
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn run(files: &[PathBuf], a: TrainArgs) -> Result<()> {
+    let (mut cfg, run_dir, resume) = match &a.resume {
+        Some(dir) => {
+            if !files.is_empty() {
+                bail!("--resume takes the run's own config.toml; do not pass --config");
+            }
+            let p = dir.join("config.toml");
+            let text = std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?;
+            (AppConfig::from_toml(&text, &p.display().to_string())?, dir.clone(), true)
+        }
+        None => {
+            let cfg = AppConfig::load(files)?;
+            let dir = a.run_dir.clone().unwrap_or_else(|| Path::new("runs").join(&cfg.train.run_name));
+            (cfg, dir, false)
+        }
+    };
+    if let Some(u) = a.updates {
+        cfg.train.updates = u;
+    }
+    let quiet = a.json || !cfg.train.log.progress;
+    let spec = RunSpec {
+        env: cfg.env.clone(),
+        episodes: cfg.episodes.clone(),
+        train: cfg.train.clone(),
+        config_toml: cfg.to_toml()?,
+        run_dir: run_dir.clone(),
+        resume,
+    };
+    // SIGINT / SIGTERM: finish the current step, write a checkpoint, exit 0. A second signal exits at once.
+    let stop = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        signal_hook::flag::register_conditional_shutdown(sig, 130, stop.clone()).context("installing signal handlers")?;
+        signal_hook::flag::register(sig, stop.clone()).context("installing signal handlers")?;
+    }
+    let bar = if quiet { ProgressBar::hidden() } else { ProgressBar::new(cfg.train.updates) };
+    bar.set_style(
+        ProgressStyle::with_template("{prefix:>9} [{bar:30}] {pos}/{len} updates {elapsed_precise} (eta {eta}) {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let mut on_progress = |p: &Progress| {
+        bar.set_prefix(p.stage);
+        bar.set_position(p.update);
+        bar.set_message(format!("{} env steps, {:.0} SPS, SR {:.2}", p.env_steps, p.sps, p.recent_sr));
+    };
+    let out = train(&spec, &mut LocalReducer, &stop, &mut on_progress)?;
+    bar.finish_and_clear();
+    for w in &out.warnings {
+        eprintln!("warning: {w}");
+    }
+    let ck = out.last_checkpoint.as_ref().map(|p| p.display().to_string());
+    if a.json {
+        let ev = out.last_eval.map(|s| serde_json::json!({"sr": s.sr, "spl": s.spl, "psc": s.psc, "h_coll": s.h_coll, "episodes": s.episodes}));
+        println!(
+            "{}",
+            serde_json::json!({"run_dir": run_dir.display().to_string(), "method": cfg.train.method.name(), "updates": out.updates, "env_steps": out.env_steps, "interrupted": out.interrupted, "checkpoint": ck, "eval": ev})
+        );
+    } else {
+        println!("run {}: {} updates, {} env steps{}", run_dir.display(), out.updates, out.env_steps, if out.interrupted { " (interrupted)" } else { "" });
+        if let Some(c) = ck {
+            println!("checkpoint: {c}");
+        }
+        if let Some(s) = out.last_eval {
+            println!("held-out eval: SR {:.1} SPL {:.1} PSC {:.1} H-Coll {:.1} ({} episodes)", 100.0 * s.sr, 100.0 * s.spl, 100.0 * s.psc, 100.0 * s.h_coll, s.episodes);
+        }
+    }
+    Ok(())
+}
+
+/// Evaluate a checkpoint on `data`: the networks and environment settings come from the checkpoint's own configuration.
+pub fn eval_checkpoint(path: &Path, data: &Dataset, greedy: bool, progress: &(dyn Fn() + Sync)) -> Result<Vec<EpisodeRecord>> {
+    let ck = read_checkpoint(path)?;
+    let text = ck.resume.get("config").with_context(|| format!("{}: the `resume` record has no config", path.display()))?;
+    let cfg = AppConfig::from_toml(text, &format!("{} (stored config)", path.display()))?;
+    let (nets, _method) = load_acting(&ck, path, &cfg.train, &cfg.env)?;
+    let assets = AssetCache::new(cfg.env.clone());
+    let choice = if greedy { ActionChoice::Greedy } else { ActionChoice::Sample };
+    Ok(run_episodes(&nets, &assets, data, cfg.train.num_envs.max(8), choice, cfg.train.seed, progress)?)
+}

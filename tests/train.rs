@@ -1,0 +1,193 @@
+//! `navthinker train` end to end on `configs/smoke.toml`: every stage of
+//! every method, MCAP metrics and checkpoints, resume with exact counters,
+//! a corrupt checkpoint skipped, SIGTERM → checkpoint + exit 0, and
+//! `navthinker eval --agent checkpoint:PATH`.
+
+#![allow(clippy::unwrap_used)] // tests unwrap: a failure is the test failing
+
+use std::collections::BTreeMap;
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output, Stdio};
+
+use serde_json::Value;
+
+fn bin() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_navthinker"));
+    c.current_dir(env!("CARGO_MANIFEST_DIR"));
+    c
+}
+
+struct Scratch(PathBuf);
+
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+fn dir(name: &str) -> Scratch {
+    let d = std::env::temp_dir().join(format!("navthinker-train-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    Scratch(d)
+}
+
+fn run(args: &[&str]) -> Output {
+    let o = bin().args(args).output().expect("run navthinker");
+    assert!(o.status.success(), "navthinker {args:?} failed:\n{}", String::from_utf8_lossy(&o.stderr));
+    o
+}
+
+fn json_out(o: &Output) -> Value {
+    serde_json::from_slice(&o.stdout).unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&o.stdout)))
+}
+
+/// Messages per topic, decoded.
+fn metrics(path: &Path) -> BTreeMap<String, Vec<Value>> {
+    let bytes = std::fs::read(path).unwrap();
+    let summary = mcap::Summary::read(&bytes).unwrap().expect("a finished file has a summary");
+    assert!(summary.stats.is_some());
+    let mut out: BTreeMap<String, Vec<Value>> = BTreeMap::new();
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = m.unwrap();
+        assert_eq!(m.channel.message_encoding, "json");
+        out.entry(m.channel.topic.clone()).or_default().push(serde_json::from_slice(&m.data).unwrap());
+    }
+    out
+}
+
+fn checkpoints(run: &Path) -> Vec<String> {
+    let mut v: Vec<String> = std::fs::read_dir(run.join("checkpoints")).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    v.sort();
+    v
+}
+
+#[test]
+fn navthinker_smoke_run_resume_and_eval() {
+    let d = dir("navthinker");
+    let rd = d.0.join("run");
+    let rds = rd.to_str().unwrap();
+    let o = json_out(&run(&["train", "--config", "configs/smoke.toml", "--run-dir", rds, "--json"]));
+    assert_eq!(o["updates"], 3);
+    assert_eq!(o["env_steps"], 48, "3 updates × 8 steps × 2 robots");
+    assert_eq!(checkpoints(&rd), vec!["ckpt-2.mcap", "ckpt-3.mcap"]);
+    assert!(rd.join("config.toml").exists() && rd.join("encoder.bpk").exists());
+    let m = metrics(&rd.join("metrics.mcap"));
+    let stats = &m["/train/stats"];
+    assert_eq!(stats.len(), 3);
+    for (i, s) in stats.iter().enumerate() {
+        assert_eq!(s["update"], i as u64 + 1);
+        assert_eq!(s["env_step"], 16 * (i as u64 + 1));
+        for k in ["losses/policy", "losses/value", "losses/entropy", "losses/approx_kl", "losses/clipfrac", "losses/explained_variance", "charts/sps", "charts/lr", "worldmodel/latent"] {
+            assert!(s.get(k).is_some(), "missing {k} in {s}");
+        }
+        assert!(s["losses/entropy"].as_f64().unwrap() > 0.0);
+    }
+    // TrajR: the social term is a cost (never positive).
+    assert!(stats.iter().all(|s| s["charts/social_reward_mean"].as_f64().unwrap() <= 0.0));
+    let wm = &m["/worldmodel/eval"];
+    assert!(wm.iter().any(|w| w.get("stage").is_some_and(|s| s == "encoder_pretrain")));
+    let held: Vec<&Value> = wm.iter().filter(|w| w.get("cos_sim").is_some()).collect();
+    assert_eq!(held.len(), 3, "eval_every = 1");
+    assert!(held.iter().all(|w| w["held_out"] == true && w["cos_sim"].as_f64().unwrap().abs() <= 1.0 + 1e-6));
+    let img = &m["/images/predicted_depth"][0];
+    assert_eq!(img["encoding"], "32FC1");
+    assert_eq!(img["width"], 32);
+    assert_eq!(img["data"].as_str().unwrap().len(), (32 * 32 * 4usize).div_ceil(3) * 4);
+    assert!(!m["/eval/val"].is_empty());
+    assert!(m.contains_key("/images/depth"));
+
+    // Resume: exact counters, metrics continue without duplicates.
+    let o = json_out(&run(&["train", "--resume", rds, "--updates", "5", "--json"]));
+    assert_eq!(o["updates"], 5);
+    assert_eq!(o["env_steps"], 80);
+    assert_eq!(checkpoints(&rd), vec!["ckpt-4.mcap", "ckpt-5.mcap"]);
+    let m = metrics(&rd.join("metrics.mcap"));
+    let ups: Vec<u64> = m["/train/stats"].iter().map(|s| s["update"].as_u64().unwrap()).collect();
+    assert_eq!(ups, vec![1, 2, 3, 4, 5]);
+
+    // A corrupt newest checkpoint is skipped with a warning.
+    let newest = rd.join("checkpoints/ckpt-5.mcap");
+    let mut b = std::fs::read(&newest).unwrap();
+    let mid = b.len() / 2;
+    b[mid] ^= 0x5a;
+    std::fs::write(&newest, &b).unwrap();
+    let o = run(&["train", "--resume", rds, "--updates", "6", "--json"]);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("ckpt-5"), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(json_out(&o)["env_steps"], 96, "continued from update 4: 64 + 2 × 16");
+
+    // The checkpoint as an agent, with the baselines' keys.
+    let ck = rd.join("checkpoints/ckpt-6.mcap");
+    let agent = format!("checkpoint:{}", ck.display());
+    let ep = d.0.join("val.json.gz");
+    run(&["--config", "configs/smoke.toml", "episodes", "generate", "--family", "hm3d-like", "--split", "val", "--count", "2", "--seed", "5", "--out", ep.to_str().unwrap()]);
+    let e = json_out(&run(&["eval", "--agent", &agent, "--episodes", ep.to_str().unwrap(), "--json"]));
+    for k in ["sr", "spl", "psc", "h_coll", "t_sr", "t_spl"] {
+        assert!(e[k].is_f64(), "missing {k} in {e}");
+    }
+    assert_eq!(e["episodes"], 2);
+    // Multi-robot episodes: every robot runs the policy; team metrics are reported.
+    let epm = d.0.join("multi.json.gz");
+    run(&["--config", "configs/smoke.toml", "episodes", "generate", "--family", "hm3d-like", "--split", "val", "--count", "2", "--robots", "2", "--seed", "5", "--out", epm.to_str().unwrap()]);
+    let e = json_out(&run(&["eval", "--agent", &agent, "--episodes", epm.to_str().unwrap(), "--json"]));
+    assert!(e["t_sr"].is_f64() && e["episodes"] == 2);
+
+    // An existing run is not overwritten by a fresh start.
+    let o = bin().args(["train", "--config", "configs/smoke.toml", "--run-dir", rds]).output().unwrap();
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--resume"));
+}
+
+#[test]
+fn the_other_methods_train_end_to_end() {
+    for (m, extra) in [("ppo", None), ("falcon", Some("losses/aux_count")), ("navthinker-lookahead", Some("worldmodel/latent"))] {
+        let d = dir(m);
+        let rd = d.0.join("run");
+        let method = format!("configs/methods/{m}.toml");
+        let o = json_out(&run(&["train", "--config", "configs/smoke.toml", "--config", &method, "--run-dir", rd.to_str().unwrap(), "--updates", "2", "--json"]));
+        assert_eq!(o["method"], m);
+        assert_eq!(o["updates"], 2);
+        let mm = metrics(&rd.join("metrics.mcap"));
+        let s = &mm["/train/stats"][1];
+        if let Some(k) = extra {
+            assert!(s.get(k).is_some(), "{m}: missing {k} in {s}");
+        }
+        if m == "ppo" {
+            assert!(s.get("worldmodel/latent").is_none());
+            assert!(!rd.join("encoder.bpk").exists());
+        }
+        if m == "navthinker-lookahead" {
+            assert!(mm["/train/stats"].iter().all(|s| s["charts/social_reward_mean"] == 0.0), "LookH has no TrajR");
+        }
+    }
+}
+
+#[test]
+fn sigterm_writes_a_checkpoint_and_exits_zero() {
+    let d = dir("sigterm");
+    let rd = d.0.join("run");
+    let mut child = bin()
+        .args(["train", "--config", "configs/smoke.toml", "--config", "configs/methods/ppo.toml", "--run-dir", rd.to_str().unwrap(), "--updates", "100000"])
+        .env("RUST_LOG", "navthinker_learner=info")
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Wait (blocking on the log, no polling) until the first update is done.
+    let mut lines = BufReader::new(child.stderr.take().unwrap()).lines();
+    for l in lines.by_ref() {
+        if l.unwrap().contains("update 1 done") {
+            break;
+        }
+    }
+    let pid = child.id().to_string();
+    assert!(Command::new("kill").args(["-TERM", &pid]).status().unwrap().success());
+    for _ in lines {}
+    let status = child.wait().unwrap();
+    assert!(status.success(), "{status}");
+    let cks = checkpoints(&rd);
+    assert!(!cks.is_empty() && !cks.iter().any(|c| c.ends_with(".tmp")), "{cks:?}");
+    // The run resumes from it.
+    let o = json_out(&run(&["train", "--resume", rd.to_str().unwrap(), "--updates", "1", "--json"]));
+    assert!(o["updates"].as_u64().unwrap() >= 1);
+}
