@@ -68,7 +68,7 @@ impl AppConfig {
 
     /// The resolved configuration as TOML.
     pub fn to_toml(&self) -> Result<String> {
-        Ok(toml::to_string(self).context("serializing the configuration")?)
+        toml::to_string(self).context("serializing the configuration")
     }
 }
 

@@ -109,14 +109,14 @@ impl RolloutStorage {
         let r = self.rows;
         let mut gae = vec![0.0f32; r];
         for t in (0..self.len).rev() {
-            for i in 0..r {
+            for (i, g) in gae.iter_mut().enumerate() {
                 let j = t * r + i;
                 let next_value = if t + 1 == self.len { self.last_values[i] } else { self.values[j + r] };
                 let not_done = if self.dones[j] { 0.0 } else { 1.0 };
                 let delta = self.rewards[j] + gamma * next_value * not_done - self.values[j];
-                gae[i] = delta + gamma * lambda * not_done * gae[i];
-                self.advantages[j] = gae[i];
-                self.returns[j] = gae[i] + self.values[j];
+                *g = delta + gamma * lambda * not_done * *g;
+                self.advantages[j] = *g;
+                self.returns[j] = *g + self.values[j];
             }
         }
     }

@@ -195,6 +195,7 @@ pub fn evaluate_world(wm: &WorldModel, b: &WindowBatch, sh: &ReplayShape, net: &
 /// Pre-train the patch encoder on `frames` (`[n, S·S]`) by depth
 /// reconstruction through `pre.decoder`, with a quarter of the patches
 /// dropped at random; returns the trained pair and the last losses.
+#[allow(clippy::too_many_arguments)]
 pub fn pretrain_encoder(
     mut pre: EncoderPretrainer,
     frames: &[f32],
