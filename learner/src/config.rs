@@ -308,7 +308,7 @@ impl ModelConfig {
 pub struct EncoderConfig {
     /// Use this encoder record (a burnpack file from a run's `encoder.bpk`) instead of pre-training.
     pub file: String,
-    /// Depth frames collected (half random actions, half noisy A*).
+    /// Depth frames collected by the warm-up behaviour (A* with a random move at probability `astar_noise`).
     pub frames: usize,
     /// Adam steps of reconstruction.
     pub steps: usize,
