@@ -12,7 +12,7 @@ use std::time::Instant;
 use burn::module::Module;
 use burn::optim::{AdamConfig, OptimizerRecord};
 use burn::store::ModuleRecord;
-use burn::tensor::{Bytes, Device};
+use burn::tensor::Bytes;
 use navthinker_env::baselines::{Agent, Baseline};
 use navthinker_env::episode::{DefaultSet, GenerateConfig};
 use navthinker_env::{Action, AssetCache, Dataset, EnvConfig, EpisodeRecord, Summary, VecEnv};
@@ -300,7 +300,6 @@ pub fn train(spec: &RunSpec, reducer: &mut dyn GradientReducer, stop: &AtomicBoo
     let shape = |r: usize| ReplayShape { rows: r, history: net.transition.history, frame, pixels: side * side, humans, horizon };
     let mut replay = world.as_ref().map(|_| Replay::new(shape(rows - n_hold), tc.world_model.replay_capacity));
     let mut holdout = (n_hold > 0).then(|| Replay::new(shape(n_hold), (tc.world_model.replay_capacity / 8).max(64)));
-    let split_rows = |v: &[f32], per: usize| (v[..n_hold * per].to_vec(), v[n_hold * per..].to_vec());
 
     // Steps 1–2 of the pipeline: warm-up data, the encoder, the first world-model updates.
     if let (Some(w), None) = (world.as_mut(), &resumed) {
@@ -346,7 +345,6 @@ pub fn train(spec: &RunSpec, reducer: &mut dyn GradientReducer, stop: &AtomicBoo
         tracing::info!("warm-up and encoder: {:.1} s", t0.elapsed().as_secs_f64());
         venv = VecEnv::new(assets.clone(), train_data.clone(), tc.num_envs, env_seed)?;
     }
-    let _ = split_rows;
 
     // Step 3: policy training.
     let look_dim = if method.uses_world_model() { net.policy.num_actions * net.transition.d_model } else { 0 };
@@ -651,9 +649,4 @@ fn save(
         ("config_hash".to_string(), config_hash(&spec.config_toml)),
     ]);
     write_checkpoint(ck_dir, update, &Checkpoint { resume, records }, keep)
-}
-
-/// A device for inference of a checkpoint's method.
-pub fn inference_device(tc: &TrainConfig) -> Result<Device, LearnerError> {
-    tc.backend()?.device().map_err(|e| LearnerError::config("train.backend", e.to_string()))
 }
