@@ -31,6 +31,17 @@ fn mcap_err(path: &Path, e: impl std::fmt::Display) -> LearnerError {
     LearnerError::file(path, format!("MCAP: {e}"))
 }
 
+/// A new uncompressed MCAP file at `path`.
+fn create_mcap(path: &Path) -> Result<mcap::Writer<BufWriter<File>>, LearnerError> {
+    let f = File::create(path).map_err(|e| LearnerError::io(path, e))?;
+    mcap::WriteOptions::new()
+        .compression(None)
+        .profile("")
+        .library(concat!("navthinker ", env!("CARGO_PKG_VERSION")))
+        .create(BufWriter::new(f))
+        .map_err(|e| mcap_err(path, e))
+}
+
 /// Nanoseconds since the Unix epoch.
 pub fn now_ns() -> u64 {
     std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos() as u64).unwrap_or(0)
@@ -74,13 +85,7 @@ impl MetricsWriter {
             _ => None,
         };
         let tmp = path.with_extension("mcap.tmp");
-        let f = File::create(&tmp).map_err(|e| LearnerError::io(&tmp, e))?;
-        let mut w = mcap::WriteOptions::new()
-            .compression(None)
-            .profile("")
-            .library(concat!("navthinker ", env!("CARGO_PKG_VERSION")))
-            .create(BufWriter::new(f))
-            .map_err(|e| mcap_err(&tmp, e))?;
+        let mut w = create_mcap(&tmp)?;
         let mut channels = BTreeMap::new();
         for (topic, schema, json) in CHANNELS {
             let s = w.add_schema(schema, "jsonschema", json.as_bytes()).map_err(|e| mcap_err(&tmp, e))?;
@@ -162,13 +167,7 @@ pub fn write_checkpoint(dir: &Path, update: u64, ck: &Checkpoint, keep: usize) -
     let path = checkpoint_path(dir, update);
     let tmp = dir.join(format!(".ckpt-{update}.mcap.tmp"));
     {
-        let f = File::create(&tmp).map_err(|e| LearnerError::io(&tmp, e))?;
-        let mut w = mcap::WriteOptions::new()
-            .compression(None)
-            .profile("")
-            .library(concat!("navthinker ", env!("CARGO_PKG_VERSION")))
-            .create(BufWriter::new(f))
-            .map_err(|e| mcap_err(&tmp, e))?;
+        let mut w = create_mcap(&tmp)?;
         let t = now_ns();
         for (name, data) in &ck.records {
             let a = mcap::Attachment { log_time: t, create_time: t, name: name.clone(), media_type: "application/x-burnpack".into(), data: Cow::Borrowed(data) };
