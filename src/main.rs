@@ -3,6 +3,7 @@
 
 mod commands;
 mod config;
+mod plot;
 mod train;
 
 use std::path::PathBuf;
@@ -35,6 +36,8 @@ enum Command {
     Render(commands::RenderArgs),
     /// Train a policy (and world model): encoder pre-training, world model, PPO; MCAP metrics and checkpoints.
     Train(train::TrainArgs),
+    /// Learning curves of runs as a PNG.
+    Plot(plot::PlotArgs),
     /// Throughput benchmarks.
     #[command(subcommand)]
     Bench(commands::BenchCmd),
@@ -46,16 +49,18 @@ fn main() -> ExitCode {
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
-    if let Command::Train(a) = cli.command {
-        return finish(train::run(&cli.config, a));
-    }
-    let result = config::AppConfig::load(&cli.config).and_then(|cfg| match cli.command {
+    let cmd = match cli.command {
+        Command::Train(a) => return finish(train::run(&cli.config, a)),
+        Command::Plot(a) => return finish(plot::run(a)),
+        other => other,
+    };
+    let result = config::AppConfig::load(&cli.config).and_then(|cfg| match cmd {
         Command::Eval(a) => commands::eval(&cfg, a),
         Command::Episodes(c) => commands::episodes(&cfg, c),
         Command::Scene(c) => commands::scene(&cfg, c),
         Command::Render(a) => commands::render(&cfg, a),
         Command::Bench(c) => commands::bench(&cfg, c),
-        Command::Train(_) => unreachable!("handled above"),
+        Command::Train(_) | Command::Plot(_) => Ok(()), // returned above
     });
     finish(result)
 }

@@ -132,6 +132,14 @@ fn navthinker_smoke_run_resume_and_eval() {
     let e = json_out(&run(&["eval", "--agent", &agent, "--episodes", epm.to_str().unwrap(), "--json"]));
     assert!(e["t_sr"].is_f64() && e["episodes"] == 2);
 
+    // Learning curves as a PNG.
+    let png = d.0.join("curves.png");
+    run(&["plot", "--runs", rds, "--metric", "/train/stats:losses/entropy", "--out", png.to_str().unwrap()]);
+    let b = std::fs::read(&png).unwrap();
+    assert_eq!(&b[..8], b"\x89PNG\r\n\x1a\n");
+    let o = bin().args(["plot", "--runs", rds, "--metric", "/train/stats:no_such_field", "--out", png.to_str().unwrap()]).output().unwrap();
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("no_such_field"));
+
     // An existing run is not overwritten by a fresh start.
     let o = bin().args(["train", "--config", "configs/smoke.toml", "--run-dir", rds]).output().unwrap();
     assert!(!o.status.success());
