@@ -171,6 +171,23 @@ fn the_other_methods_train_end_to_end() {
 }
 
 #[test]
+fn multi_robot_episodes_train_and_report_team_metrics() {
+    let d = dir("multi");
+    let rd = d.0.join("run");
+    let o = bin()
+        .args(["train", "--config", "configs/smoke.toml", "--run-dir", rd.to_str().unwrap(), "--updates", "1", "--json"])
+        .env("NAVTHINKER__TRAIN__EPISODES__TRAIN", "default:hm3d-like/train-multi")
+        .env("NAVTHINKER__TRAIN__EPISODES__VAL", "default:hm3d-like/val-multi")
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(json_out(&o)["env_steps"], 8 * 2 * 3, "8 steps × 2 envs × 3 robots");
+    let m = metrics(&rd.join("metrics.mcap"));
+    assert!(m["/eval/val"][0].get("t_sr").is_some());
+    assert!(m["/train/episodes"].iter().all(|e| e["robots"].as_array().unwrap().len() == 3));
+}
+
+#[test]
 fn sigterm_writes_a_checkpoint_and_exits_zero() {
     let d = dir("sigterm");
     let rd = d.0.join("run");

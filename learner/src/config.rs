@@ -308,13 +308,13 @@ impl ModelConfig {
 pub struct EncoderConfig {
     /// Use this encoder record (a burnpack file from a run's `encoder.bpk`) instead of pre-training.
     pub file: String,
-    /// Depth frames collected by the warm-up behaviour (A* with a random move at probability `astar_noise`).
+    /// Depth frames collected by the warm-up behaviour (random moves in half the environments, noisy A* in the others).
     pub frames: usize,
     /// Adam steps of reconstruction.
     pub steps: usize,
     pub batch: usize,
     pub lr: f64,
-    /// Probability that A* is replaced by a random action while collecting.
+    /// In the A* half of the warm-up, the probability of a random move instead.
     pub astar_noise: f32,
 }
 

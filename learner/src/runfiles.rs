@@ -140,6 +140,12 @@ impl MetricsWriter {
         self.json(topic, &msg)
     }
 
+    /// End the current chunk and push it to the file, so a running (or
+    /// killed) run's metrics can be read up to here.
+    pub fn flush(&mut self) -> Result<(), LearnerError> {
+        self.w.flush().map_err(|e| mcap_err(&self.path, e))
+    }
+
     /// Write the summary and close the file.
     pub fn finish(mut self) -> Result<(), LearnerError> {
         self.w.finish().map_err(|e| mcap_err(&self.path, e))?;

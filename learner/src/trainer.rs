@@ -153,7 +153,9 @@ struct WarmStep {
     active: Vec<bool>,
 }
 
-/// Noisy A* (with probability `noise` a random move instead) over a VecEnv.
+/// The warm-up behaviour over a VecEnv: random moves in odd environments,
+/// A* with a random move at probability `noise` in even ones (STOP is never
+/// drawn at random, so episodes end by success, contact or timeout).
 fn collect_warmup(venv: &mut VecEnv, robot_steps: usize, noise: f32, rng: &mut ChaCha8Rng, humans: usize, horizon: usize) -> Result<Warmup, LearnerError> {
     let (envs, k) = (venv.num_envs(), venv.robots_per_env());
     let rows = envs * k;
@@ -172,7 +174,9 @@ fn collect_warmup(venv: &mut VecEnv, robot_steps: usize, noise: f32, rng: &mut C
                 if !env.robots()[j].active {
                     continue;
                 }
-                actions[e * k + j] = if rng.random::<f32>() < noise { Action::ALL[rng.random_range(1..4)] } else { agents[e].act(env, j) };
+                // Odd environments move at random; even ones follow A* with a random move at probability `noise`.
+                let p = if e % 2 == 1 { 1.0 } else { noise };
+                actions[e * k + j] = if rng.random::<f32>() < p { Action::ALL[rng.random_range(1..4)] } else { agents[e].act(env, j) };
             }
         }
         let b = &venv.buffers;
@@ -534,7 +538,7 @@ pub fn train(spec: &RunSpec, reducer: &mut dyn GradientReducer, stop: &AtomicBoo
             o.insert("worldmodel/grad_norm".into(), json!(s.grad_norm));
         }
         metrics.json("/train/stats", &stats)?;
-        tracing::info!("update {update} done: {env_steps} env steps, {sps:.1} SPS, collect {collect_s:.2} s, PPO {ppo_s:.2} s, world model {wm_s:.2} s");
+        tracing::info!("update {update} done: {env_steps} env steps, {sps:.1} SPS, recent SR {:.2}, collect {collect_s:.2} s, PPO {ppo_s:.2} s, world model {wm_s:.2} s", mean_bool(&recent));
 
         // Held-out world-model metrics and pictures.
         if let Some(w) = world.as_ref() {
@@ -581,6 +585,7 @@ pub fn train(spec: &RunSpec, reducer: &mut dyn GradientReducer, stop: &AtomicBoo
         if update % tc.checkpoint.every == 0 || update == tc.updates {
             last_ckpt = Some(save(&ck_dir, spec, method, update, env_steps, &ppo, world.as_ref(), encoder.as_ref(), &rng, tc.checkpoint.keep)?);
         }
+        metrics.flush()?;
         on_progress(&Progress { update, updates: tc.updates, env_steps, sps, recent_sr: mean_bool(&recent), stage: "train" });
     }
     if interrupted && update > 0 {
