@@ -12,11 +12,11 @@ use std::time::Instant;
 use burn::module::Module;
 use burn::optim::{AdamConfig, OptimizerRecord};
 use burn::store::ModuleRecord;
-use burn::tensor::Bytes;
+use burn::tensor::{Bytes, Device};
 use navthinker_env::baselines::{Agent, Baseline};
 use navthinker_env::episode::{DefaultSet, GenerateConfig};
 use navthinker_env::{Action, AssetCache, Dataset, EnvConfig, EpisodeRecord, Summary, VecEnv};
-use navthinker_model::PatchEncoder;
+use navthinker_model::{NetworksConfig, PatchEncoder};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde_json::{Value, json};
@@ -369,14 +369,7 @@ pub fn train(spec: &RunSpec, reducer: &mut dyn GradientReducer, stop: &AtomicBoo
 
     while update < tc.updates {
         let t_update = Instant::now();
-        let nets = ActingNets {
-            ac: ppo.inference(),
-            encoder: encoder.clone(),
-            world: world.as_ref().map(|w| w.inference()),
-            history: net.transition.history,
-            frame,
-            device: inner.clone(),
-        };
+        let nets = acting_nets(&ppo, world.as_ref(), encoder.as_ref(), &net, &inner);
         let (mut t_env, mut t_world, mut t_policy) = (0.0f64, 0.0f64, 0.0f64);
         let mut social_sum = 0.0f64;
         st.clear();
@@ -574,7 +567,7 @@ pub fn train(spec: &RunSpec, reducer: &mut dyn GradientReducer, stop: &AtomicBoo
         let do_eval = !val_data.episodes.is_empty() && ((tc.eval.every > 0 && update % tc.eval.every == 0) || update == tc.updates);
         if do_eval {
             on_progress(&Progress { update, updates: tc.updates, env_steps, sps, recent_sr: mean_bool(&recent), stage: "eval" });
-            let en = ActingNets { ac: ppo.inference(), encoder: encoder.clone(), world: world.as_ref().map(|w| w.inference()), history: net.transition.history, frame, device: inner.clone() };
+            let en = acting_nets(&ppo, world.as_ref(), encoder.as_ref(), &net, &inner);
             let choice = if tc.eval.greedy { ActionChoice::Greedy } else { ActionChoice::Sample };
             let recs = run_episodes(&en, &assets, &val_data, tc.num_envs.max(8), choice, tc.seed, &|| {})?;
             let s = Summary::of(&recs);
@@ -593,6 +586,18 @@ pub fn train(spec: &RunSpec, reducer: &mut dyn GradientReducer, stop: &AtomicBoo
     }
     metrics.finish()?;
     Ok(RunOutcome { updates: update, env_steps, interrupted, last_checkpoint: last_ckpt, last_eval, warnings })
+}
+
+/// Inference copies of the current networks, for acting.
+fn acting_nets(ppo: &PpoTrainer, world: Option<&WorldTrainer>, encoder: Option<&PatchEncoder>, net: &NetworksConfig, device: &Device) -> ActingNets {
+    ActingNets {
+        ac: ppo.inference(),
+        encoder: encoder.cloned(),
+        world: world.map(|w| w.inference()),
+        history: net.transition.history,
+        frame: net.transition.patches * net.transition.d_model,
+        device: device.clone(),
+    }
 }
 
 fn mean_bool(v: &VecDeque<bool>) -> f64 {
