@@ -37,7 +37,31 @@ pub fn run_episodes(
     seed: u64,
     progress: &(dyn Fn() + Sync),
 ) -> Result<Vec<EpisodeRecord>, LearnerError> {
+    let all: Vec<usize> = (0..data.episodes.len()).collect();
+    Ok(run_episodes_at(nets, assets, data, &all, batch, choice, seed, progress)?.into_iter().map(|(_, r)| r).collect())
+}
+
+/// Run the episodes of `data` at `indices` (each episode's sampling stream
+/// is seeded by its index in `data`, so a share of a file gives the same
+/// records as the whole file); `(index, record)` in the order of `indices`.
+#[allow(clippy::too_many_arguments)]
+pub fn run_episodes_at(
+    nets: &ActingNets,
+    assets: &AssetCache,
+    data: &Dataset,
+    indices: &[usize],
+    batch: usize,
+    choice: ActionChoice,
+    seed: u64,
+    progress: &(dyn Fn() + Sync),
+) -> Result<Vec<(usize, EpisodeRecord)>, LearnerError> {
+    if let Some(&bad) = indices.iter().find(|&&i| i >= data.episodes.len()) {
+        return Err(LearnerError::config("episodes", format!("episode index {bad} outside a file of {} episodes", data.episodes.len())));
+    }
     let Some(first) = data.episodes.first() else { return Ok(Vec::new()) };
+    if indices.is_empty() {
+        return Ok(Vec::new());
+    }
     let k = first.robots.len();
     if let Some(e) = data.episodes.iter().find(|e| e.robots.len() != k) {
         return Err(LearnerError::config("episodes", format!("episode {} has {} robots, the first has {k}", e.episode_id, e.robots.len())));
@@ -46,21 +70,21 @@ pub fn run_episodes(
     let side = cfg.depth.resolution;
     let px = side * side;
     let inv = 1.0 / cfg.depth.max_depth;
-    let b = batch.clamp(1, data.episodes.len());
+    let b = batch.clamp(1, indices.len());
     let rows = b * k;
     let hs = nets.ac.policy.hidden_size();
     let mut next = 0usize;
     let start = |i: usize| -> Result<Env, LearnerError> {
-        let ep = data.episodes[i].clone();
+        let ep = data.episodes[indices[i]].clone();
         Ok(Env::new(cfg.clone(), assets.get(ep.scene), ep)?)
     };
     let mut slots: Vec<Slot> = Vec::with_capacity(b);
     for _ in 0..b {
         let env = Some(start(next)?);
-        slots.push(Slot { env, episode: next, rng: episode_rng(seed, next), scratch: RenderScratch::new(), out: vec![StepResult::default(); k] });
+        slots.push(Slot { env, episode: next, rng: episode_rng(seed, indices[next]), scratch: RenderScratch::new(), out: vec![StepResult::default(); k] });
         next += 1;
     }
-    let mut records: Vec<Option<EpisodeRecord>> = vec![None; data.episodes.len()];
+    let mut records: Vec<Option<EpisodeRecord>> = vec![None; indices.len()];
     let mut hidden = vec![0.0f32; rows * hs];
     let mut prev = vec![Action::COUNT as i64; rows];
     let mut keep = vec![0.0f32; rows];
@@ -99,10 +123,10 @@ pub fn run_episodes(
             if env.done() {
                 records[s.episode] = Some(env.record());
                 progress();
-                if next < data.episodes.len() {
+                if next < indices.len() {
                     s.env = Some(start(next)?);
                     s.episode = next;
-                    s.rng = episode_rng(seed, next);
+                    s.rng = episode_rng(seed, indices[next]);
                     next += 1;
                 } else {
                     s.env = None;
@@ -118,7 +142,7 @@ pub fn run_episodes(
             }
         }
     }
-    Ok(records.into_iter().flatten().collect())
+    Ok(indices.iter().copied().zip(records).filter_map(|(i, r)| r.map(|r| (i, r))).collect())
 }
 
 fn episode_rng(seed: u64, episode: usize) -> ChaCha8Rng {

@@ -3,8 +3,10 @@
 //! runs with MCAP metrics and checkpoints, and checkpoint evaluation.
 //!
 //! Distribution is a seam, not a fork: every gradient goes through a
-//! [`GradientReducer`] (here [`LocalReducer`], the identity), and the
-//! preemption rule is its own type ([`StragglerPolicy`]).
+//! [`GradientReducer`] ([`LocalReducer`], the identity, in one process; the
+//! peer-to-peer [`ring::Ring`] in the cluster), the preemption rule is its
+//! own type ([`StragglerPolicy`]), and [`Learner`] holds one process's state
+//! for whoever drives it (the single-process [`train`], or a cluster worker).
 
 mod error;
 
@@ -14,6 +16,7 @@ pub mod nets;
 pub mod ppo;
 pub mod reducer;
 pub mod replay;
+pub mod ring;
 pub mod rollout;
 pub mod runfiles;
 pub mod straggler;
@@ -25,4 +28,4 @@ pub use error::LearnerError;
 pub use reducer::{GradientReducer, LocalReducer, reduce_clip_step};
 pub use rollout::RolloutStorage;
 pub use straggler::StragglerPolicy;
-pub use trainer::{Progress, RunOutcome, RunSpec, train};
+pub use trainer::{BufferedSink, Collected, Control, Learner, MetricsSink, Progress, RunOutcome, RunSpec, train};

@@ -19,7 +19,7 @@ use serde::Serialize;
 use crate::LearnerError;
 use crate::config::PpoConfig;
 use crate::nets::{ActorCritic, int_tensor, tensor};
-use crate::reducer::{GradientReducer, reduce_clip_step};
+use crate::reducer::{GradientReducer, reduce_clip_step, reduce_clip_step_empty};
 use crate::rollout::RolloutStorage;
 
 /// Means over the minibatches of one update (`/train/stats`).
@@ -181,6 +181,12 @@ impl PpoTrainer {
             }
         }
         if active.is_empty() {
+            if reducer.world_size() > 1 {
+                // The other ranks step: step with them, contributing nothing.
+                let ac = self.ac.take().expect("the actor-critic is present between updates");
+                let (ac, _) = reduce_clip_step_empty(ac, reducer, self.cfg.max_grad_norm, &mut self.optim, lr, &self.inner)?;
+                self.ac = Some(ac);
+            }
             return Ok(None);
         }
         let hs = st.hidden_size;

@@ -19,8 +19,9 @@ pub trait GradientReducer: Send {
     fn world_size(&self) -> usize;
     /// Replace `flat` (same length and layout on every rank) by the mean
     /// over ranks. `weight` is this rank's share (e.g. steps collected),
-    /// for reducers that weight; the local reducer ignores it.
-    fn all_reduce_mean(&mut self, flat: &mut [f32], weight: f32) -> Result<(), LearnerError>;
+    /// for reducers that weight (the mean is then `Σ wᵢ gᵢ / Σ wᵢ`).
+    /// Returns the total weight; when it is 0, `flat` is all zeros.
+    fn all_reduce_mean(&mut self, flat: &mut [f32], weight: f32) -> Result<f32, LearnerError>;
 }
 
 /// The single-process reducer: the identity.
@@ -31,8 +32,8 @@ impl GradientReducer for LocalReducer {
     fn world_size(&self) -> usize {
         1
     }
-    fn all_reduce_mean(&mut self, _flat: &mut [f32], _weight: f32) -> Result<(), LearnerError> {
-        Ok(())
+    fn all_reduce_mean(&mut self, _flat: &mut [f32], weight: f32) -> Result<f32, LearnerError> {
+        Ok(weight)
     }
 }
 
@@ -45,7 +46,8 @@ pub struct StepInfo {
 
 /// Flatten `grads` of `module`, reduce, clip to `max_norm` by the global
 /// norm, rebuild the gradients on `inner` (the non-autodiff device) and take
-/// one optimizer step with learning rate `lr`.
+/// one optimizer step with learning rate `lr`. When no rank contributed
+/// (total weight 0) no step is taken, on any rank alike.
 #[allow(clippy::too_many_arguments)]
 pub fn reduce_clip_step<M: Module>(
     module: M,
@@ -58,8 +60,25 @@ pub fn reduce_clip_step<M: Module>(
     inner: &Device,
 ) -> Result<(M, StepInfo), LearnerError> {
     let mut flat = flatten_grads(&module, grads);
-    reducer.all_reduce_mean(&mut flat, weight)?;
+    let total = reducer.all_reduce_mean(&mut flat, weight)?;
+    if total <= 0.0 {
+        return Ok((module, StepInfo { grad_norm: 0.0 }));
+    }
     let grad_norm = clip_global_norm(&mut flat, max_norm);
     let g = unflatten_grads(&module, &flat, inner);
     Ok((optim.step(lr, module, g), StepInfo { grad_norm }))
+}
+
+/// Take part in a reduction with nothing to contribute (weight 0): a rank
+/// whose minibatch had no active rows still steps with the others, so the
+/// parameters stay identical on every rank.
+pub fn reduce_clip_step_empty<M: Module>(
+    module: M,
+    reducer: &mut dyn GradientReducer,
+    max_norm: f32,
+    optim: &mut ModuleOptimizer,
+    lr: f64,
+    inner: &Device,
+) -> Result<(M, StepInfo), LearnerError> {
+    reduce_clip_step(module, &GradientsParams::new(), reducer, 0.0, max_norm, optim, lr, inner)
 }

@@ -15,11 +15,12 @@ use serde_json::Value;
 use crate::LearnerError;
 
 /// Channels of `metrics.mcap`: topic, schema name, JSON schema.
-pub const CHANNELS: [(&str, &str, &str); 6] = [
+pub const CHANNELS: [(&str, &str, &str); 7] = [
     ("/train/stats", "navthinker.TrainStats", r#"{"type":"object","description":"One PPO update: losses/*, charts/* and worldmodel/* keyed by env_step","properties":{"update":{"type":"integer"},"env_step":{"type":"integer"}},"required":["update","env_step"]}"#),
     ("/train/episodes", "navthinker.Episode", r#"{"type":"object","description":"One finished training episode: its metrics per robot","properties":{"env_step":{"type":"integer"},"episode_id":{"type":"string"},"scene_id":{"type":"string"},"robots":{"type":"array"}},"required":["env_step","robots"]}"#),
     ("/worldmodel/eval", "navthinker.WorldModelEval", r#"{"type":"object","description":"Held-out world-model metrics","properties":{"env_step":{"type":"integer"},"cos_sim":{"type":"number"},"depth_rmse":{"type":"number"},"ade":{"type":"number"},"fde":{"type":"number"}},"required":["env_step"]}"#),
     ("/eval/val", "navthinker.Evaluation", r#"{"type":"object","description":"Evaluation of the current policy on the held-out episodes (rates in [0, 1])","properties":{"env_step":{"type":"integer"},"sr":{"type":"number"},"spl":{"type":"number"},"psc":{"type":"number"},"h_coll":{"type":"number"}},"required":["env_step","sr"]}"#),
+    ("/cluster/generations", "navthinker.Generation", r#"{"type":"object","description":"A new generation of the cluster: its members, ranks and scene shards","properties":{"generation":{"type":"integer"},"update":{"type":"integer"},"world":{"type":"integer"},"members":{"type":"array"}},"required":["generation","world"]}"#),
     ("/images/depth", "foxglove.RawImage", RAW_IMAGE_SCHEMA),
     ("/images/predicted_depth", "foxglove.RawImage", RAW_IMAGE_SCHEMA),
 ];
@@ -122,22 +123,6 @@ impl MetricsWriter {
         let ch = *self.channels.get(topic).ok_or_else(|| LearnerError::file(&self.path, format!("no channel {topic}")))?;
         let data = serde_json::to_vec(msg).map_err(|e| mcap_err(&self.path, e))?;
         self.raw(ch, now_ns(), &data)
-    }
-
-    /// A depth frame in [0, 1] as `foxglove.RawImage` (`32FC1`, row 0 = top).
-    pub fn image(&mut self, topic: &str, frame_id: &str, side: usize, depth: &[f32], extra: Value) -> Result<(), LearnerError> {
-        let t = now_ns();
-        let bytes: Vec<u8> = depth.iter().flat_map(|x| x.to_le_bytes()).collect();
-        let mut msg = serde_json::json!({
-            "timestamp": {"sec": t / 1_000_000_000, "nsec": t % 1_000_000_000},
-            "frame_id": frame_id,
-            "width": side, "height": side, "encoding": "32FC1", "step": side * 4,
-            "data": base64(&bytes),
-        });
-        if let (Value::Object(m), Value::Object(x)) = (&mut msg, extra) {
-            m.extend(x);
-        }
-        self.json(topic, &msg)
     }
 
     /// End the current chunk and push it to the file, so a running (or
@@ -305,7 +290,7 @@ mod tests {
         for u in 1..=5u64 {
             w.json("/train/stats", &serde_json::json!({"update": u, "env_step": u * 10})).unwrap();
         }
-        w.image("/images/depth", "robot0", 2, &[0.0, 0.25, 0.5, 1.0], serde_json::json!({"update": 5})).unwrap();
+        w.json("/images/depth", &crate::trainer::raw_image("robot0", 2, &[0.0, 0.25, 0.5, 1.0], serde_json::json!({"update": 5}))).unwrap();
         w.finish().unwrap();
         let mut w = MetricsWriter::create(&p, Some(3)).unwrap();
         w.json("/train/stats", &serde_json::json!({"update": 4, "env_step": 40})).unwrap();

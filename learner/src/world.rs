@@ -166,6 +166,16 @@ impl WorldTrainer {
         s.grad_norm = info.grad_norm;
         Ok(s)
     }
+
+    /// Take part in a world-model step with no batch (an empty replay on a
+    /// rank that just joined): the other ranks' mean gradient is applied here too.
+    pub fn step_empty(&mut self, reducer: &mut dyn GradientReducer) -> Result<(), LearnerError> {
+        let wm = self.wm.take().expect("the world model is present between updates");
+        let (wm, _) = crate::reducer::reduce_clip_step_empty(wm, reducer, self.cfg.max_grad_norm, &mut self.optim, self.cfg.lr, &self.inner)?;
+        self.wm = Some(wm);
+        self.updates += 1;
+        Ok(())
+    }
 }
 
 /// Held-out metrics of an inference world model on fixed windows; also
@@ -204,6 +214,7 @@ pub fn pretrain_encoder(
     cfg: &EncoderConfig,
     device: &Device,
     rng: &mut impl Rng,
+    reducer: &mut dyn GradientReducer,
     mut progress: impl FnMut(usize, f32),
 ) -> Result<(EncoderPretrainer, f32), LearnerError> {
     let px = side * side;
@@ -229,7 +240,7 @@ pub fn pretrain_encoder(
         let loss = depth_l1(rec, img.clone(), img.ones_like());
         last = scalar(loss.clone());
         let grads = GradientsParams::from_grads(loss.backward(), &pre);
-        let (next, _) = reduce_clip_step(pre, &grads, &mut crate::LocalReducer, 1.0, 1.0, &mut optim, cfg.lr, &inner)?;
+        let (next, _) = reduce_clip_step(pre, &grads, reducer, b as f32, 1.0, &mut optim, cfg.lr, &inner)?;
         pre = next;
         progress(step, last);
     }

@@ -23,9 +23,9 @@ impl GradientReducer for Doubling {
     fn world_size(&self) -> usize {
         2
     }
-    fn all_reduce_mean(&mut self, flat: &mut [f32], _w: f32) -> Result<(), LearnerError> {
+    fn all_reduce_mean(&mut self, flat: &mut [f32], w: f32) -> Result<f32, LearnerError> {
         flat.iter_mut().for_each(|x| *x *= 2.0);
-        Ok(())
+        Ok(w)
     }
 }
 

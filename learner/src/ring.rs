@@ -1,0 +1,601 @@
+//! Ring all-reduce between workers, peer to peer over TCP.
+//!
+//! Every worker keeps one listening socket for its whole life. For each
+//! generation the coordinator hands out ranks and the ring order; rank `r`
+//! connects to rank `r + 1` and accepts one connection from rank `r − 1`.
+//!
+//! # Wire format (all integers little-endian)
+//!
+//! * Handshake, connector → acceptor: `b"NTRG"`, `u32` wire version
+//!   ([`WIRE_VERSION`]), `u64` generation, `u64` FNV-1a hash of the shared
+//!   token, `u32` the connector's rank. The acceptor answers one byte: `1`
+//!   accepted, `0` refused (wrong version, token or generation), then closes
+//!   a refused connection.
+//! * Data: a sequence of frames `u32` sequence number, `u32` payload length in
+//!   bytes, payload. Both sides know the schedule, so a frame with an
+//!   unexpected number or length is an error that names both.
+//!
+//! # The all-reduce
+//!
+//! The buffer is cut into `n · m` chunks (`m` per segment, chunks of at most
+//! [`RingOptions::chunk_floats`] floats). Reduce-scatter: at step `s` rank
+//! `r` sends segment `r − s` and adds the segment `r − s − 1` it receives;
+//! after `n − 1` steps it holds the full sum of segment `r + 1`. All-gather:
+//! `n − 1` more steps pass the summed segments around. A sending thread and
+//! the receiving thread run at once, chunk by chunk, so a chunk is forwarded
+//! as soon as it has been added (pipelined). Every segment's sum is computed
+//! on one rank and copied to the others, so all ranks end with bit-identical
+//! buffers.
+//!
+//! Every read has a timeout, and [`RingAbort`] shuts the sockets from another
+//! thread, so a dead peer or a new generation is an error, never a hang.
+
+use std::io::{Read, Write};
+use std::net::{Shutdown, SocketAddr, TcpListener, TcpStream};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::{Arc, Condvar, Mutex};
+use std::time::{Duration, Instant};
+
+use crate::LearnerError;
+use crate::reducer::GradientReducer;
+
+#[cfg(not(target_endian = "little"))]
+compile_error!("the ring's wire format sends f32 in the machine's byte order, which must be little-endian");
+
+/// Version of the peer wire format above.
+pub const WIRE_VERSION: u32 = 1;
+const MAGIC: &[u8; 4] = b"NTRG";
+
+/// FNV-1a of a token (what the handshake carries).
+pub fn token_hash(token: &str) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in token.bytes() {
+        h ^= u64::from(b);
+        h = h.wrapping_mul(0x0100_0000_01b3);
+    }
+    h
+}
+
+/// How a ring is formed and run.
+#[derive(Debug, Clone)]
+pub struct RingOptions {
+    /// Limit on forming the ring (connect + accept + handshakes).
+    pub connect_timeout: Duration,
+    /// Limit on every single read and write.
+    pub io_timeout: Duration,
+    /// Floats per chunk (the pipelining grain).
+    pub chunk_floats: usize,
+}
+
+impl Default for RingOptions {
+    fn default() -> Self {
+        RingOptions { connect_timeout: Duration::from_secs(30), io_timeout: Duration::from_secs(120), chunk_floats: 1 << 18 }
+    }
+}
+
+/// Where this rank sits in the ring.
+#[derive(Debug, Clone)]
+pub struct RingPlace {
+    pub rank: usize,
+    pub world: usize,
+    pub generation: u64,
+    /// Address of rank `rank + 1` (unused when `world == 1`).
+    pub next: Option<SocketAddr>,
+    pub token: String,
+}
+
+/// Shuts a ring's sockets from another thread (a new generation, a stop).
+#[derive(Debug, Clone, Default)]
+pub struct RingAbort {
+    streams: Arc<Mutex<Vec<TcpStream>>>,
+    aborted: Arc<AtomicBool>,
+}
+
+impl RingAbort {
+    pub fn abort(&self) {
+        self.aborted.store(true, Ordering::SeqCst);
+        if let Ok(v) = self.streams.lock() {
+            for s in v.iter() {
+                let _ = s.shutdown(Shutdown::Both);
+            }
+        }
+    }
+    pub fn is_aborted(&self) -> bool {
+        self.aborted.load(Ordering::SeqCst)
+    }
+    fn register(&self, s: &TcpStream) {
+        if let (Ok(c), Ok(mut v)) = (s.try_clone(), self.streams.lock()) {
+            if self.is_aborted() {
+                let _ = c.shutdown(Shutdown::Both);
+            }
+            v.push(c);
+        }
+    }
+}
+
+/// One formed ring.
+#[derive(Debug)]
+pub struct Ring {
+    rank: usize,
+    world: usize,
+    to_next: Option<TcpStream>,
+    from_prev: Option<TcpStream>,
+    opts: RingOptions,
+    abort: RingAbort,
+    seq: u32,
+    /// Bytes sent by this rank so far (for benchmarks).
+    pub bytes_sent: u64,
+}
+
+fn err(msg: impl Into<String>) -> LearnerError {
+    LearnerError::Reduce(msg.into())
+}
+
+fn io_err(what: &str, e: std::io::Error) -> LearnerError {
+    err(format!("{what}: {e}"))
+}
+
+impl Ring {
+    /// Form the ring: connect to the next rank and accept the previous one on
+    /// `listener`. Connections of other generations or with a wrong token are refused.
+    pub fn form(listener: &TcpListener, place: &RingPlace, opts: &RingOptions, abort: RingAbort) -> Result<Ring, LearnerError> {
+        let (rank, world) = (place.rank, place.world);
+        if world == 0 || rank >= world {
+            return Err(err(format!("rank {rank} outside a world of {world}")));
+        }
+        let mut ring = Ring { rank, world, to_next: None, from_prev: None, opts: opts.clone(), abort: abort.clone(), seq: 0, bytes_sent: 0 };
+        if world == 1 {
+            return Ok(ring);
+        }
+        let next = place.next.ok_or_else(|| err("no address for the next rank"))?;
+        let deadline = Instant::now() + opts.connect_timeout;
+        let th = token_hash(&place.token);
+        let prev_rank = (rank + world - 1) % world;
+        let (out, inp) = std::thread::scope(|s| {
+            let conn = s.spawn(|| connect_next(next, place.generation, th, rank as u32, deadline, &abort));
+            let acc = accept_prev(listener, place.generation, th, prev_rank as u32, deadline, &abort);
+            let conn = conn.join().unwrap_or_else(|_| Err(err("the connecting thread panicked")));
+            (conn, acc)
+        });
+        let (out, inp) = (out?, inp?);
+        for s in [&out, &inp] {
+            s.set_read_timeout(Some(opts.io_timeout)).map_err(|e| io_err("socket option", e))?;
+            s.set_write_timeout(Some(opts.io_timeout)).map_err(|e| io_err("socket option", e))?;
+            let _ = s.set_nodelay(true);
+            abort.register(s);
+        }
+        ring.to_next = Some(out);
+        ring.from_prev = Some(inp);
+        Ok(ring)
+    }
+
+    pub fn rank(&self) -> usize {
+        self.rank
+    }
+    pub fn world(&self) -> usize {
+        self.world
+    }
+    pub fn abort_handle(&self) -> RingAbort {
+        self.abort.clone()
+    }
+
+    fn check_abort(&self) -> Result<(), LearnerError> {
+        if self.abort.is_aborted() { Err(err("aborted (a new generation or a stop)")) } else { Ok(()) }
+    }
+
+    /// Sum `buf` over all ranks in place (bit-identical result on every rank).
+    pub fn all_reduce_sum(&mut self, buf: &mut [f32]) -> Result<(), LearnerError> {
+        self.check_abort()?;
+        let n = self.world;
+        if n == 1 {
+            return Ok(());
+        }
+        let (Some(out), Some(inp)) = (self.to_next.as_ref(), self.from_prev.as_ref()) else { return Err(err("ring not formed")) };
+        let len = buf.len();
+        let per_seg = len.div_ceil(n);
+        let m = per_seg.div_ceil(self.opts.chunk_floats.max(1)).max(1);
+        let total = n * m;
+        let bounds: Vec<usize> = (0..=total).map(|c| c * len / total).collect();
+        let mut chunks: Vec<Mutex<&mut [f32]>> = Vec::with_capacity(total);
+        let mut rest = buf;
+        for c in 0..total {
+            let (a, b) = std::mem::take(&mut rest).split_at_mut(bounds[c + 1] - bounds[c]);
+            chunks.push(Mutex::new(a));
+            rest = b;
+        }
+        let steps = 2 * (n - 1);
+        let items = steps * m;
+        let r = self.rank;
+        // Segment sent / received at step s.
+        let send_seg = |s: usize| if s < n - 1 { (r + n - s) % n } else { (r + 1 + n - (s - (n - 1))) % n };
+        let recv_seg = |s: usize| if s < n - 1 { (r + 2 * n - s - 1) % n } else { (r + n - (s - (n - 1))) % n };
+        let progress = (Mutex::new(0usize), Condvar::new());
+        let failed = AtomicBool::new(false);
+        let base = self.seq;
+        let sent = AtomicUsize::new(0);
+        let result = std::thread::scope(|scope| {
+            let sender = scope.spawn(|| -> Result<(), LearnerError> {
+                let mut w = out;
+                for i in 0..items {
+                    let (s, c) = (i / m, i % m);
+                    if s > 0 {
+                        // The segment sent at step s is the one received at step s − 1.
+                        let (lock, cv) = &progress;
+                        let mut done = lock.lock().map_err(|_| err("poisoned"))?;
+                        while *done <= i - m {
+                            if failed.load(Ordering::SeqCst) {
+                                return Err(err("receiver failed"));
+                            }
+                            done = cv.wait_timeout(done, Duration::from_millis(200)).map_err(|_| err("poisoned"))?.0;
+                        }
+                    }
+                    let chunk = chunks[send_seg(s) * m + c].lock().map_err(|_| err("poisoned"))?;
+                    let bytes: &[u8] = bytemuck::cast_slice(&chunk[..]);
+                    let mut head = [0u8; 8];
+                    head[..4].copy_from_slice(&base.wrapping_add(i as u32).to_le_bytes());
+                    head[4..].copy_from_slice(&(bytes.len() as u32).to_le_bytes());
+                    w.write_all(&head).and_then(|_| w.write_all(bytes)).map_err(|e| io_err("sending to the next rank", e))?;
+                    sent.fetch_add(8 + bytes.len(), Ordering::Relaxed);
+                }
+                w.flush().map_err(|e| io_err("sending to the next rank", e))
+            });
+            let recv = (|| -> Result<(), LearnerError> {
+                let mut rd = inp;
+                let mut tmp: Vec<f32> = Vec::new();
+                for i in 0..items {
+                    let (s, c) = (i / m, i % m);
+                    let mut head = [0u8; 8];
+                    rd.read_exact(&mut head).map_err(|e| io_err("receiving from the previous rank", e))?;
+                    let seq = u32::from_le_bytes([head[0], head[1], head[2], head[3]]);
+                    let nbytes = u32::from_le_bytes([head[4], head[5], head[6], head[7]]) as usize;
+                    let idx = recv_seg(s) * m + c;
+                    let want = (bounds[idx + 1] - bounds[idx]) * 4;
+                    if seq != base.wrapping_add(i as u32) || nbytes != want {
+                        return Err(err(format!("previous rank sent frame {seq} of {nbytes} bytes, expected frame {} of {want} bytes (different gradient layouts?)", base.wrapping_add(i as u32))));
+                    }
+                    tmp.resize(want / 4, 0.0);
+                    rd.read_exact(bytemuck::cast_slice_mut(&mut tmp[..])).map_err(|e| io_err("receiving from the previous rank", e))?;
+                    {
+                        let mut chunk = chunks[idx].lock().map_err(|_| err("poisoned"))?;
+                        if s < n - 1 {
+                            for (d, x) in chunk.iter_mut().zip(&tmp) {
+                                *d += *x;
+                            }
+                        } else {
+                            chunk.copy_from_slice(&tmp);
+                        }
+                    }
+                    let (lock, cv) = &progress;
+                    *lock.lock().map_err(|_| err("poisoned"))? = i + 1;
+                    cv.notify_all();
+                }
+                Ok(())
+            })();
+            if recv.is_err() {
+                failed.store(true, Ordering::SeqCst);
+                progress.1.notify_all();
+                let _ = out.shutdown(Shutdown::Both);
+            }
+            let send = sender.join().unwrap_or_else(|_| Err(err("the sending thread panicked")));
+            if send.is_err() {
+                let _ = inp.shutdown(Shutdown::Both);
+            }
+            recv.and(send)
+        });
+        self.seq = base.wrapping_add(items as u32);
+        self.bytes_sent += sent.load(Ordering::Relaxed) as u64;
+        if result.is_err() {
+            self.check_abort()?;
+        }
+        result
+    }
+
+    /// Every rank's `mine` (same length everywhere), in rank order: a small
+    /// all-gather for counters and weights (`n − 1` ring steps).
+    pub fn all_gather(&mut self, mine: &[f64]) -> Result<Vec<Vec<f64>>, LearnerError> {
+        self.check_abort()?;
+        let n = self.world;
+        let mut all = vec![Vec::new(); n];
+        all[self.rank] = mine.to_vec();
+        if n == 1 {
+            return Ok(all);
+        }
+        let (Some(out), Some(inp)) = (self.to_next.as_mut(), self.from_prev.as_mut()) else { return Err(err("ring not formed")) };
+        let r = self.rank;
+        let want = mine.len() * 8;
+        for s in 0..n - 1 {
+            let send_rank = (r + n - s) % n;
+            let recv_rank = (r + 2 * n - s - 1) % n;
+            let mut frame = Vec::with_capacity(8 + want);
+            frame.extend_from_slice(&self.seq.to_le_bytes());
+            frame.extend_from_slice(&(want as u32).to_le_bytes());
+            for v in &all[send_rank] {
+                frame.extend_from_slice(&v.to_le_bytes());
+            }
+            out.write_all(&frame).map_err(|e| io_err("sending to the next rank", e))?;
+            self.bytes_sent += frame.len() as u64;
+            let mut head = [0u8; 8];
+            inp.read_exact(&mut head).map_err(|e| io_err("receiving from the previous rank", e))?;
+            let seq = u32::from_le_bytes([head[0], head[1], head[2], head[3]]);
+            let nbytes = u32::from_le_bytes([head[4], head[5], head[6], head[7]]) as usize;
+            if seq != self.seq || nbytes != want {
+                return Err(err(format!("previous rank sent frame {seq} of {nbytes} bytes, expected frame {} of {want} bytes", self.seq)));
+            }
+            let mut body = vec![0u8; want];
+            inp.read_exact(&mut body).map_err(|e| io_err("receiving from the previous rank", e))?;
+            all[recv_rank] = body.chunks_exact(8).map(|b| f64::from_le_bytes(b.try_into().unwrap_or([0; 8]))).collect();
+            self.seq = self.seq.wrapping_add(1);
+        }
+        Ok(all)
+    }
+
+    /// Rank 0's `data` on every rank (passed down the ring in 1 MiB pieces,
+    /// each forwarded as soon as it arrives).
+    pub fn broadcast(&mut self, data: Option<Vec<u8>>) -> Result<Vec<u8>, LearnerError> {
+        self.check_abort()?;
+        let n = self.world;
+        if n == 1 {
+            return data.ok_or_else(|| err("rank 0 has nothing to broadcast"));
+        }
+        let (Some(out), Some(inp)) = (self.to_next.as_mut(), self.from_prev.as_mut()) else { return Err(err("ring not formed")) };
+        let last = self.rank == n - 1;
+        const PIECE: usize = 1 << 20;
+        if self.rank == 0 {
+            let data = data.ok_or_else(|| err("rank 0 has nothing to broadcast"))?;
+            out.write_all(&(data.len() as u64).to_le_bytes()).map_err(|e| io_err("sending to the next rank", e))?;
+            for p in data.chunks(PIECE) {
+                out.write_all(p).map_err(|e| io_err("sending to the next rank", e))?;
+            }
+            self.bytes_sent += data.len() as u64 + 8;
+            return Ok(data);
+        }
+        let mut len = [0u8; 8];
+        inp.read_exact(&mut len).map_err(|e| io_err("receiving from the previous rank", e))?;
+        let len = u64::from_le_bytes(len) as usize;
+        if len > (8usize << 30) {
+            return Err(err(format!("broadcast of {len} bytes is over the 8 GiB limit")));
+        }
+        if !last {
+            out.write_all(&(len as u64).to_le_bytes()).map_err(|e| io_err("sending to the next rank", e))?;
+        }
+        let mut data = vec![0u8; len];
+        for p in data.chunks_mut(PIECE) {
+            inp.read_exact(p).map_err(|e| io_err("receiving from the previous rank", e))?;
+            if !last {
+                out.write_all(p).map_err(|e| io_err("sending to the next rank", e))?;
+            }
+        }
+        if !last {
+            self.bytes_sent += len as u64 + 8;
+        }
+        Ok(data)
+    }
+}
+
+fn connect_next(next: SocketAddr, generation: u64, th: u64, rank: u32, deadline: Instant, abort: &RingAbort) -> Result<TcpStream, LearnerError> {
+    let mut last_err = String::from("no attempt");
+    while Instant::now() < deadline {
+        if abort.is_aborted() {
+            return Err(err("aborted while forming the ring"));
+        }
+        match TcpStream::connect_timeout(&next, Duration::from_secs(2)) {
+            Ok(mut s) => {
+                let _ = s.set_read_timeout(Some(Duration::from_secs(5)));
+                let mut hello = Vec::with_capacity(28);
+                hello.extend_from_slice(MAGIC);
+                hello.extend_from_slice(&WIRE_VERSION.to_le_bytes());
+                hello.extend_from_slice(&generation.to_le_bytes());
+                hello.extend_from_slice(&th.to_le_bytes());
+                hello.extend_from_slice(&rank.to_le_bytes());
+                let mut ack = [0u8; 1];
+                match s.write_all(&hello).and_then(|_| s.read_exact(&mut ack)) {
+                    Ok(()) if ack[0] == 1 => return Ok(s),
+                    Ok(()) => return Err(err(format!("the next rank at {next} refused the handshake (generation {generation}; a different token or wire version?)"))),
+                    Err(e) => last_err = e.to_string(),
+                }
+            }
+            Err(e) => last_err = e.to_string(),
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    Err(err(format!("could not connect to the next rank at {next}: {last_err}")))
+}
+
+fn accept_prev(listener: &TcpListener, generation: u64, th: u64, prev: u32, deadline: Instant, abort: &RingAbort) -> Result<TcpStream, LearnerError> {
+    listener.set_nonblocking(true).map_err(|e| io_err("listener", e))?;
+    let res = (|| {
+        while Instant::now() < deadline {
+            if abort.is_aborted() {
+                return Err(err("aborted while forming the ring"));
+            }
+            match listener.accept() {
+                Ok((mut s, _)) => {
+                    let _ = s.set_nonblocking(false);
+                    let _ = s.set_read_timeout(Some(Duration::from_secs(5)));
+                    let mut hello = [0u8; 28];
+                    if s.read_exact(&mut hello).is_err() {
+                        continue;
+                    }
+                    let u32_at = |i: usize| u32::from_le_bytes([hello[i], hello[i + 1], hello[i + 2], hello[i + 3]]);
+                    let u64_at = |i: usize| u64::from_le_bytes(hello[i..i + 8].try_into().unwrap_or([0; 8]));
+                    let ok = &hello[..4] == MAGIC && u32_at(4) == WIRE_VERSION && u64_at(8) == generation && u64_at(16) == th && u32_at(24) == prev;
+                    let _ = s.write_all(&[u8::from(ok)]);
+                    if ok {
+                        return Ok(s);
+                    }
+                    if &hello[..4] == MAGIC && u64_at(16) != th {
+                        tracing::warn!("ring: refused a connection with a wrong token");
+                    }
+                }
+                Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => std::thread::sleep(Duration::from_millis(5)),
+                Err(e) => return Err(io_err("accepting the previous rank", e)),
+            }
+        }
+        Err(err(format!("rank {prev} did not connect in time")))
+    })();
+    let _ = listener.set_nonblocking(false);
+    res
+}
+
+impl GradientReducer for Ring {
+    fn world_size(&self) -> usize {
+        self.world
+    }
+
+    /// Weighted mean: `Σ wᵢ gᵢ / Σ wᵢ`. The weights go round first (an
+    /// all-gather, summed in rank order), then `gᵢ · wᵢ / W` is summed.
+    fn all_reduce_mean(&mut self, flat: &mut [f32], weight: f32) -> Result<f32, LearnerError> {
+        if self.world == 1 {
+            return Ok(weight);
+        }
+        let w = self.all_gather(&[f64::from(weight)])?;
+        let total: f64 = w.iter().map(|v| v.first().copied().unwrap_or(0.0)).sum();
+        if total <= 0.0 {
+            flat.iter_mut().for_each(|x| *x = 0.0);
+            return Ok(0.0);
+        }
+        let scale = (f64::from(weight) / total) as f32;
+        flat.iter_mut().for_each(|x| *x *= scale);
+        self.all_reduce_sum(flat)?;
+        Ok(total as f32)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn rings(n: usize, opts: &RingOptions) -> Vec<std::thread::JoinHandle<Ring>> {
+        let listeners: Vec<TcpListener> = (0..n).map(|_| TcpListener::bind("127.0.0.1:0").expect("bind")).collect();
+        let addrs: Vec<SocketAddr> = listeners.iter().map(|l| l.local_addr().expect("addr")).collect();
+        listeners
+            .into_iter()
+            .enumerate()
+            .map(|(r, l)| {
+                let place = RingPlace { rank: r, world: n, generation: 7, next: Some(addrs[(r + 1) % n]), token: "t".into() };
+                let o = opts.clone();
+                std::thread::spawn(move || Ring::form(&l, &place, &o, RingAbort::default()).expect("form"))
+            })
+            .collect()
+    }
+
+    #[test]
+    fn sums_are_exact_and_identical() {
+        for n in [2usize, 3, 4] {
+            for len in [1usize, 5, 1000, 100_003] {
+                let opts = RingOptions { chunk_floats: 777, ..Default::default() };
+                let hs = rings(n, &opts);
+                let outs: Vec<Vec<f32>> = hs
+                    .into_iter()
+                    .enumerate()
+                    .map(|(r, h)| {
+                        std::thread::spawn(move || {
+                            let mut ring = h.join().expect("ring");
+                            let mut v: Vec<f32> = (0..len).map(|i| (i * (r + 1)) as f32 * 0.5).collect();
+                            ring.all_reduce_sum(&mut v).expect("reduce");
+                            let g = ring.all_gather(&[r as f64, 2.0]).expect("gather");
+                            assert_eq!(g.len(), n);
+                            for (k, x) in g.iter().enumerate() {
+                                assert_eq!(x, &vec![k as f64, 2.0]);
+                            }
+                            let b = ring.broadcast((r == 0).then(|| vec![9u8; 3_000_000])).expect("broadcast");
+                            assert_eq!(b.len(), 3_000_000);
+                            assert!(b.iter().all(|&x| x == 9));
+                            // A second reduce on the same ring (sequence numbers continue).
+                            ring.all_reduce_sum(&mut v).expect("reduce 2");
+                            v
+                        })
+                    })
+                    .collect::<Vec<_>>()
+                    .into_iter()
+                    .map(|h| h.join().expect("rank"))
+                    .collect();
+                let tri: f32 = (1..=n).sum::<usize>() as f32;
+                for i in [0, len / 2, len - 1] {
+                    assert_eq!(outs[0][i], i as f32 * 0.5 * tri * n as f32, "n {n} len {len} i {i}");
+                }
+                for o in &outs[1..] {
+                    assert_eq!(o, &outs[0], "bit-identical on every rank");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn weighted_mean_and_zero_weight() {
+        let hs = rings(2, &RingOptions::default());
+        let outs: Vec<(Vec<f32>, f32)> = hs
+            .into_iter()
+            .enumerate()
+            .map(|(r, h)| {
+                std::thread::spawn(move || {
+                    let mut ring = h.join().expect("ring");
+                    let mut v = vec![if r == 0 { 1.0f32 } else { 4.0 }; 10];
+                    let w = ring.all_reduce_mean(&mut v, if r == 0 { 3.0 } else { 1.0 }).expect("mean");
+                    let mut z = vec![5.0f32; 4];
+                    let wz = ring.all_reduce_mean(&mut z, 0.0).expect("zero");
+                    assert_eq!((wz, z), (0.0, vec![0.0; 4]));
+                    (v, w)
+                })
+            })
+            .collect::<Vec<_>>()
+            .into_iter()
+            .map(|h| h.join().expect("rank"))
+            .collect();
+        for (v, w) in &outs {
+            assert_eq!(*w, 4.0);
+            assert!(v.iter().all(|&x| (x - 1.75).abs() < 1e-6), "{v:?}");
+        }
+    }
+
+    #[test]
+    fn a_dead_peer_is_an_error_not_a_hang() {
+        let opts = RingOptions { io_timeout: Duration::from_secs(5), ..Default::default() };
+        let mut hs = rings(3, &opts);
+        let dead = hs.pop().expect("rank 2").join().expect("ring");
+        drop(dead); // its sockets close
+        let t0 = Instant::now();
+        for h in hs {
+            let mut ring = h.join().expect("ring");
+            let mut v = vec![1.0f32; 1000];
+            let e = ring.all_reduce_sum(&mut v).expect_err("peer gone");
+            assert!(e.to_string().contains("rank"), "{e}");
+        }
+        assert!(t0.elapsed() < Duration::from_secs(4), "closed sockets fail at once");
+    }
+
+    #[test]
+    fn wrong_token_or_generation_is_refused() {
+        let a = TcpListener::bind("127.0.0.1:0").expect("bind");
+        let b = TcpListener::bind("127.0.0.1:0").expect("bind");
+        let (aa, ba) = (a.local_addr().expect("a"), b.local_addr().expect("b"));
+        let opts = RingOptions { connect_timeout: Duration::from_secs(2), ..Default::default() };
+        let o2 = opts.clone();
+        let h = std::thread::spawn(move || Ring::form(&a, &RingPlace { rank: 0, world: 2, generation: 1, next: Some(ba), token: "right".into() }, &o2, RingAbort::default()));
+        let r1 = Ring::form(&b, &RingPlace { rank: 1, world: 2, generation: 1, next: Some(aa), token: "wrong".into() }, &opts, RingAbort::default());
+        let r0 = h.join().expect("rank 0");
+        assert!(r0.is_err() && r1.is_err());
+        let msg = format!("{} / {}", r0.expect_err("r0"), r1.expect_err("r1"));
+        assert!(msg.contains("refused"), "{msg}");
+    }
+
+    #[test]
+    fn abort_unblocks_a_waiting_rank() {
+        let opts = RingOptions { io_timeout: Duration::from_secs(60), ..Default::default() };
+        let mut hs = rings(2, &opts).into_iter();
+        let mut r0 = hs.next().expect("r0").join().expect("ring");
+        let _r1 = hs.next().expect("r1").join().expect("ring"); // alive, but never takes part
+        let ab = r0.abort_handle();
+        let t = std::thread::spawn(move || {
+            std::thread::sleep(Duration::from_millis(100));
+            ab.abort();
+        });
+        let t0 = Instant::now();
+        let mut v = vec![0.0f32; 10];
+        // Only the abort ends the wait.
+        let e = r0.all_reduce_sum(&mut v).expect_err("aborted");
+        assert!(e.to_string().contains("aborted"), "{e}");
+        assert!(t0.elapsed() < Duration::from_secs(10));
+        t.join().expect("abort thread");
+    }
+}
