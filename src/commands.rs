@@ -35,6 +35,10 @@ pub struct EvalArgs {
     /// Also write the per-episode records as JSON to this file.
     #[arg(long)]
     records: Option<PathBuf>,
+    /// Checkpoint agents: deal the episodes to this many worker processes through a coordinator
+    /// (the same records as one process).
+    #[arg(long)]
+    workers: Option<usize>,
 }
 
 fn load_episodes(cfg: &AppConfig, assets: &AssetCache, spec: &str) -> Result<Dataset> {
@@ -100,7 +104,11 @@ pub fn eval(cfg: &AppConfig, a: EvalArgs) -> Result<()> {
                 let viz = a.viz.as_ref().map(|d| d.join(bl.name()));
                 evaluate(&assets, &data, &|| bl.make(), viz.as_deref(), &|| b.inc(1))?
             }
-            AgentSpec::Checkpoint(p) => crate::train::eval_checkpoint(p, &data, a.greedy, &|| b.inc(1))?,
+            AgentSpec::Checkpoint(p) => match a.workers {
+                Some(n) if n >= 1 => crate::cluster::eval_local(p, &data, a.greedy, n)?,
+                Some(_) => bail!("--workers must be >= 1"),
+                None => crate::train::eval_checkpoint(p, &data, a.greedy, &|| b.inc(1))?,
+            },
         };
         b.finish_and_clear();
         all_records.insert(name.clone(), serde_json::to_value(&recs)?);
@@ -372,6 +380,30 @@ pub enum BenchCmd {
         #[arg(long)]
         json: bool,
     },
+    /// Ring all-reduce throughput between real processes on loopback.
+    Allreduce {
+        #[arg(long, default_value_t = 2)]
+        workers: usize,
+        #[arg(long, default_value_t = 16_000_000)]
+        floats: usize,
+        /// Timed all-reduces (the median is reported).
+        #[arg(long, default_value_t = 20)]
+        iters: usize,
+        #[arg(long)]
+        json: bool,
+    },
+    /// One peer of `bench allreduce` (started by it).
+    #[command(hide = true)]
+    AllreducePeer {
+        #[arg(long)]
+        rank: usize,
+        #[arg(long)]
+        world: usize,
+        #[arg(long)]
+        floats: usize,
+        #[arg(long)]
+        iters: usize,
+    },
     /// RVO2's Circle example through our ORCA.
     OrcaCircle {
         #[arg(long, default_value_t = 250)]
@@ -385,6 +417,8 @@ pub enum BenchCmd {
 
 pub fn bench(cfg: &AppConfig, c: BenchCmd) -> Result<()> {
     match c {
+        BenchCmd::Allreduce { workers, floats, iters, json } => crate::cluster::bench_allreduce(workers, floats, iters, json),
+        BenchCmd::AllreducePeer { rank, world, floats, iters } => crate::cluster::bench_allreduce_peer(rank, world, floats, iters),
         BenchCmd::Env { threads, humans, envs, steps, repeats, json } => {
             if threads == 0 || steps == 0 || repeats == 0 {
                 bail!("--threads, --steps and --repeats must be >= 1");

@@ -1,6 +1,7 @@
 //! `navthinker`: the command-line front end. Parses arguments and calls the
 //! libraries; all behaviour lives in the crates.
 
+mod cluster;
 mod commands;
 mod config;
 mod plot;
@@ -36,6 +37,10 @@ enum Command {
     Render(commands::RenderArgs),
     /// Train a policy (and world model): encoder pre-training, world model, PPO; MCAP metrics and checkpoints.
     Train(train::TrainArgs),
+    /// Serve a job's coordinator: membership, generations, scene shards, rollout counts, metrics, checkpoints.
+    Coordinator(cluster::CoordinatorArgs),
+    /// Join a coordinator's job as a rollout worker.
+    Worker(cluster::WorkerArgs),
     /// Learning curves of runs as a PNG.
     Plot(plot::PlotArgs),
     /// Throughput benchmarks.
@@ -45,13 +50,15 @@ enum Command {
 
 fn main() -> ExitCode {
     tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()))
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn,navthinker_coordinator=info".into()))
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
     let cmd = match cli.command {
         Command::Train(a) => return finish(train::run(&cli.config, a)),
         Command::Plot(a) => return finish(plot::run(a)),
+        Command::Coordinator(a) => return finish(cluster::coordinator(&cli.config, a)),
+        Command::Worker(a) => return finish(cluster::worker(a)),
         other => other,
     };
     let result = config::AppConfig::load(&cli.config).and_then(|cfg| match cmd {
@@ -60,7 +67,7 @@ fn main() -> ExitCode {
         Command::Scene(c) => commands::scene(&cfg, c),
         Command::Render(a) => commands::render(&cfg, a),
         Command::Bench(c) => commands::bench(&cfg, c),
-        Command::Train(_) | Command::Plot(_) => Ok(()), // returned above
+        Command::Train(_) | Command::Plot(_) | Command::Coordinator(_) | Command::Worker(_) => Ok(()), // returned above
     });
     finish(result)
 }

@@ -30,9 +30,21 @@ pub struct TrainArgs {
     /// Print the outcome as one JSON object.
     #[arg(long)]
     json: bool,
+    /// Workers launched with the coordinator on loopback (overrides train.cluster.workers).
+    #[arg(long, conflicts_with = "in_process")]
+    workers: Option<usize>,
+    /// Train in this process, without coordinator or workers.
+    #[arg(long)]
+    in_process: bool,
+    /// Test knob: the last worker's environment steps take this many times as long.
+    #[arg(long, hide = true, conflicts_with = "in_process")]
+    slow_worker: Option<f32>,
 }
 
 pub fn run(files: &[PathBuf], a: TrainArgs) -> Result<()> {
+    if !a.in_process {
+        return crate::cluster::train_local(files, a.run_dir.as_deref(), a.updates, a.resume.as_deref(), a.workers, a.json, a.slow_worker);
+    }
     let (mut cfg, run_dir, resume) = match &a.resume {
         Some(dir) => {
             if !files.is_empty() {

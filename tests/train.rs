@@ -1,4 +1,4 @@
-//! `navthinker train` end to end on `configs/smoke.toml`: every stage of
+//! `navthinker train --in-process` (one process) end to end on `configs/smoke.toml`: every stage of
 //! every method, MCAP metrics and checkpoints, resume with exact counters,
 //! a corrupt checkpoint skipped, SIGTERM → checkpoint + exit 0, and
 //! `navthinker eval --agent checkpoint:PATH`.
@@ -67,7 +67,7 @@ fn navthinker_smoke_run_resume_and_eval() {
     let d = dir("navthinker");
     let rd = d.0.join("run");
     let rds = rd.to_str().unwrap();
-    let o = json_out(&run(&["train", "--config", "configs/smoke.toml", "--run-dir", rds, "--json"]));
+    let o = json_out(&run(&["train", "--in-process", "--config", "configs/smoke.toml", "--run-dir", rds, "--json"]));
     assert_eq!(o["updates"], 3);
     assert_eq!(o["env_steps"], 48, "3 updates × 8 steps × 2 robots");
     assert_eq!(checkpoints(&rd), vec!["ckpt-2.mcap", "ckpt-3.mcap"]);
@@ -98,7 +98,7 @@ fn navthinker_smoke_run_resume_and_eval() {
     assert!(m.contains_key("/images/depth"));
 
     // Resume: exact counters, metrics continue without duplicates.
-    let o = json_out(&run(&["train", "--resume", rds, "--updates", "5", "--json"]));
+    let o = json_out(&run(&["train", "--in-process", "--resume", rds, "--updates", "5", "--json"]));
     assert_eq!(o["updates"], 5);
     assert_eq!(o["env_steps"], 80);
     assert_eq!(checkpoints(&rd), vec!["ckpt-4.mcap", "ckpt-5.mcap"]);
@@ -112,7 +112,7 @@ fn navthinker_smoke_run_resume_and_eval() {
     let mid = b.len() / 2;
     b[mid] ^= 0x5a;
     std::fs::write(&newest, &b).unwrap();
-    let o = run(&["train", "--resume", rds, "--updates", "6", "--json"]);
+    let o = run(&["train", "--in-process", "--resume", rds, "--updates", "6", "--json"]);
     assert!(String::from_utf8_lossy(&o.stderr).contains("ckpt-5"), "{}", String::from_utf8_lossy(&o.stderr));
     assert_eq!(json_out(&o)["env_steps"], 96, "continued from update 4: 64 + 2 × 16");
 
@@ -141,7 +141,7 @@ fn navthinker_smoke_run_resume_and_eval() {
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("no_such_field"));
 
     // An existing run is not overwritten by a fresh start.
-    let o = bin().args(["train", "--config", "configs/smoke.toml", "--run-dir", rds]).output().unwrap();
+    let o = bin().args(["train", "--in-process", "--config", "configs/smoke.toml", "--run-dir", rds]).output().unwrap();
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("--resume"));
 }
@@ -152,7 +152,7 @@ fn the_other_methods_train_end_to_end() {
         let d = dir(m);
         let rd = d.0.join("run");
         let method = format!("configs/methods/{m}.toml");
-        let o = json_out(&run(&["train", "--config", "configs/smoke.toml", "--config", &method, "--run-dir", rd.to_str().unwrap(), "--updates", "2", "--json"]));
+        let o = json_out(&run(&["train", "--in-process", "--config", "configs/smoke.toml", "--config", &method, "--run-dir", rd.to_str().unwrap(), "--updates", "2", "--json"]));
         assert_eq!(o["method"], m);
         assert_eq!(o["updates"], 2);
         let mm = metrics(&rd.join("metrics.mcap"));
@@ -175,7 +175,7 @@ fn multi_robot_episodes_train_and_report_team_metrics() {
     let d = dir("multi");
     let rd = d.0.join("run");
     let o = bin()
-        .args(["train", "--config", "configs/smoke.toml", "--run-dir", rd.to_str().unwrap(), "--updates", "1", "--json"])
+        .args(["train", "--in-process", "--config", "configs/smoke.toml", "--run-dir", rd.to_str().unwrap(), "--updates", "1", "--json"])
         .env("NAVTHINKER__TRAIN__EPISODES__TRAIN", "default:hm3d-like/train-multi")
         .env("NAVTHINKER__TRAIN__EPISODES__VAL", "default:hm3d-like/val-multi")
         .output()
@@ -192,7 +192,7 @@ fn sigterm_writes_a_checkpoint_and_exits_zero() {
     let d = dir("sigterm");
     let rd = d.0.join("run");
     let mut child = bin()
-        .args(["train", "--config", "configs/smoke.toml", "--config", "configs/methods/ppo.toml", "--run-dir", rd.to_str().unwrap(), "--updates", "100000"])
+        .args(["train", "--in-process", "--config", "configs/smoke.toml", "--config", "configs/methods/ppo.toml", "--run-dir", rd.to_str().unwrap(), "--updates", "100000"])
         .env("RUST_LOG", "navthinker_learner=info")
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
@@ -213,6 +213,6 @@ fn sigterm_writes_a_checkpoint_and_exits_zero() {
     let cks = checkpoints(&rd);
     assert!(!cks.is_empty() && !cks.iter().any(|c| c.ends_with(".tmp")), "{cks:?}");
     // The run resumes from it.
-    let o = json_out(&run(&["train", "--resume", rd.to_str().unwrap(), "--updates", "1", "--json"]));
+    let o = json_out(&run(&["train", "--in-process", "--resume", rd.to_str().unwrap(), "--updates", "1", "--json"]));
     assert!(o["updates"].as_u64().unwrap() >= 1);
 }

@@ -93,6 +93,7 @@ pub struct TrainConfig {
     pub checkpoint: CheckpointConfig,
     pub log: LogConfig,
     pub eval: EvalConfig,
+    pub cluster: ClusterConfig,
 }
 
 impl Default for TrainConfig {
@@ -112,6 +113,7 @@ impl Default for TrainConfig {
             traj_reward: TrajRewardConfig::default(),
             falcon: FalconConfig::default(),
             checkpoint: CheckpointConfig::default(),
+            cluster: ClusterConfig::default(),
             log: LogConfig::default(),
             eval: EvalConfig::default(),
         }
@@ -419,6 +421,31 @@ impl Default for CheckpointConfig {
     }
 }
 
+/// The coordinator and its workers (`navthinker train` runs them on loopback).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ClusterConfig {
+    /// Workers `navthinker train` launches (`--workers` overrides; each gets
+    /// the machine's cores divided among them as its threads).
+    pub workers: usize,
+    /// A worker without a heartbeat for this long is dead (a new generation starts without it).
+    pub heartbeat_timeout_s: f32,
+    /// How often workers send a heartbeat.
+    pub heartbeat_interval_ms: u32,
+    /// Limit on every receive of the ring all-reduce (the longest a peer may lag).
+    pub ring_timeout_s: f32,
+    /// Limit on forming the ring of a generation.
+    pub connect_timeout_s: f32,
+    /// How long a worker keeps trying to reach a lost coordinator.
+    pub reconnect_s: f32,
+}
+
+impl Default for ClusterConfig {
+    fn default() -> Self {
+        ClusterConfig { workers: 2, heartbeat_timeout_s: 10.0, heartbeat_interval_ms: 1000, ring_timeout_s: 300.0, connect_timeout_s: 20.0, reconnect_s: 120.0 }
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct LogConfig {
@@ -494,6 +521,12 @@ impl TrainConfig {
         check(self.falcon.aux_coef >= 0.0, "train.falcon.aux_coef", "must be >= 0")?;
         check(self.checkpoint.every >= 1, "train.checkpoint.every", "must be >= 1")?;
         check(self.checkpoint.keep >= 1, "train.checkpoint.keep", "must be >= 1")?;
+        let c = &self.cluster;
+        check(c.workers >= 1, "train.cluster.workers", "must be >= 1")?;
+        check(c.heartbeat_timeout_s > 0.0, "train.cluster.heartbeat_timeout_s", "must be > 0")?;
+        check(c.heartbeat_interval_ms >= 10, "train.cluster.heartbeat_interval_ms", "must be >= 10")?;
+        check(f64::from(c.heartbeat_interval_ms) / 1000.0 < f64::from(c.heartbeat_timeout_s), "train.cluster.heartbeat_interval_ms", "must be shorter than heartbeat_timeout_s")?;
+        check(c.ring_timeout_s > 0.0 && c.connect_timeout_s > 0.0 && c.reconnect_s > 0.0, "train.cluster", "timeouts must be > 0")?;
         check(!self.run_name.is_empty() && !self.run_name.contains(['/', '\\']), "train.run_name", "must be a non-empty name without slashes")?;
         Ok(())
     }

@@ -329,19 +329,23 @@ impl Ring {
         Ok(all)
     }
 
-    /// Rank 0's `data` on every rank (passed down the ring in 1 MiB pieces,
-    /// each forwarded as soon as it arrives).
-    pub fn broadcast(&mut self, data: Option<Vec<u8>>) -> Result<Vec<u8>, LearnerError> {
+    /// The `data` of rank `root` on every rank, passed down the ring from
+    /// `root` in 1 MiB pieces, each forwarded as soon as it arrives.
+    pub fn broadcast(&mut self, root: usize, data: Option<Vec<u8>>) -> Result<Vec<u8>, LearnerError> {
         self.check_abort()?;
         let n = self.world;
+        if root >= n {
+            return Err(err(format!("broadcast root {root} outside a world of {n}")));
+        }
         if n == 1 {
-            return data.ok_or_else(|| err("rank 0 has nothing to broadcast"));
+            return data.ok_or_else(|| err("the broadcast root has nothing to send"));
         }
         let (Some(out), Some(inp)) = (self.to_next.as_mut(), self.from_prev.as_mut()) else { return Err(err("ring not formed")) };
-        let last = self.rank == n - 1;
+        let pos = (self.rank + n - root) % n;
+        let last = pos == n - 1;
         const PIECE: usize = 1 << 20;
-        if self.rank == 0 {
-            let data = data.ok_or_else(|| err("rank 0 has nothing to broadcast"))?;
+        if pos == 0 {
+            let data = data.ok_or_else(|| err("the broadcast root has nothing to send"))?;
             out.write_all(&(data.len() as u64).to_le_bytes()).map_err(|e| io_err("sending to the next rank", e))?;
             for p in data.chunks(PIECE) {
                 out.write_all(p).map_err(|e| io_err("sending to the next rank", e))?;
@@ -498,7 +502,8 @@ mod tests {
                             for (k, x) in g.iter().enumerate() {
                                 assert_eq!(x, &vec![k as f64, 2.0]);
                             }
-                            let b = ring.broadcast((r == 0).then(|| vec![9u8; 3_000_000])).expect("broadcast");
+                            let root = n - 1;
+                            let b = ring.broadcast(root, (r == root).then(|| vec![9u8; 3_000_000])).expect("broadcast");
                             assert_eq!(b.len(), 3_000_000);
                             assert!(b.iter().all(|&x| x == 9));
                             // A second reduce on the same ring (sequence numbers continue).

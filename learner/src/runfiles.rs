@@ -152,22 +152,35 @@ pub fn checkpoint_path(dir: &Path, update: u64) -> PathBuf {
     dir.join(format!("ckpt-{update}.mcap"))
 }
 
+/// A checkpoint as the bytes of an MCAP file (what is written to disk, and
+/// what rank 0 sends down the ring when a generation starts).
+pub fn checkpoint_bytes(ck: &Checkpoint) -> Result<Vec<u8>, LearnerError> {
+    let what = Path::new("checkpoint");
+    let mut w = mcap::WriteOptions::new()
+        .compression(None)
+        .profile("")
+        .library(concat!("navthinker ", env!("CARGO_PKG_VERSION")))
+        .create(std::io::Cursor::new(Vec::new()))
+        .map_err(|e| mcap_err(what, e))?;
+    let t = now_ns();
+    for (name, data) in &ck.records {
+        let a = mcap::Attachment { log_time: t, create_time: t, name: name.clone(), media_type: "application/x-burnpack".into(), data: Cow::Borrowed(data) };
+        w.attach(&a).map_err(|e| mcap_err(what, e))?;
+    }
+    w.write_metadata(&mcap::records::Metadata { name: "resume".into(), metadata: ck.resume.clone() }).map_err(|e| mcap_err(what, e))?;
+    w.finish().map_err(|e| mcap_err(what, e))?;
+    Ok(w.into_inner().into_inner())
+}
+
 /// Write a checkpoint atomically and keep the newest `keep` of the directory.
 pub fn write_checkpoint(dir: &Path, update: u64, ck: &Checkpoint, keep: usize) -> Result<PathBuf, LearnerError> {
     std::fs::create_dir_all(dir).map_err(|e| LearnerError::io(dir, e))?;
     let path = checkpoint_path(dir, update);
     let tmp = dir.join(format!(".ckpt-{update}.mcap.tmp"));
+    let bytes = checkpoint_bytes(ck)?;
     {
-        let mut w = create_mcap(&tmp)?;
-        let t = now_ns();
-        for (name, data) in &ck.records {
-            let a = mcap::Attachment { log_time: t, create_time: t, name: name.clone(), media_type: "application/x-burnpack".into(), data: Cow::Borrowed(data) };
-            w.attach(&a).map_err(|e| mcap_err(&tmp, e))?;
-        }
-        w.write_metadata(&mcap::records::Metadata { name: "resume".into(), metadata: ck.resume.clone() }).map_err(|e| mcap_err(&tmp, e))?;
-        w.finish().map_err(|e| mcap_err(&tmp, e))?;
-        let bw = w.into_inner();
-        let f = bw.into_inner().map_err(|e| LearnerError::io(&tmp, e.into_error()))?;
+        let mut f = File::create(&tmp).map_err(|e| LearnerError::io(&tmp, e))?;
+        f.write_all(&bytes).map_err(|e| LearnerError::io(&tmp, e))?;
         f.sync_all().map_err(|e| LearnerError::io(&tmp, e))?;
     }
     std::fs::rename(&tmp, &path).map_err(|e| LearnerError::io(&path, e))?;
@@ -202,14 +215,19 @@ pub fn list_checkpoints(dir: &Path) -> Result<Vec<(u64, PathBuf)>, LearnerError>
 /// Read and check one checkpoint (attachment CRCs, the `resume` record).
 pub fn read_checkpoint(path: &Path) -> Result<Checkpoint, LearnerError> {
     let bytes = std::fs::read(path).map_err(|e| LearnerError::io(path, e))?;
-    let summary = mcap::Summary::read(&bytes).map_err(|e| mcap_err(path, e))?.ok_or_else(|| LearnerError::file(path, "MCAP file has no summary (not finished?)"))?;
+    parse_checkpoint(&bytes, path)
+}
+
+/// Parse and check checkpoint bytes; `path` names them in errors.
+pub fn parse_checkpoint(bytes: &[u8], path: &Path) -> Result<Checkpoint, LearnerError> {
+    let summary = mcap::Summary::read(bytes).map_err(|e| mcap_err(path, e))?.ok_or_else(|| LearnerError::file(path, "MCAP file has no summary (not finished?)"))?;
     let mut ck = Checkpoint::default();
     for idx in &summary.attachment_indexes {
-        let a = mcap::read::attachment(&bytes, idx).map_err(|e| mcap_err(path, format!("attachment `{}`: {e}", idx.name)))?;
+        let a = mcap::read::attachment(bytes, idx).map_err(|e| mcap_err(path, format!("attachment `{}`: {e}", idx.name)))?;
         ck.records.insert(a.name, a.data.into_owned());
     }
     let meta = summary.metadata_indexes.iter().find(|m| m.name == "resume").ok_or_else(|| LearnerError::file(path, "no `resume` metadata record"))?;
-    ck.resume = mcap::read::metadata(&bytes, meta).map_err(|e| mcap_err(path, e))?.metadata;
+    ck.resume = mcap::read::metadata(bytes, meta).map_err(|e| mcap_err(path, e))?.metadata;
     Ok(ck)
 }
 

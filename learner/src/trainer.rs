@@ -536,6 +536,10 @@ impl Learner {
         let net = self.net.clone();
         let (humans, horizon, side) = (self.spec.env.humans.max_count, self.spec.env.humans.future_steps, self.spec.env.depth.resolution);
         let ranks = reducer.world_size().max(1);
+        // The pre-training networks start from the same weights on every rank, whatever
+        // this process drew before (burn initializes parameters lazily, on first use).
+        self.device.seed(tc.seed ^ 0x5eed_0f_e4c0de);
+        self.inner.seed(tc.seed ^ 0x5eed_0f_e4c0de);
         on_stage("warm-up");
         let want = tc.world_model.warmup_steps.max(if tc.encoder.file.is_empty() { tc.encoder.frames } else { 0 });
         let warm = collect_warmup(&mut self.venv, want.div_ceil(ranks), tc.encoder.astar_noise, &mut self.rng, humans, horizon)?;

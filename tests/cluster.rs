@@ -1,0 +1,270 @@
+//! The cluster with real processes on loopback (`configs/smoke.toml`): a
+//! coordinator and workers training with identical parameters on every rank
+//! after every update; a worker SIGKILLed mid-rollout and another
+//! mid-all-reduce while a new one joins; the coordinator SIGKILLed and
+//! restarted with `--resume`; `train` / `train --resume` through the
+//! launcher; an eval job equal to the single-process evaluation; tokens.
+
+#![allow(clippy::unwrap_used)] // tests unwrap: a failure is the test failing
+
+use std::collections::BTreeMap;
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::sync::mpsc::{Receiver, channel};
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+
+fn bin() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_navthinker"));
+    c.current_dir(env!("CARGO_MANIFEST_DIR")).env("RUST_LOG", "warn,navthinker_coordinator=info").env("RAYON_NUM_THREADS", "1");
+    c
+}
+
+struct Scratch(PathBuf);
+
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+fn dir(name: &str) -> Scratch {
+    let d = std::env::temp_dir().join(format!("navthinker-cluster-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    Scratch(d)
+}
+
+fn run(args: &[&str]) -> Output {
+    let o = bin().args(args).output().expect("run navthinker");
+    assert!(o.status.success(), "navthinker {args:?} failed:\n{}", String::from_utf8_lossy(&o.stderr));
+    o
+}
+
+/// Messages per topic, decoded.
+fn metrics(path: &Path) -> BTreeMap<String, Vec<Value>> {
+    let bytes = std::fs::read(path).unwrap();
+    let summary = mcap::Summary::read(&bytes).unwrap().expect("a finished file has a summary");
+    assert!(summary.stats.is_some());
+    let mut out: BTreeMap<String, Vec<Value>> = BTreeMap::new();
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = m.unwrap();
+        out.entry(m.channel.topic.clone()).or_default().push(serde_json::from_slice(&m.data).unwrap());
+    }
+    out
+}
+
+/// Every update 1..=n logged exactly once, identical parameters on every
+/// rank, and env steps growing by `per_worker` robot-steps per worker.
+fn check_stats(m: &BTreeMap<String, Vec<Value>>, n: u64, per_worker: u64) {
+    let stats = &m["/train/stats"];
+    let updates: Vec<u64> = stats.iter().map(|s| s["update"].as_u64().unwrap()).collect();
+    assert_eq!(updates, (1..=n).collect::<Vec<_>>(), "each update once, in order");
+    let mut prev = 0;
+    for s in stats {
+        let hashes = s["cluster/param_hashes"].as_array().unwrap();
+        assert!(!hashes.is_empty());
+        assert!(hashes.iter().all(|h| h == &hashes[0]), "parameters differ across ranks: {s}");
+        assert_eq!(s["cluster/params_identical"], true);
+        let world = s["cluster/world"].as_u64().unwrap();
+        assert_eq!(hashes.len() as u64, world);
+        let step = s["env_step"].as_u64().unwrap();
+        assert_eq!(step - prev, per_worker * world, "update {}: env steps grow by {per_worker} per worker", s["update"]);
+        prev = step;
+    }
+}
+
+struct Coordinator {
+    child: Child,
+    addr: String,
+    lines: Receiver<String>,
+    stdout: std::thread::JoinHandle<Vec<String>>,
+}
+
+impl Coordinator {
+    fn start(args: &[&str], envs: &[(&str, &str)]) -> Coordinator {
+        let mut c = bin();
+        c.args(args).stdout(Stdio::piped()).stderr(Stdio::piped());
+        for (k, v) in envs {
+            c.env(k, v);
+        }
+        let mut child = c.spawn().unwrap();
+        let mut out = BufReader::new(child.stdout.take().unwrap());
+        let mut first = String::new();
+        out.read_line(&mut first).unwrap();
+        let addr = first.trim().strip_prefix("coordinator listening on ").unwrap_or_else(|| panic!("first line: {first}")).to_string();
+        let stdout = std::thread::spawn(move || out.lines().map_while(Result::ok).collect());
+        let (tx, rx) = channel();
+        let err = child.stderr.take().unwrap();
+        std::thread::spawn(move || {
+            for l in BufReader::new(err).lines().map_while(Result::ok) {
+                eprintln!("[coordinator] {l}");
+                if tx.send(l).is_err() {
+                    break;
+                }
+            }
+        });
+        Coordinator { child, addr, lines: rx, stdout }
+    }
+
+    /// Block until a log line contains `what` (or fail after `secs`).
+    fn wait_for(&self, what: &str, secs: u64) -> String {
+        let deadline = Instant::now() + Duration::from_secs(secs);
+        loop {
+            let left = deadline.saturating_duration_since(Instant::now());
+            match self.lines.recv_timeout(left) {
+                Ok(l) if l.contains(what) => return l,
+                Ok(_) => {}
+                Err(_) => panic!("no log line with `{what}` within {secs} s"),
+            }
+        }
+    }
+
+    fn finish(mut self, secs: u64) -> Value {
+        let deadline = Instant::now() + Duration::from_secs(secs);
+        let status = loop {
+            if let Some(s) = self.child.try_wait().unwrap() {
+                break s;
+            }
+            if Instant::now() > deadline {
+                let _ = self.child.kill();
+                panic!("the coordinator did not finish within {secs} s");
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        };
+        assert!(status.success(), "coordinator exited with {status}");
+        let lines = self.stdout.join().unwrap();
+        serde_json::from_str(lines.last().unwrap()).unwrap()
+    }
+}
+
+fn worker(addr: &str, extra: &[&str]) -> Child {
+    bin().args(["worker", "--coordinator", addr]).args(extra).stdout(Stdio::null()).spawn().unwrap()
+}
+
+/// A worker whose log goes to `log`.
+fn logged_worker(addr: &str, extra: &[&str], log: &Path) -> Child {
+    let f = std::fs::File::create(log).unwrap();
+    bin().args(["worker", "--coordinator", addr]).args(extra).stdout(Stdio::null()).stderr(f).spawn().unwrap()
+}
+
+fn reap(mut ws: Vec<Child>) {
+    for w in &mut ws {
+        let deadline = Instant::now() + Duration::from_secs(30);
+        while w.try_wait().unwrap().is_none() {
+            assert!(Instant::now() < deadline, "a worker did not exit");
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+}
+
+#[test]
+fn train_resume_and_eval_through_the_launcher() {
+    let d = dir("launch");
+    let rd = d.0.join("run");
+    let rds = rd.to_str().unwrap();
+    // `train` launches a coordinator and 2 workers.
+    let o = run(&["train", "--config", "configs/smoke.toml", "--run-dir", rds, "--updates", "4", "--workers", "2", "--json"]);
+    let out: Value = serde_json::from_str(String::from_utf8_lossy(&o.stdout).lines().last().unwrap()).unwrap();
+    assert_eq!(out["updates"], 4);
+    assert_eq!(out["env_steps"], 4 * 2 * 16, "4 updates × 2 workers × 2 envs × 8 steps");
+    assert_eq!(out["generations"], 1);
+    let m = metrics(&rd.join("metrics.mcap"));
+    check_stats(&m, 4, 16);
+    let ev = &m["/eval/val"];
+    assert_eq!(ev.len(), 2, "evaluations after updates 2 and 4");
+    assert!(ev.iter().all(|e| e["episodes"] == 3), "the 3 val episodes, dealt to 2 workers and gathered");
+    assert_eq!(m["/cluster/generations"].len(), 1);
+    assert!(!m["/worldmodel/eval"].is_empty() && !m["/train/episodes"].is_empty() && !m["/images/depth"].is_empty());
+    assert!(rd.join("checkpoints/ckpt-4.mcap").exists() && rd.join("encoder.bpk").exists());
+
+    // Resume to 6 updates: the counters continue exactly.
+    let o = run(&["train", "--resume", rds, "--updates", "6", "--json"]);
+    let out: Value = serde_json::from_str(String::from_utf8_lossy(&o.stdout).lines().last().unwrap()).unwrap();
+    assert_eq!((out["updates"].as_u64(), out["env_steps"].as_u64()), (Some(6), Some(6 * 32)));
+    check_stats(&metrics(&rd.join("metrics.mcap")), 6, 16);
+
+    // An eval job over 2 workers gives the records of a single-process evaluation.
+    let eps = d.0.join("eps.json.gz");
+    run(&["--config", "configs/smoke.toml", "episodes", "generate", "--family", "hm3d-like", "--split", "val", "--count", "7", "--seed", "3", "--out", eps.to_str().unwrap()]);
+    let ck = format!("checkpoint:{}", rd.join("checkpoints/ckpt-6.mcap").display());
+    let (r1, r2) = (d.0.join("r1.json"), d.0.join("r2.json"));
+    let one = run(&["eval", "--agent", &ck, "--episodes", eps.to_str().unwrap(), "--json", "--records", r1.to_str().unwrap()]);
+    let two = run(&["eval", "--agent", &ck, "--episodes", eps.to_str().unwrap(), "--json", "--records", r2.to_str().unwrap(), "--workers", "2"]);
+    assert_eq!(String::from_utf8_lossy(&one.stdout), String::from_utf8_lossy(&two.stdout));
+    let (a, b): (Value, Value) = (serde_json::from_slice(&std::fs::read(&r1).unwrap()).unwrap(), serde_json::from_slice(&std::fs::read(&r2).unwrap()).unwrap());
+    assert_eq!(a, b, "every episode record identical");
+    assert_eq!(a.as_object().unwrap().values().next().unwrap().as_array().unwrap().len(), 7);
+}
+
+#[test]
+fn workers_killed_mid_rollout_and_mid_allreduce_and_a_worker_joins() {
+    let d = dir("faults");
+    let rd = d.0.join("run");
+    let envs = [("NAVTHINKER__TRAIN__CLUSTER__HEARTBEAT_TIMEOUT_S", "3"), ("NAVTHINKER__TRAIN__CHECKPOINT__EVERY", "1"), ("NAVTHINKER__TRAIN__EVAL__EVERY", "0")];
+    let c = Coordinator::start(&["--config", "configs/smoke.toml", "coordinator", "--listen", "127.0.0.1:0", "--run-dir", rd.to_str().unwrap(), "--updates", "7", "--workers", "3", "--json"], &envs);
+    std::fs::create_dir_all(&d.0).unwrap();
+    let (l0, l1) = (d.0.join("w0.log"), d.0.join("w1.log"));
+    let mut ws = vec![logged_worker(&c.addr, &["--name", "w0"], &l0), logged_worker(&c.addr, &["--name", "w1"], &l1), worker(&c.addr, &["--name", "w2", "--die-at", "2:rollout"])];
+    // w2 dies halfway through its second rollout; the other two go on from the current weights.
+    c.wait_for("generation 2", 120);
+    // A new worker joins at the next generation and later dies inside an all-reduce.
+    ws.push(worker(&c.addr, &["--name", "w3", "--die-at", "5:allreduce"]));
+    c.wait_for("generation 3", 120);
+    let out = c.finish(300);
+    reap(ws);
+    assert_eq!(out["updates"], 7);
+    assert!(out["generations"].as_u64().unwrap() >= 4, "{out}");
+    let m = metrics(&rd.join("metrics.mcap"));
+    check_stats(&m, 7, 16);
+    let gens = &m["/cluster/generations"];
+    let worlds: Vec<u64> = gens.iter().map(|g| g["world"].as_u64().unwrap()).collect();
+    assert_eq!(&worlds[..3], &[3, 2, 3], "3 workers, one died, one joined: {worlds:?}");
+    // The death inside the all-reduce left half-applied steps: the survivors reloaded the last checkpoint.
+    for l in [&l0, &l1] {
+        let log = std::fs::read_to_string(l).unwrap();
+        assert!(log.contains("no member holds a usable state: loading") && log.contains("ckpt-4.mcap"), "{log}");
+    }
+    let stats = &m["/train/stats"];
+    assert_eq!(stats.last().unwrap()["cluster/world"], 2);
+}
+
+#[test]
+fn coordinator_killed_and_restarted_with_resume() {
+    let d = dir("restart");
+    let rd = d.0.join("run");
+    let rds = rd.to_str().unwrap();
+    let envs = [("NAVTHINKER__TRAIN__EVAL__EVERY", "0")];
+    let mut c = Coordinator::start(&["--config", "configs/smoke.toml", "coordinator", "--listen", "127.0.0.1:0", "--run-dir", rds, "--updates", "6", "--workers", "2", "--json"], &envs);
+    let ws = vec![worker(&c.addr, &[]), worker(&c.addr, &[])];
+    c.wait_for("update 3/6", 120);
+    c.child.kill().unwrap(); // SIGKILL
+    c.child.wait().unwrap();
+    let addr = c.addr.clone();
+    // The same address: the workers are retrying it.
+    let c2 = Coordinator::start(&["coordinator", "--listen", &addr, "--resume", rds, "--workers", "2", "--json"], &envs);
+    c2.wait_for("generation 1", 60);
+    let out = c2.finish(300);
+    reap(ws);
+    assert_eq!((out["updates"].as_u64(), out["env_steps"].as_u64()), (Some(6), Some(6 * 32)), "{out}");
+    check_stats(&metrics(&rd.join("metrics.mcap")), 6, 16);
+}
+
+#[test]
+fn tokens_are_checked() {
+    let d = dir("token");
+    let rd = d.0.join("run");
+    // Not loopback and no token: refused before serving.
+    let o = bin().args(["--config", "configs/smoke.toml", "coordinator", "--listen", "0.0.0.0:0", "--run-dir", rd.to_str().unwrap()]).env_remove("NAVTHINKER_TOKEN").output().unwrap();
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("needs a token"), "{}", String::from_utf8_lossy(&o.stderr));
+    // A worker with the wrong token is rejected by name.
+    let mut c = Coordinator::start(&["--config", "configs/smoke.toml", "coordinator", "--listen", "127.0.0.1:0", "--run-dir", rd.to_str().unwrap(), "--workers", "1"], &[("NAVTHINKER_TOKEN", "right")]);
+    let o = bin().args(["worker", "--coordinator", &c.addr]).env("NAVTHINKER_TOKEN", "wrong").output().unwrap();
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("wrong token"), "{err}");
+    let _ = c.child.kill();
+    let _ = c.child.wait();
+}
