@@ -68,7 +68,7 @@ fn check_stats(m: &BTreeMap<String, Vec<Value>>, n: u64, per_worker: u64) {
         assert!(hashes.iter().all(|h| h == &hashes[0]), "parameters differ across ranks: {s}");
         assert_eq!(s["cluster/params_identical"], true);
         let world = s["cluster/world"].as_u64().unwrap();
-        assert_eq!(hashes.len() as u64, world);
+        assert_eq!(hashes.len() as u64, s["cluster/reports"].as_u64().unwrap());
         let step = s["env_step"].as_u64().unwrap();
         assert_eq!(step - prev, per_worker * world, "update {}: env steps grow by {per_worker} per worker", s["update"]);
         prev = step;
@@ -143,11 +143,6 @@ fn worker(addr: &str, extra: &[&str]) -> Child {
     bin().args(["worker", "--coordinator", addr]).args(extra).stdout(Stdio::null()).spawn().unwrap()
 }
 
-/// A worker whose log goes to `log`.
-fn logged_worker(addr: &str, extra: &[&str], log: &Path) -> Child {
-    let f = std::fs::File::create(log).unwrap();
-    bin().args(["worker", "--coordinator", addr]).args(extra).stdout(Stdio::null()).stderr(f).spawn().unwrap()
-}
 
 fn reap(mut ws: Vec<Child>) {
     for w in &mut ws {
@@ -175,7 +170,9 @@ fn train_resume_and_eval_through_the_launcher() {
     let ev = &m["/eval/val"];
     assert_eq!(ev.len(), 2, "evaluations after updates 2 and 4");
     assert!(ev.iter().all(|e| e["episodes"] == 3), "the 3 val episodes, dealt to 2 workers and gathered");
-    assert_eq!(m["/cluster/generations"].len(), 1);
+    let gens = &m["/cluster/generations"];
+    assert_eq!(gens.iter().filter(|g| g.get("members").is_some()).count(), 1, "one generation");
+    assert!(gens.iter().any(|g| g["source"] == "fresh" && g["synced_update"] == 0), "{gens:?}");
     assert!(!m["/worldmodel/eval"].is_empty() && !m["/train/episodes"].is_empty() && !m["/images/depth"].is_empty());
     assert!(rd.join("checkpoints/ckpt-4.mcap").exists() && rd.join("encoder.bpk").exists());
 
@@ -202,11 +199,10 @@ fn train_resume_and_eval_through_the_launcher() {
 fn workers_killed_mid_rollout_and_mid_allreduce_and_a_worker_joins() {
     let d = dir("faults");
     let rd = d.0.join("run");
-    let envs = [("NAVTHINKER__TRAIN__CLUSTER__HEARTBEAT_TIMEOUT_S", "3"), ("NAVTHINKER__TRAIN__CHECKPOINT__EVERY", "1"), ("NAVTHINKER__TRAIN__EVAL__EVERY", "0")];
+    // No preemption here (sync_frac 1), so every update's env steps are 16 per member.
+    let envs = [("NAVTHINKER__TRAIN__CLUSTER__HEARTBEAT_TIMEOUT_S", "3"), ("NAVTHINKER__TRAIN__CHECKPOINT__EVERY", "1"), ("NAVTHINKER__TRAIN__EVAL__EVERY", "0"), ("NAVTHINKER__TRAIN__PPO__SYNC_FRAC", "1.0")];
     let c = Coordinator::start(&["--config", "configs/smoke.toml", "coordinator", "--listen", "127.0.0.1:0", "--run-dir", rd.to_str().unwrap(), "--updates", "7", "--workers", "3", "--json"], &envs);
-    std::fs::create_dir_all(&d.0).unwrap();
-    let (l0, l1) = (d.0.join("w0.log"), d.0.join("w1.log"));
-    let mut ws = vec![logged_worker(&c.addr, &["--name", "w0"], &l0), logged_worker(&c.addr, &["--name", "w1"], &l1), worker(&c.addr, &["--name", "w2", "--die-at", "2:rollout"])];
+    let mut ws = vec![worker(&c.addr, &["--name", "w0"]), worker(&c.addr, &["--name", "w1"]), worker(&c.addr, &["--name", "w2", "--die-at", "2:rollout"])];
     // w2 dies halfway through its second rollout; the other two go on from the current weights.
     c.wait_for("generation 2", 120);
     // A new worker joins at the next generation and later dies inside an all-reduce.
@@ -219,13 +215,13 @@ fn workers_killed_mid_rollout_and_mid_allreduce_and_a_worker_joins() {
     let m = metrics(&rd.join("metrics.mcap"));
     check_stats(&m, 7, 16);
     let gens = &m["/cluster/generations"];
-    let worlds: Vec<u64> = gens.iter().map(|g| g["world"].as_u64().unwrap()).collect();
+    let worlds: Vec<u64> = gens.iter().filter(|g| g.get("members").is_some()).map(|g| g["world"].as_u64().unwrap()).collect();
     assert_eq!(&worlds[..3], &[3, 2, 3], "3 workers, one died, one joined: {worlds:?}");
     // The death inside the all-reduce left half-applied steps: the survivors reloaded the last checkpoint.
-    for l in [&l0, &l1] {
-        let log = std::fs::read_to_string(l).unwrap();
-        assert!(log.contains("no member holds a usable state: loading") && log.contains("ckpt-4.mcap"), "{log}");
-    }
+    let syncs: Vec<&Value> = gens.iter().filter(|g| g.get("synced_update").is_some()).collect();
+    assert!(syncs.iter().any(|g| g["source"].as_str().is_some_and(|s| s.ends_with("ckpt-4.mcap")) && g["synced_update"] == 4), "{syncs:?}");
+    // The death mid-rollout did not: the survivors went on from their own (identical) weights.
+    assert!(syncs.iter().any(|g| g["generation"] == 2 && g["source"].as_str().is_some_and(|s| s.starts_with("rank"))), "{syncs:?}");
     let stats = &m["/train/stats"];
     assert_eq!(stats.last().unwrap()["cluster/world"], 2);
 }

@@ -113,7 +113,8 @@ struct State {
     generation: u64,
     members: Vec<u64>,
     num_done: HashMap<(u64, u64), u32>,
-    reports: BTreeMap<u64, BTreeMap<u32, pb::UpdateReport>>,
+    /// Reports of updates not merged yet.
+    reports: BTreeMap<u64, Pending>,
     update: u64,
     env_steps: u64,
     steps_at_start: u64,
@@ -129,6 +130,15 @@ struct State {
     stop_deadline: Option<Instant>,
     idle_since: Option<Instant>,
     failed: Option<String>,
+}
+
+/// The reports of one update: merged once every member of its generation
+/// has reported or died.
+struct Pending {
+    generation: u64,
+    world: usize,
+    expected: Vec<u64>,
+    reports: BTreeMap<u32, pb::UpdateReport>,
 }
 
 struct Shared {
@@ -208,7 +218,6 @@ impl Shared {
             return;
         }
         st.idle_since = None;
-        self.flush_partial(st);
         // Rank 0 is the member with the newest state (ties: the oldest member).
         alive.sort_by(|a, b| b.0.cmp(&a.0).then(a.1.cmp(&b.1)));
         let members: Vec<u64> = alive.iter().map(|&(_, id)| id).collect();
@@ -262,20 +271,20 @@ impl Shared {
         }
     }
 
-    /// Reports of an update that will never be complete (its generation
-    /// ended): write what arrived.
-    fn flush_partial(&self, st: &mut State) {
-        let pending: Vec<u64> = st.reports.keys().copied().collect();
-        for u in pending {
-            if let Some(reps) = st.reports.remove(&u)
-                && u > st.update
-            {
-                self.merge(st, u, reps, true);
+    /// Merge every pending update whose members have all reported or died, oldest first.
+    fn complete_pending(&self, st: &mut State) {
+        loop {
+            let ready = st.reports.iter().find(|(_, p)| p.expected.iter().all(|id| p.reports.values().any(|r| r.worker_id == *id) || !st.workers.get(id).is_some_and(|w| w.alive))).map(|(&u, _)| u);
+            let Some(u) = ready else { return };
+            let Some(p) = st.reports.remove(&u) else { return };
+            if u > st.update && !p.reports.is_empty() {
+                self.merge(st, u, p.world, p.reports);
             }
         }
     }
 
-    fn merge(&self, st: &mut State, update: u64, reps: BTreeMap<u32, pb::UpdateReport>, partial: bool) {
+    fn merge(&self, st: &mut State, update: u64, world: usize, reps: BTreeMap<u32, pb::UpdateReport>) {
+        let partial = reps.len() < world;
         let Job::Train { updates, val_episodes } = self.spec.job else { return };
         let parsed: Vec<(u32, Value)> = reps.iter().filter_map(|(&r, p)| serde_json::from_str::<Value>(&p.stats_json).ok().map(|v| (r, v))).collect();
         let Some((_, base)) = parsed.first().cloned() else { return };
@@ -303,8 +312,8 @@ impl Shared {
             o.insert("charts/rollout_steps_min".into(), json!(steps.iter().copied().fold(f64::INFINITY, f64::min)));
             o.insert("charts/rollout_steps_max".into(), json!(steps.iter().copied().fold(0.0, f64::max)));
             o.insert("cluster/generation".into(), json!(st.generation));
-            o.insert("cluster/world".into(), json!(reps.len()));
-            o.insert("cluster/partial".into(), json!(partial));
+            o.insert("cluster/world".into(), json!(world));
+            o.insert("cluster/reports".into(), json!(reps.len()));
             o.insert("cluster/param_hashes".into(), json!(hashes));
             o.insert("cluster/params_identical".into(), json!(identical));
             if !identical {
@@ -349,7 +358,7 @@ impl Shared {
         st.resume = None;
         let sr = stats.get("charts/recent_sr").and_then(Value::as_f64).unwrap_or(0.0);
         let sps = stats.get("charts/sps").and_then(Value::as_f64).unwrap_or(0.0);
-        tracing::info!("update {update}/{updates}: {} env steps, {sps:.1} SPS, recent SR {sr:.2}, {} workers{}", st.env_steps, reps.len(), if partial { " (partial)" } else { "" });
+        tracing::info!("update {update}/{updates}: {} env steps, {sps:.1} SPS, recent SR {sr:.2}, {world} workers{}", st.env_steps, if partial { format!(" ({} reported)", reps.len()) } else { String::new() });
         if update >= updates {
             self.finish(st, "finished", false);
         }
@@ -394,6 +403,7 @@ impl Shared {
             self.done.notify_one();
             return;
         }
+        self.complete_pending(&mut st);
         if member {
             self.regenerate(&mut st, &format!("worker {id} left: {why}"));
         }
@@ -532,6 +542,16 @@ impl Coordinator for Service {
                 tracing::info!("checkpoint {} (update {})", r.checkpoint, r.update);
                 st.checkpoints.push(r.checkpoint.clone());
             }
+            if st.phase == Phase::Running && r.generation == st.generation && r.rank == 0 {
+                // Rank 0 after the state sync of a generation: where the members now are
+                // (behind the last merged update when they went back to a checkpoint).
+                if r.update < st.update {
+                    tracing::warn!("generation {}: the members went back to update {} (from {})", r.generation, r.update, st.update);
+                    st.reports.retain(|&u, _| u <= r.update);
+                }
+                st.update = r.update;
+                st.env_steps = r.env_steps;
+            }
             if st.phase == Phase::Stopping && r.rank == 0 {
                 st.update = st.update.max(r.update);
                 st.env_steps = st.env_steps.max(r.env_steps);
@@ -540,20 +560,27 @@ impl Coordinator for Service {
             }
             return Ok(Response::new(pb::Ack {}));
         }
-        if r.generation != st.generation || r.update <= st.update {
-            tracing::warn!("late report of update {} from generation {} (now {}): dropped", r.update, r.generation, st.generation);
+        if r.update <= st.update {
+            tracing::warn!("late report of update {} from generation {} (now at update {}): dropped", r.update, r.generation, st.update);
             return Ok(Response::new(pb::Ack {}));
         }
-        let world = st.members.len();
         let u = r.update;
-        st.reports.entry(u).or_default().insert(r.rank, r);
-        if st.reports.get(&u).map(|m| m.len()) == Some(world)
-            && let Some(reps) = st.reports.remove(&u)
-        {
-            self.0.merge(&mut st, u, reps, false);
-            if st.join_pending && st.phase == Phase::Running {
-                self.0.regenerate(&mut st, "a worker joined");
-            }
+        let members = if r.generation == st.generation { st.members.clone() } else { Vec::new() };
+        let stale = st.reports.get(&u).is_some_and(|p| p.generation < r.generation);
+        if stale {
+            tracing::warn!("update {u} is being redone in generation {}: the reports of generation {} are dropped", r.generation, st.reports[&u].generation);
+            st.reports.remove(&u);
+        }
+        let p = st.reports.entry(u).or_insert_with(|| Pending { generation: r.generation, world: members.len(), expected: members, reports: BTreeMap::new() });
+        if p.generation != r.generation {
+            tracing::warn!("report of update {u} from generation {} while generation {} is collecting it: dropped", r.generation, p.generation);
+            return Ok(Response::new(pb::Ack {}));
+        }
+        p.reports.insert(r.rank, r);
+        let before = st.update;
+        self.0.complete_pending(&mut st);
+        if st.update > before && st.join_pending && st.phase == Phase::Running {
+            self.0.regenerate(&mut st, "a worker joined");
         }
         Ok(Response::new(pb::Ack {}))
     }

@@ -129,9 +129,10 @@ impl Shared {
     fn abort_ring(&self) {
         self.abort.lock().unwrap_or_else(|p| p.into_inner()).abort();
     }
-    fn num_done(&self, generation: u64, update: u64) -> u32 {
-        let (g, u, c) = self.inbox().num_done;
-        if g == generation && u == update { c } else { 0 }
+    /// Members done collecting `update` in the generation of assignment `key`.
+    fn num_done(&self, key: u64, update: u64) -> u32 {
+        let (k, u, c) = self.inbox().num_done;
+        if k == key && u == update { c } else { 0 }
     }
 }
 
@@ -228,7 +229,7 @@ async fn run_session(shared: &Arc<Shared>, opts: &WorkerOptions, ring_port: u16)
                 }
                 Some(pb::event::Kind::NumDone(n)) => {
                     let mut ib = shared.inbox();
-                    ib.num_done = (n.generation, n.update, n.count);
+                    ib.num_done = ((session << 40) | n.generation, n.update, n.count);
                 }
                 Some(pb::event::Kind::Stop(s)) => {
                     tracing::info!("stop: {}", s.reason);
@@ -409,13 +410,23 @@ impl Work<'_> {
                 }
             };
             // State: the checkpoint everyone loads, or rank 0's state down the ring.
-            if let Err(e) = self.sync_state(&a, &mut ring, shard.clone()) {
-                self.fault(key, a.generation, &format!("state sync: {e:#}"), false);
-                continue;
+            let source = match self.sync_state(&a, &mut ring, shard.clone()) {
+                Ok(s) => s,
+                Err(e) => {
+                    self.fault(key, a.generation, &format!("state sync: {e:#}"), false);
+                    continue;
+                }
+            };
+            let Some(l) = self.learner.as_ref() else { continue };
+            let (at, hash) = (l.update, l.param_hash());
+            self.shared.state_update.store(at as i64, Ordering::SeqCst);
+            tracing::info!("generation {}: at update {at} ({} env steps, from {source}), parameter hash {hash:016x}", a.generation, l.env_steps);
+            if rank == 0 {
+                let mut sink = BufferedSink::default();
+                sink.messages.push(("/cluster/generations".into(), json!({"generation": a.generation, "world": world, "synced_update": at, "env_steps": l.env_steps, "source": source, "param_hash": format!("{hash:016x}")})));
+                self.report(&a, at, Value::Null, sink, Vec::new(), String::new(), hash)?;
             }
             let Some(l) = self.learner.as_mut() else { continue };
-            self.shared.state_update.store(l.update as i64, Ordering::SeqCst);
-            tracing::info!("generation {}: at update {} ({} env steps), parameter hash {:016x}", a.generation, l.update, l.env_steps, l.param_hash());
             if l.needs_warmup() {
                 let mut sink = BufferedSink::default();
                 if let Err(e) = l.warmup(&mut ring, &mut sink, rank == 0, &mut |stage| tracing::info!("{stage}")) {
@@ -439,14 +450,16 @@ impl Work<'_> {
     /// (ranks compare their updates, the newest one sends its state down the
     /// ring); else, when no member holds a usable state (all new, or all hit
     /// by a fault inside an optimizer step), the run's newest checkpoint.
-    fn sync_state(&mut self, a: &pb::Assignment, ring: &mut Ring, shard: Arc<Dataset>) -> Result<()> {
+    fn sync_state(&mut self, a: &pb::Assignment, ring: &mut Ring, shard: Arc<Dataset>) -> Result<String> {
         let rank = a.rank as u64;
         let usable = self.usable;
         let l = self.learner.as_mut().ok_or_else(|| anyhow!("no learner"))?;
+        let source;
         if !a.resume_checkpoint.is_empty() {
             let p = Path::new(&a.resume_checkpoint);
             let ck = read_checkpoint(p)?;
             l.restore(&ck, p, rank)?;
+            source = format!("checkpoint {}", p.display());
         } else {
             let mine = if usable { l.update as f64 } else { -1.0 };
             let all = ring.all_gather(&[mine])?;
@@ -456,6 +469,7 @@ impl Work<'_> {
             if let Some((p, ck, _)) = newest {
                 tracing::warn!("no member holds a usable state: loading {}", p.display());
                 l.restore(&ck, &p, rank)?;
+                source = format!("checkpoint {}", p.display());
             } else {
                 let t = Instant::now();
                 let data = if rank as usize == best { Some(checkpoint_bytes(&l.snapshot()?)?) } else { None };
@@ -466,11 +480,12 @@ impl Work<'_> {
                     l.restore(&ck, Path::new(&what), rank)?;
                 }
                 tracing::debug!("state sync from rank {best}: {} bytes in {:.3} s", bytes.len(), t.elapsed().as_secs_f64());
+                source = if at[best] < 0.0 { "fresh".to_string() } else { format!("rank {best}") };
             }
         }
         l.reset_envs(Some(shard), rank)?;
         self.usable = true;
-        Ok(())
+        Ok(source)
     }
 
     /// The update loop of one generation: `Some` when the job ended, `None` for a new generation.
@@ -518,7 +533,7 @@ impl Work<'_> {
                 if shared.stopping.load(Ordering::SeqCst) || shared.generation.load(Ordering::SeqCst) != key || shared.signals.load(Ordering::SeqCst) {
                     return Control::Abort;
                 }
-                if done < num_steps && policy.should_stop(done, num_steps, shared.num_done(generation, target) as usize, world) {
+                if done < num_steps && policy.should_stop(done, num_steps, shared.num_done(key, target) as usize, world) {
                     return Control::Preempt;
                 }
                 Control::Continue
