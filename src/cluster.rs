@@ -119,7 +119,8 @@ pub fn coordinator(files: &[PathBuf], a: CoordinatorArgs) -> Result<()> {
     }
     drop(text);
     let stop = Arc::new(tokio::sync::Notify::new());
-    let s2 = stop.clone();
+    let requeue = Arc::new(AtomicBool::new(false));
+    let (s2, r2) = (stop.clone(), requeue.clone());
     rt.spawn(async move {
         use tokio::signal::unix::{SignalKind, signal};
         let (Ok(mut int), Ok(mut term), Ok(mut usr1)) = (signal(SignalKind::interrupt()), signal(SignalKind::terminate()), signal(SignalKind::user_defined1())) else { return };
@@ -127,14 +128,14 @@ pub fn coordinator(files: &[PathBuf], a: CoordinatorArgs) -> Result<()> {
             tokio::select! {
                 _ = int.recv() => {}
                 _ = term.recv() => {}
-                _ = usr1.recv() => {}
+                _ = usr1.recv() => r2.store(true, Ordering::SeqCst),
             }
             s2.notify_one();
         }
     });
     let eval_job = matches!(spec.job, Job::Eval { .. });
     let run_dir = spec.run_dir.clone();
-    let out = rt.block_on(navthinker_coordinator::serve(spec, listener, stop))?;
+    let out = rt.block_on(navthinker_coordinator::serve(spec, listener, stop, requeue))?;
     rt.shutdown_timeout(Duration::from_secs(1));
     if let Some(f) = &out.failed {
         bail!("the job failed: {f}");
@@ -158,8 +159,16 @@ pub fn coordinator(files: &[PathBuf], a: CoordinatorArgs) -> Result<()> {
             println!("held-out eval: SR {:.1} SPL {:.1} PSC {:.1} H-Coll {:.1} ({} episodes)", 100.0 * s.sr, 100.0 * s.spl, 100.0 * s.psc, 100.0 * s.h_coll, s.episodes);
         }
     }
+    if out.requeue {
+        // Stopped by SIGUSR1 (Slurm's warning before the time limit): the checkpoint is written, requeue the job.
+        std::io::stdout().flush()?;
+        std::process::exit(REQUEUE_EXIT);
+    }
     Ok(())
 }
+
+/// Exit status of a coordinator stopped by SIGUSR1 (the job should be requeued).
+pub const REQUEUE_EXIT: i32 = 3;
 
 fn train_spec(files: &[PathBuf], a: &CoordinatorArgs) -> Result<(CoordinatorSpec, String)> {
     let (mut cfg, run_dir, resume) = match &a.resume {
@@ -288,17 +297,20 @@ pub fn worker(a: WorkerArgs) -> Result<()> {
             }
         },
     };
-    // The first SIGINT/SIGTERM/SIGUSR1 asks the coordinator to stop the job (it checkpoints); a second one exits at once.
+    // The first SIGINT/SIGTERM/SIGUSR1 asks the coordinator to stop the job (it checkpoints;
+    // USR1 also asks for a requeue); a second one exits at once.
     let signals = Arc::new(AtomicBool::new(false));
+    let usr1 = Arc::new(AtomicBool::new(false));
     for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM, signal_hook::consts::SIGUSR1] {
         signal_hook::flag::register_conditional_shutdown(sig, 130, signals.clone()).context("installing signal handlers")?;
         signal_hook::flag::register(sig, signals.clone()).context("installing signal handlers")?;
     }
+    signal_hook::flag::register(signal_hook::consts::SIGUSR1, usr1.clone()).context("installing signal handlers")?;
     let parse = |text: &str, run_dir: &Path| -> Result<RunSpec> {
         let cfg = AppConfig::from_toml(text, "the coordinator's configuration")?;
         Ok(run_spec(&cfg, text, run_dir))
     };
-    let out = run_worker(opts, &parse, signals)?;
+    let out = run_worker(opts, &parse, signals, usr1)?;
     tracing::info!("worker done at update {} ({} env steps): {}", out.update, out.env_steps, out.reason);
     Ok(())
 }

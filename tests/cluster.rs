@@ -216,12 +216,17 @@ fn workers_killed_mid_rollout_and_mid_allreduce_and_a_worker_joins() {
     check_stats(&m, 7, 16);
     let gens = &m["/cluster/generations"];
     let worlds: Vec<u64> = gens.iter().filter(|g| g.get("members").is_some()).map(|g| g["world"].as_u64().unwrap()).collect();
-    assert_eq!(&worlds[..3], &[3, 2, 3], "3 workers, one died, one joined: {worlds:?}");
+    // 3 workers, one died, one joined (a generation can be superseded before it syncs), one died.
+    assert_eq!(worlds[0], 3, "{worlds:?}");
+    let died = worlds.iter().position(|&w| w == 2).expect("a generation without the dead worker");
+    let joined = died + worlds[died..].iter().position(|&w| w == 3).expect("a generation with the new worker");
+    assert_eq!(*worlds.last().unwrap(), 2, "{worlds:?}");
+    assert!(joined < worlds.len() - 1);
     // The death inside the all-reduce left half-applied steps: the survivors reloaded the last checkpoint.
     let syncs: Vec<&Value> = gens.iter().filter(|g| g.get("synced_update").is_some()).collect();
     assert!(syncs.iter().any(|g| g["source"].as_str().is_some_and(|s| s.ends_with("ckpt-4.mcap")) && g["synced_update"] == 4), "{syncs:?}");
     // The death mid-rollout did not: the survivors went on from their own (identical) weights.
-    assert!(syncs.iter().any(|g| g["generation"] == 2 && g["source"].as_str().is_some_and(|s| s.starts_with("rank"))), "{syncs:?}");
+    assert!(syncs.iter().any(|g| g["generation"].as_u64() > Some(1) && g["synced_update"].as_u64() >= Some(1) && g["source"].as_str().is_some_and(|s| s.starts_with("rank"))), "{syncs:?}");
     let stats = &m["/train/stats"];
     assert_eq!(stats.last().unwrap()["cluster/world"], 2);
 }

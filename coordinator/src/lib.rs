@@ -85,6 +85,8 @@ pub struct Outcome {
     /// Eval jobs: every episode's record, in file order.
     pub records: Vec<EpisodeRecord>,
     pub failed: Option<String>,
+    /// Stopped by SIGUSR1 (a Slurm pre-emption warning): the job wants to be requeued.
+    pub requeue: bool,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -127,6 +129,7 @@ struct State {
     last_eval: Option<Summary>,
     eval_results: BTreeMap<u32, String>,
     interrupted: bool,
+    requeue: bool,
     stop_deadline: Option<Instant>,
     idle_since: Option<Instant>,
     failed: Option<String>,
@@ -385,6 +388,7 @@ impl Shared {
         }
         tracing::info!("stopping: {reason}");
         st.interrupted = true;
+        st.requeue |= reason.contains("requeue");
         self.finish(st, reason, true);
     }
 
@@ -674,8 +678,9 @@ pub fn is_loopback(addr: &SocketAddr) -> bool {
 }
 
 /// Run a job on `listener` until it is finished, failed, or `stop` fires
-/// (then the workers are told to checkpoint and stop first).
-pub async fn serve(spec: CoordinatorSpec, listener: tokio::net::TcpListener, stop: Arc<Notify>) -> Result<Outcome, CoordinatorError> {
+/// (then the workers are told to checkpoint and stop first; `requeue` set
+/// at that moment marks the stop as one for a requeue).
+pub async fn serve(spec: CoordinatorSpec, listener: tokio::net::TcpListener, stop: Arc<Notify>, requeue: Arc<std::sync::atomic::AtomicBool>) -> Result<Outcome, CoordinatorError> {
     let addr = listener.local_addr().map_err(|e| CoordinatorError::Serve(e.to_string()))?;
     if spec.token.is_none() && !is_loopback(&addr) {
         return Err(CoordinatorError::Config(format!("listening on {addr} (not loopback) needs a token: --token-file FILE or NAVTHINKER_TOKEN")));
@@ -717,6 +722,7 @@ pub async fn serve(spec: CoordinatorSpec, listener: tokio::net::TcpListener, sto
             last_eval: None,
             eval_results: BTreeMap::new(),
             interrupted: false,
+            requeue: false,
             stop_deadline: None,
             idle_since: None,
             failed: None,
@@ -775,7 +781,8 @@ pub async fn serve(spec: CoordinatorSpec, listener: tokio::net::TcpListener, sto
         _ = stop.notified() => {
             {
                 let mut st = lock(&shared);
-                shared.stop(&mut st, "signal");
+                let why = if requeue.load(std::sync::atomic::Ordering::SeqCst) { "signal (requeue)" } else { "signal" };
+                shared.stop(&mut st, why);
                 if st.phase != Phase::Done {
                     drop(st);
                     shared.done.notified().await;
@@ -802,6 +809,7 @@ pub async fn serve(spec: CoordinatorSpec, listener: tokio::net::TcpListener, sto
         last_eval: st.last_eval,
         records,
         failed: st.failed.clone(),
+        requeue: st.requeue,
     })
 }
 

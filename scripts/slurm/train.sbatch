@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
 # NavThinker DD-PPO training on Slurm: the coordinator on the first node,
 # one worker per task (srun). Preemption is habitat's: Slurm sends USR1 90 s
-# before the time limit; the job checkpoints and requeues itself. TERM
-# (scancel) checkpoints and exits. A requeued job resumes from the newest
-# checkpoint with the same counters.
+# before the time limit (to the workers with --signal=USR1@90, to this script
+# with --signal=B:USR1@90; both work): the job checkpoints and requeues
+# itself. TERM (scancel) checkpoints and exits. A requeued job resumes from
+# the newest checkpoint with the same counters.
 #
 #   sbatch --nodes 4 --ntasks-per-node 8 scripts/slurm/train.sbatch configs/my.toml runs/my-run
 #
@@ -38,7 +39,7 @@ fi
 coord=$!
 
 requeue=0
-on_usr1() { requeue=1; kill -TERM "$coord" 2>/dev/null || true; }
+on_usr1() { requeue=1; kill -USR1 "$coord" 2>/dev/null || true; }
 on_term() { kill -TERM "$coord" 2>/dev/null || true; }
 trap on_usr1 USR1
 trap on_term TERM
@@ -48,9 +49,11 @@ srun --kill-on-bad-exit=0 --cpus-per-task="${SLURM_CPUS_PER_TASK:-1}" \
 workers_step=$!
 
 # `wait` returns early when a trapped signal arrives: keep waiting for the coordinator.
-while kill -0 "$coord" 2>/dev/null; do wait "$coord" || true; done
+# Its exit status 3 means "stopped by USR1 after a checkpoint": requeue.
+rc=0
+while kill -0 "$coord" 2>/dev/null; do wait "$coord" && rc=0 || rc=$?; done
 wait "$workers_step" || true
-if [ "$requeue" = 1 ]; then
+if [ "$requeue" = 1 ] || [ "$rc" = 3 ]; then
   echo "checkpointed before the time limit: requeueing $SLURM_JOB_ID"
   scontrol requeue "$SLURM_JOB_ID"
 fi

@@ -120,6 +120,8 @@ struct Shared {
     state_update: AtomicI64,
     /// Signals received by the process.
     signals: Arc<AtomicBool>,
+    /// The signal was SIGUSR1 (ask for a requeue).
+    usr1: Arc<AtomicBool>,
 }
 
 impl Shared {
@@ -250,8 +252,9 @@ async fn run_session(shared: &Arc<Shared>, opts: &WorkerOptions, ring_port: u16)
 }
 
 /// Run a worker until its job ends. `signals` is set when the process got
-/// SIGINT/SIGTERM/SIGUSR1: the worker then asks the coordinator to stop the job.
-pub fn run(opts: WorkerOptions, parse: &ParseSpec, signals: Arc<AtomicBool>) -> Result<WorkerOutcome> {
+/// SIGINT/SIGTERM/SIGUSR1: the worker then asks the coordinator to stop the
+/// job (for a requeue when `usr1` is set too).
+pub fn run(opts: WorkerOptions, parse: &ParseSpec, signals: Arc<AtomicBool>, usr1: Arc<AtomicBool>) -> Result<WorkerOutcome> {
     let listener = TcpListener::bind(&opts.ring_bind).with_context(|| format!("binding the ring listener on {}", opts.ring_bind))?;
     let ring_port = listener.local_addr()?.port();
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().context("starting the async runtime")?;
@@ -265,6 +268,7 @@ pub fn run(opts: WorkerOptions, parse: &ParseSpec, signals: Arc<AtomicBool>) -> 
         worker_id: AtomicU64::new(0),
         state_update: AtomicI64::new(-1),
         signals,
+        usr1,
     });
     let session_task = rt.spawn(session(shared.clone(), opts.clone(), ring_port));
     let mut client = rt.block_on(navthinker_coordinator::connect(&opts.coordinator, opts.token.clone())).with_context(|| format!("connecting to the coordinator at {}", opts.coordinator))?;
@@ -320,7 +324,8 @@ impl Work<'_> {
         if !self.stop_sent && self.shared.signals.load(Ordering::SeqCst) {
             self.stop_sent = true;
             let id = self.id();
-            let _ = self.rt.block_on(self.client.request_stop(pb::StopRequest { worker_id: id, reason: "signal".into() }));
+            let reason = if self.shared.usr1.load(Ordering::SeqCst) { "SIGUSR1 (requeue)" } else { "signal" };
+            let _ = self.rt.block_on(self.client.request_stop(pb::StopRequest { worker_id: id, reason: reason.into() }));
         }
     }
 
