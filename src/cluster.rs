@@ -145,10 +145,14 @@ pub fn coordinator(files: &[PathBuf], a: CoordinatorArgs) -> Result<()> {
         return Ok(());
     }
     let ev = out.last_eval.map(|s| json!({"sr": s.sr, "spl": s.spl, "psc": s.psc, "h_coll": s.h_coll, "episodes": s.episodes}));
+    // Updates per second: the median interval between merged updates (the first interval, after warm-up, counts too).
+    let mut dts = out.update_seconds.clone();
+    dts.sort_by(f64::total_cmp);
+    let ups = dts.get(dts.len() / 2).map(|d| 1.0 / d.max(1e-9));
     if a.json {
         println!(
             "{}",
-            json!({"run_dir": run_dir.display().to_string(), "updates": out.updates, "env_steps": out.env_steps, "interrupted": out.interrupted, "generations": out.generations, "checkpoint": out.last_checkpoint, "eval": ev})
+            json!({"run_dir": run_dir.display().to_string(), "updates": out.updates, "env_steps": out.env_steps, "interrupted": out.interrupted, "generations": out.generations, "checkpoint": out.last_checkpoint, "eval": ev, "updates_per_s_median": ups})
         );
     } else {
         println!("run {}: {} updates, {} env steps, {} generation(s){}", run_dir.display(), out.updates, out.env_steps, out.generations, if out.interrupted { " (interrupted)" } else { "" });

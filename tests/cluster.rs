@@ -184,7 +184,13 @@ fn train_resume_and_eval_through_the_launcher() {
 
     // An eval job over 2 workers gives the records of a single-process evaluation.
     let eps = d.0.join("eps.json.gz");
-    run(&["--config", "configs/smoke.toml", "episodes", "generate", "--family", "hm3d-like", "--split", "val", "--count", "7", "--seed", "3", "--out", eps.to_str().unwrap()]);
+    // 0 to 3 humans: episodes without humans too (their min human distance is infinite).
+    let o = bin()
+        .args(["--config", "configs/smoke.toml", "episodes", "generate", "--family", "hm3d-like", "--split", "val", "--count", "9", "--seed", "3", "--out", eps.to_str().unwrap()])
+        .env("NAVTHINKER__EPISODES__HUMANS", "0,3")
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let ck = format!("checkpoint:{}", rd.join("checkpoints/ckpt-6.mcap").display());
     let (r1, r2) = (d.0.join("r1.json"), d.0.join("r2.json"));
     let one = run(&["eval", "--agent", &ck, "--episodes", eps.to_str().unwrap(), "--json", "--records", r1.to_str().unwrap()]);
@@ -192,7 +198,9 @@ fn train_resume_and_eval_through_the_launcher() {
     assert_eq!(String::from_utf8_lossy(&one.stdout), String::from_utf8_lossy(&two.stdout));
     let (a, b): (Value, Value) = (serde_json::from_slice(&std::fs::read(&r1).unwrap()).unwrap(), serde_json::from_slice(&std::fs::read(&r2).unwrap()).unwrap());
     assert_eq!(a, b, "every episode record identical");
-    assert_eq!(a.as_object().unwrap().values().next().unwrap().as_array().unwrap().len(), 7);
+    let recs = a.as_object().unwrap().values().next().unwrap().as_array().unwrap();
+    assert_eq!(recs.len(), 9);
+    assert!(recs.iter().any(|r| r["humans"] == 0), "an episode without humans is in the set");
 }
 
 #[test]
@@ -250,6 +258,38 @@ fn coordinator_killed_and_restarted_with_resume() {
     reap(ws);
     assert_eq!((out["updates"].as_u64(), out["env_steps"].as_u64()), (Some(6), Some(6 * 32)), "{out}");
     check_stats(&metrics(&rd.join("metrics.mcap")), 6, 16);
+}
+
+#[test]
+fn sigterm_to_the_launcher_checkpoints_and_stops_everything() {
+    let d = dir("sigterm");
+    let rd = d.0.join("run");
+    let rds = rd.to_str().unwrap();
+    let mut c = bin()
+        .args(["train", "--config", "configs/smoke.toml", "--run-dir", rds, "--updates", "100000", "--workers", "2", "--json"])
+        .env("NAVTHINKER__TRAIN__EVAL__EVERY", "0")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let err = BufReader::new(c.stderr.take().unwrap());
+    let mut lines = err.lines().map_while(Result::ok);
+    assert!(lines.any(|l| l.contains("update 2/100000")), "training never reached update 2");
+    let drain = std::thread::spawn(move || lines.count());
+    Command::new("kill").arg("-TERM").arg(c.id().to_string()).status().unwrap();
+    let o = c.wait_with_output().unwrap();
+    drain.join().unwrap();
+    assert!(o.status.success(), "the launcher exits 0 after a SIGTERM");
+    let out: Value = serde_json::from_str(String::from_utf8_lossy(&o.stdout).lines().last().unwrap()).unwrap();
+    assert_eq!(out["interrupted"], true);
+    let u = out["updates"].as_u64().unwrap();
+    assert!(u >= 2);
+    assert!(rd.join(format!("checkpoints/ckpt-{u}.mcap")).exists(), "rank 0 checkpointed the last finished update {u}: {out}");
+    // And it continues from there.
+    let o = run(&["train", "--resume", rds, "--updates", &(u + 1).to_string(), "--json"]);
+    let out: Value = serde_json::from_str(String::from_utf8_lossy(&o.stdout).lines().last().unwrap()).unwrap();
+    assert_eq!(out["updates"].as_u64(), Some(u + 1));
+    check_stats(&metrics(&rd.join("metrics.mcap")), u + 1, 16);
 }
 
 #[test]

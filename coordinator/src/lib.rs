@@ -87,6 +87,8 @@ pub struct Outcome {
     pub failed: Option<String>,
     /// Stopped by SIGUSR1 (a Slurm pre-emption warning): the job wants to be requeued.
     pub requeue: bool,
+    /// Wall-clock seconds between consecutive merged updates, in order.
+    pub update_seconds: Vec<f64>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -130,6 +132,10 @@ struct State {
     eval_results: BTreeMap<u32, String>,
     interrupted: bool,
     requeue: bool,
+    /// Stopping: rank 0's final report (and checkpoint) arrived.
+    final_report: bool,
+    last_merge: Option<Instant>,
+    update_seconds: Vec<f64>,
     stop_deadline: Option<Instant>,
     idle_since: Option<Instant>,
     failed: Option<String>,
@@ -230,7 +236,6 @@ impl Shared {
         st.phase = Phase::Running;
         if st.t_start.is_none() {
             st.t_start = Some(Instant::now());
-            st.steps_at_start = st.env_steps;
         }
         // A resumed job: every member loads the checkpoint (until an update is done).
         // Otherwise the members agree among themselves on the newest state (see the worker).
@@ -277,6 +282,12 @@ impl Shared {
     /// Merge every pending update whose members have all reported or died, oldest first.
     fn complete_pending(&self, st: &mut State) {
         loop {
+            if st.phase == Phase::Stopping && st.final_report && st.reports.is_empty() {
+                // Everything the members finished before the stop is merged.
+                st.phase = Phase::Done;
+                self.done.notify_one();
+                return;
+            }
             let ready = st.reports.iter().find(|(_, p)| p.expected.iter().all(|id| p.reports.values().any(|r| r.worker_id == *id) || !st.workers.get(id).is_some_and(|w| w.alive))).map(|(&u, _)| u);
             let Some(u) = ready else { return };
             let Some(p) = st.reports.remove(&u) else { return };
@@ -304,16 +315,28 @@ impl Shared {
             }
             let env_steps = reps.values().map(|r| r.env_steps).max().unwrap_or(0);
             st.env_steps = env_steps;
+            // SPS counts from the first update this coordinator merged (warm-up excluded).
             let elapsed = st.t_start.map(|t| t.elapsed().as_secs_f64()).unwrap_or(0.0).max(1e-9);
             let hashes: Vec<String> = reps.values().map(|r| format!("{:016x}", r.param_hash)).collect();
             let identical = hashes.windows(2).all(|w| w[0] == w[1]);
             let preempted: f64 = parsed.iter().filter_map(|(_, p)| p.get("charts/preempted").and_then(Value::as_f64)).sum();
             let steps: Vec<f64> = parsed.iter().filter_map(|(_, p)| p.get("charts/rollout_steps").and_then(Value::as_f64)).collect();
             o.insert("env_step".into(), json!(env_steps));
-            o.insert("charts/sps".into(), json!((env_steps - st.steps_at_start) as f64 / elapsed));
+            o.insert("charts/sps".into(), if st.update_seconds.is_empty() && st.last_merge.is_none() { Value::Null } else { json!((env_steps - st.steps_at_start) as f64 / elapsed) });
             o.insert("charts/preempted".into(), json!(preempted));
             o.insert("charts/rollout_steps_min".into(), json!(steps.iter().copied().fold(f64::INFINITY, f64::min)));
             o.insert("charts/rollout_steps_max".into(), json!(steps.iter().copied().fold(0.0, f64::max)));
+            let now = Instant::now();
+            if let Some(t) = st.last_merge {
+                let dt = now.duration_since(t).as_secs_f64();
+                st.update_seconds.push(dt);
+                o.insert("time/update_wall_s".into(), json!(dt));
+            }
+            if st.last_merge.is_none() {
+                st.t_start = Some(now);
+                st.steps_at_start = env_steps;
+            }
+            st.last_merge = Some(now);
             o.insert("cluster/generation".into(), json!(st.generation));
             o.insert("cluster/world".into(), json!(world));
             o.insert("cluster/reports".into(), json!(reps.len()));
@@ -334,7 +357,13 @@ impl Shared {
         self.log(st, "/train/stats", &stats);
         let evals: Vec<&pb::EpisodeResult> = reps.values().flat_map(|r| &r.eval).collect();
         if !evals.is_empty() {
-            let mut recs: Vec<(u32, EpisodeRecord)> = evals.iter().filter_map(|e| serde_json::from_str(&e.json).ok().map(|r| (e.index, r))).collect();
+            let mut recs: Vec<(u32, EpisodeRecord)> = Vec::new();
+            for e in &evals {
+                match serde_json::from_str(&e.json) {
+                    Ok(r) => recs.push((e.index, r)),
+                    Err(err) => tracing::error!("update {update}: evaluation record of episode {} does not parse: {err}", e.index),
+                }
+            }
             recs.sort_by_key(|(i, _)| *i);
             recs.dedup_by_key(|(i, _)| *i);
             if recs.len() == val_episodes {
@@ -557,10 +586,8 @@ impl Coordinator for Service {
                 st.env_steps = r.env_steps;
             }
             if st.phase == Phase::Stopping && r.rank == 0 {
-                st.update = st.update.max(r.update);
-                st.env_steps = st.env_steps.max(r.env_steps);
-                st.phase = Phase::Done;
-                self.0.done.notify_one();
+                st.final_report = true;
+                self.0.complete_pending(&mut st);
             }
             return Ok(Response::new(pb::Ack {}));
         }
@@ -634,6 +661,11 @@ impl Coordinator for Service {
             return Ok(Response::new(pb::Ack {}));
         }
         for e in r.results {
+            if let Err(err) = serde_json::from_str::<EpisodeRecord>(&e.json) {
+                st.failed = Some(format!("worker {} sent an unreadable record of episode {}: {err}", r.worker_id, e.index));
+                self.0.finish(&mut st, "evaluation failed", false);
+                return Ok(Response::new(pb::Ack {}));
+            }
             if (e.index as usize) < episodes {
                 st.eval_results.insert(e.index, e.json);
             }
@@ -723,6 +755,9 @@ pub async fn serve(spec: CoordinatorSpec, listener: tokio::net::TcpListener, sto
             eval_results: BTreeMap::new(),
             interrupted: false,
             requeue: false,
+            final_report: false,
+            last_merge: None,
+            update_seconds: Vec::new(),
             stop_deadline: None,
             idle_since: None,
             failed: None,
@@ -810,6 +845,7 @@ pub async fn serve(spec: CoordinatorSpec, listener: tokio::net::TcpListener, sto
         records,
         failed: st.failed.clone(),
         requeue: st.requeue,
+        update_seconds: st.update_seconds.clone(),
     })
 }
 
@@ -854,6 +890,53 @@ pub fn resume_point(run_dir: &Path) -> Result<Option<(PathBuf, u64)>, Coordinato
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A running eval-job coordinator on a free loopback port (eval jobs write no files).
+    fn serve_eval(rt: &tokio::runtime::Runtime, token: Option<&str>) -> (String, Arc<Notify>) {
+        let listener = rt.block_on(tokio::net::TcpListener::bind("127.0.0.1:0")).expect("bind");
+        let addr = listener.local_addr().expect("addr").to_string();
+        let spec = CoordinatorSpec {
+            config_toml: String::new(),
+            run_dir: std::env::temp_dir(),
+            job: Job::Eval { task: pb::EvalTask::default(), episodes: 1 },
+            expected_workers: 1,
+            heartbeat_timeout: Duration::from_secs(10),
+            heartbeat_interval: Duration::from_secs(1),
+            scenes: Vec::new(),
+            token: token.map(str::to_string),
+            resume: None,
+            idle_timeout: Duration::from_secs(60),
+        };
+        let stop = Arc::new(Notify::new());
+        let s2 = stop.clone();
+        rt.spawn(async move { serve(spec, listener, s2, Arc::new(std::sync::atomic::AtomicBool::new(false))).await });
+        (addr, stop)
+    }
+
+    fn register(version: u32) -> pb::RegisterRequest {
+        pb::RegisterRequest { protocol_version: version, name: "t".into(), ring_port: 1, ring_host: "127.0.0.1".into(), state_update: -1 }
+    }
+
+    #[test]
+    fn another_protocol_version_or_token_is_refused_by_name() {
+        let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().expect("runtime");
+        let (addr, _stop) = serve_eval(&rt, Some("sesame"));
+        rt.block_on(async {
+            let mut ok = connect(&addr, Some("sesame".into())).await.expect("connect");
+            let e = ok.register(register(PROTOCOL_VERSION + 1)).await.expect_err("other version");
+            assert_eq!(e.code(), tonic::Code::FailedPrecondition);
+            assert!(e.message().contains(&format!("protocol {}", PROTOCOL_VERSION + 1)) && e.message().contains(&format!("protocol {PROTOCOL_VERSION}")), "{}", e.message());
+            let r = ok.register(register(PROTOCOL_VERSION)).await.expect("same version").into_inner();
+            assert_eq!((r.job.as_str(), r.protocol_version), ("eval", PROTOCOL_VERSION));
+            for bad in [None, Some("open".to_string())] {
+                let mut c = connect(&addr, bad).await.expect("connect");
+                let e = c.status(pb::StatusRequest {}).await.expect_err("no or wrong token");
+                assert_eq!(e.code(), tonic::Code::Unauthenticated);
+            }
+            let s = ok.status(pb::StatusRequest {}).await.expect("status").into_inner();
+            assert_eq!((s.job.as_str(), s.state.as_str()), ("eval", "waiting"));
+        });
+    }
 
     #[test]
     fn shards_cover_every_scene_and_balance() {

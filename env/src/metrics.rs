@@ -20,11 +20,17 @@ pub struct RobotRecord {
     pub path_length: f32,
     pub geodesic: f32,
     pub scene_collisions: u32,
+    /// Infinite when the episode has no humans (JSON writes it as `null`, which reads back as infinity).
+    #[serde(deserialize_with = "infinite_if_null")]
     pub min_human_distance: f32,
     pub outcome: String,
 }
 
 /// One episode's result.
+fn infinite_if_null<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f32, D::Error> {
+    Ok(Option::<f32>::deserialize(d)?.unwrap_or(f32::INFINITY))
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeRecord {
     pub episode_id: String,

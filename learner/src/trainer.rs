@@ -547,7 +547,10 @@ impl Learner {
             on_stage("encoder");
             let frames: Vec<f32> = warm.steps.iter().flat_map(|s| s.depth.iter().copied()).take(tc.encoder.frames.div_ceil(ranks) * side * side).collect();
             let pre = EncoderPretrainer { encoder: net.encoder.init(&self.device), decoder: net.depth.init(&self.device) };
-            let (pre, loss) = pretrain_encoder(pre, &frames, side, net.encoder.num_patches(), &tc.encoder, &self.device, &mut self.rng, reducer, |_, _| {})?;
+            // The warm-up is a fixed budget: each of the ranks takes its share of every batch.
+            let mut ecfg = tc.encoder.clone();
+            ecfg.batch = ecfg.batch.div_ceil(ranks).max(1);
+            let (pre, loss) = pretrain_encoder(pre, &frames, side, net.encoder.num_patches(), &ecfg, &self.device, &mut self.rng, reducer, |_, _| {})?;
             tracing::info!("encoder pre-trained: depth L1 {loss:.4}");
             sink.json("/worldmodel/eval", &json!({"update": 0, "env_step": 0, "stage": "encoder_pretrain", "depth_l1": loss, "frames": frames.len() / (side * side)}))?;
             let enc = freeze(&pre.encoder);
@@ -574,8 +577,9 @@ impl Learner {
         }
         self.encoder = Some(enc);
         if let (Some(w), Some(rp)) = (self.world.as_mut(), self.replay.as_ref()) {
+            let batch = tc.world_model.batch.div_ceil(ranks).max(1);
             for i in 0..tc.world_model.warmup_updates {
-                match rp.sample(tc.world_model.batch, &mut self.rng) {
+                match rp.sample(batch, &mut self.rng) {
                     Some(b) => {
                         let s = w.step(&b, &rp.shape, reducer)?;
                         if i + 1 == tc.world_model.warmup_updates {
@@ -588,6 +592,8 @@ impl Learner {
             }
         }
         tracing::info!("warm-up and encoder: {:.1} s", t0.elapsed().as_secs_f64());
+        self.t_run = Instant::now();
+        self.steps_at_start = self.env_steps;
         self.reset_envs(None, self.salt)
     }
 
