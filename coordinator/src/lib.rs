@@ -814,14 +814,15 @@ pub async fn serve(spec: CoordinatorSpec, listener: tokio::net::TcpListener, sto
     tokio::select! {
         _ = shared.done.notified() => {}
         _ = stop.notified() => {
-            {
+            let wait = {
                 let mut st = lock(&shared);
                 let why = if requeue.load(std::sync::atomic::Ordering::SeqCst) { "signal (requeue)" } else { "signal" };
                 shared.stop(&mut st, why);
-                if st.phase != Phase::Done {
-                    drop(st);
-                    shared.done.notified().await;
-                }
+                st.phase != Phase::Done
+            };
+            if wait {
+                // notify_one keeps a permit, so a Done set in between is not missed.
+                shared.done.notified().await;
             }
         }
     }
