@@ -538,8 +538,8 @@ impl Learner {
         let ranks = reducer.world_size().max(1);
         // The pre-training networks start from the same weights on every rank, whatever
         // this process drew before (burn initializes parameters lazily, on first use).
-        self.device.seed(tc.seed ^ 0x5eed_0f_e4c0de);
-        self.inner.seed(tc.seed ^ 0x5eed_0f_e4c0de);
+        self.device.seed(tc.seed ^ 0x5eed_0fe4_c0de);
+        self.inner.seed(tc.seed ^ 0x5eed_0fe4_c0de);
         on_stage("warm-up");
         let want = tc.world_model.warmup_steps.max(if tc.encoder.file.is_empty() { tc.encoder.frames } else { 0 });
         let warm = collect_warmup(&mut self.venv, want.div_ceil(ranks), tc.encoder.astar_noise, &mut self.rng, humans, horizon)?;
@@ -855,13 +855,13 @@ impl Learner {
     /// Whether the held-out evaluation is due after this update.
     pub fn eval_due(&self) -> bool {
         let tc = &self.spec.train;
-        !self.val_data.episodes.is_empty() && ((tc.eval.every > 0 && self.update % tc.eval.every == 0) || self.update == tc.updates)
+        !self.val_data.episodes.is_empty() && ((tc.eval.every > 0 && self.update.is_multiple_of(tc.eval.every)) || self.update == tc.updates)
     }
 
     /// Whether a checkpoint is due after this update.
     pub fn checkpoint_due(&self) -> bool {
         let tc = &self.spec.train;
-        self.update % tc.checkpoint.every == 0 || self.update == tc.updates
+        self.update.is_multiple_of(tc.checkpoint.every) || self.update == tc.updates
     }
 
     /// The validation episodes.
