@@ -103,7 +103,7 @@ fn runtime() -> Result<tokio::runtime::Runtime> {
 /// `navthinker coordinator`.
 pub fn coordinator(files: &[PathBuf], a: CoordinatorArgs) -> Result<()> {
     let token = read_token(a.token_file.as_deref())?;
-    let (spec, text) = if let Some(ck_path) = &a.eval {
+    let spec = if let Some(ck_path) = &a.eval {
         eval_spec(ck_path, &a)?
     } else {
         train_spec(files, &a)?
@@ -117,7 +117,6 @@ pub fn coordinator(files: &[PathBuf], a: CoordinatorArgs) -> Result<()> {
         writeln!(out, "{ADDR_LINE}{addr}")?;
         out.flush()?;
     }
-    drop(text);
     let stop = Arc::new(tokio::sync::Notify::new());
     let requeue = Arc::new(AtomicBool::new(false));
     let (s2, r2) = (stop.clone(), requeue.clone());
@@ -174,7 +173,7 @@ pub fn coordinator(files: &[PathBuf], a: CoordinatorArgs) -> Result<()> {
 /// Exit status of a coordinator stopped by SIGUSR1 (the job should be requeued).
 pub const REQUEUE_EXIT: i32 = 3;
 
-fn train_spec(files: &[PathBuf], a: &CoordinatorArgs) -> Result<(CoordinatorSpec, String)> {
+fn train_spec(files: &[PathBuf], a: &CoordinatorArgs) -> Result<CoordinatorSpec> {
     let (mut cfg, run_dir, resume) = match &a.resume {
         Some(dir) => {
             if !files.is_empty() {
@@ -216,24 +215,21 @@ fn train_spec(files: &[PathBuf], a: &CoordinatorArgs) -> Result<(CoordinatorSpec
         *scenes.entry(e.scene.to_string()).or_default() += 1;
     }
     let c = &cfg.train.cluster;
-    Ok((
-        CoordinatorSpec {
-            config_toml: text.clone(),
-            run_dir: std::path::absolute(&run_dir).unwrap_or(run_dir),
-            job: Job::Train { updates: cfg.train.updates, val_episodes: val.episodes.len() },
-            expected_workers: c.workers,
-            heartbeat_timeout: Duration::from_secs_f32(c.heartbeat_timeout_s),
-            heartbeat_interval: Duration::from_millis(u64::from(c.heartbeat_interval_ms)),
-            scenes: scenes.into_iter().collect(),
-            token: None,
-            resume: resume_at,
-            idle_timeout: Duration::from_secs_f32(c.reconnect_s),
-        },
-        text,
-    ))
+    Ok(CoordinatorSpec {
+        config_toml: text,
+        run_dir: std::path::absolute(&run_dir).unwrap_or(run_dir),
+        job: Job::Train { updates: cfg.train.updates, val_episodes: val.episodes.len() },
+        expected_workers: c.workers,
+        heartbeat_timeout: Duration::from_secs_f32(c.heartbeat_timeout_s),
+        heartbeat_interval: Duration::from_millis(u64::from(c.heartbeat_interval_ms)),
+        scenes: scenes.into_iter().collect(),
+        token: None,
+        resume: resume_at,
+        idle_timeout: Duration::from_secs_f32(c.reconnect_s),
+    })
 }
 
-fn eval_spec(ck_path: &Path, a: &CoordinatorArgs) -> Result<(CoordinatorSpec, String)> {
+fn eval_spec(ck_path: &Path, a: &CoordinatorArgs) -> Result<CoordinatorSpec> {
     let ck = read_checkpoint(ck_path)?;
     let text = ck.resume.get("config").with_context(|| format!("{}: the `resume` record has no config", ck_path.display()))?.clone();
     let cfg = AppConfig::from_toml(&text, &format!("{} (stored config)", ck_path.display()))?;
@@ -252,21 +248,18 @@ fn eval_spec(ck_path: &Path, a: &CoordinatorArgs) -> Result<(CoordinatorSpec, St
         count: 0,
     };
     let c = &cfg.train.cluster;
-    Ok((
-        CoordinatorSpec {
-            config_toml: text.clone(),
-            run_dir: std::env::temp_dir(),
-            job: Job::Eval { task, episodes: data.episodes.len() },
-            expected_workers: a.workers.unwrap_or(c.workers),
-            heartbeat_timeout: Duration::from_secs_f32(c.heartbeat_timeout_s),
-            heartbeat_interval: Duration::from_millis(u64::from(c.heartbeat_interval_ms)),
-            scenes: Vec::new(),
-            token: None,
-            resume: None,
-            idle_timeout: Duration::from_secs_f32(c.reconnect_s),
-        },
-        text,
-    ))
+    Ok(CoordinatorSpec {
+        config_toml: text,
+        run_dir: std::env::temp_dir(),
+        job: Job::Eval { task, episodes: data.episodes.len() },
+        expected_workers: a.workers.unwrap_or(c.workers),
+        heartbeat_timeout: Duration::from_secs_f32(c.heartbeat_timeout_s),
+        heartbeat_interval: Duration::from_millis(u64::from(c.heartbeat_interval_ms)),
+        scenes: Vec::new(),
+        token: None,
+        resume: None,
+        idle_timeout: Duration::from_secs_f32(c.reconnect_s),
+    })
 }
 
 fn run_spec(cfg: &AppConfig, text: &str, run_dir: &Path) -> RunSpec {
