@@ -239,7 +239,8 @@ async fn run_session(shared: &Arc<Shared>, opts: &WorkerOptions, ring_port: u16)
                     let mut ib = shared.inbox();
                     ib.stop = Some(s);
                     shared.cv.notify_all();
-                    break Ok(());
+                    // Keep the stream open: it closing tells the coordinator this worker is gone,
+                    // and the training thread still has to report what it finished.
                 }
                 None => {}
             },
