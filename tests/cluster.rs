@@ -293,6 +293,31 @@ fn sigterm_to_the_launcher_checkpoints_and_stops_everything() {
 }
 
 #[test]
+fn usr1_to_a_worker_checkpoints_and_asks_for_a_requeue() {
+    let d = dir("usr1");
+    let rd = d.0.join("run");
+    let mut c = Coordinator::start(&["--config", "configs/smoke.toml", "coordinator", "--listen", "127.0.0.1:0", "--run-dir", rd.to_str().unwrap(), "--updates", "100000", "--workers", "2", "--json"], &[("NAVTHINKER__TRAIN__EVAL__EVERY", "0")]);
+    let ws = vec![worker(&c.addr, &[]), worker(&c.addr, &[])];
+    c.wait_for("update 2/100000", 120);
+    // What Slurm's --signal=USR1@90 does to the job steps.
+    Command::new("kill").arg("-USR1").arg(ws[1].id().to_string()).status().unwrap();
+    let deadline = Instant::now() + Duration::from_secs(120);
+    let status = loop {
+        if let Some(s) = c.child.try_wait().unwrap() {
+            break s;
+        }
+        assert!(Instant::now() < deadline, "the coordinator did not stop");
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    assert_eq!(status.code(), Some(3), "exit status 3 asks the batch script to requeue");
+    reap(ws);
+    let out: Value = serde_json::from_str(c.stdout.join().unwrap().last().unwrap()).unwrap();
+    assert_eq!(out["interrupted"], true);
+    let u = out["updates"].as_u64().unwrap();
+    assert!(rd.join(format!("checkpoints/ckpt-{u}.mcap")).exists(), "{out}");
+}
+
+#[test]
 fn tokens_are_checked() {
     let d = dir("token");
     let rd = d.0.join("run");
