@@ -174,21 +174,7 @@ pub fn coordinator(files: &[PathBuf], a: CoordinatorArgs) -> Result<()> {
 pub const REQUEUE_EXIT: i32 = 3;
 
 fn train_spec(files: &[PathBuf], a: &CoordinatorArgs) -> Result<CoordinatorSpec> {
-    let (mut cfg, run_dir, resume) = match &a.resume {
-        Some(dir) => {
-            if !files.is_empty() {
-                bail!("--resume takes the run's own config.toml; do not pass --config");
-            }
-            let p = dir.join("config.toml");
-            let text = std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?;
-            (AppConfig::from_toml(&text, &p.display().to_string())?, dir.clone(), true)
-        }
-        None => {
-            let cfg = AppConfig::load(files)?;
-            let dir = a.run_dir.clone().unwrap_or_else(|| Path::new("runs").join(&cfg.train.run_name));
-            (cfg, dir, false)
-        }
-    };
+    let (mut cfg, run_dir, resume) = crate::train::resolve_run(files, a.run_dir.as_deref(), a.resume.as_deref())?;
     if let Some(u) = a.updates {
         cfg.train.updates = u;
     }

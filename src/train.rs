@@ -41,25 +41,32 @@ pub struct TrainArgs {
     slow_worker: Option<f32>,
 }
 
-pub fn run(files: &[PathBuf], a: TrainArgs) -> Result<()> {
-    if !a.in_process {
-        return crate::cluster::train_local(files, a.run_dir.as_deref(), a.updates, a.resume.as_deref(), a.workers, a.json, a.slow_worker);
-    }
-    let (mut cfg, run_dir, resume) = match &a.resume {
+/// The configuration and run directory of a training job: `--resume DIR`
+/// takes the run's own `config.toml`; otherwise the `--config` layers, and
+/// `--run-dir` or `runs/<train.run_name>`. The flag says whether it resumes.
+pub fn resolve_run(files: &[PathBuf], run_dir: Option<&Path>, resume: Option<&Path>) -> Result<(AppConfig, PathBuf, bool)> {
+    match resume {
         Some(dir) => {
             if !files.is_empty() {
                 bail!("--resume takes the run's own config.toml; do not pass --config");
             }
             let p = dir.join("config.toml");
             let text = std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?;
-            (AppConfig::from_toml(&text, &p.display().to_string())?, dir.clone(), true)
+            Ok((AppConfig::from_toml(&text, &p.display().to_string())?, dir.to_path_buf(), true))
         }
         None => {
             let cfg = AppConfig::load(files)?;
-            let dir = a.run_dir.clone().unwrap_or_else(|| Path::new("runs").join(&cfg.train.run_name));
-            (cfg, dir, false)
+            let dir = run_dir.map(Path::to_path_buf).unwrap_or_else(|| Path::new("runs").join(&cfg.train.run_name));
+            Ok((cfg, dir, false))
         }
-    };
+    }
+}
+
+pub fn run(files: &[PathBuf], a: TrainArgs) -> Result<()> {
+    if !a.in_process {
+        return crate::cluster::train_local(files, a.run_dir.as_deref(), a.updates, a.resume.as_deref(), a.workers, a.json, a.slow_worker);
+    }
+    let (mut cfg, run_dir, resume) = resolve_run(files, a.run_dir.as_deref(), a.resume.as_deref())?;
     if let Some(u) = a.updates {
         cfg.train.updates = u;
     }
