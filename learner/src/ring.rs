@@ -32,7 +32,7 @@
 
 use std::io::{Read, Write};
 use std::net::{Shutdown, SocketAddr, TcpListener, TcpStream};
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
@@ -123,8 +123,6 @@ pub struct Ring {
     opts: RingOptions,
     abort: RingAbort,
     seq: u32,
-    /// Bytes sent by this rank so far (for benchmarks).
-    pub bytes_sent: u64,
 }
 
 fn err(msg: impl Into<String>) -> LearnerError {
@@ -143,7 +141,7 @@ impl Ring {
         if world == 0 || rank >= world {
             return Err(err(format!("rank {rank} outside a world of {world}")));
         }
-        let mut ring = Ring { rank, world, to_next: None, from_prev: None, opts: opts.clone(), abort: abort.clone(), seq: 0, bytes_sent: 0 };
+        let mut ring = Ring { rank, world, to_next: None, from_prev: None, opts: opts.clone(), abort: abort.clone(), seq: 0 };
         if world == 1 {
             return Ok(ring);
         }
@@ -212,7 +210,6 @@ impl Ring {
         let progress = (Mutex::new(0usize), Condvar::new());
         let failed = AtomicBool::new(false);
         let base = self.seq;
-        let sent = AtomicUsize::new(0);
         let result = std::thread::scope(|scope| {
             let sender = scope.spawn(|| -> Result<(), LearnerError> {
                 let mut w = out;
@@ -235,7 +232,6 @@ impl Ring {
                     head[..4].copy_from_slice(&base.wrapping_add(i as u32).to_le_bytes());
                     head[4..].copy_from_slice(&(bytes.len() as u32).to_le_bytes());
                     w.write_all(&head).and_then(|_| w.write_all(bytes)).map_err(|e| io_err("sending to the next rank", e))?;
-                    sent.fetch_add(8 + bytes.len(), Ordering::Relaxed);
                 }
                 w.flush().map_err(|e| io_err("sending to the next rank", e))
             });
@@ -283,7 +279,6 @@ impl Ring {
             recv.and(send)
         });
         self.seq = base.wrapping_add(items as u32);
-        self.bytes_sent += sent.load(Ordering::Relaxed) as u64;
         if result.is_err() {
             self.check_abort()?;
         }
@@ -313,7 +308,6 @@ impl Ring {
                 frame.extend_from_slice(&v.to_le_bytes());
             }
             out.write_all(&frame).map_err(|e| io_err("sending to the next rank", e))?;
-            self.bytes_sent += frame.len() as u64;
             let mut head = [0u8; 8];
             inp.read_exact(&mut head).map_err(|e| io_err("receiving from the previous rank", e))?;
             let seq = u32::from_le_bytes([head[0], head[1], head[2], head[3]]);
@@ -350,7 +344,6 @@ impl Ring {
             for p in data.chunks(PIECE) {
                 out.write_all(p).map_err(|e| io_err("sending to the next rank", e))?;
             }
-            self.bytes_sent += data.len() as u64 + 8;
             return Ok(data);
         }
         let mut len = [0u8; 8];
@@ -368,9 +361,6 @@ impl Ring {
             if !last {
                 out.write_all(p).map_err(|e| io_err("sending to the next rank", e))?;
             }
-        }
-        if !last {
-            self.bytes_sent += len as u64 + 8;
         }
         Ok(data)
     }
