@@ -12,15 +12,15 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, anyhow, bail};
 use clap::Args;
-use navthinker_coordinator::{CoordinatorSpec, Job, pb, resume_point};
+use navthinker_coordinator::{CoordinatorSpec, Job, resume_point};
 use navthinker_env::{AssetCache, Dataset, EpisodeRecord};
-use navthinker_learner::RunSpec;
-use navthinker_learner::runfiles::{list_checkpoints, read_checkpoint, write_atomic};
-use navthinker_learner::trainer::load_splits;
-use navthinker_worker::{WorkerOptions, run as run_worker};
+use navthinker_proto::pb;
+use navthinker_runs::{list_checkpoints, read_checkpoint, write_atomic};
+use navthinker_train::{AppConfig, load_splits};
+use navthinker_worker::{Faults, WorkerOptions, run as run_worker};
 use serde_json::json;
 
-use crate::config::AppConfig;
+use crate::run_dir::resolve_run;
 
 /// The line a coordinator prints first on stdout.
 const ADDR_LINE: &str = "coordinator listening on ";
@@ -174,7 +174,7 @@ pub fn coordinator(files: &[PathBuf], a: CoordinatorArgs) -> Result<()> {
 pub const REQUEUE_EXIT: i32 = 3;
 
 fn train_spec(files: &[PathBuf], a: &CoordinatorArgs) -> Result<CoordinatorSpec> {
-    let (mut cfg, run_dir, resume) = crate::train::resolve_run(files, a.run_dir.as_deref(), a.resume.as_deref())?;
+    let (mut cfg, run_dir, resume) = resolve_run(files, a.run_dir.as_deref(), a.resume.as_deref())?;
     if let Some(u) = a.updates {
         cfg.train.updates = u;
     }
@@ -193,9 +193,8 @@ fn train_spec(files: &[PathBuf], a: &CoordinatorArgs) -> Result<CoordinatorSpec>
     let text = cfg.to_toml()?;
     std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
     write_atomic(&run_dir.join("config.toml"), text.as_bytes())?;
-    let spec = run_spec(&cfg, &text, &run_dir);
     let assets = AssetCache::new(cfg.env.clone());
-    let (train, val) = load_splits(&spec, &assets)?;
+    let (train, val) = load_splits(&cfg, &assets)?;
     let mut scenes: BTreeMap<String, usize> = BTreeMap::new();
     for e in &train.episodes {
         *scenes.entry(e.scene.to_string()).or_default() += 1;
@@ -248,10 +247,6 @@ fn eval_spec(ck_path: &Path, a: &CoordinatorArgs) -> Result<CoordinatorSpec> {
     })
 }
 
-fn run_spec(cfg: &AppConfig, text: &str, run_dir: &Path) -> RunSpec {
-    RunSpec { env: cfg.env.clone(), episodes: cfg.episodes.clone(), train: cfg.train.clone(), config_toml: text.to_string(), run_dir: run_dir.to_path_buf(), resume: false }
-}
-
 /// `navthinker worker`.
 pub fn worker(a: WorkerArgs) -> Result<()> {
     let token = read_token(a.token_file.as_deref())?;
@@ -264,9 +259,9 @@ pub fn worker(a: WorkerArgs) -> Result<()> {
         name: a.name.clone().unwrap_or_else(|| format!("{host}-{}", std::process::id())),
         ring_bind,
         ring_host: a.ring_host.clone(),
-        slowdown: a.slowdown,
-        reconnect: Duration::from_secs(120),
-        die_at: match a.die_at.as_deref() {
+        // Until the job's configuration arrives: train.cluster.reconnect_s's default.
+        reconnect: Duration::from_secs_f32(navthinker_train::ClusterConfig::default().reconnect_s),
+        faults: Faults { slowdown: a.slowdown, die_at: match a.die_at.as_deref() {
             None => None,
             Some(s) => {
                 let (u, w) = s.split_once(':').ok_or_else(|| anyhow!("--die-at takes UPDATE:rollout or UPDATE:allreduce"))?;
@@ -278,8 +273,11 @@ pub fn worker(a: WorkerArgs) -> Result<()> {
                 };
                 Some((u, w))
             }
-        },
+        } },
     };
+    if !navthinker_worker::FAULTS && (opts.faults.slowdown > 1.0 || opts.faults.die_at.is_some()) {
+        bail!("--slowdown and --die-at are fault-test knobs: this binary was built without the worker's `faults` feature");
+    }
     // The first SIGINT/SIGTERM/SIGUSR1 asks the coordinator to stop the job (it checkpoints;
     // USR1 also asks for a requeue); a second one exits at once.
     let signals = Arc::new(AtomicBool::new(false));
@@ -289,11 +287,7 @@ pub fn worker(a: WorkerArgs) -> Result<()> {
         signal_hook::flag::register(sig, signals.clone()).context("installing signal handlers")?;
     }
     signal_hook::flag::register(signal_hook::consts::SIGUSR1, usr1.clone()).context("installing signal handlers")?;
-    let parse = |text: &str, run_dir: &Path| -> Result<RunSpec> {
-        let cfg = AppConfig::from_toml(text, "the coordinator's configuration")?;
-        Ok(run_spec(&cfg, text, run_dir))
-    };
-    let out = run_worker(opts, &parse, signals, usr1)?;
+    let out = run_worker(opts, signals, usr1)?;
     tracing::info!("worker done at update {} ({} env steps): {}", out.update, out.env_steps, out.reason);
     Ok(())
 }
@@ -362,7 +356,8 @@ impl Local {
             }
             if signal.load(Ordering::SeqCst) && !forwarded {
                 forwarded = true;
-                let _ = Command::new("kill").arg("-TERM").arg(self.coordinator.id().to_string()).status();
+                let pid = nix::unistd::Pid::from_raw(self.coordinator.id() as i32);
+                let _ = nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGTERM);
             }
             std::thread::sleep(Duration::from_millis(100));
         };
@@ -509,7 +504,7 @@ pub fn bench_allreduce(workers: usize, floats: usize, iters: usize, json: bool) 
 
 /// One peer of the all-reduce benchmark (started by `bench allreduce`).
 pub fn bench_allreduce_peer(rank: usize, world: usize, floats: usize, iters: usize) -> Result<()> {
-    use navthinker_learner::ring::{Ring, RingAbort, RingOptions, RingPlace};
+    use navthinker_collective::{Ring, RingAbort, RingOptions, RingPlace};
     let listener = std::net::TcpListener::bind("127.0.0.1:0")?;
     println!("port {}", listener.local_addr()?.port());
     std::io::stdout().flush()?;

@@ -7,13 +7,12 @@ use clap::{Args, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 use navthinker_env::baselines::Baseline;
 use navthinker_env::episode::{DefaultSet, generate};
+use navthinker_train::{AppConfig, load_dataset};
 use navthinker_env::eval::evaluate;
 use navthinker_env::render::RenderScratch;
 use navthinker_env::scene::{Family, PrismKind, Scene, SceneId, Split};
 use navthinker_env::{AssetCache, Dataset, Summary, Vec2, export, orca};
 use serde_json::json;
-
-use crate::config::AppConfig;
 
 #[derive(Debug, Args)]
 pub struct EvalArgs {
@@ -42,12 +41,7 @@ pub struct EvalArgs {
 }
 
 fn load_episodes(cfg: &AppConfig, assets: &AssetCache, spec: &str) -> Result<Dataset> {
-    if let Some(name) = spec.strip_prefix("default:") {
-        let set = DefaultSet::find(name)?;
-        Ok(set.generate(assets, &cfg.episodes)?)
-    } else {
-        Ok(Dataset::read(std::path::Path::new(spec))?)
-    }
+    Ok(load_dataset(assets, &cfg.episodes, spec, 0.0, 0)?)
 }
 
 fn bar(len: usize, quiet: bool, what: &str) -> ProgressBar {

@@ -3,8 +3,8 @@
 
 mod cluster;
 mod commands;
-mod config;
 mod plot;
+mod run_dir;
 mod train;
 
 use std::path::PathBuf;
@@ -61,7 +61,7 @@ fn main() -> ExitCode {
         Command::Worker(a) => return finish(cluster::worker(a)),
         other => other,
     };
-    let result = config::AppConfig::load(&cli.config).and_then(|cfg| match cmd {
+    let result = navthinker_train::AppConfig::load(&cli.config).map_err(anyhow::Error::from).and_then(|cfg| match cmd {
         Command::Eval(a) => commands::eval(&cfg, a),
         Command::Episodes(c) => commands::episodes(&cfg, c),
         Command::Scene(c) => commands::scene(&cfg, c),

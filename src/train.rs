@@ -4,17 +4,14 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Context, Result};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use navthinker_env::{AssetCache, Dataset, EpisodeRecord};
-use navthinker_learner::evaluate::run_episodes;
-use navthinker_learner::nets::ActionChoice;
-use navthinker_learner::runfiles::read_checkpoint;
-use navthinker_learner::trainer::load_acting;
-use navthinker_learner::{LocalReducer, Progress, RunSpec, train};
+use navthinker_learner::ActionChoice;
+use navthinker_train::{Progress, RunSpec, load_checkpoint_agent, run_episodes, train};
 
-use crate::config::AppConfig;
+use crate::run_dir::resolve_run;
 
 #[derive(Debug, Args)]
 pub struct TrainArgs {
@@ -41,27 +38,6 @@ pub struct TrainArgs {
     slow_worker: Option<f32>,
 }
 
-/// The configuration and run directory of a training job: `--resume DIR`
-/// takes the run's own `config.toml`; otherwise the `--config` layers, and
-/// `--run-dir` or `runs/<train.run_name>`. The flag says whether it resumes.
-pub fn resolve_run(files: &[PathBuf], run_dir: Option<&Path>, resume: Option<&Path>) -> Result<(AppConfig, PathBuf, bool)> {
-    match resume {
-        Some(dir) => {
-            if !files.is_empty() {
-                bail!("--resume takes the run's own config.toml; do not pass --config");
-            }
-            let p = dir.join("config.toml");
-            let text = std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?;
-            Ok((AppConfig::from_toml(&text, &p.display().to_string())?, dir.to_path_buf(), true))
-        }
-        None => {
-            let cfg = AppConfig::load(files)?;
-            let dir = run_dir.map(Path::to_path_buf).unwrap_or_else(|| Path::new("runs").join(&cfg.train.run_name));
-            Ok((cfg, dir, false))
-        }
-    }
-}
-
 pub fn run(files: &[PathBuf], a: TrainArgs) -> Result<()> {
     if !a.in_process {
         return crate::cluster::train_local(files, a.run_dir.as_deref(), a.updates, a.resume.as_deref(), a.workers, a.json, a.slow_worker);
@@ -71,14 +47,7 @@ pub fn run(files: &[PathBuf], a: TrainArgs) -> Result<()> {
         cfg.train.updates = u;
     }
     let quiet = a.json || !cfg.train.log.progress;
-    let spec = RunSpec {
-        env: cfg.env.clone(),
-        episodes: cfg.episodes.clone(),
-        train: cfg.train.clone(),
-        config_toml: cfg.to_toml()?,
-        run_dir: run_dir.clone(),
-        resume,
-    };
+    let spec = RunSpec { config_toml: cfg.to_toml()?, config: cfg.clone(), run_dir: run_dir.clone(), resume };
     // SIGINT / SIGTERM: finish the current step, write a checkpoint, exit 0. A second signal exits at once.
     let stop = Arc::new(AtomicBool::new(false));
     for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
@@ -95,7 +64,7 @@ pub fn run(files: &[PathBuf], a: TrainArgs) -> Result<()> {
         bar.set_position(p.update);
         bar.set_message(format!("{} env steps, {:.0} SPS, SR {:.2}", p.env_steps, p.sps, p.recent_sr));
     };
-    let out = train(&spec, &mut LocalReducer, &stop, &mut on_progress)?;
+    let out = train(&spec, &stop, &mut on_progress)?;
     bar.finish_and_clear();
     for w in &out.warnings {
         eprintln!("warning: {w}");
@@ -121,10 +90,7 @@ pub fn run(files: &[PathBuf], a: TrainArgs) -> Result<()> {
 
 /// Evaluate a checkpoint on `data`: the networks and environment settings come from the checkpoint's own configuration.
 pub fn eval_checkpoint(path: &Path, data: &Dataset, greedy: bool, progress: &(dyn Fn() + Sync)) -> Result<Vec<EpisodeRecord>> {
-    let ck = read_checkpoint(path)?;
-    let text = ck.resume.get("config").with_context(|| format!("{}: the `resume` record has no config", path.display()))?;
-    let cfg = AppConfig::from_toml(text, &format!("{} (stored config)", path.display()))?;
-    let (nets, _method) = load_acting(&ck, path, &cfg.train, &cfg.env)?;
+    let (nets, cfg) = load_checkpoint_agent(path)?;
     let assets = AssetCache::new(cfg.env.clone());
     let choice = if greedy { ActionChoice::Greedy } else { ActionChoice::Sample };
     Ok(run_episodes(&nets, &assets, data, cfg.train.num_envs.max(8), choice, cfg.train.seed, progress)?)

@@ -208,7 +208,7 @@ fn workers_killed_mid_rollout_and_mid_allreduce_and_a_worker_joins() {
     let d = dir("faults");
     let rd = d.0.join("run");
     // No preemption here (sync_frac 1), so every update's env steps are 16 per member.
-    let envs = [("NAVTHINKER__TRAIN__CLUSTER__HEARTBEAT_TIMEOUT_S", "5"), ("NAVTHINKER__TRAIN__CHECKPOINT__EVERY", "1"), ("NAVTHINKER__TRAIN__EVAL__EVERY", "0"), ("NAVTHINKER__TRAIN__PPO__SYNC_FRAC", "1.0")];
+    let envs = [("NAVTHINKER__TRAIN__CLUSTER__HEARTBEAT_TIMEOUT_S", "5"), ("NAVTHINKER__TRAIN__CHECKPOINT__EVERY", "1"), ("NAVTHINKER__TRAIN__EVAL__EVERY", "0"), ("NAVTHINKER__TRAIN__CLUSTER__SYNC_FRAC", "1.0")];
     let c = Coordinator::start(&["--config", "configs/smoke.toml", "coordinator", "--listen", "127.0.0.1:0", "--run-dir", rd.to_str().unwrap(), "--updates", "7", "--workers", "3", "--json"], &envs);
     let mut ws = vec![worker(&c.addr, &["--name", "w0"]), worker(&c.addr, &["--name", "w1"]), worker(&c.addr, &["--name", "w2", "--die-at", "2:rollout"])];
     // w2 dies halfway through its second rollout; the other two go on from the current weights.

@@ -193,7 +193,7 @@ fn sigterm_writes_a_checkpoint_and_exits_zero() {
     let rd = d.0.join("run");
     let mut child = bin()
         .args(["train", "--in-process", "--config", "configs/smoke.toml", "--config", "configs/methods/ppo.toml", "--run-dir", rd.to_str().unwrap(), "--updates", "100000"])
-        .env("RUST_LOG", "navthinker_learner=info")
+        .env("RUST_LOG", "navthinker_train=info")
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
         .spawn()

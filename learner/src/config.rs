@@ -1,6 +1,8 @@
-//! The training configuration (`[train]` in the TOML configs): every PPO,
-//! world-model, encoder, reward-shaping, checkpoint and logging knob, with
-//! habitat-baselines' DD-PPO defaults. Every struct denies unknown keys.
+//! The algorithms' configuration: the method, PPO (habitat-baselines'
+//! DD-PPO defaults), network sizes, encoder pre-training, the world model,
+//! the trajectory reward and Falcon's auxiliary losses. These are sections
+//! of `[train]` in the TOML configs (the `train` crate owns the whole tree);
+//! every struct denies unknown keys, every check names its field.
 
 use std::fmt;
 use std::str::FromStr;
@@ -68,87 +70,6 @@ impl FromStr for Method {
     }
 }
 
-/// The whole `[train]` section.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct TrainConfig {
-    pub method: Method,
-    /// Seed of everything random in a run (environments, sampling, initial weights).
-    pub seed: u64,
-    /// Compute backend: `flex`, `tch`, `tch-cuda:N`, `cuda:N`.
-    pub backend: String,
-    /// Environments in the rollout VecEnv.
-    pub num_envs: usize,
-    /// PPO updates of a run (`navthinker train --updates` overrides it).
-    pub updates: u64,
-    /// Run name under `runs/` when `--run-dir` is not given.
-    pub run_name: String,
-    pub episodes: EpisodesConfig,
-    pub ppo: PpoConfig,
-    pub model: ModelConfig,
-    pub encoder: EncoderConfig,
-    pub world_model: WorldModelConfig,
-    pub traj_reward: TrajRewardConfig,
-    pub falcon: FalconConfig,
-    pub checkpoint: CheckpointConfig,
-    pub log: LogConfig,
-    pub eval: EvalConfig,
-    pub cluster: ClusterConfig,
-}
-
-impl Default for TrainConfig {
-    fn default() -> Self {
-        TrainConfig {
-            method: Method::Navthinker,
-            seed: 1,
-            backend: "flex".into(),
-            num_envs: 8,
-            updates: 1000,
-            run_name: "navthinker".into(),
-            episodes: EpisodesConfig::default(),
-            ppo: PpoConfig::default(),
-            model: ModelConfig::default(),
-            encoder: EncoderConfig::default(),
-            world_model: WorldModelConfig::default(),
-            traj_reward: TrajRewardConfig::default(),
-            falcon: FalconConfig::default(),
-            checkpoint: CheckpointConfig::default(),
-            cluster: ClusterConfig::default(),
-            log: LogConfig::default(),
-            eval: EvalConfig::default(),
-        }
-    }
-}
-
-/// Where training and validation episodes come from.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct EpisodesConfig {
-    /// Training episodes: `default:NAME` or an episode file.
-    pub train: String,
-    /// Held-out episodes for the periodic evaluation: `default:NAME` or a file.
-    pub val: String,
-    /// For `default:` sets: keep the set's seed and scenes but draw start–goal
-    /// pairs with geodesic distance at most this (metres); 0 keeps `[episodes]`.
-    pub max_geodesic: f32,
-    /// For `default:` sets: how many episodes to draw (0 = the set's count).
-    pub train_count: usize,
-    /// For `default:` sets: validation episodes to draw (0 = the set's count).
-    pub val_count: usize,
-}
-
-impl Default for EpisodesConfig {
-    fn default() -> Self {
-        EpisodesConfig {
-            train: "default:hm3d-like/train".into(),
-            val: "default:hm3d-like/val".into(),
-            max_geodesic: 0.0,
-            train_count: 0,
-            val_count: 0,
-        }
-    }
-}
-
 /// PPO (habitat-baselines' DD-PPO defaults; CleanRL's order of operations).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -174,9 +95,6 @@ pub struct PpoConfig {
     pub normalize_advantage: bool,
     /// Decay the learning rate linearly to 0 over `updates`.
     pub linear_lr_decay: bool,
-    /// Preemption: see [`crate::StragglerPolicy`] (used with several workers).
-    pub sync_frac: f32,
-    pub min_fraction: f32,
 }
 
 impl Default for PpoConfig {
@@ -196,8 +114,6 @@ impl Default for PpoConfig {
             minibatches: 2,
             normalize_advantage: false,
             linear_lr_decay: false,
-            sync_frac: 0.6,
-            min_fraction: 0.25,
         }
     }
 }
@@ -406,90 +322,40 @@ impl Default for FalconConfig {
     }
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct CheckpointConfig {
-    /// Write a checkpoint every this many updates (and at the end).
-    pub every: u64,
-    /// Keep the newest this many checkpoints.
-    pub keep: usize,
+/// What a [`crate::Learner`] needs of the configuration: the method, its
+/// seed, backend and schedule, and every algorithm section.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LearnerConfig {
+    pub method: Method,
+    /// Seed of the initial weights and of the sampling stream.
+    pub seed: u64,
+    /// Compute backend: `flex`, `tch`, `tch-cuda:N`, `cuda:N`.
+    pub backend: String,
+    /// PPO updates of the run (the learning-rate schedule runs over these).
+    pub updates: u64,
+    pub ppo: PpoConfig,
+    pub model: ModelConfig,
+    pub encoder: EncoderConfig,
+    pub world_model: WorldModelConfig,
+    pub traj_reward: TrajRewardConfig,
+    pub falcon: FalconConfig,
 }
 
-impl Default for CheckpointConfig {
-    fn default() -> Self {
-        CheckpointConfig { every: 25, keep: 3 }
-    }
+/// A field check: `Ok` when `ok`, else the error naming `field`.
+pub(crate) fn check(ok: bool, field: &str, message: &str) -> Result<(), LearnerError> {
+    if ok { Ok(()) } else { Err(LearnerError::config(field, message)) }
 }
 
-/// The coordinator and its workers (`navthinker train` runs them on loopback).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct ClusterConfig {
-    /// Workers `navthinker train` launches (`--workers` overrides; each gets
-    /// the machine's cores divided among them as its threads).
-    pub workers: usize,
-    /// A worker without a heartbeat for this long is dead (a new generation starts without it).
-    pub heartbeat_timeout_s: f32,
-    /// How often workers send a heartbeat.
-    pub heartbeat_interval_ms: u32,
-    /// Limit on every receive of the ring all-reduce (the longest a peer may lag).
-    pub ring_timeout_s: f32,
-    /// Limit on forming the ring of a generation.
-    pub connect_timeout_s: f32,
-    /// How long a worker keeps trying to reach a lost coordinator.
-    pub reconnect_s: f32,
-}
-
-impl Default for ClusterConfig {
-    fn default() -> Self {
-        ClusterConfig { workers: 2, heartbeat_timeout_s: 10.0, heartbeat_interval_ms: 1000, ring_timeout_s: 300.0, connect_timeout_s: 20.0, reconnect_s: 120.0 }
-    }
-}
-
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct LogConfig {
-    /// Write depth / predicted-depth images every this many updates (0 = never).
-    pub image_every: u64,
-    /// Show a progress bar.
-    pub progress: bool,
-}
-
-impl Default for LogConfig {
-    fn default() -> Self {
-        LogConfig { image_every: 25, progress: true }
-    }
-}
-
-/// The periodic evaluation on held-out episodes during training.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct EvalConfig {
-    /// Evaluate every this many updates (0 = only at the end).
-    pub every: u64,
-    /// Episodes of the validation set per evaluation (0 = all).
-    pub episodes: usize,
-    /// Greedy (arg-max) actions; else sampled.
-    pub greedy: bool,
-}
-
-impl Default for EvalConfig {
-    fn default() -> Self {
-        EvalConfig { every: 50, episodes: 100, greedy: false }
-    }
-}
-
-impl TrainConfig {
+impl LearnerConfig {
     /// The backend named by `backend`.
     pub fn backend(&self) -> Result<Backend, LearnerError> {
         self.backend.parse::<Backend>().map_err(|e| LearnerError::config("train.backend", e.to_string()))
     }
 
-    /// Range checks; each error names the field.
-    pub fn validate(&self) -> Result<(), LearnerError> {
-        let check = |ok: bool, f: &str, m: &str| if ok { Ok(()) } else { Err(LearnerError::config(f, m)) };
+    /// Range checks of every algorithm section; `num_envs` bounds the
+    /// minibatches (they are split by environment).
+    pub fn validate(&self, num_envs: usize) -> Result<(), LearnerError> {
         self.backend()?;
-        check(self.num_envs >= 1, "train.num_envs", "must be >= 1")?;
         let p = &self.ppo;
         check(p.num_steps >= 1, "train.ppo.num_steps", "must be >= 1")?;
         check((0.0..=1.0).contains(&p.gamma), "train.ppo.gamma", "must be in [0, 1]")?;
@@ -500,9 +366,7 @@ impl TrainConfig {
         check(p.eps > 0.0, "train.ppo.eps", "must be > 0")?;
         check(p.max_grad_norm > 0.0, "train.ppo.max_grad_norm", "must be > 0")?;
         check(p.epochs >= 1, "train.ppo.epochs", "must be >= 1")?;
-        check(p.minibatches >= 1 && p.minibatches <= self.num_envs, "train.ppo.minibatches", "must be in 1..=num_envs (minibatches are split by environment)")?;
-        check(p.sync_frac > 0.0 && p.sync_frac <= 1.0, "train.ppo.sync_frac", "must be in (0, 1]")?;
-        check(p.min_fraction > 0.0 && p.min_fraction <= 1.0, "train.ppo.min_fraction", "must be in (0, 1]")?;
+        check(p.minibatches >= 1 && p.minibatches <= num_envs, "train.ppo.minibatches", "must be in 1..=num_envs (minibatches are split by environment)")?;
         let e = &self.encoder;
         if e.file.is_empty() && self.method.uses_world_model() {
             check(e.frames >= e.batch && e.batch >= 1, "train.encoder.frames", "must be >= batch >= 1")?;
@@ -519,15 +383,6 @@ impl TrainConfig {
         check(self.traj_reward.c_soc >= 0.0 && self.traj_reward.margin >= 0.0, "train.traj_reward", "c_soc and margin must be >= 0")?;
         check((0.0..=1.0).contains(&self.traj_reward.presence_threshold), "train.traj_reward.presence_threshold", "must be in [0, 1]")?;
         check(self.falcon.aux_coef >= 0.0, "train.falcon.aux_coef", "must be >= 0")?;
-        check(self.checkpoint.every >= 1, "train.checkpoint.every", "must be >= 1")?;
-        check(self.checkpoint.keep >= 1, "train.checkpoint.keep", "must be >= 1")?;
-        let c = &self.cluster;
-        check(c.workers >= 1, "train.cluster.workers", "must be >= 1")?;
-        check(c.heartbeat_timeout_s > 0.0, "train.cluster.heartbeat_timeout_s", "must be > 0")?;
-        check(c.heartbeat_interval_ms >= 10, "train.cluster.heartbeat_interval_ms", "must be >= 10")?;
-        check(f64::from(c.heartbeat_interval_ms) / 1000.0 < f64::from(c.heartbeat_timeout_s), "train.cluster.heartbeat_interval_ms", "must be shorter than heartbeat_timeout_s")?;
-        check(c.ring_timeout_s > 0.0 && c.connect_timeout_s > 0.0 && c.reconnect_s > 0.0, "train.cluster", "timeouts must be > 0")?;
-        check(!self.run_name.is_empty() && !self.run_name.contains(['/', '\\']), "train.run_name", "must be a non-empty name without slashes")?;
         Ok(())
     }
 }

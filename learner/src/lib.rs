@@ -1,31 +1,34 @@
-//! The NavThinker learner: rollouts, GAE and PPO, the world model trained
-//! from replay, the lookahead and the predicted-trajectory social reward,
-//! runs with MCAP metrics and checkpoints, and checkpoint evaluation.
+//! The NavThinker algorithms, and nothing that hosts them: rollout storage
+//! and GAE, PPO with Falcon's auxiliary losses, the world model trained from
+//! replay and its held-out metrics, the patch encoder's pre-training, the
+//! acting step with imagination and lookahead, the predicted-trajectory
+//! social reward, and [`Learner`], one rank's state.
 //!
-//! Distribution is a seam, not a fork: every gradient goes through a
-//! [`GradientReducer`] ([`LocalReducer`], the identity, in one process; the
-//! peer-to-peer [`ring::Ring`] in the cluster), the preemption rule is its
-//! own type ([`StragglerPolicy`]), and [`Learner`] holds one process's state
-//! for whoever drives it (the single-process [`train`], or a cluster worker).
+//! Dependencies: the networks (`model`), the [`Collective`] trait
+//! (`collective`) every gradient goes through, and the run files (`runs`)
+//! for checkpoints. Never the simulator, never a socket: the `train` crate
+//! feeds rollouts in, the drivers choose the collective.
+//!
+//! [`Collective`]: navthinker_collective::Collective
 
 mod error;
 
+pub mod acting;
+pub mod actor_critic;
 pub mod config;
-pub mod evaluate;
-pub mod nets;
+pub mod encoder;
+pub mod learner;
 pub mod ppo;
-pub mod reducer;
 pub mod replay;
-pub mod ring;
 pub mod rollout;
-pub mod runfiles;
-pub mod straggler;
-pub mod trainer;
-pub mod world;
+pub mod social;
+pub mod step;
+pub mod tensors;
+pub mod world_model;
 
-pub use config::{Method, TrainConfig};
+pub use acting::{ActingNets, ActionChoice, Context, Observation};
+pub use config::{LearnerConfig, Method};
 pub use error::LearnerError;
-pub use reducer::{GradientReducer, LocalReducer, reduce_clip_step};
+pub use learner::{Learned, Learner, ObsShape, StepRows, load_acting};
 pub use rollout::RolloutStorage;
-pub use straggler::StragglerPolicy;
-pub use trainer::{BufferedSink, Collected, Control, Learner, MetricsSink, Progress, RunOutcome, RunSpec, train};
+pub use step::reduce_clip_step;

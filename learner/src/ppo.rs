@@ -3,8 +3,7 @@
 //! minibatches split by environment; each minibatch replays its rows' whole
 //! rollout through the GRU from the stored initial state, computes the
 //! clipped surrogate, clipped value loss and entropy (plus Falcon's
-//! auxiliary losses for `falcon`), and steps Adam through the gradient
-//! reducer with a global-norm clip.
+//! auxiliary losses for `falcon`), and steps Adam through the ranks' collective with a global-norm clip.
 
 use burn::module::Module;
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
@@ -16,11 +15,14 @@ use rand::Rng;
 use rand::seq::SliceRandom;
 use serde::Serialize;
 
+use navthinker_collective::Collective;
+
 use crate::LearnerError;
+use crate::actor_critic::ActorCritic;
 use crate::config::PpoConfig;
-use crate::nets::{ActorCritic, int_tensor, tensor};
-use crate::reducer::{GradientReducer, reduce_clip_step, reduce_clip_step_empty};
 use crate::rollout::RolloutStorage;
+use crate::step::{reduce_clip_step, reduce_clip_step_empty};
+use crate::tensors::{int_tensor, tensor};
 
 /// Means over the minibatches of one update (`/train/stats`).
 #[derive(Debug, Clone, Copy, Default, Serialize)]
@@ -101,7 +103,7 @@ impl PpoTrainer {
         st: &mut RolloutStorage,
         robots: usize,
         lr: f64,
-        reducer: &mut dyn GradientReducer,
+        collective: &mut dyn Collective,
         rng: &mut impl Rng,
     ) -> Result<PpoStats, LearnerError> {
         let c = self.cfg.clone();
@@ -120,7 +122,7 @@ impl PpoTrainer {
                 let lo = chunk * envs / mb;
                 let hi = (chunk + 1) * envs / mb;
                 let rows: Vec<usize> = order[lo..hi].iter().flat_map(|&e| e * robots..(e + 1) * robots).collect();
-                if let Some(s) = self.minibatch(st, &rows, lr, reducer)? {
+                if let Some(s) = self.minibatch(st, &rows, lr, collective)? {
                     stats.policy += s.policy;
                     stats.value += s.value;
                     stats.entropy += s.entropy;
@@ -152,7 +154,7 @@ impl PpoTrainer {
         Ok(stats)
     }
 
-    fn minibatch(&mut self, st: &RolloutStorage, rows: &[usize], lr: f64, reducer: &mut dyn GradientReducer) -> Result<Option<PpoStats>, LearnerError> {
+    fn minibatch(&mut self, st: &RolloutStorage, rows: &[usize], lr: f64, collective: &mut dyn Collective) -> Result<Option<PpoStats>, LearnerError> {
         let (t_len, m, dev) = (st.len, rows.len(), self.device.clone());
         let n = t_len * m;
         let px = st.side * st.side;
@@ -181,10 +183,10 @@ impl PpoTrainer {
             }
         }
         if active.is_empty() {
-            if reducer.world_size() > 1 {
+            if collective.world_size() > 1 {
                 // The other ranks step: step with them, contributing nothing.
                 let ac = self.ac.take().expect("the actor-critic is present between updates");
-                let (ac, _) = reduce_clip_step_empty(ac, reducer, self.cfg.max_grad_norm, &mut self.optim, lr, &self.inner)?;
+                let (ac, _) = reduce_clip_step_empty(ac, collective, self.cfg.max_grad_norm, &mut self.optim, lr, &self.inner)?;
                 self.ac = Some(ac);
             }
             return Ok(None);
@@ -263,7 +265,7 @@ impl PpoTrainer {
             total = total + aux.mul_scalar(self.aux_coef);
         }
         let grads = GradientsParams::from_grads(total.backward(), &ac);
-        let (ac, info) = reduce_clip_step(ac, &grads, reducer, na as f32, self.cfg.max_grad_norm, &mut self.optim, lr, &self.inner)?;
+        let (ac, info) = reduce_clip_step(ac, &grads, collective, na as f32, self.cfg.max_grad_norm, &mut self.optim, lr, &self.inner)?;
         self.ac = Some(ac);
         s.grad_norm = info.grad_norm;
         Ok(Some(s))

@@ -9,9 +9,10 @@ use burn::optim::{AdamConfig, GradientsParams, OptimizerRecord, SgdConfig};
 use burn::store::ModuleRecord;
 use burn::tensor::{Bytes, Device, Tensor, TensorData};
 use navthinker_learner::config::{Method, ModelConfig, PpoConfig};
-use navthinker_learner::nets::ActorCritic;
+use navthinker_collective::{Collective, CollectiveError, Local};
+use navthinker_learner::actor_critic::ActorCritic;
 use navthinker_learner::ppo::PpoTrainer;
-use navthinker_learner::{GradientReducer, LearnerError, LocalReducer, RolloutStorage, reduce_clip_step};
+use navthinker_learner::{RolloutStorage, reduce_clip_step};
 use navthinker_model::grads::{flatten_grads, flatten_params, param_hash};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -19,13 +20,22 @@ use rand_chacha::ChaCha8Rng;
 /// Sums two identical ranks (what a 2-worker all-reduce-sum would give).
 struct Doubling;
 
-impl GradientReducer for Doubling {
+impl Collective for Doubling {
+    fn rank(&self) -> usize {
+        0
+    }
     fn world_size(&self) -> usize {
         2
     }
-    fn all_reduce_mean(&mut self, flat: &mut [f32], w: f32) -> Result<f32, LearnerError> {
+    fn all_reduce_mean(&mut self, flat: &mut [f32], w: f32) -> Result<f32, CollectiveError> {
         flat.iter_mut().for_each(|x| *x *= 2.0);
         Ok(w)
+    }
+    fn all_gather(&mut self, mine: &[f64]) -> Result<Vec<Vec<f64>>, CollectiveError> {
+        Ok(vec![mine.to_vec(), mine.to_vec()])
+    }
+    fn broadcast(&mut self, _root: usize, data: Option<Vec<u8>>) -> Result<Vec<u8>, CollectiveError> {
+        Ok(data.unwrap_or_default())
     }
 }
 
@@ -59,7 +69,7 @@ fn reducer_then_global_clip_then_step() {
     let lin3 = LinearConfig::new(3, 2).init(&device);
     let loss = lin3.forward(Tensor::<2>::from_data(TensorData::new(vec![0.01f32, 0.0, 0.0], [1, 3]), &device)).sum();
     let g = GradientsParams::from_grads(loss.backward(), &lin3);
-    let (_, info) = reduce_clip_step(lin3, &g, &mut LocalReducer, 1.0, 100.0, &mut SgdConfig::new().init(), 1.0, &device.inner()).unwrap();
+    let (_, info) = reduce_clip_step(lin3, &g, &mut Local::single(), 1.0, 100.0, &mut SgdConfig::new().init(), 1.0, &device.inner()).unwrap();
     assert!(info.grad_norm < 100.0);
 }
 
@@ -106,7 +116,7 @@ fn ppo_updates_every_method_and_resumes_bit_exactly() {
         let mut rng = ChaCha8Rng::seed_from_u64(3);
         let mut st = random_rollout(method, &mut rng);
         let h0 = param_hash(a.model());
-        let s = a.update(&mut st, 2, cfg.lr, &mut LocalReducer, &mut rng).unwrap();
+        let s = a.update(&mut st, 2, cfg.lr, &mut Local::single(), &mut rng).unwrap();
         assert_ne!(param_hash(a.model()), h0, "{method}: the update changes the weights");
         assert!(s.entropy > 0.0 && s.entropy <= 4f32.ln() + 1e-4, "{method}: {s:?}");
         assert!(s.grad_norm > 0.0 && s.value > 0.0);
@@ -126,8 +136,8 @@ fn ppo_updates_every_method_and_resumes_bit_exactly() {
         // The next update is identical in both (Adam's moments came back too).
         let mut st2 = st.clone();
         let (mut r1, mut r2) = (ChaCha8Rng::seed_from_u64(11), ChaCha8Rng::seed_from_u64(11));
-        a.update(&mut st, 2, cfg.lr, &mut LocalReducer, &mut r1).unwrap();
-        b.update(&mut st2, 2, cfg.lr, &mut LocalReducer, &mut r2).unwrap();
+        a.update(&mut st, 2, cfg.lr, &mut Local::single(), &mut r1).unwrap();
+        b.update(&mut st2, 2, cfg.lr, &mut Local::single(), &mut r2).unwrap();
         assert_eq!(param_hash(a.model()), param_hash(b.model()), "{method}: resumed update differs");
     }
 }

@@ -36,8 +36,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
-use crate::LearnerError;
-use crate::reducer::GradientReducer;
+use crate::{Collective, CollectiveError, weighted_mean};
 
 #[cfg(not(target_endian = "little"))]
 compile_error!("the ring's wire format sends f32 in the machine's byte order, which must be little-endian");
@@ -48,12 +47,10 @@ const MAGIC: &[u8; 4] = b"NTRG";
 
 /// FNV-1a of a token (what the handshake carries).
 pub fn token_hash(token: &str) -> u64 {
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    for b in token.bytes() {
-        h ^= u64::from(b);
-        h = h.wrapping_mul(0x0100_0000_01b3);
-    }
-    h
+    use std::hash::Hasher;
+    let mut h = fnv::FnvHasher::default();
+    h.write(token.as_bytes());
+    h.finish()
 }
 
 /// How a ring is formed and run.
@@ -125,27 +122,31 @@ pub struct Ring {
     seq: u32,
 }
 
-fn err(msg: impl Into<String>) -> LearnerError {
-    LearnerError::Reduce(msg.into())
+fn err(msg: impl Into<String>) -> CollectiveError {
+    CollectiveError::Protocol(msg.into())
 }
 
-fn io_err(what: &str, e: std::io::Error) -> LearnerError {
-    err(format!("{what}: {e}"))
+fn form_err(msg: impl Into<String>) -> CollectiveError {
+    CollectiveError::Form(msg.into())
+}
+
+fn io_err(what: &str, e: std::io::Error) -> CollectiveError {
+    CollectiveError::io(what, e)
 }
 
 impl Ring {
     /// Form the ring: connect to the next rank and accept the previous one on
     /// `listener`. Connections of other generations or with a wrong token are refused.
-    pub fn form(listener: &TcpListener, place: &RingPlace, opts: &RingOptions, abort: RingAbort) -> Result<Ring, LearnerError> {
+    pub fn form(listener: &TcpListener, place: &RingPlace, opts: &RingOptions, abort: RingAbort) -> Result<Ring, CollectiveError> {
         let (rank, world) = (place.rank, place.world);
         if world == 0 || rank >= world {
-            return Err(err(format!("rank {rank} outside a world of {world}")));
+            return Err(form_err(format!("rank {rank} outside a world of {world}")));
         }
         let mut ring = Ring { rank, world, to_next: None, from_prev: None, opts: opts.clone(), abort: abort.clone(), seq: 0 };
         if world == 1 {
             return Ok(ring);
         }
-        let next = place.next.ok_or_else(|| err("no address for the next rank"))?;
+        let next = place.next.ok_or_else(|| form_err("no address for the next rank"))?;
         let deadline = Instant::now() + opts.connect_timeout;
         let th = token_hash(&place.token);
         let prev_rank = (rank + world - 1) % world;
@@ -177,12 +178,12 @@ impl Ring {
         self.abort.clone()
     }
 
-    fn check_abort(&self) -> Result<(), LearnerError> {
-        if self.abort.is_aborted() { Err(err("aborted (a new generation or a stop)")) } else { Ok(()) }
+    fn check_abort(&self) -> Result<(), CollectiveError> {
+        if self.abort.is_aborted() { Err(CollectiveError::Aborted) } else { Ok(()) }
     }
 
     /// Sum `buf` over all ranks in place (bit-identical result on every rank).
-    pub fn all_reduce_sum(&mut self, buf: &mut [f32]) -> Result<(), LearnerError> {
+    pub fn all_reduce_sum(&mut self, buf: &mut [f32]) -> Result<(), CollectiveError> {
         self.check_abort()?;
         let n = self.world;
         if n == 1 {
@@ -211,7 +212,7 @@ impl Ring {
         let failed = AtomicBool::new(false);
         let base = self.seq;
         let result = std::thread::scope(|scope| {
-            let sender = scope.spawn(|| -> Result<(), LearnerError> {
+            let sender = scope.spawn(|| -> Result<(), CollectiveError> {
                 let mut w = out;
                 for i in 0..items {
                     let (s, c) = (i / m, i % m);
@@ -235,7 +236,7 @@ impl Ring {
                 }
                 w.flush().map_err(|e| io_err("sending to the next rank", e))
             });
-            let recv = (|| -> Result<(), LearnerError> {
+            let recv = (|| -> Result<(), CollectiveError> {
                 let mut rd = inp;
                 let mut tmp: Vec<f32> = Vec::new();
                 for i in 0..items {
@@ -287,7 +288,7 @@ impl Ring {
 
     /// Every rank's `mine` (same length everywhere), in rank order: a small
     /// all-gather for counters and weights (`n − 1` ring steps).
-    pub fn all_gather(&mut self, mine: &[f64]) -> Result<Vec<Vec<f64>>, LearnerError> {
+    pub fn all_gather(&mut self, mine: &[f64]) -> Result<Vec<Vec<f64>>, CollectiveError> {
         self.check_abort()?;
         let n = self.world;
         let mut all = vec![Vec::new(); n];
@@ -325,7 +326,7 @@ impl Ring {
 
     /// The `data` of rank `root` on every rank, passed down the ring from
     /// `root` in 1 MiB pieces, each forwarded as soon as it arrives.
-    pub fn broadcast(&mut self, root: usize, data: Option<Vec<u8>>) -> Result<Vec<u8>, LearnerError> {
+    pub fn broadcast(&mut self, root: usize, data: Option<Vec<u8>>) -> Result<Vec<u8>, CollectiveError> {
         self.check_abort()?;
         let n = self.world;
         if root >= n {
@@ -366,11 +367,11 @@ impl Ring {
     }
 }
 
-fn connect_next(next: SocketAddr, generation: u64, th: u64, rank: u32, deadline: Instant, abort: &RingAbort) -> Result<TcpStream, LearnerError> {
+fn connect_next(next: SocketAddr, generation: u64, th: u64, rank: u32, deadline: Instant, abort: &RingAbort) -> Result<TcpStream, CollectiveError> {
     let mut last_err = String::from("no attempt");
     while Instant::now() < deadline {
         if abort.is_aborted() {
-            return Err(err("aborted while forming the ring"));
+            return Err(CollectiveError::Aborted);
         }
         match TcpStream::connect_timeout(&next, Duration::from_secs(2)) {
             Ok(mut s) => {
@@ -384,7 +385,7 @@ fn connect_next(next: SocketAddr, generation: u64, th: u64, rank: u32, deadline:
                 let mut ack = [0u8; 1];
                 match s.write_all(&hello).and_then(|_| s.read_exact(&mut ack)) {
                     Ok(()) if ack[0] == 1 => return Ok(s),
-                    Ok(()) => return Err(err(format!("the next rank at {next} refused the handshake (generation {generation}; a different token or wire version?)"))),
+                    Ok(()) => return Err(form_err(format!("the next rank at {next} refused the handshake (generation {generation}; a different token or wire version?)"))),
                     Err(e) => last_err = e.to_string(),
                 }
             }
@@ -392,15 +393,15 @@ fn connect_next(next: SocketAddr, generation: u64, th: u64, rank: u32, deadline:
         }
         std::thread::sleep(Duration::from_millis(20));
     }
-    Err(err(format!("could not connect to the next rank at {next}: {last_err}")))
+    Err(form_err(format!("could not connect to the next rank at {next}: {last_err}")))
 }
 
-fn accept_prev(listener: &TcpListener, generation: u64, th: u64, prev: u32, deadline: Instant, abort: &RingAbort) -> Result<TcpStream, LearnerError> {
+fn accept_prev(listener: &TcpListener, generation: u64, th: u64, prev: u32, deadline: Instant, abort: &RingAbort) -> Result<TcpStream, CollectiveError> {
     listener.set_nonblocking(true).map_err(|e| io_err("listener", e))?;
     let res = (|| {
         while Instant::now() < deadline {
             if abort.is_aborted() {
-                return Err(err("aborted while forming the ring"));
+                return Err(CollectiveError::Aborted);
             }
             match listener.accept() {
                 Ok((mut s, _)) => {
@@ -425,33 +426,37 @@ fn accept_prev(listener: &TcpListener, generation: u64, th: u64, prev: u32, dead
                 Err(e) => return Err(io_err("accepting the previous rank", e)),
             }
         }
-        Err(err(format!("rank {prev} did not connect in time")))
+        Err(form_err(format!("rank {prev} did not connect in time")))
     })();
     let _ = listener.set_nonblocking(false);
     res
 }
 
-impl GradientReducer for Ring {
+impl Collective for Ring {
+    fn rank(&self) -> usize {
+        self.rank
+    }
+
     fn world_size(&self) -> usize {
         self.world
     }
 
-    /// Weighted mean: `Σ wᵢ gᵢ / Σ wᵢ`. The weights go round first (an
-    /// all-gather, summed in rank order), then `gᵢ · wᵢ / W` is summed.
-    fn all_reduce_mean(&mut self, flat: &mut [f32], weight: f32) -> Result<f32, LearnerError> {
+    /// Weighted mean: the weights go round first (an all-gather, summed in
+    /// rank order), then `gᵢ · wᵢ / W` is summed by the ring.
+    fn all_reduce_mean(&mut self, flat: &mut [f32], weight: f32) -> Result<f32, CollectiveError> {
         if self.world == 1 {
             return Ok(weight);
         }
-        let w = self.all_gather(&[f64::from(weight)])?;
-        let total: f64 = w.iter().map(|v| v.first().copied().unwrap_or(0.0)).sum();
-        if total <= 0.0 {
-            flat.iter_mut().for_each(|x| *x = 0.0);
-            return Ok(0.0);
-        }
-        let scale = (f64::from(weight) / total) as f32;
-        flat.iter_mut().for_each(|x| *x *= scale);
-        self.all_reduce_sum(flat)?;
-        Ok(total as f32)
+        let weights = Ring::all_gather(self, &[f64::from(weight)])?;
+        weighted_mean(flat, weight, &weights, |scaled| self.all_reduce_sum(scaled))
+    }
+
+    fn all_gather(&mut self, mine: &[f64]) -> Result<Vec<Vec<f64>>, CollectiveError> {
+        Ring::all_gather(self, mine)
+    }
+
+    fn broadcast(&mut self, root: usize, data: Option<Vec<u8>>) -> Result<Vec<u8>, CollectiveError> {
+        Ring::broadcast(self, root, data)
     }
 }
 

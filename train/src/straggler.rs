@@ -15,6 +15,12 @@ impl Default for StragglerPolicy {
     }
 }
 
+impl From<&crate::config::ClusterConfig> for StragglerPolicy {
+    fn from(c: &crate::config::ClusterConfig) -> StragglerPolicy {
+        StragglerPolicy { sync_frac: c.sync_frac, min_fraction: c.min_fraction }
+    }
+}
+
 impl StragglerPolicy {
     /// Workers that must have finished before the others are preempted:
     /// `⌈sync_frac · workers⌉`, at least 1.

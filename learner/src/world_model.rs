@@ -1,21 +1,19 @@
-//! World-model training (its own Adam, never touched by the PPO loss),
-//! held-out metrics, and the patch encoder's pre-training.
+//! World-model training (its own Adam, never touched by the PPO loss) and
+//! its held-out metrics.
 
 use burn::module::Module;
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::tensor::{Bool, Device, Tensor};
-use navthinker_model::losses::{
-    ade_fde, cos_sim, depth_l1, depth_rmse, latent_consistency, presence_bce, reward_mse, scalar, trajectory_l2,
-};
-use navthinker_model::{NetworksConfig, PatchEncoder, WorldModel};
-use rand::Rng;
+use navthinker_collective::Collective;
+use navthinker_model::losses::{ade_fde, cos_sim, depth_l1, depth_rmse, latent_consistency, presence_bce, reward_mse, scalar, trajectory_l2};
+use navthinker_model::{NetworksConfig, WorldModel};
 use serde::Serialize;
 
 use crate::LearnerError;
-use crate::config::{EncoderConfig, WorldModelConfig};
-use crate::nets::{EncoderPretrainer, bool_tensor, int_tensor, tensor};
-use crate::reducer::{GradientReducer, reduce_clip_step};
+use crate::config::WorldModelConfig;
 use crate::replay::{ReplayShape, WindowBatch};
+use crate::step::{reduce_clip_step, reduce_clip_step_empty};
+use crate::tensors::{bool_tensor, int_tensor, tensor, to_vec};
 
 /// Losses of one world-model update.
 #[derive(Debug, Clone, Copy, Default, Serialize)]
@@ -133,7 +131,7 @@ impl WorldTrainer {
     }
 
     /// One update on a batch of windows.
-    pub fn step(&mut self, b: &WindowBatch, sh: &ReplayShape, reducer: &mut dyn GradientReducer) -> Result<WorldStats, LearnerError> {
+    pub fn step(&mut self, b: &WindowBatch, sh: &ReplayShape, collective: &mut dyn Collective) -> Result<WorldStats, LearnerError> {
         let wm = self.wm.take().expect("the world model is present between updates");
         let w = windows(b, sh, self.patches, self.d_model, &self.device);
         let pred = wm.transition.predict(w.z, w.actions, Some(w.valid)); // [B, P, D]
@@ -160,7 +158,7 @@ impl WorldTrainer {
             grad_norm: 0.0,
         };
         let grads = GradientsParams::from_grads(total.backward(), &wm);
-        let (wm, info) = reduce_clip_step(wm, &grads, reducer, b.size as f32, c.max_grad_norm, &mut self.optim, c.lr, &self.inner)?;
+        let (wm, info) = reduce_clip_step(wm, &grads, collective, b.size as f32, c.max_grad_norm, &mut self.optim, c.lr, &self.inner)?;
         self.wm = Some(wm);
         self.updates += 1;
         s.grad_norm = info.grad_norm;
@@ -169,9 +167,9 @@ impl WorldTrainer {
 
     /// Take part in a world-model step with no batch (an empty replay on a
     /// rank that just joined): the other ranks' mean gradient is applied here too.
-    pub fn step_empty(&mut self, reducer: &mut dyn GradientReducer) -> Result<(), LearnerError> {
+    pub fn step_empty(&mut self, collective: &mut dyn Collective) -> Result<(), LearnerError> {
         let wm = self.wm.take().expect("the world model is present between updates");
-        let (wm, _) = crate::reducer::reduce_clip_step_empty(wm, reducer, self.cfg.max_grad_norm, &mut self.optim, self.cfg.lr, &self.inner)?;
+        let (wm, _) = reduce_clip_step_empty(wm, collective, self.cfg.max_grad_norm, &mut self.optim, self.cfg.lr, &self.inner)?;
         self.wm = Some(wm);
         self.updates += 1;
         Ok(())
@@ -189,7 +187,7 @@ pub fn evaluate_world(wm: &WorldModel, b: &WindowBatch, sh: &ReplayShape, net: &
     let depth_pred = wm.depth.forward(pred.clone());
     let traj = wm.trajectory.forward(pred.clone());
     let (ade, fde) = ade_fde(traj.positions, w.future, w.future_mask);
-    let first = crate::nets::to_vec(depth_pred.clone().slice_dim(0, 0..1));
+    let first = to_vec(depth_pred.clone().slice_dim(0, 0..1));
     let ev = WorldEval {
         windows: n,
         cos_sim: cos_sim(flat(pred.clone()), flat(w.target_z.clone())),
@@ -202,52 +200,3 @@ pub fn evaluate_world(wm: &WorldModel, b: &WindowBatch, sh: &ReplayShape, net: &
     (ev, first)
 }
 
-/// Pre-train the patch encoder on `frames` (`[n, S·S]`) by depth
-/// reconstruction through `pre.decoder`, with a quarter of the patches
-/// dropped at random; returns the trained pair and the last losses.
-#[allow(clippy::too_many_arguments)]
-pub fn pretrain_encoder(
-    mut pre: EncoderPretrainer,
-    frames: &[f32],
-    side: usize,
-    patches: usize,
-    cfg: &EncoderConfig,
-    device: &Device,
-    rng: &mut impl Rng,
-    reducer: &mut dyn GradientReducer,
-    mut progress: impl FnMut(usize, f32),
-) -> Result<(EncoderPretrainer, f32), LearnerError> {
-    let px = side * side;
-    let n = frames.len() / px;
-    if n == 0 {
-        return Err(LearnerError::config("train.encoder.frames", "no frames were collected"));
-    }
-    let inner = device.clone().inner();
-    let mut optim = AdamConfig::new().with_epsilon(1e-8).init();
-    let p = patches;
-    let mut last = f32::NAN;
-    for step in 0..cfg.steps {
-        let b = cfg.batch.min(n);
-        let mut x = Vec::with_capacity(b * px);
-        for _ in 0..b {
-            let i = rng.random_range(0..n);
-            x.extend_from_slice(&frames[i * px..(i + 1) * px]);
-        }
-        let drop: Vec<bool> = (0..b * p).map(|_| rng.random::<f32>() < 0.25).collect();
-        let img = tensor(x, [b, 1, side, side], device);
-        let z = pre.encoder.forward_masked(img.clone(), Some(bool_tensor(drop, [b, p], device)));
-        let rec = pre.decoder.forward(z);
-        let loss = depth_l1(rec, img.clone(), img.ones_like());
-        last = scalar(loss.clone());
-        let grads = GradientsParams::from_grads(loss.backward(), &pre);
-        let (next, _) = reduce_clip_step(pre, &grads, reducer, b as f32, 1.0, &mut optim, cfg.lr, &inner)?;
-        pre = next;
-        progress(step, last);
-    }
-    Ok((pre, last))
-}
-
-/// The frozen encoder on the inference device.
-pub fn freeze(encoder: &PatchEncoder) -> PatchEncoder {
-    encoder.valid()
-}

@@ -1,64 +1,18 @@
-//! The trainable networks of a method and the acting step shared by
-//! training rollouts and checkpoint evaluation.
+//! The acting step shared by training rollouts and checkpoint evaluation:
+//! encode the frame, imagine every action from the H-frame context, pool
+//! the imaginations into the lookahead, run the policy, choose actions, and
+//! (TrajR) the social cost of the executed action's predicted trajectories.
 
-use burn::module::Module;
-use burn::tensor::activation::{sigmoid, softmax};
-use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
-use navthinker_model::{
-    DepthDecoder, FalconHeads, LookaheadProjection, NetworksConfig, PatchEncoder, Policy, PolicyInput, WorldModel,
-};
 use std::time::Instant;
 
-use crate::config::{Method, TrajRewardConfig};
+use burn::tensor::Device;
+use burn::tensor::activation::{sigmoid, softmax};
+use navthinker_model::{PatchEncoder, PolicyInput, WorldModel};
 
-/// What the PPO optimizer steps: the policy, the lookahead projection (LookH
-/// methods) and Falcon's heads (falcon), as one module with one flat gradient layout.
-#[derive(Module, Debug)]
-pub struct ActorCritic {
-    pub policy: Policy,
-    pub lookahead: Option<LookaheadProjection>,
-    pub falcon: Option<FalconHeads>,
-}
-
-impl ActorCritic {
-    pub fn init(method: Method, net: &NetworksConfig, device: &Device) -> ActorCritic {
-        let look = method.uses_world_model();
-        ActorCritic {
-            policy: if look { net.lookahead_policy().init(device) } else { net.policy.init(device) },
-            lookahead: look.then(|| net.lookahead.init(device)),
-            falcon: method.uses_falcon_heads().then(|| net.falcon.init(device)),
-        }
-    }
-}
-
-/// The patch encoder with the depth decoder it is pre-trained through.
-#[derive(Module, Debug)]
-pub struct EncoderPretrainer {
-    pub encoder: PatchEncoder,
-    pub decoder: DepthDecoder,
-}
-
-/// Floats to a tensor of the given shape.
-pub fn tensor<const D: usize>(v: Vec<f32>, shape: [usize; D], device: &Device) -> Tensor<D> {
-    Tensor::from_data(TensorData::new(v, shape), device)
-}
-
-pub fn int_tensor<const D: usize>(v: Vec<i64>, shape: [usize; D], device: &Device) -> Tensor<D, Int> {
-    Tensor::from_data(TensorData::new(v, shape), device)
-}
-
-pub fn bool_tensor<const D: usize>(v: Vec<bool>, shape: [usize; D], device: &Device) -> Tensor<D, Bool> {
-    Tensor::from_data(TensorData::new(v, shape), device)
-}
-
-pub fn to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.into_data().convert::<f32>().try_into_vec::<f32>().unwrap_or_default()
-}
-
-/// `(ρ, φ)` rows to the policy's `(ρ, cos φ, sin φ)`.
-pub fn goal_features(gps: &[f32]) -> Vec<f32> {
-    gps.chunks_exact(2).flat_map(|g| [g[0], g[1].cos(), g[1].sin()]).collect()
-}
+use crate::actor_critic::ActorCritic;
+use crate::config::TrajRewardConfig;
+use crate::social::social_cost;
+use crate::tensors::{bool_tensor, goal_features, int_tensor, tensor, to_vec};
 
 /// Per-row world-model context: the last `H` frames' features and actions.
 #[derive(Debug, Clone)]
@@ -243,44 +197,9 @@ pub fn sample(probs: &[f32], u: f32) -> usize {
     probs.len() - 1
 }
 
-/// The TrajR term per row: `−c_soc · max(0, m − min_i ‖p̂_i‖)` over the
-/// humans predicted present, where `p̂_i` is human `i`'s position at the
-/// last predicted step, in the frame of the robot after the executed action
-/// (so `‖p̂_i‖` is the predicted robot–human centre distance). `positions`
-/// is `[rows, N_h, T, 2]`, `presence` (probabilities) `[rows, N_h]`.
-pub fn social_cost(positions: &[f32], presence: &[f32], rows: usize, cfg: &TrajRewardConfig) -> Vec<f32> {
-    let nh = presence.len() / rows.max(1);
-    let t = positions.len() / (rows * nh * 2).max(1);
-    (0..rows)
-        .map(|r| {
-            let mut dmin = f32::INFINITY;
-            for h in 0..nh {
-                if presence[r * nh + h] < cfg.presence_threshold {
-                    continue;
-                }
-                let o = ((r * nh + h) * t + t - 1) * 2;
-                dmin = dmin.min(positions[o].hypot(positions[o + 1]));
-            }
-            if dmin.is_finite() { -cfg.c_soc * (cfg.margin - dmin).max(0.0) } else { 0.0 }
-        })
-        .collect()
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn social_cost_uses_the_nearest_present_human_at_the_last_step() {
-        let cfg = TrajRewardConfig { c_soc: 0.1, margin: 0.5, presence_threshold: 0.5 };
-        // 1 row, 2 humans, T = 2: human 0 ends 0.2 m away, human 1 (absent) ends at 0.
-        let pos = [5.0, 0.0, 0.2, 0.0, 0.0, 0.0, 0.0, 0.0];
-        let c = social_cost(&pos, &[0.9, 0.1], 1, &cfg);
-        assert!((c[0] - (-0.1 * 0.3)).abs() < 1e-6, "{c:?}");
-        // Nobody within the margin, or nobody present: no cost.
-        assert_eq!(social_cost(&[0.0, 0.0, 0.0, 0.6], &[0.9], 1, &cfg), vec![0.0]);
-        assert_eq!(social_cost(&[0.0, 0.0, 0.0, 0.0], &[0.2], 1, &cfg), vec![0.0]);
-    }
 
     #[test]
     fn context_shifts_and_resets() {

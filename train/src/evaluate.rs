@@ -15,8 +15,9 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
-use crate::LearnerError;
-use crate::nets::{ActingNets, ActionChoice, Context, Observation};
+use navthinker_learner::{ActingNets, ActionChoice, Context, Observation};
+
+use crate::TrainError;
 
 struct Slot {
     env: Option<Env>,
@@ -36,7 +37,7 @@ pub fn run_episodes(
     choice: ActionChoice,
     seed: u64,
     progress: &(dyn Fn() + Sync),
-) -> Result<Vec<EpisodeRecord>, LearnerError> {
+) -> Result<Vec<EpisodeRecord>, TrainError> {
     let all: Vec<usize> = (0..data.episodes.len()).collect();
     Ok(run_episodes_at(nets, assets, data, &all, batch, choice, seed, progress)?.into_iter().map(|(_, r)| r).collect())
 }
@@ -54,9 +55,9 @@ pub fn run_episodes_at(
     choice: ActionChoice,
     seed: u64,
     progress: &(dyn Fn() + Sync),
-) -> Result<Vec<(usize, EpisodeRecord)>, LearnerError> {
+) -> Result<Vec<(usize, EpisodeRecord)>, TrainError> {
     if let Some(&bad) = indices.iter().find(|&&i| i >= data.episodes.len()) {
-        return Err(LearnerError::config("episodes", format!("episode index {bad} outside a file of {} episodes", data.episodes.len())));
+        return Err(TrainError::field("episodes", format!("episode index {bad} outside a file of {} episodes", data.episodes.len())));
     }
     let Some(first) = data.episodes.first() else { return Ok(Vec::new()) };
     if indices.is_empty() {
@@ -64,7 +65,7 @@ pub fn run_episodes_at(
     }
     let k = first.robots.len();
     if let Some(e) = data.episodes.iter().find(|e| e.robots.len() != k) {
-        return Err(LearnerError::config("episodes", format!("episode {} has {} robots, the first has {k}", e.episode_id, e.robots.len())));
+        return Err(TrainError::field("episodes", format!("episode {} has {} robots, the first has {k}", e.episode_id, e.robots.len())));
     }
     let cfg = Arc::new(assets.config().clone());
     let side = cfg.depth.resolution;
@@ -74,7 +75,7 @@ pub fn run_episodes_at(
     let rows = b * k;
     let hs = nets.ac.policy.hidden_size();
     let mut next = 0usize;
-    let start = |i: usize| -> Result<Env, LearnerError> {
+    let start = |i: usize| -> Result<Env, TrainError> {
         let ep = data.episodes[indices[i]].clone();
         Ok(Env::new(cfg.clone(), assets.get(ep.scene), ep)?)
     };

@@ -1,7 +1,7 @@
-//! The seam between the single-process learner and the cluster: every
-//! gradient goes through one flat `f32` buffer, a [`GradientReducer`]
-//! (local: identity; the cluster: a ring all-reduce), a clip by the *global*
-//! norm of that buffer, and then the optimizer.
+//! One optimizer step, the same in one process and in the cluster: every
+//! gradient goes through one flat `f32` buffer, a [`Collective`]'s weighted
+//! all-reduce (the identity for one rank; the ring in the cluster), a clip
+//! by the *global* norm of that buffer, and then the optimizer.
 //!
 //! burn's `GradientClipping::Norm` clips each tensor on its own, which is not
 //! PPO's rule; the clip here is PyTorch's `clip_grad_norm_` over everything.
@@ -11,31 +11,9 @@ use burn::optim::{GradientsParams, ModuleOptimizer};
 use burn::tensor::Device;
 use navthinker_model::grads::{clip_global_norm, flatten_grads, unflatten_grads};
 
+use navthinker_collective::Collective;
+
 use crate::LearnerError;
-
-/// Reduces one flat gradient buffer across the ranks of a job.
-pub trait GradientReducer: Send {
-    /// Ranks taking part (1 for a single process).
-    fn world_size(&self) -> usize;
-    /// Replace `flat` (same length and layout on every rank) by the mean
-    /// over ranks. `weight` is this rank's share (e.g. steps collected),
-    /// for reducers that weight (the mean is then `Σ wᵢ gᵢ / Σ wᵢ`).
-    /// Returns the total weight; when it is 0, `flat` is all zeros.
-    fn all_reduce_mean(&mut self, flat: &mut [f32], weight: f32) -> Result<f32, LearnerError>;
-}
-
-/// The single-process reducer: the identity.
-#[derive(Debug, Default, Clone, Copy)]
-pub struct LocalReducer;
-
-impl GradientReducer for LocalReducer {
-    fn world_size(&self) -> usize {
-        1
-    }
-    fn all_reduce_mean(&mut self, _flat: &mut [f32], weight: f32) -> Result<f32, LearnerError> {
-        Ok(weight)
-    }
-}
 
 /// What one optimizer step saw.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -44,7 +22,7 @@ pub struct StepInfo {
     pub grad_norm: f32,
 }
 
-/// Flatten `grads` of `module`, reduce, clip to `max_norm` by the global
+/// Flatten `grads` of `module`, reduce across the ranks, clip to `max_norm` by the global
 /// norm, rebuild the gradients on `inner` (the non-autodiff device) and take
 /// one optimizer step with learning rate `lr`. When no rank contributed
 /// (total weight 0) no step is taken, on any rank alike.
@@ -52,7 +30,7 @@ pub struct StepInfo {
 pub fn reduce_clip_step<M: Module>(
     module: M,
     grads: &GradientsParams,
-    reducer: &mut dyn GradientReducer,
+    collective: &mut dyn Collective,
     weight: f32,
     max_norm: f32,
     optim: &mut ModuleOptimizer,
@@ -60,7 +38,7 @@ pub fn reduce_clip_step<M: Module>(
     inner: &Device,
 ) -> Result<(M, StepInfo), LearnerError> {
     let mut flat = flatten_grads(&module, grads);
-    let total = reducer.all_reduce_mean(&mut flat, weight)?;
+    let total = collective.all_reduce_mean(&mut flat, weight)?;
     if total <= 0.0 {
         return Ok((module, StepInfo { grad_norm: 0.0 }));
     }
@@ -74,11 +52,11 @@ pub fn reduce_clip_step<M: Module>(
 /// parameters stay identical on every rank.
 pub fn reduce_clip_step_empty<M: Module>(
     module: M,
-    reducer: &mut dyn GradientReducer,
+    collective: &mut dyn Collective,
     max_norm: f32,
     optim: &mut ModuleOptimizer,
     lr: f64,
     inner: &Device,
 ) -> Result<(M, StepInfo), LearnerError> {
-    reduce_clip_step(module, &GradientsParams::new(), reducer, 0.0, max_norm, optim, lr, inner)
+    reduce_clip_step(module, &GradientsParams::new(), collective, 0.0, max_norm, optim, lr, inner)
 }

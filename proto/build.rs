@@ -1,9 +1,9 @@
-//! Compiles the coordinator's protocol with protox (pure Rust, no protoc).
+//! Compiles the coordinator protocol with protox (pure Rust, no protoc).
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    let proto = "proto/navthinker/coordinator/v1/coordinator.proto";
+    let proto = "navthinker/coordinator/v1/coordinator.proto";
     println!("cargo:rerun-if-changed={proto}");
-    let fds = protox::compile([proto], ["proto"])?;
+    let fds = protox::compile([proto], ["."])?;
     tonic_prost_build::configure().build_server(true).build_client(true).compile_fds(fds)?;
     Ok(())
 }

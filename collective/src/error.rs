@@ -1,0 +1,28 @@
+/// Errors of a collective operation. Any of them means this rank's group is
+/// broken for the rest of its generation (the peers may disagree about how
+/// far the failed operation got).
+#[derive(Debug, thiserror::Error)]
+pub enum CollectiveError {
+    /// A socket operation with a peer failed or timed out (a dead or stuck peer).
+    #[error("{what}: {source}")]
+    Io {
+        what: String,
+        #[source]
+        source: std::io::Error,
+    },
+    /// A peer sent what the schedule does not allow (another layout, another version).
+    #[error("{0}")]
+    Protocol(String),
+    /// The group could not be formed (refused handshake, nobody connected in time).
+    #[error("{0}")]
+    Form(String),
+    /// The operation was aborted from outside (a new generation, a stop).
+    #[error("aborted (a new generation or a stop)")]
+    Aborted,
+}
+
+impl CollectiveError {
+    pub(crate) fn io(what: &str, source: std::io::Error) -> CollectiveError {
+        CollectiveError::Io { what: what.to_string(), source }
+    }
+}

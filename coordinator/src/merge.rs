@@ -1,0 +1,126 @@
+//! The merge of the workers' reports of one update into `metrics.mcap`:
+//! once every member of its generation has reported (or died), its stats
+//! are merged field by field ([`TrainStats::merge`]), the coordinator adds
+//! the cluster's own figures, and the update's other messages, evaluation
+//! share and checkpoint are recorded.
+
+use std::collections::BTreeMap;
+use std::time::Instant;
+
+use navthinker_env::{EpisodeRecord, Summary};
+use navthinker_proto::pb;
+use navthinker_runs::{EvalMessage, TrainStats};
+use serde_json::Value;
+
+use crate::Job;
+use crate::state::{Phase, Shared, State};
+
+impl Shared {
+    /// Merge every pending update whose members have all reported or died, oldest first.
+    pub(crate) fn complete_pending(&self, st: &mut State) {
+        loop {
+            if st.phase == Phase::Stopping && st.final_report && st.reports.is_empty() {
+                // Everything the members finished before the stop is merged.
+                st.phase = Phase::Done;
+                self.done.notify_one();
+                return;
+            }
+            let ready = st
+                .reports
+                .iter()
+                .find(|(_, p)| p.expected.iter().all(|id| p.reports.values().any(|(r, _)| r.worker_id == *id) || !st.workers.get(id).is_some_and(|w| w.alive)))
+                .map(|(&u, _)| u);
+            let Some(u) = ready else { return };
+            let Some(p) = st.reports.remove(&u) else { return };
+            if u > st.update && !p.reports.is_empty() {
+                self.merge(st, u, p.world, p.generation, p.reports);
+            }
+        }
+    }
+
+    fn merge(&self, st: &mut State, update: u64, world: usize, generation: u64, reps: BTreeMap<u32, (pb::UpdateReport, TrainStats)>) {
+        let partial = reps.len() < world;
+        let Job::Train { updates, val_episodes } = self.spec.job else { return };
+        let ranks: Vec<TrainStats> = reps.values().map(|(_, s)| s.clone()).collect();
+        let Some(mut stats) = TrainStats::merge(&ranks) else { return };
+        let env_steps = reps.values().map(|(r, _)| r.env_steps).max().unwrap_or(0);
+        st.env_steps = env_steps;
+        stats.env_step = env_steps;
+        stats.update = update;
+        // SPS counts from the first update this coordinator merged (warm-up excluded).
+        let now = Instant::now();
+        if let Some(t) = st.last_merge {
+            let dt = now.duration_since(t).as_secs_f64();
+            st.update_seconds.push(dt);
+            stats.update_wall_s = Some(dt);
+            let elapsed = st.t_start.map(|t| t.elapsed().as_secs_f64()).unwrap_or(0.0).max(1e-9);
+            stats.sps = Some(env_steps.saturating_sub(st.steps_at_start) as f64 / elapsed);
+        } else {
+            st.t_start = Some(now);
+            st.steps_at_start = env_steps;
+        }
+        st.last_merge = Some(now);
+        let hashes: Vec<String> = reps.values().map(|(r, _)| format!("{:016x}", r.param_hash)).collect();
+        let identical = hashes.windows(2).all(|w| w[0] == w[1]);
+        if !identical {
+            tracing::error!("update {update}: parameter hashes differ across ranks: {hashes:?}");
+        }
+        stats.generation = Some(generation);
+        stats.world = Some(world as u32);
+        stats.reports = Some(reps.len() as u32);
+        stats.param_hashes = Some(hashes);
+        stats.params_identical = Some(identical);
+        for (r, _) in reps.values() {
+            for m in &r.messages {
+                match serde_json::from_str::<Value>(&m.json) {
+                    Ok(v) => self.log(st, &m.topic, &v),
+                    Err(e) => tracing::warn!("worker {} sent a bad {} message: {e}", r.worker_id, m.topic),
+                }
+            }
+        }
+        self.log(st, "/train/stats", &serde_json::to_value(&stats).unwrap_or_default());
+        let evals: Vec<&pb::EpisodeResult> = reps.values().flat_map(|(r, _)| &r.eval).collect();
+        if !evals.is_empty() {
+            let mut recs: Vec<(u32, EpisodeRecord)> = Vec::new();
+            for e in &evals {
+                match serde_json::from_str(&e.json) {
+                    Ok(r) => recs.push((e.index, r)),
+                    Err(err) => tracing::error!("update {update}: evaluation record of episode {} does not parse: {err}", e.index),
+                }
+            }
+            recs.sort_by_key(|(i, _)| *i);
+            recs.dedup_by_key(|(i, _)| *i);
+            if recs.len() == val_episodes {
+                let recs: Vec<EpisodeRecord> = recs.into_iter().map(|(_, r)| r).collect();
+                let s = Summary::of(&recs);
+                let m = EvalMessage { update, env_step: st.env_steps, sr: s.sr, spl: s.spl, psc: s.psc, h_coll: s.h_coll, t_sr: s.t_sr, t_spl: s.t_spl, episodes: s.episodes };
+                self.log(st, "/eval/val", &serde_json::to_value(&m).unwrap_or_default());
+                st.last_eval = Some(s);
+            } else {
+                tracing::warn!("update {update}: evaluation incomplete ({} of {val_episodes} episodes): not logged", recs.len());
+            }
+        }
+        for (r, _) in reps.values() {
+            if !r.checkpoint.is_empty() {
+                st.checkpoints.push(r.checkpoint.clone());
+            }
+        }
+        if let Some(m) = st.metrics.as_mut()
+            && let Err(e) = m.flush()
+        {
+            tracing::error!("metrics: {e}");
+        }
+        st.update = st.update.max(update);
+        st.resume = None;
+        let sps = stats.sps.unwrap_or(0.0);
+        tracing::info!(
+            "update {update}/{updates}: {} env steps, {sps:.1} SPS, recent SR {:.2}, {world} workers{}",
+            st.env_steps,
+            stats.recent_sr,
+            if partial { format!(" ({} reported)", reps.len()) } else { String::new() }
+        );
+        if update >= updates {
+            self.finish(st, "finished", false);
+        }
+    }
+}

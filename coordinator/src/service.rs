@@ -1,0 +1,277 @@
+//! The rpc bodies of the coordinator service (the contract is the
+//! `.proto` in the `proto` crate; the token is checked by its interceptor
+//! before any body runs).
+
+use std::collections::BTreeMap;
+use std::pin::Pin;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use navthinker_env::EpisodeRecord;
+use navthinker_proto::pb::coordinator_server::Coordinator;
+use navthinker_proto::{ErrorKind, JobState, PROTOCOL_VERSION, error, pb};
+use navthinker_runs::TrainStats;
+use serde_json::Value;
+use tokio::sync::mpsc;
+use tokio_stream::Stream;
+use tonic::{Code, Request, Response, Status};
+
+use crate::Job;
+use crate::state::{Pending, Phase, Shared, Worker, lock};
+
+pub(crate) struct Service(pub(crate) Arc<Shared>);
+
+type EventStream = Pin<Box<dyn Stream<Item = Result<pb::Event, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl Coordinator for Service {
+    async fn register(&self, req: Request<pb::RegisterRequest>) -> Result<Response<pb::RegisterReply>, Status> {
+        let remote = req.remote_addr();
+        let r = req.into_inner();
+        if r.protocol_version != PROTOCOL_VERSION {
+            let msg = format!("worker speaks protocol {}, this coordinator speaks protocol {PROTOCOL_VERSION}", r.protocol_version);
+            return Err(error(ErrorKind::ProtocolVersion, Code::FailedPrecondition, msg));
+        }
+        if r.ring_port == 0 {
+            return Err(error(ErrorKind::Invalid, Code::InvalidArgument, "ring_port must be set"));
+        }
+        let host = if r.ring_host.is_empty() {
+            remote.map(|a| a.ip().to_string()).ok_or_else(|| error(ErrorKind::Invalid, Code::InvalidArgument, "ring_host is empty and the caller's address is unknown"))?
+        } else {
+            r.ring_host.clone()
+        };
+        let host = if host.contains(':') && !host.starts_with('[') { format!("[{host}]") } else { host };
+        let spec = &self.0.spec;
+        let mut st = lock(&self.0);
+        if st.phase == Phase::Done {
+            return Err(error(ErrorKind::JobOver, Code::Unavailable, "the job is over"));
+        }
+        let id = st.next_id;
+        st.next_id += 1;
+        let name = if r.name.is_empty() { format!("worker-{id}") } else { r.name.clone() };
+        tracing::info!("worker {id} ({name}) registered, ring at {host}:{}, state at update {}", r.ring_port, r.state_update);
+        st.workers.insert(id, Worker { name, ring_addr: format!("{host}:{}", r.ring_port), last_seen: Instant::now(), state_update: r.state_update, tx: None, alive: true });
+        Ok(Response::new(pb::RegisterReply {
+            worker_id: id,
+            config_toml: spec.config_toml.clone(),
+            run_dir: spec.run_dir.display().to_string(),
+            heartbeat_interval_ms: spec.heartbeat_interval.as_millis() as u32,
+            job: spec.job.kind() as i32,
+            protocol_version: PROTOCOL_VERSION,
+        }))
+    }
+
+    async fn heartbeat(&self, req: Request<pb::HeartbeatRequest>) -> Result<Response<pb::HeartbeatReply>, Status> {
+        let id = req.into_inner().worker_id;
+        let mut st = lock(&self.0);
+        let generation = st.generation;
+        let known = match st.workers.get_mut(&id) {
+            Some(w) if w.alive => {
+                w.last_seen = Instant::now();
+                true
+            }
+            _ => false,
+        };
+        Ok(Response::new(pb::HeartbeatReply { generation, known }))
+    }
+
+    type EventsStream = EventStream;
+
+    async fn events(&self, req: Request<pb::EventsRequest>) -> Result<Response<Self::EventsStream>, Status> {
+        let id = req.into_inner().worker_id;
+        let (tx, rx) = mpsc::channel(4096);
+        {
+            let mut st = lock(&self.0);
+            let Some(w) = st.workers.get_mut(&id) else { return Err(error(ErrorKind::UnknownWorker, Code::NotFound, format!("no worker {id}: register first"))) };
+            if !w.alive {
+                return Err(error(ErrorKind::UnknownWorker, Code::NotFound, format!("worker {id} was dropped: register again")));
+            }
+            w.tx = Some(tx.clone());
+            w.last_seen = Instant::now();
+            let first_ready = st.generation == 0 && st.workers.values().filter(|w| w.alive && w.tx.is_some()).count() >= self.0.spec.expected_workers;
+            if first_ready || (st.generation > 0 && st.members.is_empty()) {
+                self.0.regenerate(&mut st, "workers ready");
+            } else if st.generation > 0 {
+                // Joins wait for the end of the current update.
+                st.join_pending = true;
+                if st.phase == Phase::Stopping {
+                    self.0.send(&mut st, id, pb::event::Kind::Stop(pb::Stop { reason: "the job is stopping".into(), checkpoint: false }));
+                }
+            }
+        }
+        let shared = self.0.clone();
+        tokio::spawn(async move {
+            tx.closed().await;
+            shared.mark_dead(id, "event stream closed");
+        });
+        Ok(Response::new(Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx)) as EventStream))
+    }
+
+    async fn rollout_done(&self, req: Request<pb::RolloutDoneRequest>) -> Result<Response<pb::Ack>, Status> {
+        let r = req.into_inner();
+        let mut st = lock(&self.0);
+        if r.generation != st.generation {
+            return Ok(Response::new(pb::Ack {}));
+        }
+        let c = st.num_done.entry((r.generation, r.update)).or_insert(0);
+        *c += 1;
+        let count = *c;
+        st.num_done.retain(|&(g, u), _| g == r.generation && u + 2 > r.update);
+        let members = st.members.clone();
+        for id in members {
+            self.0.send(&mut st, id, pb::event::Kind::NumDone(pb::NumDone { generation: r.generation, update: r.update, count }));
+        }
+        Ok(Response::new(pb::Ack {}))
+    }
+
+    async fn report_update(&self, req: Request<pb::UpdateReport>) -> Result<Response<pb::Ack>, Status> {
+        let r = req.into_inner();
+        let mut st = lock(&self.0);
+        if let Some(w) = st.workers.get_mut(&r.worker_id) {
+            w.state_update = r.update as i64;
+            w.last_seen = Instant::now();
+        }
+        let stats = if r.stats_json.is_empty() {
+            None
+        } else {
+            match serde_json::from_str::<TrainStats>(&r.stats_json) {
+                Ok(s) => Some(s),
+                Err(e) => return Err(error(ErrorKind::Invalid, Code::InvalidArgument, format!("stats of update {}: {e}", r.update))),
+            }
+        };
+        let Some(stats) = stats else {
+            // Not an update: warm-up messages, or the final checkpoint of a stopped job.
+            for m in &r.messages {
+                if let Ok(v) = serde_json::from_str::<Value>(&m.json) {
+                    self.0.log(&mut st, &m.topic, &v);
+                }
+            }
+            if !r.checkpoint.is_empty() {
+                tracing::info!("checkpoint {} (update {})", r.checkpoint, r.update);
+                st.checkpoints.push(r.checkpoint.clone());
+            }
+            if st.phase == Phase::Running && r.generation == st.generation && r.rank == 0 {
+                // Rank 0 after the state sync of a generation: where the members now are
+                // (behind the last merged update when they went back to a checkpoint).
+                if r.update < st.update {
+                    tracing::warn!("generation {}: the members went back to update {} (from {})", r.generation, r.update, st.update);
+                    st.reports.retain(|&u, _| u <= r.update);
+                }
+                st.update = r.update;
+                st.env_steps = r.env_steps;
+            }
+            if st.phase == Phase::Stopping && r.rank == 0 {
+                st.final_report = true;
+                self.0.complete_pending(&mut st);
+            }
+            return Ok(Response::new(pb::Ack {}));
+        };
+        if r.update <= st.update {
+            tracing::warn!("late report of update {} from generation {} (now at update {}): dropped", r.update, r.generation, st.update);
+            return Ok(Response::new(pb::Ack {}));
+        }
+        let u = r.update;
+        let members = if r.generation == st.generation { st.members.clone() } else { Vec::new() };
+        let stale = st.reports.get(&u).is_some_and(|p| p.generation < r.generation);
+        if stale {
+            tracing::warn!("update {u} is being redone in generation {}: the reports of generation {} are dropped", r.generation, st.reports[&u].generation);
+            st.reports.remove(&u);
+        }
+        let p = st.reports.entry(u).or_insert_with(|| Pending { generation: r.generation, world: members.len(), expected: members, reports: BTreeMap::new() });
+        if p.generation != r.generation {
+            tracing::warn!("report of update {u} from generation {} while generation {} is collecting it: dropped", r.generation, p.generation);
+            return Ok(Response::new(pb::Ack {}));
+        }
+        p.reports.insert(r.rank, (r, stats));
+        let before = st.update;
+        self.0.complete_pending(&mut st);
+        if st.update > before && st.join_pending && st.phase == Phase::Running {
+            self.0.regenerate(&mut st, "a worker joined");
+        }
+        Ok(Response::new(pb::Ack {}))
+    }
+
+    async fn report_fault(&self, req: Request<pb::FaultReport>) -> Result<Response<pb::Ack>, Status> {
+        let r = req.into_inner();
+        let generation = {
+            let mut st = lock(&self.0);
+            if let Some(w) = st.workers.get_mut(&r.worker_id) {
+                w.state_update = r.state_update;
+                tracing::warn!("worker {} ({}) reports a fault in generation {}: {}", r.worker_id, w.name, r.generation, r.error);
+            }
+            st.generation
+        };
+        if r.generation == generation {
+            // Give death detection a moment, then re-form the ring over whoever is left.
+            let shared = self.0.clone();
+            tokio::spawn(async move {
+                tokio::time::sleep(Duration::from_millis(1500)).await;
+                let mut st = lock(&shared);
+                if st.generation == generation && st.phase == Phase::Running {
+                    shared.regenerate(&mut st, "ring fault");
+                }
+            });
+        }
+        Ok(Response::new(pb::Ack {}))
+    }
+
+    async fn request_stop(&self, req: Request<pb::StopRequest>) -> Result<Response<pb::Ack>, Status> {
+        let r = req.into_inner();
+        let mut st = lock(&self.0);
+        self.0.stop(&mut st, &format!("worker {} asked: {}", r.worker_id, r.reason), r.requeue);
+        Ok(Response::new(pb::Ack {}))
+    }
+
+    async fn report_eval(&self, req: Request<pb::EvalReport>) -> Result<Response<pb::Ack>, Status> {
+        let r = req.into_inner();
+        let mut st = lock(&self.0);
+        let Job::Eval { episodes, .. } = self.0.spec.job else { return Err(error(ErrorKind::Invalid, Code::FailedPrecondition, "not an eval job")) };
+        if !r.error.is_empty() {
+            tracing::error!("worker {} failed its evaluation share: {}", r.worker_id, r.error);
+            st.failed = Some(r.error.clone());
+            self.0.finish(&mut st, "evaluation failed", false);
+            return Ok(Response::new(pb::Ack {}));
+        }
+        for e in r.results {
+            if let Err(err) = serde_json::from_str::<EpisodeRecord>(&e.json) {
+                st.failed = Some(format!("worker {} sent an unreadable record of episode {}: {err}", r.worker_id, e.index));
+                self.0.finish(&mut st, "evaluation failed", false);
+                return Ok(Response::new(pb::Ack {}));
+            }
+            if (e.index as usize) < episodes {
+                st.eval_results.insert(e.index, e.json);
+            }
+        }
+        tracing::info!("{} of {episodes} episodes evaluated", st.eval_results.len());
+        if st.eval_results.len() == episodes {
+            self.0.finish(&mut st, "finished", false);
+        }
+        Ok(Response::new(pb::Ack {}))
+    }
+
+    async fn status(&self, _req: Request<pb::StatusRequest>) -> Result<Response<pb::StatusReply>, Status> {
+        let st = lock(&self.0);
+        let updates = match self.0.spec.job {
+            Job::Train { updates, .. } => updates,
+            Job::Eval { episodes, .. } => episodes as u64,
+        };
+        let state = match st.phase {
+            Phase::Waiting => JobState::Waiting,
+            Phase::Running => JobState::Running,
+            Phase::Stopping => JobState::Stopping,
+            Phase::Done if st.failed.is_some() => JobState::Failed,
+            Phase::Done => JobState::Finished,
+        };
+        Ok(Response::new(pb::StatusReply {
+            job: self.0.spec.job.kind() as i32,
+            generation: st.generation,
+            world: st.members.len() as u32,
+            update: st.update,
+            updates,
+            env_steps: st.env_steps,
+            state: state as i32,
+            checkpoint: st.checkpoints.last().cloned().unwrap_or_default(),
+        }))
+    }
+}
+

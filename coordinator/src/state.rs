@@ -1,0 +1,107 @@
+//! The coordinator's state: the workers it knows, the current generation,
+//! the pending reports of each update, the metrics file, the job's phase.
+
+use std::collections::{BTreeMap, HashMap};
+use std::sync::Mutex;
+use std::time::Instant;
+
+use navthinker_env::Summary;
+use navthinker_proto::pb;
+use navthinker_runs::{MetricsWriter, TrainStats};
+use serde_json::Value;
+use tokio::sync::{Notify, mpsc};
+use tonic::Status;
+
+use crate::CoordinatorSpec;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Phase {
+    Waiting,
+    Running,
+    Stopping,
+    Done,
+}
+
+pub(crate) type EventTx = mpsc::Sender<Result<pb::Event, Status>>;
+
+#[derive(Debug)]
+pub(crate) struct Worker {
+    pub(crate) name: String,
+    pub(crate) ring_addr: String,
+    pub(crate) last_seen: Instant,
+    pub(crate) state_update: i64,
+    pub(crate) tx: Option<EventTx>,
+    pub(crate) alive: bool,
+}
+
+pub(crate) struct State {
+    pub(crate) workers: BTreeMap<u64, Worker>,
+    pub(crate) next_id: u64,
+    pub(crate) generation: u64,
+    pub(crate) members: Vec<u64>,
+    pub(crate) num_done: HashMap<(u64, u64), u32>,
+    /// Reports of updates not merged yet.
+    pub(crate) reports: BTreeMap<u64, Pending>,
+    pub(crate) update: u64,
+    pub(crate) env_steps: u64,
+    pub(crate) steps_at_start: u64,
+    pub(crate) t_start: Option<Instant>,
+    pub(crate) metrics: Option<MetricsWriter>,
+    pub(crate) checkpoints: Vec<String>,
+    pub(crate) phase: Phase,
+    pub(crate) resume: Option<String>,
+    pub(crate) join_pending: bool,
+    pub(crate) last_eval: Option<Summary>,
+    pub(crate) eval_results: BTreeMap<u32, String>,
+    pub(crate) interrupted: bool,
+    pub(crate) requeue: bool,
+    /// Stopping: rank 0's final report (and checkpoint) arrived.
+    pub(crate) final_report: bool,
+    pub(crate) last_merge: Option<Instant>,
+    pub(crate) update_seconds: Vec<f64>,
+    pub(crate) stop_deadline: Option<Instant>,
+    pub(crate) idle_since: Option<Instant>,
+    pub(crate) failed: Option<String>,
+}
+
+/// The reports of one update: merged once every member of its generation
+/// has reported or died.
+pub(crate) struct Pending {
+    pub(crate) generation: u64,
+    pub(crate) world: usize,
+    pub(crate) expected: Vec<u64>,
+    pub(crate) reports: BTreeMap<u32, (pb::UpdateReport, TrainStats)>,
+}
+
+pub(crate) struct Shared {
+    pub(crate) spec: CoordinatorSpec,
+    pub(crate) state: Mutex<State>,
+    pub(crate) done: Notify,
+}
+
+pub(crate) fn lock(s: &Shared) -> std::sync::MutexGuard<'_, State> {
+    s.state.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+
+impl Shared {
+    pub(crate) fn send(&self, st: &mut State, id: u64, ev: pb::event::Kind) {
+        if let Some(w) = st.workers.get_mut(&id)
+            && let Some(tx) = &w.tx
+            && tx.try_send(Ok(pb::Event { kind: Some(ev) })).is_err()
+        {
+            tracing::warn!("worker {id} ({}) does not take events: dropping it", w.name);
+            w.tx = None;
+            w.alive = false;
+        }
+    }
+
+    pub(crate) fn log(&self, st: &mut State, topic: &str, msg: &Value) {
+        if let Some(m) = st.metrics.as_mut()
+            && let Err(e) = m.json(topic, msg)
+        {
+            tracing::error!("metrics: {e}");
+        }
+    }
+
+}

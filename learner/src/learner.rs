@@ -1,0 +1,440 @@
+//! [`Learner`]: one rank's algorithm state — networks and their optimizers,
+//! the frozen encoder, the world model's replay, counters and the sampling
+//! RNG — and what is done with it: learning from a rollout, the encoder's
+//! pre-training and the world model's warm-up, checkpoints that resume
+//! bit-exactly. It never sees the simulator: rollouts arrive as
+//! [`RolloutStorage`], world-model data as [`StepRows`], and every gradient
+//! goes through the [`Collective`] it is handed.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::time::Instant;
+
+use burn::module::Module;
+use burn::optim::{AdamConfig, OptimizerRecord};
+use burn::store::ModuleRecord;
+use burn::tensor::{Bytes, Device};
+use navthinker_collective::Collective;
+use navthinker_model::grads::param_hash;
+use navthinker_model::{NetworksConfig, PatchEncoder};
+use navthinker_runs::{Checkpoint, ResumeRecord, config_hash};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use crate::acting::ActingNets;
+use crate::actor_critic::ActorCritic;
+use crate::config::{LearnerConfig, Method};
+use crate::encoder::{EncoderPretrainer, freeze, pretrain_encoder};
+use crate::ppo::{PpoStats, PpoTrainer};
+use crate::replay::{Replay, ReplayShape, ReplayStep};
+use crate::rollout::RolloutStorage;
+use crate::tensors::{tensor, to_vec};
+use crate::world_model::{WorldEval, WorldStats, WorldTrainer, evaluate_world};
+use crate::LearnerError;
+
+/// What the observations look like: depth side and the privileged human
+/// targets' sizes (humans × future steps).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ObsShape {
+    pub side: usize,
+    pub humans: usize,
+    pub horizon: usize,
+}
+
+/// One time step of every row, owned, as the world model's replay takes it.
+#[derive(Debug, Clone, Default)]
+pub struct StepRows {
+    /// `[rows, S·S]` depth in [0, 1].
+    pub depth: Vec<f32>,
+    /// `[rows, humans, horizon, 2]` human positions after this step (robot frame).
+    pub future: Vec<f32>,
+    /// `[rows, humans]`.
+    pub mask: Vec<f32>,
+    /// 0 where this step starts an episode.
+    pub keep: Vec<f32>,
+    pub actions: Vec<i64>,
+    pub rewards: Vec<f32>,
+    pub active: Vec<bool>,
+}
+
+/// What one [`Learner::learn`] did.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Learned {
+    pub lr: f64,
+    pub ppo: PpoStats,
+    /// The last world-model update's losses (world-model methods, when the replay had windows).
+    pub world: Option<WorldStats>,
+    pub ppo_seconds: f64,
+    pub world_seconds: f64,
+}
+
+/// One rank's algorithm state.
+pub struct Learner {
+    cfg: LearnerConfig,
+    net: NetworksConfig,
+    shape: ObsShape,
+    device: Device,
+    inner: Device,
+    ppo: PpoTrainer,
+    world: Option<WorldTrainer>,
+    encoder: Option<PatchEncoder>,
+    /// Updates finished.
+    pub update: u64,
+    /// Robot-steps learned from, over all ranks.
+    pub env_steps: u64,
+    /// The sampling stream (actions, minibatch order, replay windows).
+    pub rng: ChaCha8Rng,
+    /// This rank's stream offset (0 for rank 0: its stream is the checkpoint's own).
+    stream_offset: u64,
+    rows: usize,
+    /// Rows kept out of world-model training for held-out metrics.
+    held_out_rows: usize,
+    replay: Option<Replay>,
+    holdout: Option<Replay>,
+}
+
+impl std::fmt::Debug for Learner {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Learner").field("method", &self.cfg.method).field("update", &self.update).field("env_steps", &self.env_steps).finish_non_exhaustive()
+    }
+}
+
+fn bytes_of(r: Result<Bytes, impl std::fmt::Display>, what: &str) -> Result<Vec<u8>, LearnerError> {
+    r.map(|b| b.to_vec()).map_err(|e| LearnerError::config(what, format!("serializing the record: {e}")))
+}
+
+fn module_record(ck: &Checkpoint, name: &str, path: &Path) -> Result<ModuleRecord, LearnerError> {
+    let b = ck.records.get(name).ok_or_else(|| LearnerError::file(path, format!("checkpoint has no `{name}`")))?;
+    ModuleRecord::from_bytes(Bytes::from_bytes_vec(b.clone())).map_err(|e| LearnerError::file(path, format!("`{name}`: {e}")))
+}
+
+fn optim_record(ck: &Checkpoint, name: &str, path: &Path) -> Result<OptimizerRecord, LearnerError> {
+    let b = ck.records.get(name).ok_or_else(|| LearnerError::file(path, format!("checkpoint has no `{name}`")))?;
+    OptimizerRecord::from_bytes(Bytes::from_bytes_vec(b.clone())).map_err(|e| LearnerError::file(path, format!("`{name}`: {e}")))
+}
+
+/// The sampling RNG of a `resume` record: serde JSON under `rng`, or the
+/// hex seed, stream and word position of checkpoints written before it.
+fn rng_of(ck: &Checkpoint, rec: &ResumeRecord, path: &Path) -> Result<ChaCha8Rng, LearnerError> {
+    if !rec.rng.is_empty() {
+        return serde_json::from_str(&rec.rng).map_err(|e| LearnerError::file(path, format!("`resume` record: bad `rng`: {e}")));
+    }
+    let get = |k: &str| ck.resume.get(k).ok_or_else(|| LearnerError::file(path, format!("`resume` record: missing `rng` (or `{k}`)")));
+    let seed = get("rng_seed")?;
+    let mut s = [0u8; 32];
+    for (i, b) in s.iter_mut().enumerate() {
+        *b = seed.get(i * 2..i * 2 + 2).and_then(|h| u8::from_str_radix(h, 16).ok()).ok_or_else(|| LearnerError::file(path, "`resume` record: bad `rng_seed`"))?;
+    }
+    let num = |k: &str| -> Result<u128, LearnerError> { get(k)?.parse().map_err(|_| LearnerError::file(path, format!("`resume` record: bad `{k}`"))) };
+    let mut rng = ChaCha8Rng::from_seed(s);
+    rng.set_stream(num("rng_stream")? as u64);
+    rng.set_word_pos(num("rng_word_pos")?);
+    Ok(rng)
+}
+
+/// The networks of a checkpoint, ready to act (for `navthinker eval --agent checkpoint:PATH`).
+pub fn load_acting(ck: &Checkpoint, path: &Path, cfg: &LearnerConfig, shape: ObsShape) -> Result<(ActingNets, Method), LearnerError> {
+    let method: Method = ck.resume.get("method").map(|m| m.parse()).transpose()?.unwrap_or(cfg.method);
+    let net = cfg.model.networks(shape.side, shape.humans, shape.horizon)?;
+    let device = cfg.backend()?.device().map_err(|e| LearnerError::config("train.backend", e.to_string()))?;
+    let ac = ActorCritic::init(method, &net, &device).try_load_record(module_record(ck, "policy.bpk", path)?);
+    let ac = ac.map_err(|e| LearnerError::file(path, format!("`policy.bpk` does not fit the configured networks: {e}")))?;
+    let (encoder, world) = if method.uses_world_model() {
+        let enc = net.encoder.init(&device).try_load_record(module_record(ck, "encoder.bpk", path)?);
+        let wm = net.init_world_model(&device).try_load_record(module_record(ck, "world-model.bpk", path)?);
+        let fit = |e| LearnerError::file(path, format!("world-model records do not fit the configured networks: {e}"));
+        (Some(enc.map_err(fit)?), Some(wm.map_err(fit)?))
+    } else {
+        (None, None)
+    };
+    Ok((ActingNets { ac, encoder, world, history: net.transition.history, frame: net.transition.patches * net.transition.d_model, device }, method))
+}
+
+impl Learner {
+    /// Fresh networks from `cfg.seed` (the same on every rank) for `rows`
+    /// robot rows of observations shaped `shape`; `stream_offset` (the rank)
+    /// separates the ranks' sampling streams.
+    pub fn new(cfg: &LearnerConfig, shape: ObsShape, rows: usize, stream_offset: u64) -> Result<Learner, LearnerError> {
+        let method = cfg.method;
+        let device = cfg.backend()?.train_device().map_err(|e| LearnerError::config("train.backend", e.to_string()))?;
+        let inner = device.clone().inner();
+        let net = cfg.model.networks(shape.side, shape.humans, shape.horizon)?;
+        device.seed(cfg.seed);
+        inner.seed(cfg.seed);
+        let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
+        rng.set_stream(stream_offset);
+        let ppo = PpoTrainer::new(ActorCritic::init(method, &net, &device), &cfg.ppo, cfg.falcon.aux_coef, &device);
+        let world = method.uses_world_model().then(|| WorldTrainer::new(net.init_world_model(&device), &net, &cfg.world_model, &device));
+        let frame = net.transition.patches * net.transition.d_model;
+        let held_out_rows = if world.is_some() && rows >= 2 { ((cfg.world_model.holdout_fraction * rows as f32).round() as usize).clamp(0, rows - 1) } else { 0 };
+        let rshape = |r: usize| ReplayShape { rows: r, history: net.transition.history, frame, pixels: shape.side * shape.side, humans: shape.humans, horizon: shape.horizon };
+        let replay = world.as_ref().map(|_| Replay::new(rshape(rows - held_out_rows), cfg.world_model.replay_capacity));
+        let holdout = (held_out_rows > 0).then(|| Replay::new(rshape(held_out_rows), (cfg.world_model.replay_capacity / 8).max(64)));
+        Ok(Learner { cfg: cfg.clone(), net, shape, device, inner, ppo, world, encoder: None, update: 0, env_steps: 0, rng, stream_offset, rows, held_out_rows, replay, holdout })
+    }
+
+    pub fn method(&self) -> Method {
+        self.cfg.method
+    }
+
+    pub fn config(&self) -> &LearnerConfig {
+        &self.cfg
+    }
+
+    pub fn networks(&self) -> &NetworksConfig {
+        &self.net
+    }
+
+    pub fn shape(&self) -> ObsShape {
+        self.shape
+    }
+
+    /// Robot rows this learner's rollouts have.
+    pub fn rows(&self) -> usize {
+        self.rows
+    }
+
+    /// Width of the lookahead input stored with each rollout step (0 without lookahead).
+    pub fn lookahead_dim(&self) -> usize {
+        if self.cfg.method.uses_world_model() { self.net.policy.num_actions * self.net.transition.d_model } else { 0 }
+    }
+
+    /// A rollout buffer for this learner's rows.
+    pub fn rollout_storage(&self) -> RolloutStorage {
+        let s = self.shape;
+        RolloutStorage::new(self.cfg.ppo.num_steps, self.rows, s.side, self.lookahead_dim(), s.humans, s.horizon, self.net.policy.hidden)
+    }
+
+    /// The inference (non-autodiff) device.
+    pub fn inner_device(&self) -> &Device {
+        &self.inner
+    }
+
+    /// Whether the warm-up (encoder pre-training, first world-model updates) is still to run.
+    pub fn needs_warmup(&self) -> bool {
+        self.world.is_some() && self.encoder.is_none()
+    }
+
+    /// Whether the world model is trained from a replay (world-model methods).
+    pub fn has_replay(&self) -> bool {
+        self.replay.is_some()
+    }
+
+    /// FNV-1a over the trainable state (policy, world model, encoder), bit by bit.
+    pub fn param_hash(&self) -> u64 {
+        let mut h = param_hash(self.ppo.model());
+        if let Some(w) = &self.world {
+            h = h.rotate_left(17) ^ param_hash(w.model());
+        }
+        if let Some(e) = &self.encoder {
+            h = h.rotate_left(17) ^ param_hash(e);
+        }
+        h
+    }
+
+    /// Inference copies of the current networks, for acting.
+    pub fn acting_nets(&self) -> ActingNets {
+        ActingNets {
+            ac: self.ppo.inference(),
+            encoder: self.encoder.clone(),
+            world: self.world.as_ref().map(|w| w.inference()),
+            history: self.net.transition.history,
+            frame: self.net.transition.patches * self.net.transition.d_model,
+            device: self.inner.clone(),
+        }
+    }
+
+    /// Seed both devices' parameter initialisation (burn initialises lazily,
+    /// on first use): networks built after this start from the same weights
+    /// on every rank, whatever each drew before.
+    fn reseed_devices(&self, salt: u64) {
+        self.device.seed(self.cfg.seed ^ salt);
+        self.inner.seed(self.cfg.seed ^ salt);
+    }
+
+    /// Step 1: pre-train the patch encoder on `frames` (`[n, S·S]`) by
+    /// masked reconstruction, each rank taking `1/ranks` of every batch,
+    /// freeze it, and start the world model's depth decoder from the
+    /// pre-training decoder. Returns the last reconstruction loss.
+    pub fn pretrain_encoder(&mut self, frames: &[f32], collective: &mut dyn Collective) -> Result<f32, LearnerError> {
+        self.reseed_devices(0x5eed_0fe4_c0de);
+        let ranks = collective.world_size().max(1);
+        let pre = EncoderPretrainer { encoder: self.net.encoder.init(&self.device), decoder: self.net.depth.init(&self.device) };
+        let mut ecfg = self.cfg.encoder.clone();
+        ecfg.batch = ecfg.batch.div_ceil(ranks).max(1);
+        let (pre, loss) = pretrain_encoder(pre, frames, self.shape.side, self.net.encoder.num_patches(), &ecfg, &self.device, &mut self.rng, collective, |_, _| {})?;
+        self.encoder = Some(freeze(&pre.encoder));
+        if let Some(w) = self.world.as_mut() {
+            let mut wm = w.model().clone();
+            wm.depth = pre.decoder;
+            w.restore(wm, AdamConfig::new().with_epsilon(1e-8).init(), 0);
+        }
+        Ok(loss)
+    }
+
+    /// Step 1 from a file instead: a frozen encoder record (a run's `encoder.bpk`).
+    pub fn load_encoder(&mut self, path: &Path) -> Result<(), LearnerError> {
+        self.reseed_devices(0x5eed_0fe4_c0de);
+        let rec = ModuleRecord::load(path).map_err(|e| LearnerError::file(path, format!("encoder record: {e}")))?;
+        let enc = self.net.encoder.init(&self.inner).try_load_record(rec).map_err(|e| LearnerError::file(path, format!("encoder record does not fit train.model: {e}")))?;
+        self.encoder = Some(enc);
+        Ok(())
+    }
+
+    /// Save the frozen encoder as a burnpack file.
+    pub fn save_encoder(&self, path: &Path) -> Result<(), LearnerError> {
+        let Some(enc) = &self.encoder else { return Ok(()) };
+        enc.clone().save_file(path).map_err(|e| LearnerError::file(path, e.to_string()))
+    }
+
+    /// Encode warm-up steps with the frozen encoder into the replay buffers.
+    pub fn fill_replay(&mut self, steps: &[StepRows]) {
+        let Some(enc) = self.encoder.clone() else { return };
+        let side = self.shape.side;
+        for s in steps {
+            let z = to_vec(enc.forward(tensor(s.depth.clone(), [self.rows, 1, side, side], &self.inner)));
+            self.push_replay(&z, s);
+        }
+    }
+
+    /// One step of every row into the replay (the held-out rows into the held-out buffer).
+    pub fn push_replay(&mut self, z: &[f32], s: &StepRows) {
+        let n = self.held_out_rows;
+        let (frame, px) = (self.net.transition.patches * self.net.transition.d_model, self.shape.side * self.shape.side);
+        let (humans, fut) = (self.shape.humans, self.shape.humans * self.shape.horizon * 2);
+        let cut = |v: &[f32], per: usize| (v[..n * per].to_vec(), v[n * per..].to_vec());
+        let (z_h, z_t) = cut(z, frame);
+        let (d_h, d_t) = cut(&s.depth, px);
+        let (f_h, f_t) = cut(&s.future, fut);
+        let (m_h, m_t) = cut(&s.mask, humans);
+        let (k_h, k_t) = cut(&s.keep, 1);
+        let (r_h, r_t) = cut(&s.rewards, 1);
+        let (a_h, a_t) = (s.actions[..n].to_vec(), s.actions[n..].to_vec());
+        let (v_h, v_t) = (s.active[..n].to_vec(), s.active[n..].to_vec());
+        if let Some(rp) = self.replay.as_mut() {
+            rp.push(&ReplayStep { z: &z_t, depth: &d_t, future: &f_t, mask: &m_t, keep: &k_t, actions: &a_t, rewards: &r_t, active: &v_t });
+        }
+        if let Some(h) = self.holdout.as_mut() {
+            h.push(&ReplayStep { z: &z_h, depth: &d_h, future: &f_h, mask: &m_h, keep: &k_h, actions: &a_h, rewards: &r_h, active: &v_h });
+        }
+    }
+
+    /// `updates` world-model steps on replay windows, each rank taking
+    /// `batch / ranks` windows (`batch` 0: the configured batch, all ranks
+    /// alike); a rank with an empty replay takes part with weight 0.
+    /// Returns the last step's losses.
+    fn world_steps(&mut self, updates: usize, batch: usize, collective: &mut dyn Collective) -> Result<Option<WorldStats>, LearnerError> {
+        let mut last = None;
+        if let (Some(w), Some(rp)) = (self.world.as_mut(), self.replay.as_ref()) {
+            for _ in 0..updates {
+                match rp.sample(batch, &mut self.rng) {
+                    Some(b) => last = Some(w.step(&b, &rp.shape, collective)?),
+                    None if collective.world_size() > 1 => w.step_empty(collective)?,
+                    None => {}
+                }
+            }
+        }
+        Ok(last)
+    }
+
+    /// Step 2's warm-up: the first world-model updates on the warm-up replay
+    /// (a fixed budget: every rank takes its share of each batch).
+    pub fn warmup_world_model(&mut self, collective: &mut dyn Collective) -> Result<Option<WorldStats>, LearnerError> {
+        let ranks = collective.world_size().max(1);
+        let batch = self.cfg.world_model.batch.div_ceil(ranks).max(1);
+        self.world_steps(self.cfg.world_model.warmup_updates, batch, collective)
+    }
+
+    /// Learn from the rollout just collected: GAE + PPO over `rollout`
+    /// (minibatches split by environment, `robots` rows per environment),
+    /// then the world-model updates; every gradient through `collective`.
+    /// `global_robot_steps` (this rollout's robot-steps over all ranks) is
+    /// added to `env_steps`.
+    pub fn learn(&mut self, rollout: &mut RolloutStorage, robots: usize, global_robot_steps: u64, collective: &mut dyn Collective) -> Result<Learned, LearnerError> {
+        let tp = Instant::now();
+        let lr = self.ppo.lr(self.update, self.cfg.updates);
+        let ppo = self.ppo.update(rollout, robots, lr, collective, &mut self.rng)?;
+        let ppo_seconds = tp.elapsed().as_secs_f64();
+        let tw = Instant::now();
+        let world = self.world_steps(self.cfg.world_model.updates_per_ppo_update, self.cfg.world_model.batch, collective)?;
+        let world_seconds = tw.elapsed().as_secs_f64();
+        self.update += 1;
+        self.env_steps += global_robot_steps;
+        Ok(Learned { lr, ppo, world, ppo_seconds, world_seconds })
+    }
+
+    /// Held-out world-model metrics on up to `train.world_model.eval_windows`
+    /// windows (the held-out buffer, else the training replay), with the
+    /// first window's true and predicted depth; `None` without windows.
+    pub fn evaluate_world_model(&self) -> Option<(WorldEval, bool, Vec<f32>, Vec<f32>)> {
+        let w = self.world.as_ref()?;
+        let rp = self.holdout.as_ref().or(self.replay.as_ref())?;
+        let picks = rp.all_targets(self.cfg.world_model.eval_windows);
+        if picks.is_empty() {
+            return None;
+        }
+        let wb = rp.windows(&picks);
+        let (ev, predicted) = evaluate_world(&w.inference(), &wb, &rp.shape, &self.net, &self.inner);
+        let px = self.shape.side * self.shape.side;
+        Some((ev, self.holdout.is_some(), wb.target_depth[..px].to_vec(), predicted))
+    }
+
+    /// The whole learner state as a checkpoint (what [`Learner::restore`] reads);
+    /// `config_toml` is the run's resolved configuration, stored with it.
+    pub fn snapshot(&self, config_toml: &str) -> Result<Checkpoint, LearnerError> {
+        let mut records = BTreeMap::new();
+        records.insert("policy.bpk".to_string(), bytes_of(self.ppo.model().clone().into_record().into_bytes(), "policy")?);
+        records.insert("policy-optim.bpk".to_string(), bytes_of(self.ppo.optimizer().to_record().into_bytes(), "policy optimizer")?);
+        if let Some(w) = &self.world {
+            records.insert("world-model.bpk".to_string(), bytes_of(w.model().clone().into_record().into_bytes(), "world model")?);
+            records.insert("world-model-optim.bpk".to_string(), bytes_of(w.optimizer().to_record().into_bytes(), "world-model optimizer")?);
+        }
+        if let Some(e) = &self.encoder {
+            records.insert("encoder.bpk".to_string(), bytes_of(e.clone().into_record().into_bytes(), "encoder")?);
+        }
+        // The stream is stored without this rank's offset: rank r of a later generation adds its own.
+        let mut rng = self.rng.clone();
+        rng.set_stream(rng.get_stream().wrapping_sub(self.stream_offset));
+        let rec = ResumeRecord {
+            update: self.update,
+            env_steps: self.env_steps,
+            wm_updates: self.world.as_ref().map(|w| w.updates).unwrap_or(0),
+            method: self.cfg.method.name().to_string(),
+            rng: serde_json::to_string(&rng).map_err(|e| LearnerError::config("rng", e.to_string()))?,
+            config: config_toml.to_string(),
+            config_hash: config_hash(config_toml),
+            param_hash: format!("{:016x}", self.param_hash()),
+        };
+        Ok(Checkpoint { resume: rec.to_map(), records })
+    }
+
+    /// Restore weights, optimizer states, counters and the RNG from a
+    /// checkpoint; `stream_offset` picks this rank's RNG stream (0 continues
+    /// the checkpoint's own stream exactly).
+    pub fn restore(&mut self, ck: &Checkpoint, p: &Path, stream_offset: u64) -> Result<(), LearnerError> {
+        let rec = ResumeRecord::of(ck, p)?;
+        if !rec.method.is_empty() && rec.method != self.cfg.method.name() {
+            return Err(LearnerError::file(p, format!("checkpoint of method `{}`, the run is `{}`", rec.method, self.cfg.method.name())));
+        }
+        let mut rng = rng_of(ck, &rec, p)?;
+        let ac = self.ppo.model().clone().try_load_record(module_record(ck, "policy.bpk", p)?).map_err(|e| LearnerError::file(p, format!("policy.bpk: {e}")))?;
+        let optim = AdamConfig::new().with_epsilon(self.cfg.ppo.eps).init().load_record(optim_record(ck, "policy-optim.bpk", p)?);
+        self.ppo.restore(ac, optim);
+        self.encoder = None;
+        if let Some(w) = self.world.as_mut() {
+            let wm = w.model().clone().try_load_record(module_record(ck, "world-model.bpk", p)?).map_err(|e| LearnerError::file(p, format!("world-model.bpk: {e}")))?;
+            let optim = AdamConfig::new().with_epsilon(1e-8).init().load_record(optim_record(ck, "world-model-optim.bpk", p)?);
+            w.restore(wm, optim, rec.wm_updates);
+            if ck.records.contains_key("encoder.bpk") {
+                let enc = self.net.encoder.init(&self.inner).try_load_record(module_record(ck, "encoder.bpk", p)?).map_err(|e| LearnerError::file(p, format!("encoder.bpk: {e}")))?;
+                self.encoder = Some(enc);
+            }
+        }
+        rng.set_stream(rng.get_stream().wrapping_add(stream_offset));
+        self.rng = rng;
+        self.stream_offset = stream_offset;
+        self.update = rec.update;
+        self.env_steps = rec.env_steps;
+        Ok(())
+    }
+}

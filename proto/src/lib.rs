@@ -1,0 +1,134 @@
+//! The contract between the NavThinker coordinator and its workers:
+//! the generated gRPC code ([`pb`], from
+//! `navthinker/coordinator/v1/coordinator.proto`, documented rpc by rpc and
+//! field by field), the protocol version, the message limits, the client
+//! both sides' tools connect with, the token check (one interceptor on the
+//! server, one on the client) and the typed error kinds a worker acts on.
+
+use std::time::Duration;
+
+use tonic::service::Interceptor;
+use tonic::service::interceptor::InterceptedService;
+use tonic::transport::Channel;
+use tonic::{Request, Status};
+
+/// The generated protocol types, client and server.
+#[allow(missing_debug_implementations, clippy::all)]
+pub mod pb {
+    tonic::include_proto!("navthinker.coordinator.v1");
+}
+
+pub use pb::{ErrorKind, JobKind, JobState};
+
+/// Version of the protocol in the `.proto`; a worker of another version is refused.
+pub const PROTOCOL_VERSION: u32 = 2;
+/// Upper bound on any message, both directions.
+pub const MAX_MESSAGE_BYTES: usize = 64 << 20;
+
+/// The coordinator's client with the message limits and the token attached.
+pub type Client = pb::coordinator_client::CoordinatorClient<InterceptedService<Channel, Auth>>;
+
+/// Connect to a coordinator at `addr` (`host:port` or a URI); `token` goes
+/// on every call. Calls carry no deadline of their own: give each one with
+/// [`request`].
+pub async fn connect(addr: &str, token: Option<String>) -> Result<Client, tonic::transport::Error> {
+    let uri = if addr.starts_with("http") { addr.to_string() } else { format!("http://{addr}") };
+    let ch = tonic::transport::Endpoint::from_shared(uri)?
+        .connect_timeout(Duration::from_secs(5))
+        .initial_stream_window_size(Some(4 << 20))
+        .initial_connection_window_size(Some(8 << 20))
+        .tcp_nodelay(true)
+        .connect()
+        .await?;
+    Ok(pb::coordinator_client::CoordinatorClient::with_interceptor(ch, Auth(token)).max_decoding_message_size(MAX_MESSAGE_BYTES).max_encoding_message_size(MAX_MESSAGE_BYTES))
+}
+
+/// A request that fails with DEADLINE_EXCEEDED when no answer comes within
+/// `deadline` (so a hung coordinator never stalls its caller).
+pub fn request<T>(msg: T, deadline: Duration) -> Request<T> {
+    let mut r = Request::new(msg);
+    r.set_timeout(deadline);
+    r
+}
+
+/// Client side: adds `authorization: Bearer <token>` to every call.
+#[derive(Debug, Clone)]
+pub struct Auth(pub Option<String>);
+
+impl Interceptor for Auth {
+    fn call(&mut self, mut req: Request<()>) -> Result<Request<()>, Status> {
+        if let Some(t) = &self.0 {
+            let v = format!("Bearer {t}").parse().map_err(|_| Status::invalid_argument("the token is not valid in a header"))?;
+            req.metadata_mut().insert("authorization", v);
+        }
+        Ok(req)
+    }
+}
+
+/// Server side: every call must carry the job's token (when it has one),
+/// compared in constant time.
+#[derive(Debug, Clone)]
+pub struct TokenCheck(pub Option<String>);
+
+impl Interceptor for TokenCheck {
+    fn call(&mut self, req: Request<()>) -> Result<Request<()>, Status> {
+        let Some(token) = &self.0 else { return Ok(req) };
+        let got = req.metadata().get("authorization").and_then(|v| v.to_str().ok()).and_then(|v| v.strip_prefix("Bearer ")).unwrap_or("");
+        if constant_time_eq(got.as_bytes(), token.as_bytes()) {
+            Ok(req)
+        } else {
+            Err(error(ErrorKind::Unauthenticated, tonic::Code::Unauthenticated, "missing or wrong token"))
+        }
+    }
+}
+
+/// Equality whose time does not depend on where the inputs first differ
+/// (only on their lengths), so a caller cannot find the token byte by byte.
+pub fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
+    let mut diff = u8::from(a.len() != b.len());
+    for i in 0..a.len().max(b.len()) {
+        diff |= a.get(i).copied().unwrap_or(0) ^ b.get(i).copied().unwrap_or(0);
+    }
+    diff == 0
+}
+
+/// A status of `code` carrying `kind` (the single byte of its details).
+pub fn error(kind: ErrorKind, code: tonic::Code, message: impl Into<String>) -> Status {
+    Status::with_details(code, message, vec![kind as i32 as u8].into())
+}
+
+/// The kind a status carries, if the coordinator gave it one.
+pub fn error_kind(s: &Status) -> Option<ErrorKind> {
+    match s.details() {
+        [b] => ErrorKind::try_from(i32::from(*b)).ok().filter(|k| *k != ErrorKind::Unspecified),
+        _ => None,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn tokens_compare_by_content_and_length() {
+        assert!(constant_time_eq(b"sesame", b"sesame"));
+        assert!(!constant_time_eq(b"sesame", b"sesamf"));
+        assert!(!constant_time_eq(b"sesame", b"sesam"));
+        assert!(!constant_time_eq(b"", b"x"));
+        let mut check = TokenCheck(Some("sesame".into()));
+        let mut ok = Request::new(());
+        ok.metadata_mut().insert("authorization", "Bearer sesame".parse().expect("header"));
+        assert!(check.call(ok).is_ok());
+        let e = check.call(Request::new(())).expect_err("no token");
+        assert_eq!((e.code(), error_kind(&e)), (tonic::Code::Unauthenticated, Some(ErrorKind::Unauthenticated)));
+        assert!(TokenCheck(None).call(Request::new(())).is_ok(), "no token configured: open");
+    }
+
+    #[test]
+    fn error_kinds_round_trip_through_a_status() {
+        for k in [ErrorKind::ProtocolVersion, ErrorKind::JobOver, ErrorKind::UnknownWorker] {
+            assert_eq!(error_kind(&error(k, tonic::Code::FailedPrecondition, "x")), Some(k));
+        }
+        assert_eq!(error_kind(&Status::unavailable("no details")), None);
+    }
+}

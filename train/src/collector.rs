@@ -1,0 +1,306 @@
+//! The collector: this rank's environments (a [`VecEnv`] over its shard)
+//! and the recurrent state that runs through them, stepping the policy with
+//! world-model lookahead into [`RolloutStorage`] and the world model's replay.
+
+use std::collections::VecDeque;
+use std::sync::Arc;
+use std::time::Instant;
+
+use navthinker_env::{Action, AssetCache, Dataset, EpisodeRecord, VecEnv};
+use navthinker_learner::acting::{ActionChoice, Context, Observation};
+use navthinker_learner::config::TrajRewardConfig;
+use navthinker_learner::tensors::goal_features;
+use navthinker_learner::{Learner, RolloutStorage, StepRows};
+use rand::Rng;
+
+use crate::TrainError;
+
+/// What the collection loop is told before each step.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Control {
+    /// Take the step.
+    Continue,
+    /// End the rollout here and learn from it (DD-PPO preemption).
+    Preempt,
+    /// Drop the rollout (a stop, a new generation).
+    Abort,
+}
+
+/// One rollout.
+#[derive(Debug, Default)]
+pub struct Collected {
+    /// Steps taken (each a step of every row).
+    pub steps: usize,
+    /// Robot-steps taken.
+    pub robot_steps: u64,
+    pub aborted: bool,
+    pub preempted: bool,
+    /// Episodes that finished during the rollout.
+    pub episodes: Vec<EpisodeRecord>,
+    pub seconds: f64,
+    pub env_seconds: f64,
+    pub world_seconds: f64,
+    pub policy_seconds: f64,
+    /// Sum of the trajectory-reward terms added (TrajR).
+    pub social_sum: f64,
+}
+
+/// `[rows, N, T+1, 2]` (now and T future positions) → `[rows, N, T, 2]` (the future only).
+pub(crate) fn future_after_now(hf: &[f32], rows: usize, humans: usize, horizon: usize) -> Vec<f32> {
+    let mut out = Vec::with_capacity(rows * humans * horizon * 2);
+    for rh in hf.chunks_exact((horizon + 1) * 2).take(rows * humans) {
+        out.extend_from_slice(&rh[2..]);
+    }
+    out
+}
+
+/// The episode streams restart from a seed that depends on where the run is and on the rank.
+fn env_seed(seed: u64, update: u64, rank: u64) -> u64 {
+    seed ^ update.wrapping_mul(0x2545_f491_4f6c_dd1d) ^ rank.wrapping_mul(0x9e37_79b9_7f4a_7c15)
+}
+
+/// This rank's environments and recurrent state.
+pub struct Collector {
+    assets: Arc<AssetCache>,
+    train_data: Arc<Dataset>,
+    num_envs: usize,
+    seed: u64,
+    rank: u64,
+    venv: VecEnv,
+    rows: usize,
+    robots: usize,
+    /// The rollout being collected (what the PPO update learns from).
+    pub storage: RolloutStorage,
+    hidden: Vec<f32>,
+    prev: Vec<i64>,
+    keep: Vec<f32>,
+    ctx: Option<Context>,
+    uniforms: Vec<f32>,
+    recent: VecDeque<bool>,
+    traj: Option<TrajRewardConfig>,
+    /// The run's clock: SPS counts from here (after the warm-up).
+    started: Instant,
+    steps_at_start: u64,
+}
+
+impl std::fmt::Debug for Collector {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Collector").field("rows", &self.rows).field("rank", &self.rank).finish_non_exhaustive()
+    }
+}
+
+impl Collector {
+    /// `num_envs` environments over `train_data` for `learner` (whose rows
+    /// they must match), the episode streams of `rank` at `learner.update`.
+    pub fn new(learner: &Learner, assets: Arc<AssetCache>, train_data: Arc<Dataset>, num_envs: usize, seed: u64, rank: u64) -> Result<Collector, TrainError> {
+        if train_data.episodes.is_empty() {
+            return Err(TrainError::field("train.episodes.train", "no training episodes in this shard"));
+        }
+        let venv = VecEnv::new(assets.clone(), train_data.clone(), num_envs, env_seed(seed, learner.update, rank))?;
+        let (rows, robots) = (venv.num_envs() * venv.robots_per_env(), venv.robots_per_env());
+        if rows != learner.rows() {
+            return Err(TrainError::field("train.episodes.train", format!("{rows} robot rows, the learner was built for {}", learner.rows())));
+        }
+        let hs = learner.networks().policy.hidden;
+        let net = learner.networks();
+        let ctx = learner.has_replay().then(|| Context::new(rows, net.transition.history, net.transition.patches * net.transition.d_model));
+        let traj = learner.method().uses_traj_reward().then(|| learner.config().traj_reward.clone());
+        Ok(Collector {
+            assets,
+            train_data,
+            num_envs,
+            seed,
+            rank,
+            venv,
+            rows,
+            robots,
+            storage: learner.rollout_storage(),
+            hidden: vec![0.0; rows * hs],
+            prev: vec![Action::COUNT as i64; rows],
+            keep: vec![0.0; rows],
+            ctx,
+            uniforms: vec![0.0; rows],
+            recent: VecDeque::new(),
+            traj,
+            started: Instant::now(),
+            steps_at_start: learner.env_steps,
+        })
+    }
+
+    /// The rank whose episode streams these are.
+    pub fn rank(&self) -> u64 {
+        self.rank
+    }
+
+    /// Robot rows per environment.
+    pub fn robots(&self) -> usize {
+        self.robots
+    }
+
+    pub fn venv_mut(&mut self) -> &mut VecEnv {
+        &mut self.venv
+    }
+
+    /// The current depth frames `[rows, S·S]`.
+    pub fn depth(&self) -> &[f32] {
+        &self.venv.buffers.depth
+    }
+
+    /// Success rate over the last 100 finished robot-episodes of this rank.
+    pub fn recent_sr(&self) -> f64 {
+        if self.recent.is_empty() { 0.0 } else { self.recent.iter().filter(|&&b| b).count() as f64 / self.recent.len() as f64 }
+    }
+
+    /// Robot-steps per second learned from since [`Collector::start_clock`].
+    pub fn sps(&self, env_steps: u64) -> f64 {
+        env_steps.saturating_sub(self.steps_at_start) as f64 / self.started.elapsed().as_secs_f64().max(1e-9)
+    }
+
+    /// Start the SPS clock (after the warm-up, or a restore) at `env_steps`.
+    pub fn start_clock(&mut self, env_steps: u64) {
+        self.started = Instant::now();
+        self.steps_at_start = env_steps;
+    }
+
+    /// Start new environments (over `train_data` when given: a new shard)
+    /// for `rank` at `update`, with fresh recurrent state. The replay is kept.
+    pub fn reset(&mut self, learner: &Learner, train_data: Option<Arc<Dataset>>, rank: u64) -> Result<(), TrainError> {
+        if let Some(d) = train_data {
+            if d.episodes.is_empty() {
+                return Err(TrainError::field("train.episodes.train", "no training episodes in this shard"));
+            }
+            self.train_data = d;
+        }
+        self.rank = rank;
+        let venv = VecEnv::new(self.assets.clone(), self.train_data.clone(), self.num_envs, env_seed(self.seed, learner.update, rank))?;
+        if venv.num_envs() * venv.robots_per_env() != self.rows {
+            return Err(TrainError::field("train.episodes.train", "this shard has a different number of robots per episode"));
+        }
+        self.venv = venv;
+        self.hidden.iter_mut().for_each(|x| *x = 0.0);
+        self.prev.iter_mut().for_each(|x| *x = Action::COUNT as i64);
+        self.keep.iter_mut().for_each(|x| *x = 0.0);
+        if let Some(c) = self.ctx.as_mut() {
+            *c = Context::new(c.rows, c.history, c.frame);
+        }
+        Ok(())
+    }
+
+    /// One rollout of up to `train.ppo.num_steps` steps into `self.storage`
+    /// (and the learner's replay); `control(steps_done)` is asked before
+    /// each step. Actions are sampled from the learner's stream.
+    pub fn collect(&mut self, learner: &mut Learner, control: &mut dyn FnMut(usize) -> Control) -> Result<Collected, TrainError> {
+        let t_update = Instant::now();
+        let (rows, k) = (self.rows, self.robots);
+        let envs = rows / k.max(1);
+        let shape = learner.shape();
+        let (humans, horizon, px) = (shape.humans, shape.horizon, shape.side * shape.side);
+        let hs = learner.networks().policy.hidden;
+        let nets = learner.acting_nets();
+        let mut out = Collected::default();
+        let st = &mut self.storage;
+        let look_dim = st.lookahead_dim;
+        st.clear();
+        st.hidden[..rows * hs].copy_from_slice(&self.hidden);
+        let at = |t: usize, per: usize| t * rows * per..(t + 1) * rows * per;
+        while !st.is_full() {
+            match control(st.len) {
+                Control::Continue => {}
+                Control::Preempt => {
+                    out.preempted = true;
+                    break;
+                }
+                Control::Abort => {
+                    out.aborted = true;
+                    break;
+                }
+            }
+            let t = st.len;
+            let b = &self.venv.buffers;
+            for x in self.uniforms.iter_mut() {
+                *x = learner.rng.random::<f32>();
+            }
+            let obs = Observation { depth: &b.depth, gps: &b.gps_compass, prev_action: &self.prev, keep: &self.keep };
+            let a = nets.act(&obs, &self.hidden, self.ctx.as_mut(), ActionChoice::Sample, self.traj.as_ref(), &self.uniforms);
+            out.world_seconds += a.world_seconds;
+            out.policy_seconds += a.policy_seconds;
+            // The observation side of step t.
+            st.depth[at(t, px)].copy_from_slice(&b.depth);
+            st.goal[at(t, 3)].copy_from_slice(&goal_features(&b.gps_compass));
+            st.prev_action[at(t, 1)].copy_from_slice(&self.prev);
+            st.keep[at(t, 1)].copy_from_slice(&self.keep);
+            if t > 0 {
+                st.hidden[at(t, hs)].copy_from_slice(&self.hidden);
+            }
+            if look_dim > 0 {
+                st.lookahead[at(t, look_dim)].copy_from_slice(&a.pooled);
+            }
+            st.human_future[at(t, humans * (horizon + 1) * 2)].copy_from_slice(&b.human_future);
+            st.human_mask[at(t, humans)].copy_from_slice(&b.human_mask);
+            st.active[at(t, 1)].copy_from_slice(&b.active);
+            st.actions[at(t, 1)].copy_from_slice(&a.actions);
+            st.log_probs[at(t, 1)].copy_from_slice(&a.log_probs);
+            st.values[at(t, 1)].copy_from_slice(&a.values);
+            let actions: Vec<Action> = a
+                .actions
+                .iter()
+                .zip(&b.active)
+                .map(|(&x, &act)| if act { Action::from_index(x as usize).unwrap_or(Action::Stop) } else { Action::Stop })
+                .collect();
+            let extra: Vec<f32> = a.social.iter().zip(&b.active).map(|(&s, &act)| if act { s } else { 0.0 }).collect();
+            out.social_sum += extra.iter().map(|&x| f64::from(x)).sum::<f64>();
+            let te = Instant::now();
+            self.venv.step(&actions, self.traj.as_ref().map(|_| extra.as_slice()))?;
+            out.env_seconds += te.elapsed().as_secs_f64();
+            let b = &self.venv.buffers;
+            st.rewards[at(t, 1)].copy_from_slice(&b.reward);
+            st.dones[at(t, 1)].copy_from_slice(&b.done);
+            st.len += 1;
+            if learner.has_replay() {
+                let j = at(t, 1);
+                let step = StepRows {
+                    depth: st.depth[at(t, px)].to_vec(),
+                    future: future_after_now(&st.human_future[at(t, humans * (horizon + 1) * 2)], rows, humans, horizon),
+                    mask: st.human_mask[at(t, humans)].to_vec(),
+                    keep: st.keep[j.clone()].to_vec(),
+                    actions: st.actions[j.clone()].to_vec(),
+                    rewards: st.rewards[j.clone()].to_vec(),
+                    active: st.active[j].to_vec(),
+                };
+                learner.push_replay(&a.z, &step);
+            }
+            self.hidden.copy_from_slice(&a.hidden);
+            self.prev.copy_from_slice(&a.actions);
+            for e in 0..envs {
+                let reset = b.reset[e];
+                for j in e * k..(e + 1) * k {
+                    self.keep[j] = if reset { 0.0 } else { 1.0 };
+                    if reset {
+                        self.prev[j] = Action::COUNT as i64;
+                    }
+                }
+            }
+            for rec in self.venv.take_finished() {
+                for r in &rec.robots {
+                    self.recent.push_back(r.success);
+                    if self.recent.len() > 100 {
+                        self.recent.pop_front();
+                    }
+                }
+                out.episodes.push(rec);
+            }
+        }
+        out.steps = st.len;
+        out.robot_steps = (st.len * rows) as u64;
+        if !out.aborted && st.len > 0 {
+            // Bootstrap values of the observation after the rollout (the context is not advanced).
+            let b = &self.venv.buffers;
+            let mut ctx_peek = self.ctx.clone();
+            let obs = Observation { depth: &b.depth, gps: &b.gps_compass, prev_action: &self.prev, keep: &self.keep };
+            let last = nets.act(&obs, &self.hidden, ctx_peek.as_mut(), ActionChoice::Greedy, None, &self.uniforms);
+            st.last_values.copy_from_slice(&last.values);
+        }
+        out.seconds = t_update.elapsed().as_secs_f64();
+        Ok(out)
+    }
+}

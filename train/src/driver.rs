@@ -1,0 +1,128 @@
+//! The single-process driver: `navthinker train --in-process`. The same
+//! [`Trainer`] and the same training step as a cluster worker, with the
+//! one-rank [`Local`] collective and the run's files written here.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use navthinker_collective::Local;
+use navthinker_env::{AssetCache, EpisodeRecord, Summary};
+use navthinker_runs::{MetricsWriter, list_checkpoints, newest_checkpoint, write_atomic};
+
+use crate::collector::Control;
+use crate::config::AppConfig;
+use crate::dataset::load_splits;
+use crate::messages::eval_message;
+use crate::trainer::Trainer;
+use crate::TrainError;
+
+/// Everything a run needs.
+#[derive(Debug, Clone)]
+pub struct RunSpec {
+    pub config: AppConfig,
+    /// The resolved configuration as TOML (saved as `config.toml` and in every checkpoint).
+    pub config_toml: String,
+    pub run_dir: PathBuf,
+    /// Continue from the newest readable checkpoint of `run_dir`.
+    pub resume: bool,
+}
+
+/// What the progress display is told after each update.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Progress {
+    pub update: u64,
+    pub updates: u64,
+    pub env_steps: u64,
+    pub sps: f64,
+    /// Success rate over the last 100 finished robot-episodes.
+    pub recent_sr: f64,
+    pub stage: &'static str,
+}
+
+/// How a run ended.
+#[derive(Debug, Clone)]
+pub struct RunOutcome {
+    pub updates: u64,
+    pub env_steps: u64,
+    pub interrupted: bool,
+    pub last_checkpoint: Option<PathBuf>,
+    /// The last held-out evaluation (if any ran).
+    pub last_eval: Option<Summary>,
+    pub warnings: Vec<String>,
+}
+
+/// Train in this process until `train.updates`, or until `stop` is set
+/// (then the rollout in flight is dropped and a checkpoint of the last
+/// finished update is written).
+pub fn train(spec: &RunSpec, stop: &AtomicBool, on_progress: &mut dyn FnMut(&Progress)) -> Result<RunOutcome, TrainError> {
+    let cfg = &spec.config;
+    cfg.validate()?;
+    let tc = &cfg.train;
+    let dir = &spec.run_dir;
+    let ck_dir = dir.join("checkpoints");
+    std::fs::create_dir_all(&ck_dir).map_err(|e| navthinker_runs::RunsError::io(&ck_dir, e))?;
+    let mut warnings = Vec::new();
+    // Resume state first: it decides what the run directory's files become.
+    let resumed = if spec.resume {
+        match newest_checkpoint(&ck_dir)? {
+            Some((p, ck, w)) => {
+                warnings.extend(w);
+                Some((p, ck))
+            }
+            None => return Err(navthinker_runs::RunsError::file(&ck_dir, "no readable checkpoint to resume from").into()),
+        }
+    } else {
+        if !list_checkpoints(&ck_dir)?.is_empty() {
+            return Err(navthinker_runs::RunsError::file(dir, "the run directory already has checkpoints: use --resume to continue it, or another --run-dir").into());
+        }
+        None
+    };
+    write_atomic(&dir.join("config.toml"), spec.config_toml.as_bytes())?;
+    let assets = Arc::new(AssetCache::new(cfg.env.clone()));
+    let (train_data, val_data) = load_splits(cfg, &assets)?;
+    let mut t = Trainer::new(Arc::new(cfg.clone()), spec.config_toml.as_str().into(), dir, assets, Arc::new(train_data), Arc::new(val_data), 0)?;
+    if let Some((p, ck)) = &resumed {
+        t.restore(ck, p, 0)?;
+        tracing::info!("resuming {} at update {}, {} env steps", p.display(), t.learner.update, t.learner.env_steps);
+    }
+    let mut metrics = MetricsWriter::create(&dir.join("metrics.mcap"), resumed.as_ref().map(|_| t.learner.update))?;
+    let updates = tc.updates;
+    let mut collective = Local::single();
+    t.warmup(&mut collective, &mut metrics, true, &mut |stage| on_progress(&Progress { updates, stage, ..Default::default() }))?;
+
+    let (mut last_ckpt, mut last_eval, mut interrupted) = (None, None, false);
+    while t.learner.update < updates {
+        let stepped = t.step(&mut collective, &mut |_| if stop.load(Ordering::Relaxed) { Control::Abort } else { Control::Continue }, &mut |_| {});
+        let Some(done) = stepped.map_err(|e| match e {
+            crate::UpdateError::Collect(e) => e,
+            crate::UpdateError::Counters(e) => e.into(),
+            crate::UpdateError::Learn(e) => e.into(),
+        })?
+        else {
+            interrupted = true;
+            break;
+        };
+        t.step_messages(&done.collected, true, &mut metrics)?;
+        metrics.json("/train/stats", &serde_json::to_value(&done.stats).unwrap_or_default())?;
+        let prog = |t: &Trainer, stage| Progress { update: t.learner.update, updates, env_steps: t.learner.env_steps, sps: done.stats.sps.unwrap_or(0.0), recent_sr: t.collector.recent_sr(), stage };
+        if t.eval_due() {
+            on_progress(&prog(&t, "eval"));
+            let all: Vec<usize> = (0..t.val_data().episodes.len()).collect();
+            let recs: Vec<EpisodeRecord> = t.evaluate_val(&all)?.into_iter().map(|(_, r)| r).collect();
+            let (m, s) = eval_message(t.learner.update, t.learner.env_steps, &recs);
+            metrics.json("/eval/val", &serde_json::to_value(&m).unwrap_or_default())?;
+            last_eval = Some(s);
+        }
+        if t.checkpoint_due() {
+            last_ckpt = Some(t.save_checkpoint()?);
+        }
+        metrics.flush()?;
+        on_progress(&prog(&t, "train"));
+    }
+    if interrupted && t.learner.update > 0 {
+        last_ckpt = Some(t.save_checkpoint()?);
+    }
+    metrics.finish()?;
+    Ok(RunOutcome { updates: t.learner.update, env_steps: t.learner.env_steps, interrupted, last_checkpoint: last_ckpt, last_eval, warnings })
+}

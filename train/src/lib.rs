@@ -1,0 +1,50 @@
+//! Where the simulator meets the learner. This crate owns:
+//!
+//! * the one configuration tree of a run ([`AppConfig`]), validated once;
+//! * datasets (one loader for `default:` sets and episode files);
+//! * the [`Collector`] (this rank's environments and recurrent state) and
+//!   the warm-up behaviour;
+//! * evaluation of a policy on an episode set;
+//! * the [`Schedule`] of periodic work;
+//! * [`update`], the one training step — collect → counters → GAE + PPO →
+//!   world model → stats — that the single-process driver ([`train`]) and
+//!   the cluster's workers both call, through a [`Trainer`].
+//!
+//! It depends on the simulator (`env`), the algorithms (`learner`), the
+//! collective trait (`collective`) and the run files (`runs`); never on
+//! gRPC: a cluster worker hands it a ring as its collective.
+
+mod error;
+
+pub mod collector;
+pub mod config;
+pub mod dataset;
+pub mod driver;
+pub mod evaluate;
+pub mod messages;
+pub mod schedule;
+pub mod straggler;
+pub mod trainer;
+pub mod update;
+pub mod warmup;
+
+pub use collector::{Collected, Collector, Control};
+pub use config::{AppConfig, ClusterConfig, TrainConfig};
+pub use dataset::{load_dataset, load_splits};
+pub use driver::{Progress, RunOutcome, RunSpec, train};
+pub use error::TrainError;
+pub use evaluate::{run_episodes, run_episodes_at};
+pub use schedule::Schedule;
+pub use straggler::StragglerPolicy;
+pub use trainer::Trainer;
+pub use update::{UpdateError, Updated, update};
+
+/// The networks of a checkpoint and the configuration they were trained
+/// with (its stored `config`), ready to act.
+pub fn load_checkpoint_agent(path: &std::path::Path) -> Result<(navthinker_learner::ActingNets, AppConfig), TrainError> {
+    let ck = navthinker_runs::read_checkpoint(path)?;
+    let text = ck.resume.get("config").ok_or_else(|| navthinker_runs::RunsError::file(path, "the `resume` record has no config"))?;
+    let cfg = AppConfig::from_toml(text, &format!("{} (stored config)", path.display()))?;
+    let (nets, _) = navthinker_learner::load_acting(&ck, path, &cfg.train.learner(), cfg.obs_shape())?;
+    Ok((nets, cfg))
+}

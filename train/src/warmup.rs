@@ -1,0 +1,118 @@
+//! Steps 1–2 of the pipeline before the first PPO update: warm-up data
+//! (random moves in odd environments, noisy A* in even ones), the patch
+//! encoder's pre-training (or a frozen encoder from a file), the replay
+//! filled with the encoded warm-up sequences, and the world model's first
+//! updates — each rank taking its share of every fixed budget.
+
+use std::path::Path;
+use std::time::Instant;
+
+use navthinker_collective::Collective;
+use navthinker_env::baselines::{Agent, Baseline};
+use navthinker_env::{Action, VecEnv};
+use navthinker_learner::{Learner, StepRows};
+use navthinker_runs::MetricsSink;
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+use serde_json::json;
+
+use crate::TrainError;
+use crate::collector::{Collector, future_after_now};
+use crate::config::AppConfig;
+
+/// `robot_steps` of the warm-up behaviour over `venv`: random moves in odd
+/// environments, A* with a random move at probability `noise` in even ones
+/// (STOP is never drawn at random, so episodes end by success, contact or timeout).
+pub fn collect_warmup(venv: &mut VecEnv, robot_steps: usize, noise: f32, rng: &mut ChaCha8Rng, humans: usize, horizon: usize) -> Result<Vec<StepRows>, TrainError> {
+    let (envs, k) = (venv.num_envs(), venv.robots_per_env());
+    let rows = envs * k;
+    let mut agents: Vec<Box<dyn Agent>> = (0..envs).map(|_| Baseline::Astar.make()).collect();
+    for (e, a) in agents.iter_mut().enumerate() {
+        a.reset(venv.env(e));
+    }
+    let mut keep = vec![0.0f32; rows];
+    let mut steps = Vec::new();
+    for _ in 0..robot_steps.div_ceil(rows.max(1)) {
+        let mut actions = vec![Action::Stop; rows];
+        for e in 0..envs {
+            for j in 0..k {
+                let env = venv.env(e);
+                if !env.robots()[j].active {
+                    continue;
+                }
+                let p = if e % 2 == 1 { 1.0 } else { noise };
+                actions[e * k + j] = if rng.random::<f32>() < p { Action::ALL[rng.random_range(1..4)] } else { agents[e].act(env, j) };
+            }
+        }
+        let b = &venv.buffers;
+        let mut step = StepRows {
+            depth: b.depth.clone(),
+            future: future_after_now(&b.human_future, rows, humans, horizon),
+            mask: b.human_mask.clone(),
+            keep: keep.clone(),
+            actions: actions.iter().map(|&a| a as i64).collect(),
+            rewards: Vec::new(),
+            active: b.active.clone(),
+        };
+        venv.step(&actions, None)?;
+        step.rewards = venv.buffers.reward.clone();
+        steps.push(step);
+        for e in 0..envs {
+            let reset = venv.buffers.reset[e];
+            for j in 0..k {
+                keep[e * k + j] = if reset { 0.0 } else { 1.0 };
+            }
+            if reset {
+                agents[e].reset(venv.env(e));
+            }
+        }
+    }
+    let _ = venv.take_finished();
+    Ok(steps)
+}
+
+/// The warm-up, when the learner still needs it (world-model methods
+/// before their first update). `encoder_file`: where to save the frozen
+/// encoder (rank 0 of a run: the run's `encoder.bpk`). The environments
+/// restart afterwards and the SPS clock starts.
+pub fn warmup(
+    cfg: &AppConfig,
+    learner: &mut Learner,
+    collector: &mut Collector,
+    collective: &mut dyn Collective,
+    sink: &mut dyn MetricsSink,
+    encoder_file: Option<&Path>,
+    on_stage: &mut dyn FnMut(&'static str),
+) -> Result<(), TrainError> {
+    if !learner.needs_warmup() {
+        return Ok(());
+    }
+    let t0 = Instant::now();
+    let tc = &cfg.train;
+    let shape = learner.shape();
+    let ranks = collective.world_size().max(1);
+    on_stage("warm-up");
+    let want = tc.world_model.warmup_steps.max(if tc.encoder.file.is_empty() { tc.encoder.frames } else { 0 });
+    let steps = collect_warmup(collector.venv_mut(), want.div_ceil(ranks), tc.encoder.astar_noise, &mut learner.rng, shape.humans, shape.horizon)?;
+    if tc.encoder.file.is_empty() {
+        on_stage("encoder");
+        let px = shape.side * shape.side;
+        let frames: Vec<f32> = steps.iter().flat_map(|s| s.depth.iter().copied()).take(tc.encoder.frames.div_ceil(ranks) * px).collect();
+        let loss = learner.pretrain_encoder(&frames, collective)?;
+        tracing::info!("encoder pre-trained: depth L1 {loss:.4}");
+        sink.json("/worldmodel/eval", &json!({"update": 0, "env_step": 0, "stage": "encoder_pretrain", "depth_l1": loss, "frames": frames.len() / px}))?;
+    } else {
+        learner.load_encoder(Path::new(&tc.encoder.file))?;
+    }
+    if let Some(p) = encoder_file {
+        learner.save_encoder(p)?;
+    }
+    learner.fill_replay(&steps);
+    if let Some(s) = learner.warmup_world_model(collective)? {
+        sink.json("/worldmodel/eval", &json!({"update": 0, "env_step": 0, "stage": "warmup_train", "latent": s.latent, "depth": s.depth, "trajectory": s.trajectory}))?;
+    }
+    tracing::info!("warm-up and encoder: {:.1} s", t0.elapsed().as_secs_f64());
+    collector.start_clock(learner.env_steps);
+    let rank = collector.rank();
+    collector.reset(learner, None, rank)
+}

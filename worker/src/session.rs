@@ -1,0 +1,181 @@
+//! The worker's session with its coordinator: registration, heartbeats and
+//! the event stream, in an async task that retries a lost coordinator for
+//! `train.cluster.reconnect_s`; what it hears lands in an inbox the
+//! training thread reads.
+
+use std::sync::atomic::{AtomicBool, AtomicI64, AtomicU64, Ordering};
+use std::sync::{Arc, Condvar, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, anyhow};
+use navthinker_collective::RingAbort;
+use navthinker_proto::{ErrorKind, error_kind, pb, request};
+
+use crate::{CALL_DEADLINE, WorkerOptions};
+
+#[derive(Default)]
+pub(crate) struct Inbox {
+    pub(crate) reply: Option<pb::RegisterReply>,
+    /// The newest assignment and its key (see [`Shared::generation`]).
+    pub(crate) assignment: Option<(u64, pb::Assignment)>,
+    pub(crate) stop: Option<pb::Stop>,
+    pub(crate) num_done: (u64, u64, u32),
+    pub(crate) fatal: Option<String>,
+}
+
+/// What the event task and the training thread share.
+pub(crate) struct Shared {
+    pub(crate) inbox: Mutex<Inbox>,
+    pub(crate) cv: Condvar,
+    /// Key of the newest assignment: the registration session in the high
+    /// bits, the coordinator's generation in the low 40 (a restarted
+    /// coordinator counts generations from 1 again).
+    pub(crate) generation: AtomicU64,
+    /// Registrations so far.
+    pub(crate) session: AtomicU64,
+    pub(crate) stopping: AtomicBool,
+    pub(crate) abort: Mutex<RingAbort>,
+    pub(crate) worker_id: AtomicU64,
+    pub(crate) state_update: AtomicI64,
+    /// Signals received by the process.
+    pub(crate) signals: Arc<AtomicBool>,
+    /// The signal was SIGUSR1 (ask for a requeue).
+    pub(crate) usr1: Arc<AtomicBool>,
+    /// How long to keep trying to reach a lost coordinator, in milliseconds
+    /// (the options' value until the job's `train.cluster.reconnect_s` is known).
+    pub(crate) reconnect_ms: AtomicU64,
+}
+
+impl Shared {
+    pub(crate) fn inbox(&self) -> std::sync::MutexGuard<'_, Inbox> {
+        self.inbox.lock().unwrap_or_else(|p| p.into_inner())
+    }
+    pub(crate) fn abort_ring(&self) {
+        self.abort.lock().unwrap_or_else(|p| p.into_inner()).abort();
+    }
+    /// Members done collecting `update` in the generation of assignment `key`.
+    pub(crate) fn num_done(&self, key: u64, update: u64) -> u32 {
+        let (k, u, c) = self.inbox().num_done;
+        if k == key && u == update { c } else { 0 }
+    }
+}
+
+pub(crate) async fn session(shared: Arc<Shared>, opts: WorkerOptions, ring_port: u16) {
+    let mut lost_since: Option<Instant> = None;
+    loop {
+        match run_session(&shared, &opts, ring_port).await {
+            Ok(()) => return,
+            Err(e) => {
+                let t = *lost_since.get_or_insert_with(Instant::now);
+                if shared.stopping.load(Ordering::SeqCst) {
+                    return;
+                }
+                if let Some(fatal) = e.downcast_ref::<Fatal>() {
+                    let mut ib = shared.inbox();
+                    ib.fatal = Some(fatal.0.clone());
+                    shared.cv.notify_all();
+                    return;
+                }
+                let reconnect = Duration::from_millis(shared.reconnect_ms.load(Ordering::SeqCst));
+                if t.elapsed() > reconnect {
+                    let mut ib = shared.inbox();
+                    ib.fatal = Some(format!("lost the coordinator at {} for {reconnect:?}: {e:#}", opts.coordinator));
+                    shared.cv.notify_all();
+                    return;
+                }
+                // Whatever ring was in flight belongs to a coordinator that is gone.
+                shared.abort_ring();
+                tracing::warn!("coordinator: {e:#}; retrying");
+                tokio::time::sleep(Duration::from_millis(500)).await;
+            }
+        }
+        lost_since = None;
+    }
+}
+
+/// A refusal the worker cannot get past by retrying.
+#[derive(Debug)]
+struct Fatal(String);
+impl std::fmt::Display for Fatal {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+impl std::error::Error for Fatal {}
+
+async fn run_session(shared: &Arc<Shared>, opts: &WorkerOptions, ring_port: u16) -> Result<()> {
+    let mut client = navthinker_proto::connect(&opts.coordinator, opts.token.clone()).await.with_context(|| format!("connecting to {}", opts.coordinator))?;
+    let req = pb::RegisterRequest {
+        protocol_version: navthinker_proto::PROTOCOL_VERSION,
+        name: opts.name.clone(),
+        ring_port: u32::from(ring_port),
+        ring_host: opts.ring_host.clone(),
+        state_update: shared.state_update.load(Ordering::SeqCst),
+    };
+    let reply = match client.register(request(req, CALL_DEADLINE)).await {
+        Ok(r) => r.into_inner(),
+        Err(s) => {
+            return Err(match error_kind(&s) {
+                Some(ErrorKind::ProtocolVersion | ErrorKind::Unauthenticated | ErrorKind::Invalid) => Fatal(format!("the coordinator refused to register this worker: {}", s.message())).into(),
+                Some(ErrorKind::JobOver) => Fatal("the job is over".into()).into(),
+                _ => anyhow!("register: {}", s.message()),
+            });
+        }
+    };
+    let id = reply.worker_id;
+    shared.worker_id.store(id, Ordering::SeqCst);
+    let session = shared.session.fetch_add(1, Ordering::SeqCst) + 1;
+    let hb = Duration::from_millis(u64::from(reply.heartbeat_interval_ms.max(50)));
+    {
+        let mut ib = shared.inbox();
+        ib.reply = Some(reply);
+        shared.cv.notify_all();
+    }
+    // The event stream is open for the worker's life: no deadline on it.
+    let mut stream = client.events(pb::EventsRequest { worker_id: id }).await.map_err(|s| anyhow!("events: {}", s.message()))?.into_inner();
+    let mut hb_client = client.clone();
+    let heart = tokio::spawn(async move {
+        loop {
+            tokio::time::sleep(hb).await;
+            // A slow answer is not fatal: the coordinator's timeout decides who is dead.
+            match hb_client.heartbeat(request(pb::HeartbeatRequest { worker_id: id }, hb.max(Duration::from_secs(2)))).await {
+                Ok(r) if !r.get_ref().known => return,
+                Ok(_) | Err(_) => {}
+            }
+        }
+    });
+    let res = loop {
+        match stream.message().await {
+            Ok(Some(ev)) => match ev.kind {
+                Some(pb::event::Kind::Assignment(a)) => {
+                    tracing::info!("generation {}: rank {} of {}, {} scenes", a.generation, a.rank, a.world, a.scenes.len());
+                    let key = (session << 40) | a.generation;
+                    shared.generation.store(key, Ordering::SeqCst);
+                    shared.abort_ring();
+                    let mut ib = shared.inbox();
+                    ib.assignment = Some((key, a));
+                    shared.cv.notify_all();
+                }
+                Some(pb::event::Kind::NumDone(n)) => {
+                    let mut ib = shared.inbox();
+                    ib.num_done = ((session << 40) | n.generation, n.update, n.count);
+                }
+                Some(pb::event::Kind::Stop(s)) => {
+                    tracing::info!("stop: {}", s.reason);
+                    shared.stopping.store(true, Ordering::SeqCst);
+                    let mut ib = shared.inbox();
+                    ib.stop = Some(s);
+                    shared.cv.notify_all();
+                    // Keep the stream open: it closing tells the coordinator this worker is gone,
+                    // and the training thread still has to report what it finished.
+                }
+                None => {}
+            },
+            Ok(None) => break Err(anyhow!("the coordinator closed the event stream")),
+            Err(s) => break Err(anyhow!("event stream: {}", s.message())),
+        }
+    };
+    heart.abort();
+    res
+}
+

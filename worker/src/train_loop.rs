@@ -1,0 +1,247 @@
+//! The training loop of a worker: for each generation, the ring, the state
+//! sync, the warm-up if still due, then updates — the `train` crate's
+//! training step with DD-PPO's preemption rule as its rollout control and
+//! the ring as its collective — each reported to the coordinator.
+
+use std::collections::BTreeSet;
+use std::sync::Arc;
+use std::sync::atomic::Ordering;
+
+use anyhow::{Result, bail};
+use navthinker_collective::Ring;
+use navthinker_env::{AssetCache, Dataset};
+use navthinker_proto::{pb, request};
+use navthinker_runs::{BufferedSink, TrainStats};
+use navthinker_train::{Collected, Control, StragglerPolicy, Trainer, UpdateError, load_splits};
+use serde_json::json;
+
+use crate::{CALL_DEADLINE, Faults, Next, Work, WorkerOutcome};
+
+/// The fault tests' knobs for one update (inert without the `faults` feature).
+pub(crate) struct Knobs {
+    #[cfg(feature = "faults")]
+    inner: crate::faults::Active,
+}
+
+impl Knobs {
+    #[allow(unused_variables)]
+    pub(crate) fn new(f: &Faults, update: u64, num_steps: usize) -> Knobs {
+        Knobs {
+            #[cfg(feature = "faults")]
+            inner: crate::faults::Active::new(f, update, num_steps),
+        }
+    }
+
+    /// Before each rollout step.
+    #[allow(unused_variables)]
+    pub(crate) fn before_step(&mut self, done: usize) {
+        #[cfg(feature = "faults")]
+        self.inner.before_step(done);
+    }
+
+    /// Whether this worker is set to die inside this update's all-reduce.
+    pub(crate) fn dies_in_allreduce(&self) -> bool {
+        #[cfg(feature = "faults")]
+        return self.inner.dies_in_allreduce();
+        #[cfg(not(feature = "faults"))]
+        false
+    }
+}
+
+impl Work<'_> {
+    pub(crate) fn train_loop(&mut self) -> Result<WorkerOutcome> {
+        let cfg = self.cfg.clone();
+        let assets = Arc::new(AssetCache::new(cfg.env.clone()));
+        let (train_all, val) = load_splits(&cfg, &assets)?;
+        let val = Arc::new(val);
+        let mut seen = 0u64;
+        loop {
+            let (key, a) = match self.next(seen)? {
+                Next::Stop(s) => return self.stopped(&s),
+                Next::Assignment(k, a) => (k, a),
+            };
+            seen = key;
+            let rank = a.rank as usize;
+            let world = a.world as usize;
+            let scenes: BTreeSet<&str> = a.scenes.iter().map(String::as_str).collect();
+            let shard = Arc::new(Dataset { episodes: train_all.episodes.iter().filter(|e| scenes.contains(e.scene.to_string().as_str())).cloned().collect() });
+            if shard.episodes.is_empty() {
+                bail!("generation {}: the shard of {} scenes has no training episodes", a.generation, a.scenes.len());
+            }
+            if self.trainer.is_none() {
+                self.trainer = Some(Trainer::new(cfg.clone(), self.config_toml.clone(), &self.run_dir, assets.clone(), shard.clone(), val.clone(), rank as u64)?);
+                self.usable = false;
+            }
+            let mut ring = match self.form_ring(key, &a) {
+                Ok(r) => r,
+                Err(e) => {
+                    self.fault(key, a.generation, &format!("forming the ring: {e:#}"), true);
+                    continue;
+                }
+            };
+            // State: the checkpoint everyone loads, or rank 0's state down the ring.
+            let source = match self.sync_state(&a, &mut ring, shard.clone()) {
+                Ok(s) => s,
+                Err(e) => {
+                    self.fault(key, a.generation, &format!("state sync: {e:#}"), false);
+                    continue;
+                }
+            };
+            let Some(t) = self.trainer.as_ref() else { continue };
+            let (at, hash, env_steps) = (t.learner.update, t.learner.param_hash(), t.learner.env_steps);
+            self.shared.state_update.store(at as i64, Ordering::SeqCst);
+            tracing::info!("generation {}: at update {at} ({env_steps} env steps, from {source}), parameter hash {hash:016x}", a.generation);
+            if rank == 0 {
+                let mut sink = BufferedSink::default();
+                sink.messages.push(("/cluster/generations".into(), json!({"generation": a.generation, "world": world, "synced_update": at, "env_steps": env_steps, "source": source, "param_hash": format!("{hash:016x}")})));
+                self.report(&a, at, None, sink, Vec::new(), String::new(), hash)?;
+            }
+            let Some(t) = self.trainer.as_mut() else { continue };
+            if t.learner.needs_warmup() {
+                let mut sink = BufferedSink::default();
+                if let Err(e) = t.warmup(&mut ring, &mut sink, rank == 0, &mut |stage| tracing::info!("{stage}")) {
+                    self.fault(key, a.generation, &format!("warm-up: {e}"), false);
+                    continue;
+                }
+                if rank == 0 {
+                    self.report(&a, 0, None, sink, Vec::new(), String::new(), 0)?;
+                }
+            }
+            match self.updates(key, &a, &mut ring, world, rank) {
+                Ok(Some(out)) => return Ok(out),
+                Ok(None) => {}
+                Err(e) => return Err(e),
+            }
+        }
+    }
+
+    /// The update loop of one generation: `Some` when the job ended, `None` for a new generation.
+    fn updates(&mut self, key: u64, a: &pb::Assignment, ring: &mut Ring, world: usize, rank: usize) -> Result<Option<WorkerOutcome>> {
+        let tc = self.cfg.train.clone();
+        let policy = StragglerPolicy::from(&tc.cluster);
+        let num_steps = tc.ppo.num_steps;
+        let generation = a.generation;
+        loop {
+            let Some(at) = self.trainer.as_ref().map(|t| t.learner.update) else { return Ok(None) };
+            if at >= tc.updates {
+                // Done: wait for the coordinator's stop.
+                return match self.next(u64::MAX)? {
+                    Next::Stop(s) => self.stopped(&s).map(Some),
+                    Next::Assignment(..) => Ok(None),
+                };
+            }
+            self.forward_signal();
+            if self.shared.signals.load(Ordering::SeqCst) {
+                // Asked the coordinator to stop: wait for its Stop.
+                return match self.next(u64::MAX)? {
+                    Next::Stop(s) => self.stopped(&s).map(Some),
+                    Next::Assignment(..) => Ok(None),
+                };
+            }
+            let shared = self.shared.clone();
+            if shared.stopping.load(Ordering::SeqCst) || shared.generation.load(Ordering::SeqCst) != key {
+                return Ok(None);
+            }
+            let target = at + 1;
+            let faults = self.opts.faults.clone();
+            let mut knobs = Knobs::new(&faults, target, num_steps);
+            let dies = knobs.dies_in_allreduce();
+            let Some(t) = self.trainer.as_mut() else { return Ok(None) };
+            let id = shared.worker_id.load(Ordering::SeqCst);
+            let (rt, client) = (self.rt, &mut *self.client);
+            let mut control = |done: usize| {
+                knobs.before_step(done);
+                if shared.stopping.load(Ordering::SeqCst) || shared.generation.load(Ordering::SeqCst) != key || shared.signals.load(Ordering::SeqCst) {
+                    return Control::Abort;
+                }
+                if done < num_steps && policy.should_stop(done, num_steps, shared.num_done(key, target) as usize, world) {
+                    return Control::Preempt;
+                }
+                Control::Continue
+            };
+            let mut after_rollout = |c: &Collected| {
+                let done = pb::RolloutDoneRequest { worker_id: id, generation, update: target, steps: c.steps as u32, preempted: c.preempted };
+                let _ = rt.block_on(client.rollout_done(request(done, CALL_DEADLINE)));
+            };
+            #[cfg(feature = "faults")]
+            let stepped = if dies { t.step(&mut crate::faults::Dying::new(ring), &mut control, &mut after_rollout) } else { t.step(ring, &mut control, &mut after_rollout) };
+            #[cfg(not(feature = "faults"))]
+            let stepped = {
+                let _ = dies;
+                t.step(ring, &mut control, &mut after_rollout)
+            };
+            let done = match stepped {
+                Ok(Some(d)) => d,
+                Ok(None) => continue,
+                Err(UpdateError::Collect(e)) => return Err(e.into()),
+                Err(UpdateError::Counters(e)) => {
+                    self.fault(key, generation, &e.to_string(), true);
+                    return Ok(None);
+                }
+                Err(UpdateError::Learn(e)) => {
+                    self.fault(key, generation, &e.to_string(), false);
+                    return Ok(None);
+                }
+            };
+            let Some(t) = self.trainer.as_ref() else { return Ok(None) };
+            let mut sink = BufferedSink::default();
+            t.step_messages(&done.collected, rank == 0, &mut sink)?;
+            let mut eval = Vec::new();
+            if t.eval_due() {
+                let mine: Vec<usize> = (rank..t.val_data().episodes.len()).step_by(world).collect();
+                for (i, r) in t.evaluate_val(&mine)? {
+                    eval.push(pb::EpisodeResult { index: i as u32, json: serde_json::to_string(&r)? });
+                }
+            }
+            let ckpt = if rank == 0 && t.checkpoint_due() { t.save_checkpoint()?.display().to_string() } else { String::new() };
+            let (hash, update) = (t.learner.param_hash(), t.learner.update);
+            let mut stats = done.stats;
+            stats.preempted = Some(f64::from(u8::from(done.collected.preempted)));
+            stats.rank = Some(rank as u32);
+            tracing::info!("update {update}: parameter hash {hash:016x}");
+            self.shared.state_update.store(update as i64, Ordering::SeqCst);
+            self.report(a, update, Some(stats), sink, eval, ckpt, hash)?;
+        }
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn report(&mut self, a: &pb::Assignment, update: u64, stats: Option<TrainStats>, sink: BufferedSink, eval: Vec<pb::EpisodeResult>, checkpoint: String, hash: u64) -> Result<()> {
+        let env_steps = self.trainer.as_ref().map(|t| t.learner.env_steps).unwrap_or(0);
+        let r = pb::UpdateReport {
+            worker_id: self.id(),
+            generation: a.generation,
+            rank: a.rank,
+            update,
+            stats_json: match stats {
+                Some(s) => serde_json::to_string(&s)?,
+                None => String::new(),
+            },
+            messages: sink.messages.into_iter().map(|(topic, v)| pb::MetricsMessage { topic, json: v.to_string() }).collect(),
+            eval,
+            checkpoint,
+            param_hash: hash,
+            env_steps,
+        };
+        if let Err(s) = self.rt.block_on(self.client.report_update(request(r, CALL_DEADLINE))) {
+            tracing::warn!("report of update {update}: {}", s.message());
+        }
+        Ok(())
+    }
+
+    /// The job is stopping: rank 0 of the last generation checkpoints.
+    pub(crate) fn stopped(&mut self, s: &pb::Stop) -> Result<WorkerOutcome> {
+        let a = self.shared.inbox().assignment.clone().map(|(_, a)| a);
+        let (update, env_steps) = self.trainer.as_ref().map(|t| (t.learner.update, t.learner.env_steps)).unwrap_or((0, 0));
+        if let (true, Some(a)) = (s.checkpoint, a.as_ref())
+            && a.rank == 0
+        {
+            let ckpt = match self.trainer.as_ref() {
+                Some(t) if t.learner.update > 0 => t.save_checkpoint()?.display().to_string(),
+                _ => String::new(),
+            };
+            let r = pb::UpdateReport { worker_id: self.id(), generation: a.generation, rank: 0, update, checkpoint: ckpt, env_steps, ..Default::default() };
+            let _ = self.rt.block_on(self.client.report_update(request(r, CALL_DEADLINE)));
+        }
+        Ok(WorkerOutcome { update, env_steps, reason: s.reason.clone() })
+    }
+}
