@@ -3,60 +3,26 @@
 
 #![allow(clippy::unwrap_used)] // tests unwrap: a failure is the test failing
 
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+mod common;
 
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_navthinker"))
-}
+use common::{bin, output, p, scratch, stderr};
 
-/// A scratch directory removed when the test ends.
-struct Scratch(PathBuf);
-
-impl Drop for Scratch {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
-    }
-}
-
-impl std::ops::Deref for Scratch {
-    type Target = Path;
-    fn deref(&self) -> &Path {
-        &self.0
-    }
-}
-
-fn dir(name: &str) -> Scratch {
-    let d = std::env::temp_dir().join(format!("navthinker-cli-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).expect("scratch dir");
-    Scratch(d)
-}
-
-fn run(args: &[&str]) -> Output {
-    bin().args(args).output().expect("run navthinker")
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
-
-fn p(x: &Path) -> &str {
-    x.to_str().expect("utf-8 path")
+fn dir(name: &str) -> common::Scratch {
+    scratch("cli", name)
 }
 
 #[test]
 fn generate_then_eval_prints_json_metrics() {
     let d = dir("eval");
     let f = d.join("ep.json.gz");
-    let o = run(&["episodes", "generate", "--family", "hm3d-like", "--split", "val", "--count", "6", "--seed", "4", "--out", p(&f)]);
+    let o = output(&["episodes", "generate", "--family", "hm3d-like", "--split", "val", "--count", "6", "--seed", "4", "--out", p(&f)]);
     assert!(o.status.success(), "{}", stderr(&o));
     let again = d.join("ep2.json.gz");
-    let o = run(&["episodes", "generate", "--family", "hm3d-like", "--split", "val", "--count", "6", "--seed", "4", "--out", p(&again)]);
+    let o = output(&["episodes", "generate", "--family", "hm3d-like", "--split", "val", "--count", "6", "--seed", "4", "--out", p(&again)]);
     assert!(o.status.success());
     assert_eq!(std::fs::read(&f).unwrap(), std::fs::read(&again).unwrap(), "same seed, different bytes");
     let viz = d.join("viz");
-    let o = run(&["eval", "--agent", "astar", "--episodes", p(&f), "--json", "--viz", p(&viz)]);
+    let o = output(&["eval", "--agent", "astar", "--episodes", p(&f), "--json", "--viz", p(&viz)]);
     assert!(o.status.success(), "{}", stderr(&o));
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).expect("one JSON object");
     for k in ["sr", "spl", "psc", "h_coll", "t_sr", "t_spl"] {
@@ -66,7 +32,7 @@ fn generate_then_eval_prints_json_metrics() {
     assert_eq!(v["episodes"], 6);
     assert_eq!(std::fs::read_dir(viz.join("astar")).unwrap().count(), 6);
     // The text table for two agents.
-    let o = run(&["eval", "--agent", "astar,random", "--episodes", p(&f)]);
+    let o = output(&["eval", "--agent", "astar,random", "--episodes", p(&f)]);
     let out = String::from_utf8_lossy(&o.stdout);
     assert!(o.status.success() && out.contains("H-Coll") && out.contains("random"), "{out}");
 }
@@ -75,22 +41,22 @@ fn generate_then_eval_prints_json_metrics() {
 fn bad_episode_files_are_rejected_by_name() {
     let d = dir("bad");
     let f = d.join("trunc.json.gz");
-    let o = run(&["episodes", "generate", "--family", "hm3d-like", "--split", "val", "--count", "3", "--out", p(&f)]);
+    let o = output(&["episodes", "generate", "--family", "hm3d-like", "--split", "val", "--count", "3", "--out", p(&f)]);
     assert!(o.status.success());
     let b = std::fs::read(&f).unwrap();
     std::fs::write(&f, &b[..b.len() / 2]).unwrap();
-    let o = run(&["eval", "--agent", "astar", "--episodes", p(&f)]);
+    let o = output(&["eval", "--agent", "astar", "--episodes", p(&f)]);
     assert!(!o.status.success());
     let e = stderr(&o);
     assert!(e.contains("trunc.json.gz") && !e.contains("panicked"), "{e}");
     let g = d.join("field.json");
     std::fs::write(&g, r#"{"episodes":[{"episode_id":"0","scene_id":"hm3d-like/val/0","start_position":[1,0,"x"],"start_rotation":[0,0,0,1],"goals":[{"position":[1,0,1]}],"info":{"geodesic_distance":1}}]}"#).unwrap();
-    let e = stderr(&run(&["eval", "--agent", "astar", "--episodes", p(&g)]));
+    let e = stderr(&output(&["eval", "--agent", "astar", "--episodes", p(&g)]));
     assert!(e.contains("field.json") && e.contains("episodes[0].start_position"), "{e}");
     // A start inside a wall: named, not a panic.
     let w = d.join("wall.json");
     std::fs::write(&w, r#"{"episodes":[{"episode_id":"7","scene_id":"hm3d-like/val/0","start_position":[0.01,0,-0.01],"start_rotation":[0,0,0,1],"goals":[{"position":[1,0,-1]}],"info":{"geodesic_distance":1}}]}"#).unwrap();
-    let o = run(&["eval", "--agent", "astar", "--episodes", p(&w)]);
+    let o = output(&["eval", "--agent", "astar", "--episodes", p(&w)]);
     let e = stderr(&o);
     assert!(!o.status.success() && e.contains("episode 7") && e.contains("not on the navigable floor"), "{e}");
 }
@@ -99,7 +65,7 @@ fn bad_episode_files_are_rejected_by_name() {
 fn scene_export_writes_obj_and_ros_map() {
     let d = dir("export");
     let (obj, yaml) = (d.join("s.obj"), d.join("s.yaml"));
-    let o = run(&["scene", "export", "--family", "mp3d-like", "--split", "test", "--index", "2", "--obj", p(&obj), "--map", p(&yaml)]);
+    let o = output(&["scene", "export", "--family", "mp3d-like", "--split", "test", "--index", "2", "--obj", p(&obj), "--map", p(&yaml)]);
     assert!(o.status.success(), "{}", stderr(&o));
     let text = std::fs::read_to_string(&obj).unwrap();
     assert!(text.lines().filter(|l| l.starts_with("v ")).count() > 100);
@@ -107,7 +73,7 @@ fn scene_export_writes_obj_and_ros_map() {
     let y = std::fs::read_to_string(&yaml).unwrap();
     assert!(y.contains("image: s.pgm") && y.contains("resolution: 0.05") && y.contains("origin:"), "{y}");
     assert!(std::fs::read(d.join("s.pgm")).unwrap().starts_with(b"P5"));
-    let e = stderr(&run(&["scene", "export", "--family", "gibson", "--split", "val", "--index", "0", "--obj", p(&d.join("g.obj"))]));
+    let e = stderr(&output(&["scene", "export", "--family", "gibson", "--split", "val", "--index", "0", "--obj", p(&d.join("g.obj"))]));
     assert!(e.contains("unknown scene family `gibson`"), "{e}");
     assert!(!d.join("g.obj").exists());
 }
@@ -122,7 +88,7 @@ fn render_writes_npy_and_png_and_rejects_poses_outside_the_map() {
     for k in 1..40 {
         let x = 0.3 * k as f32;
         let pose = format!("{x},{x},0.5");
-        let o = run(&["render", "--family", "hm3d-like", "--split", "val", "--index", "1", "--pose", &pose, "--resolution", "64", "--npy", p(&npy), "--png", p(&png)]);
+        let o = output(&["render", "--family", "hm3d-like", "--split", "val", "--index", "1", "--pose", &pose, "--resolution", "64", "--npy", p(&npy), "--png", p(&png)]);
         if o.status.success() {
             ok = Some(pose);
             break;
@@ -138,10 +104,10 @@ fn render_writes_npy_and_png_and_rejects_poses_outside_the_map() {
     assert_eq!(b.len() - header_len, 64 * 64 * 4);
     assert!(std::fs::read(&png).unwrap().starts_with(b"\x89PNG"));
     let out = d.join("never.npy");
-    let o = run(&["render", "--family", "hm3d-like", "--split", "val", "--index", "1", "--pose", "-50,3,0", "--npy", p(&out)]);
+    let o = output(&["render", "--family", "hm3d-like", "--split", "val", "--index", "1", "--pose", "-50,3,0", "--npy", p(&out)]);
     assert!(!o.status.success() && stderr(&o).contains("outside the map"), "{}", stderr(&o));
     assert!(!out.exists(), "a file was written for a rejected pose");
-    let o = run(&["render", "--family", "hm3d-like", "--split", "val", "--index", "1", "--pose", "1,2", "--npy", p(&out)]);
+    let o = output(&["render", "--family", "hm3d-like", "--split", "val", "--index", "1", "--pose", "1,2", "--npy", p(&out)]);
     assert!(!o.status.success() && stderr(&o).contains("--pose"));
 }
 
@@ -150,25 +116,25 @@ fn bad_configs_name_the_field() {
     let d = dir("cfg");
     let c = d.join("c.toml");
     std::fs::write(&c, "[env.depth]\nresolution = 8\n").unwrap();
-    let o = run(&["--config", p(&c), "scene", "stats", "--family", "hm3d-like", "--count", "1"]);
+    let o = output(&["--config", p(&c), "scene", "stats", "--family", "hm3d-like", "--count", "1"]);
     assert!(!o.status.success() && stderr(&o).contains("env.depth.resolution"), "{}", stderr(&o));
     let o = bin().args(["scene", "stats", "--family", "hm3d-like", "--count", "1"]).env("NAVTHINKER__ENV__ROBOT__RADIUS", "-2").output().unwrap();
     assert!(!o.status.success() && stderr(&o).contains("env.robot.radius"), "{}", stderr(&o));
-    let o = run(&["--config", p(&d.join("missing.toml")), "scene", "stats", "--family", "hm3d-like"]);
+    let o = output(&["--config", p(&d.join("missing.toml")), "scene", "stats", "--family", "hm3d-like"]);
     assert!(!o.status.success() && stderr(&o).contains("missing.toml"));
 }
 
 #[test]
 fn bench_model_rejects_unknown_and_unbuilt_backends() {
-    let o = run(&["bench", "model", "--backend", "metal"]);
+    let o = output(&["bench", "model", "--backend", "metal"]);
     assert!(!o.status.success());
     assert!(stderr(&o).contains("unknown backend `metal`"), "{}", stderr(&o));
     if !cfg!(feature = "tch") {
-        let o = run(&["bench", "model", "--backend", "tch"]);
+        let o = output(&["bench", "model", "--backend", "tch"]);
         assert!(!o.status.success());
         assert!(stderr(&o).contains("--features tch"), "{}", stderr(&o));
     }
-    let o = run(&["bench", "model", "--iters", "0"]);
+    let o = output(&["bench", "model", "--iters", "0"]);
     assert!(!o.status.success());
     assert!(stderr(&o).contains("--iters"), "{}", stderr(&o));
 }

@@ -7,52 +7,23 @@
 
 #![allow(clippy::unwrap_used)] // tests unwrap: a failure is the test failing
 
+mod common;
+
 use std::collections::BTreeMap;
 use std::io::{BufRead, BufReader};
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Output, Stdio};
-use std::sync::mpsc::{Receiver, channel};
+use std::process::Stdio;
 use std::time::{Duration, Instant};
 
+use common::{Coordinator, cluster_bin as bin, last_json_line, metrics, reap, scratch, signal, worker};
+use nix::sys::signal::Signal;
 use serde_json::Value;
 
-fn bin() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_navthinker"));
-    c.current_dir(env!("CARGO_MANIFEST_DIR")).env("RUST_LOG", "warn,navthinker_coordinator=info").env("RAYON_NUM_THREADS", "1");
-    c
+fn dir(name: &str) -> common::Scratch {
+    scratch("cluster", name)
 }
 
-struct Scratch(PathBuf);
-
-impl Drop for Scratch {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
-    }
-}
-
-fn dir(name: &str) -> Scratch {
-    let d = std::env::temp_dir().join(format!("navthinker-cluster-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    Scratch(d)
-}
-
-fn run(args: &[&str]) -> Output {
-    let o = bin().args(args).output().expect("run navthinker");
-    assert!(o.status.success(), "navthinker {args:?} failed:\n{}", String::from_utf8_lossy(&o.stderr));
-    o
-}
-
-/// Messages per topic, decoded.
-fn metrics(path: &Path) -> BTreeMap<String, Vec<Value>> {
-    let bytes = std::fs::read(path).unwrap();
-    let summary = mcap::Summary::read(&bytes).unwrap().expect("a finished file has a summary");
-    assert!(summary.stats.is_some());
-    let mut out: BTreeMap<String, Vec<Value>> = BTreeMap::new();
-    for m in mcap::MessageStream::new(&bytes).unwrap() {
-        let m = m.unwrap();
-        out.entry(m.channel.topic.clone()).or_default().push(serde_json::from_slice(&m.data).unwrap());
-    }
-    out
+fn run(args: &[&str]) -> std::process::Output {
+    common::succeed(bin().args(args))
 }
 
 /// Every update 1..=n logged exactly once, identical parameters on every
@@ -75,85 +46,6 @@ fn check_stats(m: &BTreeMap<String, Vec<Value>>, n: u64, per_worker: u64) {
     }
 }
 
-struct Coordinator {
-    child: Child,
-    addr: String,
-    lines: Receiver<String>,
-    stdout: std::thread::JoinHandle<Vec<String>>,
-}
-
-impl Coordinator {
-    fn start(args: &[&str], envs: &[(&str, &str)]) -> Coordinator {
-        let mut c = bin();
-        c.args(args).stdout(Stdio::piped()).stderr(Stdio::piped());
-        for (k, v) in envs {
-            c.env(k, v);
-        }
-        let mut child = c.spawn().unwrap();
-        let mut out = BufReader::new(child.stdout.take().unwrap());
-        let mut first = String::new();
-        out.read_line(&mut first).unwrap();
-        let addr = first.trim().strip_prefix("coordinator listening on ").unwrap_or_else(|| panic!("first line: {first}")).to_string();
-        let stdout = std::thread::spawn(move || out.lines().map_while(Result::ok).collect());
-        let (tx, rx) = channel();
-        let err = child.stderr.take().unwrap();
-        std::thread::spawn(move || {
-            for l in BufReader::new(err).lines().map_while(Result::ok) {
-                eprintln!("[coordinator] {l}");
-                if tx.send(l).is_err() {
-                    break;
-                }
-            }
-        });
-        Coordinator { child, addr, lines: rx, stdout }
-    }
-
-    /// Block until a log line contains `what` (or fail after `secs`).
-    fn wait_for(&self, what: &str, secs: u64) -> String {
-        let deadline = Instant::now() + Duration::from_secs(secs);
-        loop {
-            let left = deadline.saturating_duration_since(Instant::now());
-            match self.lines.recv_timeout(left) {
-                Ok(l) if l.contains(what) => return l,
-                Ok(_) => {}
-                Err(_) => panic!("no log line with `{what}` within {secs} s"),
-            }
-        }
-    }
-
-    fn finish(mut self, secs: u64) -> Value {
-        let deadline = Instant::now() + Duration::from_secs(secs);
-        let status = loop {
-            if let Some(s) = self.child.try_wait().unwrap() {
-                break s;
-            }
-            if Instant::now() > deadline {
-                let _ = self.child.kill();
-                panic!("the coordinator did not finish within {secs} s");
-            }
-            std::thread::sleep(Duration::from_millis(100));
-        };
-        assert!(status.success(), "coordinator exited with {status}");
-        let lines = self.stdout.join().unwrap();
-        serde_json::from_str(lines.last().unwrap()).unwrap()
-    }
-}
-
-fn worker(addr: &str, extra: &[&str]) -> Child {
-    bin().args(["worker", "--coordinator", addr]).args(extra).stdout(Stdio::null()).spawn().unwrap()
-}
-
-
-fn reap(mut ws: Vec<Child>) {
-    for w in &mut ws {
-        let deadline = Instant::now() + Duration::from_secs(30);
-        while w.try_wait().unwrap().is_none() {
-            assert!(Instant::now() < deadline, "a worker did not exit");
-            std::thread::sleep(Duration::from_millis(50));
-        }
-    }
-}
-
 #[test]
 fn train_resume_and_eval_through_the_launcher() {
     let d = dir("launch");
@@ -161,7 +53,7 @@ fn train_resume_and_eval_through_the_launcher() {
     let rds = rd.to_str().unwrap();
     // `train` launches a coordinator and 2 workers.
     let o = run(&["train", "--config", "configs/smoke.toml", "--run-dir", rds, "--updates", "4", "--workers", "2", "--json"]);
-    let out: Value = serde_json::from_str(String::from_utf8_lossy(&o.stdout).lines().last().unwrap()).unwrap();
+    let out: Value = last_json_line(&o);
     assert_eq!(out["updates"], 4);
     assert_eq!(out["env_steps"], 4 * 2 * 16, "4 updates × 2 workers × 2 envs × 8 steps");
     assert_eq!(out["generations"], 1);
@@ -178,7 +70,7 @@ fn train_resume_and_eval_through_the_launcher() {
 
     // Resume to 6 updates: the counters continue exactly.
     let o = run(&["train", "--resume", rds, "--updates", "6", "--json"]);
-    let out: Value = serde_json::from_str(String::from_utf8_lossy(&o.stdout).lines().last().unwrap()).unwrap();
+    let out: Value = last_json_line(&o);
     assert_eq!((out["updates"].as_u64(), out["env_steps"].as_u64()), (Some(6), Some(6 * 32)));
     check_stats(&metrics(&rd.join("metrics.mcap")), 6, 16);
 
@@ -276,18 +168,18 @@ fn sigterm_to_the_launcher_checkpoints_and_stops_everything() {
     let mut lines = err.lines().map_while(Result::ok);
     assert!(lines.any(|l| l.contains("update 2/100000")), "training never reached update 2");
     let drain = std::thread::spawn(move || lines.count());
-    Command::new("kill").arg("-TERM").arg(c.id().to_string()).status().unwrap();
+    signal(c.id(), Signal::SIGTERM);
     let o = c.wait_with_output().unwrap();
     drain.join().unwrap();
     assert!(o.status.success(), "the launcher exits 0 after a SIGTERM");
-    let out: Value = serde_json::from_str(String::from_utf8_lossy(&o.stdout).lines().last().unwrap()).unwrap();
+    let out: Value = last_json_line(&o);
     assert_eq!(out["interrupted"], true);
     let u = out["updates"].as_u64().unwrap();
     assert!(u >= 2);
     assert!(rd.join(format!("checkpoints/ckpt-{u}.mcap")).exists(), "rank 0 checkpointed the last finished update {u}: {out}");
     // And it continues from there.
     let o = run(&["train", "--resume", rds, "--updates", &(u + 1).to_string(), "--json"]);
-    let out: Value = serde_json::from_str(String::from_utf8_lossy(&o.stdout).lines().last().unwrap()).unwrap();
+    let out: Value = last_json_line(&o);
     assert_eq!(out["updates"].as_u64(), Some(u + 1));
     check_stats(&metrics(&rd.join("metrics.mcap")), u + 1, 16);
 }
@@ -300,7 +192,7 @@ fn usr1_to_a_worker_checkpoints_and_asks_for_a_requeue() {
     let ws = vec![worker(&c.addr, &[]), worker(&c.addr, &[])];
     c.wait_for("update 2/100000", 120);
     // What Slurm's --signal=USR1@90 does to the job steps.
-    Command::new("kill").arg("-USR1").arg(ws[1].id().to_string()).status().unwrap();
+    signal(ws[1].id(), Signal::SIGUSR1);
     let deadline = Instant::now() + Duration::from_secs(120);
     let status = loop {
         if let Some(s) = c.child.try_wait().unwrap() {
@@ -333,4 +225,39 @@ fn tokens_are_checked() {
     assert!(err.contains("wrong token"), "{err}");
     let _ = c.child.kill();
     let _ = c.child.wait();
+}
+
+/// The `param_hash` of every checkpoint of a run, by update.
+fn checkpoint_hashes(run: &std::path::Path) -> BTreeMap<u64, String> {
+    let mut out = BTreeMap::new();
+    for e in std::fs::read_dir(run.join("checkpoints")).unwrap() {
+        let path = e.unwrap().path();
+        let bytes = std::fs::read(&path).unwrap();
+        let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
+        let idx = summary.metadata_indexes.iter().find(|m| m.name == "resume").unwrap();
+        let meta = mcap::read::metadata(&bytes, idx).unwrap().metadata;
+        out.insert(meta["update"].parse().unwrap(), meta["param_hash"].clone());
+    }
+    out
+}
+
+/// One training step for both drivers: `train --in-process` and a
+/// one-worker cluster (coordinator, worker process, ring of one) leave
+/// bit-identical parameters after every update.
+#[test]
+fn parity_in_process_and_a_one_worker_cluster_are_bit_identical() {
+    let d = dir("parity");
+    let (a, b) = (d.join("in-process"), d.join("cluster"));
+    let envs = [("NAVTHINKER__TRAIN__CHECKPOINT__EVERY", "1"), ("NAVTHINKER__TRAIN__CHECKPOINT__KEEP", "10")];
+    common::succeed(bin().args(["train", "--in-process", "--config", "configs/smoke.toml", "--run-dir", a.to_str().unwrap(), "--json"]).envs(envs));
+    common::succeed(bin().args(["train", "--workers", "1", "--config", "configs/smoke.toml", "--run-dir", b.to_str().unwrap(), "--json"]).envs(envs));
+    let (ha, hb) = (checkpoint_hashes(&a), checkpoint_hashes(&b));
+    assert_eq!(ha.keys().copied().collect::<Vec<_>>(), vec![1, 2, 3], "a checkpoint after every update");
+    assert_eq!(ha, hb, "the same parameters after every update");
+    // And the cluster's own record of them agrees.
+    let stats = &metrics(&b.join("metrics.mcap"))["/train/stats"];
+    for s in stats {
+        let u = s["update"].as_u64().unwrap();
+        assert_eq!(s["cluster/param_hashes"][0].as_str(), Some(ha[&u].as_str()), "update {u}");
+    }
 }

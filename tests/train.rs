@@ -5,61 +5,17 @@
 
 #![allow(clippy::unwrap_used)] // tests unwrap: a failure is the test failing
 
-use std::collections::BTreeMap;
-use std::io::{BufRead, BufReader};
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output, Stdio};
+mod common;
 
+use std::io::{BufRead, BufReader};
+use std::process::Stdio;
+
+use common::{bin, checkpoints, json_out, metrics, run, scratch, signal};
+use nix::sys::signal::Signal;
 use serde_json::Value;
 
-fn bin() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_navthinker"));
-    c.current_dir(env!("CARGO_MANIFEST_DIR"));
-    c
-}
-
-struct Scratch(PathBuf);
-
-impl Drop for Scratch {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
-    }
-}
-
-fn dir(name: &str) -> Scratch {
-    let d = std::env::temp_dir().join(format!("navthinker-train-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    Scratch(d)
-}
-
-fn run(args: &[&str]) -> Output {
-    let o = bin().args(args).output().expect("run navthinker");
-    assert!(o.status.success(), "navthinker {args:?} failed:\n{}", String::from_utf8_lossy(&o.stderr));
-    o
-}
-
-fn json_out(o: &Output) -> Value {
-    serde_json::from_slice(&o.stdout).unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&o.stdout)))
-}
-
-/// Messages per topic, decoded.
-fn metrics(path: &Path) -> BTreeMap<String, Vec<Value>> {
-    let bytes = std::fs::read(path).unwrap();
-    let summary = mcap::Summary::read(&bytes).unwrap().expect("a finished file has a summary");
-    assert!(summary.stats.is_some());
-    let mut out: BTreeMap<String, Vec<Value>> = BTreeMap::new();
-    for m in mcap::MessageStream::new(&bytes).unwrap() {
-        let m = m.unwrap();
-        assert_eq!(m.channel.message_encoding, "json");
-        out.entry(m.channel.topic.clone()).or_default().push(serde_json::from_slice(&m.data).unwrap());
-    }
-    out
-}
-
-fn checkpoints(run: &Path) -> Vec<String> {
-    let mut v: Vec<String> = std::fs::read_dir(run.join("checkpoints")).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
-    v.sort();
-    v
+fn dir(name: &str) -> common::Scratch {
+    scratch("train", name)
 }
 
 #[test]
@@ -205,8 +161,7 @@ fn sigterm_writes_a_checkpoint_and_exits_zero() {
             break;
         }
     }
-    let pid = child.id().to_string();
-    assert!(Command::new("kill").args(["-TERM", &pid]).status().unwrap().success());
+    signal(child.id(), Signal::SIGTERM);
     for _ in lines {}
     let status = child.wait().unwrap();
     assert!(status.success(), "{status}");

@@ -228,7 +228,7 @@ impl Default for RandomAgent {
 
 impl Agent for RandomAgent {
     fn reset(&mut self, env: &Env) {
-        let seed = env.episode().episode_id.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3));
+        let seed = crate::fnv1a(env.episode().episode_id.as_bytes());
         self.rng = ChaCha8Rng::seed_from_u64(seed);
     }
 

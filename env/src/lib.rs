@@ -41,3 +41,12 @@ pub use glam::Vec2;
 pub use metrics::{EpisodeRecord, Summary};
 pub use sim::{Action, Env, StepResult};
 pub use vec_env::VecEnv;
+
+/// FNV-1a (64 bit) of `bytes`: the seed of a scene from its id, of a random
+/// baseline from its episode id (the `fnv` crate, the project's one hash).
+pub(crate) fn fnv1a(bytes: &[u8]) -> u64 {
+    use std::hash::Hasher;
+    let mut h = fnv::FnvHasher::default();
+    h.write(bytes);
+    h.finish()
+}

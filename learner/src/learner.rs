@@ -170,7 +170,12 @@ impl Learner {
         let rshape = |r: usize| ReplayShape { rows: r, history: net.transition.history, frame, pixels: shape.side * shape.side, humans: shape.humans, horizon: shape.horizon };
         let replay = world.as_ref().map(|_| Replay::new(rshape(rows - held_out_rows), cfg.world_model.replay_capacity));
         let holdout = (held_out_rows > 0).then(|| Replay::new(rshape(held_out_rows), (cfg.world_model.replay_capacity / 8).max(64)));
-        Ok(Learner { cfg: cfg.clone(), net, shape, device, inner, ppo, world, encoder: None, update: 0, env_steps: 0, rng, stream_offset, rows, held_out_rows, replay, holdout })
+        let learner = Learner { cfg: cfg.clone(), net, shape, device, inner, ppo, world, encoder: None, update: 0, env_steps: 0, rng, stream_offset, rows, held_out_rows, replay, holdout };
+        // burn initialises a parameter on its first use, from the device's
+        // random state at that moment: touch them all now, so the initial
+        // weights depend on the seed alone (not on what a driver did first).
+        let _ = learner.param_hash();
+        Ok(learner)
     }
 
     pub fn method(&self) -> Method {

@@ -152,3 +152,84 @@ fn bad_model_sizes_are_named() {
     m.heads = 3;
     assert!(m.networks(32, 3, 5).unwrap_err().to_string().contains("train.model.heads"));
 }
+
+/// Rows `rows` of `st` as a rollout of their own.
+fn rows_of(st: &RolloutStorage, rows: &[usize]) -> RolloutStorage {
+    let m = rows.len();
+    let mut out = RolloutStorage::new(st.num_steps, m, st.side, st.lookahead_dim, st.humans, st.horizon, st.hidden_size);
+    out.len = st.len;
+    let px = st.side * st.side;
+    let hf = st.humans * (st.horizon + 1) * 2;
+    for t in 0..st.num_steps {
+        for (k, &r) in rows.iter().enumerate() {
+            let (j, i) = (t * st.rows + r, t * m + k);
+            let copy = |dst: &mut Vec<f32>, src: &Vec<f32>, per: usize| dst[i * per..(i + 1) * per].copy_from_slice(&src[j * per..(j + 1) * per]);
+            copy(&mut out.depth, &st.depth, px);
+            copy(&mut out.goal, &st.goal, 3);
+            copy(&mut out.lookahead, &st.lookahead, st.lookahead_dim);
+            copy(&mut out.hidden, &st.hidden, st.hidden_size);
+            copy(&mut out.human_future, &st.human_future, hf);
+            copy(&mut out.human_mask, &st.human_mask, st.humans);
+            out.keep[i] = st.keep[j];
+            out.log_probs[i] = st.log_probs[j];
+            out.values[i] = st.values[j];
+            out.rewards[i] = st.rewards[j];
+            out.prev_action[i] = st.prev_action[j];
+            out.actions[i] = st.actions[j];
+            out.dones[i] = st.dones[j];
+            out.active[i] = st.active[j];
+        }
+    }
+    out.last_values = rows.iter().map(|&r| st.last_values[r]).collect();
+    out
+}
+
+/// DD-PPO's equivalence: two ranks with half the rows each, all-reducing
+/// through the in-memory collective (weighted by their active samples),
+/// take the step one rank takes with all the rows (to float tolerance:
+/// only the order of the sums differs). Falcon is left out: its auxiliary
+/// losses enter as `sigmoid(mean loss)`, which no per-rank weighting
+/// reproduces exactly (it is not linear in the samples).
+#[test]
+fn parity_two_in_memory_ranks_take_the_one_rank_step() {
+    let net = small_model().networks(32, 3, 5).unwrap();
+    for method in [Method::Ppo, Method::NavthinkerLookahead] {
+        let cfg = PpoConfig { minibatches: 1, epochs: 1, ..PpoConfig::default() };
+        let make = || {
+            let device = Device::flex().autodiff();
+            device.seed(7);
+            let tr = PpoTrainer::new(ActorCritic::init(method, &net, &device), &cfg, 0.1, &device);
+            let _ = param_hash(tr.model()); // burn initialises parameters on first use: now, from seed 7
+            tr
+        };
+        let (mut one, r0, r1) = (make(), make(), make());
+        assert_eq!(param_hash(one.model()), param_hash(r0.model()), "same initial weights");
+        let st = random_rollout(method, &mut ChaCha8Rng::seed_from_u64(5));
+        let mut all = st.clone();
+        one.update(&mut all, 1, cfg.lr, &mut Local::single(), &mut ChaCha8Rng::seed_from_u64(1)).unwrap();
+        let halves = [rows_of(&st, &[0, 1]), rows_of(&st, &[2, 3])];
+        let ranks: Vec<Vec<f32>> = std::thread::scope(|s| {
+            let hs: Vec<_> = [r0, r1]
+                .into_iter()
+                .zip(halves)
+                .zip(Local::group(2))
+                .map(|((mut tr, mut half), mut coll)| {
+                    s.spawn(move || {
+                        tr.update(&mut half, 1, cfg.lr, &mut coll, &mut ChaCha8Rng::seed_from_u64(1)).unwrap();
+                        flatten_params(tr.model())
+                    })
+                })
+                .collect();
+            hs.into_iter().map(|h| h.join().unwrap()).collect()
+        });
+        assert_eq!(ranks[0], ranks[1], "{method}: the ranks' weights are bit-identical");
+        let single = flatten_params(one.model());
+        let before = flatten_params(make().model());
+        let step = single.iter().zip(&before).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+        let moved = single.iter().zip(&before).filter(|(a, b)| a != b).count();
+        assert!(moved > 0 && step > 1e-5, "{method}: the step moved the weights ({moved} of {}, at most {step})", single.len());
+        let worst = single.iter().zip(&ranks[0]).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+        assert!(worst < 1e-3 * step, "{method}: two ranks differ from one rank by {worst} (the step is {step})");
+        eprintln!("{method}: {moved} of {} weights moved, by at most {step:.2e}; two ranks vs one: {worst:.2e}", single.len());
+    }
+}

@@ -112,16 +112,14 @@ pub fn flatten_params<M: Module>(module: &M) -> Vec<f32> {
     v.out
 }
 
-/// FNV-1a hash of the parameters' bits: equal hashes mean bit-identical weights.
+/// FNV-1a hash of the parameters' bits (little-endian): equal hashes mean bit-identical weights.
 pub fn param_hash<M: Module>(module: &M) -> u64 {
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    use std::hash::Hasher;
+    let mut h = fnv::FnvHasher::default();
     for x in flatten_params(module) {
-        for b in x.to_bits().to_le_bytes() {
-            h ^= u64::from(b);
-            h = h.wrapping_mul(0x0100_0000_01b3);
-        }
+        h.write(&x.to_bits().to_le_bytes());
     }
-    h
+    h.finish()
 }
 
 #[cfg(test)]

@@ -64,9 +64,7 @@ fn params(family: Family) -> FamilyParams {
 /// Seed of a scene: FNV-1a over its id string, so every `(family, split,
 /// index)` has its own stream and splits never share a scene.
 fn seed(id: SceneId) -> u64 {
-    id.to_string()
-        .bytes()
-        .fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3))
+    crate::fnv1a(id.to_string().as_bytes())
 }
 
 /// An opening along a wall line: `[lo, hi]` in the wall's running coordinate.

@@ -1,0 +1,199 @@
+//! Scaffolding shared by the end-to-end tests of the `navthinker` binary:
+//! running it, scratch directories, reading `metrics.mcap` and checkpoints,
+//! signals, and the coordinator/worker processes of the cluster tests.
+
+#![allow(dead_code, clippy::unwrap_used)] // each test file uses its part; a failed unwrap is the test failing
+
+use std::collections::BTreeMap;
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::sync::mpsc::{Receiver, channel};
+use std::time::{Duration, Instant};
+
+use nix::sys::signal::Signal;
+use serde_json::Value;
+
+/// The binary, run from the repository root (so `configs/…` resolves).
+pub fn bin() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_navthinker"));
+    c.current_dir(env!("CARGO_MANIFEST_DIR"));
+    c
+}
+
+/// The binary as the cluster tests run it: the coordinator's log on, one thread per process.
+pub fn cluster_bin() -> Command {
+    let mut c = bin();
+    c.env("RUST_LOG", "warn,navthinker_coordinator=info").env("RAYON_NUM_THREADS", "1");
+    c
+}
+
+/// A scratch directory, created empty and removed when the test ends.
+pub struct Scratch(pub PathBuf);
+
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+impl std::ops::Deref for Scratch {
+    type Target = Path;
+    fn deref(&self) -> &Path {
+        &self.0
+    }
+}
+
+/// `navthinker-<suite>-<pid>-<name>` under the temporary directory.
+pub fn scratch(suite: &str, name: &str) -> Scratch {
+    let d = std::env::temp_dir().join(format!("navthinker-{suite}-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).expect("scratch dir");
+    Scratch(d)
+}
+
+/// Run the binary with `args`, whatever its exit status.
+pub fn output(args: &[&str]) -> Output {
+    bin().args(args).output().expect("run navthinker")
+}
+
+/// Run `cmd` and require exit status 0 (the failure shows its stderr).
+pub fn succeed(cmd: &mut Command) -> Output {
+    let o = cmd.output().expect("run navthinker");
+    assert!(o.status.success(), "navthinker {cmd:?} failed:\n{}", String::from_utf8_lossy(&o.stderr));
+    o
+}
+
+/// Run the binary with `args` and require exit status 0.
+pub fn run(args: &[&str]) -> Output {
+    succeed(bin().args(args))
+}
+
+pub fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// A path as a command-line argument.
+pub fn p(x: &Path) -> &str {
+    x.to_str().expect("utf-8 path")
+}
+
+/// The JSON object of a command's whole stdout.
+pub fn json_out(o: &Output) -> Value {
+    serde_json::from_slice(&o.stdout).unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&o.stdout)))
+}
+
+/// The JSON object on the last line of a command's stdout.
+pub fn last_json_line(o: &Output) -> Value {
+    let text = String::from_utf8_lossy(&o.stdout);
+    serde_json::from_str(text.lines().last().unwrap_or("")).unwrap_or_else(|e| panic!("{e}: {text}"))
+}
+
+/// Every message of a finished `metrics.mcap` per topic, decoded (JSON encoding checked).
+pub fn metrics(path: &Path) -> BTreeMap<String, Vec<Value>> {
+    let bytes = std::fs::read(path).unwrap();
+    let summary = mcap::Summary::read(&bytes).unwrap().expect("a finished file has a summary");
+    assert!(summary.stats.is_some());
+    let mut out: BTreeMap<String, Vec<Value>> = BTreeMap::new();
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = m.unwrap();
+        assert_eq!(m.channel.message_encoding, "json");
+        out.entry(m.channel.topic.clone()).or_default().push(serde_json::from_slice(&m.data).unwrap());
+    }
+    out
+}
+
+/// The file names under `run/checkpoints`, sorted.
+pub fn checkpoints(run: &Path) -> Vec<String> {
+    let mut v: Vec<String> = std::fs::read_dir(run.join("checkpoints")).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    v.sort();
+    v
+}
+
+/// Send `sig` to process `pid`.
+pub fn signal(pid: u32, sig: Signal) {
+    nix::sys::signal::kill(nix::unistd::Pid::from_raw(pid as i32), sig).expect("signal the process");
+}
+
+/// A coordinator process with its first stdout line (the address) read and
+/// its stderr relayed line by line.
+pub struct Coordinator {
+    pub child: Child,
+    pub addr: String,
+    pub lines: Receiver<String>,
+    pub stdout: std::thread::JoinHandle<Vec<String>>,
+}
+
+impl Coordinator {
+    pub fn start(args: &[&str], envs: &[(&str, &str)]) -> Coordinator {
+        let mut c = cluster_bin();
+        c.args(args).stdout(Stdio::piped()).stderr(Stdio::piped());
+        for (k, v) in envs {
+            c.env(k, v);
+        }
+        let mut child = c.spawn().unwrap();
+        let mut out = BufReader::new(child.stdout.take().unwrap());
+        let mut first = String::new();
+        out.read_line(&mut first).unwrap();
+        let addr = first.trim().strip_prefix("coordinator listening on ").unwrap_or_else(|| panic!("first line: {first}")).to_string();
+        let stdout = std::thread::spawn(move || out.lines().map_while(Result::ok).collect());
+        let (tx, rx) = channel();
+        let err = child.stderr.take().unwrap();
+        std::thread::spawn(move || {
+            for l in BufReader::new(err).lines().map_while(Result::ok) {
+                eprintln!("[coordinator] {l}");
+                if tx.send(l).is_err() {
+                    break;
+                }
+            }
+        });
+        Coordinator { child, addr, lines: rx, stdout }
+    }
+
+    /// Block until a log line contains `what` (or fail after `secs`).
+    pub fn wait_for(&self, what: &str, secs: u64) -> String {
+        let deadline = Instant::now() + Duration::from_secs(secs);
+        loop {
+            let left = deadline.saturating_duration_since(Instant::now());
+            match self.lines.recv_timeout(left) {
+                Ok(l) if l.contains(what) => return l,
+                Ok(_) => {}
+                Err(_) => panic!("no log line with `{what}` within {secs} s"),
+            }
+        }
+    }
+
+    /// Wait for a successful exit and return the JSON outcome on its last stdout line.
+    pub fn finish(mut self, secs: u64) -> Value {
+        let deadline = Instant::now() + Duration::from_secs(secs);
+        let status = loop {
+            if let Some(s) = self.child.try_wait().unwrap() {
+                break s;
+            }
+            if Instant::now() > deadline {
+                let _ = self.child.kill();
+                panic!("the coordinator did not finish within {secs} s");
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        };
+        assert!(status.success(), "coordinator exited with {status}");
+        let lines = self.stdout.join().unwrap();
+        serde_json::from_str(lines.last().unwrap()).unwrap()
+    }
+}
+
+/// A worker process joining the coordinator at `addr`.
+pub fn worker(addr: &str, extra: &[&str]) -> Child {
+    cluster_bin().args(["worker", "--coordinator", addr]).args(extra).stdout(Stdio::null()).spawn().unwrap()
+}
+
+/// Wait (at most 30 s each) for every worker to exit.
+pub fn reap(mut ws: Vec<Child>) {
+    for w in &mut ws {
+        let deadline = Instant::now() + Duration::from_secs(30);
+        while w.try_wait().unwrap().is_none() {
+            assert!(Instant::now() < deadline, "a worker did not exit");
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+}
