@@ -261,3 +261,47 @@ fn parity_in_process_and_a_one_worker_cluster_are_bit_identical() {
         assert_eq!(s["cluster/param_hashes"][0].as_str(), Some(ha[&u].as_str()), "update {u}");
     }
 }
+
+/// A coordinator that hangs (SIGSTOP) stalls nobody forever: the workers
+/// notice within the heartbeat timeout (their calls have deadlines), and
+/// after SIGCONT they rejoin and the run goes on to its end, every update
+/// in `metrics.mcap` at most once and in order.
+#[test]
+fn a_stopped_coordinator_is_noticed_and_the_run_goes_on_after_it_continues() {
+    let d = dir("sigstop");
+    let rd = d.join("run");
+    let envs = [("NAVTHINKER__TRAIN__CLUSTER__HEARTBEAT_TIMEOUT_S", "3"), ("NAVTHINKER__TRAIN__EVAL__EVERY", "0")];
+    let c = Coordinator::start(&["--config", "configs/smoke.toml", "coordinator", "--listen", "127.0.0.1:0", "--run-dir", rd.to_str().unwrap(), "--updates", "8", "--workers", "2", "--json"], &envs);
+    // One worker's log, to see when it notices.
+    let mut w0 = bin().args(["worker", "--coordinator", &c.addr]).stdout(Stdio::null()).stderr(Stdio::piped()).spawn().unwrap();
+    let (tx, rx) = std::sync::mpsc::channel();
+    let err = w0.stderr.take().unwrap();
+    std::thread::spawn(move || {
+        for l in BufReader::new(err).lines().map_while(Result::ok) {
+            eprintln!("[w0] {l}");
+            let _ = tx.send(l);
+        }
+    });
+    let w1 = worker(&c.addr, &[]);
+    c.wait_for("update 2/8", 120);
+    signal(c.child.id(), Signal::SIGSTOP);
+    let stopped = Instant::now();
+    let noticed = loop {
+        let left = Duration::from_secs(20).saturating_sub(stopped.elapsed());
+        match rx.recv_timeout(left) {
+            Ok(l) if l.contains("did not answer a heartbeat") => break stopped.elapsed(),
+            Ok(_) => {}
+            Err(_) => panic!("the worker did not notice the stopped coordinator within 20 s"),
+        }
+    };
+    assert!(noticed < Duration::from_secs(3 + 3), "noticed after {noticed:?}: the heartbeat timeout is 3 s");
+    signal(c.child.id(), Signal::SIGCONT);
+    let out = c.finish(300);
+    reap(vec![w0, w1]);
+    assert_eq!(out["updates"], 8, "{out}");
+    let m = metrics(&rd.join("metrics.mcap"));
+    let ups: Vec<u64> = m["/train/stats"].iter().map(|s| s["update"].as_u64().unwrap()).collect();
+    assert!(ups.windows(2).all(|w| w[0] < w[1]), "each update at most once, in order: {ups:?}");
+    assert_eq!(ups.last(), Some(&8));
+    assert!(out["generations"].as_u64().unwrap() >= 2, "the workers rejoined in a new generation: {out}");
+}

@@ -13,6 +13,7 @@ mod merge;
 mod service;
 mod shards;
 mod state;
+mod stats;
 
 use std::collections::{BTreeMap, HashMap};
 use std::net::SocketAddr;

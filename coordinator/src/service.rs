@@ -10,7 +10,6 @@ use std::time::{Duration, Instant};
 use navthinker_env::EpisodeRecord;
 use navthinker_proto::pb::coordinator_server::Coordinator;
 use navthinker_proto::{ErrorKind, JobState, PROTOCOL_VERSION, error, pb};
-use navthinker_runs::TrainStats;
 use serde_json::Value;
 use tokio::sync::mpsc;
 use tokio_stream::Stream;
@@ -131,13 +130,12 @@ impl Coordinator for Service {
             w.state_update = r.update as i64;
             w.last_seen = Instant::now();
         }
-        let stats = if r.stats_json.is_empty() {
-            None
-        } else {
-            match serde_json::from_str::<TrainStats>(&r.stats_json) {
+        let stats = match &r.stats {
+            None => None,
+            Some(p) => match crate::stats::from_pb(p, r.rank) {
                 Ok(s) => Some(s),
                 Err(e) => return Err(error(ErrorKind::Invalid, Code::InvalidArgument, format!("stats of update {}: {e}", r.update))),
-            }
+            },
         };
         let Some(stats) = stats else {
             // Not an update: warm-up messages, or the final checkpoint of a stopped job.

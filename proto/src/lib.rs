@@ -21,7 +21,7 @@ pub mod pb {
 pub use pb::{ErrorKind, JobKind, JobState};
 
 /// Version of the protocol in the `.proto`; a worker of another version is refused.
-pub const PROTOCOL_VERSION: u32 = 2;
+pub const PROTOCOL_VERSION: u32 = 3;
 /// Upper bound on any message, both directions.
 pub const MAX_MESSAGE_BYTES: usize = 64 << 20;
 

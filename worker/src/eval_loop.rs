@@ -10,7 +10,7 @@ use navthinker_proto::{pb, request};
 use navthinker_runs::read_checkpoint;
 use navthinker_train::{load_dataset, run_episodes_at};
 
-use crate::{CALL_DEADLINE, Next, Work, WorkerOutcome};
+use crate::{Next, Work, WorkerOutcome};
 
 impl Work<'_> {
     pub(crate) fn eval_loop(&mut self) -> Result<WorkerOutcome> {
@@ -40,7 +40,7 @@ impl Work<'_> {
                 Ok(results) => pb::EvalReport { worker_id: id, generation: a.generation, results, error: String::new() },
                 Err(e) => pb::EvalReport { worker_id: id, generation: a.generation, results: Vec::new(), error: format!("{e:#}") },
             };
-            let _ = self.rt.block_on(self.client.report_eval(request(report, CALL_DEADLINE)));
+            let _ = self.rt.block_on(self.client.report_eval(request(report, self.shared.call_deadline())));
         }
     }
 }

@@ -18,6 +18,7 @@ mod eval_loop;
 mod faults;
 mod generation;
 mod session;
+mod stats;
 mod train_loop;
 
 use std::net::TcpListener;
@@ -30,13 +31,9 @@ use std::time::Duration;
 use anyhow::{Context, Result, bail};
 use navthinker_collective::RingAbort;
 use navthinker_proto::{Client, JobKind, pb, request};
-use navthinker_train::{AppConfig, Trainer};
+use navthinker_train::{AppConfig, ClusterConfig, Trainer};
 
 use session::{Inbox, Shared, session};
-
-/// The longest a worker waits for the coordinator to answer a call (a
-/// coordinator that hangs must not stall the training thread forever).
-pub(crate) const CALL_DEADLINE: Duration = Duration::from_secs(30);
 
 /// How a worker is started.
 #[derive(Debug, Clone)]
@@ -105,6 +102,8 @@ pub fn run(opts: WorkerOptions, signals: Arc<AtomicBool>, usr1: Arc<AtomicBool>)
         signals,
         usr1,
         reconnect_ms: AtomicU64::new(opts.reconnect.as_millis() as u64),
+        // Until the job's configuration is known: the default train.cluster.heartbeat_timeout_s.
+        heartbeat_timeout_ms: AtomicU64::new((ClusterConfig::default().heartbeat_timeout_s * 1000.0) as u64),
     });
     let session_task = rt.spawn(session(shared.clone(), opts.clone(), ring_port));
     let mut client = rt.block_on(navthinker_proto::connect(&opts.coordinator, opts.token.clone())).with_context(|| format!("connecting to the coordinator at {}", opts.coordinator))?;
@@ -124,6 +123,7 @@ pub fn run(opts: WorkerOptions, signals: Arc<AtomicBool>, usr1: Arc<AtomicBool>)
     let run_dir = PathBuf::from(&reply.run_dir);
     let cfg = AppConfig::from_toml(&reply.config_toml, "the coordinator's configuration").context("the job's configuration")?;
     shared.reconnect_ms.store((cfg.train.cluster.reconnect_s * 1000.0) as u64, Ordering::SeqCst);
+    shared.heartbeat_timeout_ms.store((cfg.train.cluster.heartbeat_timeout_s * 1000.0) as u64, Ordering::SeqCst);
     let mut w = Work { shared: shared.clone(), opts: opts.clone(), cfg: Arc::new(cfg), config_toml: reply.config_toml.as_str().into(), run_dir, listener, rt: &rt, client: &mut client, trainer: None, usable: false, stop_sent: false };
     let out = if reply.job() == JobKind::Eval { w.eval_loop() } else { w.train_loop() };
     shared.stopping.store(true, Ordering::SeqCst);
@@ -165,7 +165,7 @@ impl Work<'_> {
             let id = self.id();
             let requeue = self.shared.usr1.load(Ordering::SeqCst);
             let reason = if requeue { "SIGUSR1" } else { "signal" };
-            let _ = self.rt.block_on(self.client.request_stop(request(pb::StopRequest { worker_id: id, reason: reason.into(), requeue }, CALL_DEADLINE)));
+            let _ = self.rt.block_on(self.client.request_stop(request(pb::StopRequest { worker_id: id, reason: reason.into(), requeue }, self.shared.call_deadline())));
         }
     }
 
@@ -201,6 +201,6 @@ impl Work<'_> {
         }
         tracing::warn!("generation {generation}: {error}");
         let id = self.id();
-        let _ = self.rt.block_on(self.client.report_fault(request(pb::FaultReport { worker_id: id, generation, error: error.to_string(), state_update }, CALL_DEADLINE)));
+        let _ = self.rt.block_on(self.client.report_fault(request(pb::FaultReport { worker_id: id, generation, error: error.to_string(), state_update }, self.shared.call_deadline())));
     }
 }

@@ -11,7 +11,7 @@ use anyhow::{Context, Result, anyhow};
 use navthinker_collective::RingAbort;
 use navthinker_proto::{ErrorKind, error_kind, pb, request};
 
-use crate::{CALL_DEADLINE, WorkerOptions};
+use crate::WorkerOptions;
 
 #[derive(Default)]
 pub(crate) struct Inbox {
@@ -44,9 +44,17 @@ pub(crate) struct Shared {
     /// How long to keep trying to reach a lost coordinator, in milliseconds
     /// (the options' value until the job's `train.cluster.reconnect_s` is known).
     pub(crate) reconnect_ms: AtomicU64,
+    /// The job's heartbeat timeout in milliseconds: the deadline of every
+    /// call, and how long the coordinator may leave heartbeats unanswered.
+    pub(crate) heartbeat_timeout_ms: AtomicU64,
 }
 
 impl Shared {
+    /// The deadline of a call to the coordinator.
+    pub(crate) fn call_deadline(&self) -> Duration {
+        Duration::from_millis(self.heartbeat_timeout_ms.load(Ordering::SeqCst).max(1000))
+    }
+
     pub(crate) fn inbox(&self) -> std::sync::MutexGuard<'_, Inbox> {
         self.inbox.lock().unwrap_or_else(|p| p.into_inner())
     }
@@ -112,7 +120,7 @@ async fn run_session(shared: &Arc<Shared>, opts: &WorkerOptions, ring_port: u16)
         ring_host: opts.ring_host.clone(),
         state_update: shared.state_update.load(Ordering::SeqCst),
     };
-    let reply = match client.register(request(req, CALL_DEADLINE)).await {
+    let reply = match client.register(request(req, shared.call_deadline())).await {
         Ok(r) => r.into_inner(),
         Err(s) => {
             return Err(match error_kind(&s) {
@@ -134,18 +142,35 @@ async fn run_session(shared: &Arc<Shared>, opts: &WorkerOptions, ring_port: u16)
     // The event stream is open for the worker's life: no deadline on it.
     let mut stream = client.events(pb::EventsRequest { worker_id: id }).await.map_err(|s| anyhow!("events: {}", s.message()))?.into_inner();
     let mut hb_client = client.clone();
+    // A coordinator that stops answering (hung, SIGSTOPped, its machine gone
+    // without closing the connection) is noticed here: no heartbeat answered
+    // for the job's heartbeat timeout ends the session.
+    let timeout = shared.call_deadline();
+    let (lost_tx, mut lost) = tokio::sync::oneshot::channel::<String>();
     let heart = tokio::spawn(async move {
+        let mut answered = Instant::now();
         loop {
             tokio::time::sleep(hb).await;
-            // A slow answer is not fatal: the coordinator's timeout decides who is dead.
-            match hb_client.heartbeat(request(pb::HeartbeatRequest { worker_id: id }, hb.max(Duration::from_secs(2)))).await {
-                Ok(r) if !r.get_ref().known => return,
-                Ok(_) | Err(_) => {}
+            match hb_client.heartbeat(request(pb::HeartbeatRequest { worker_id: id }, timeout)).await {
+                Ok(r) if !r.get_ref().known => {
+                    let _ = lost_tx.send("the coordinator no longer counts this worker".into());
+                    return;
+                }
+                Ok(_) => answered = Instant::now(),
+                Err(_) if answered.elapsed() >= timeout => {
+                    let _ = lost_tx.send(format!("the coordinator did not answer a heartbeat for {timeout:?}"));
+                    return;
+                }
+                Err(_) => {}
             }
         }
     });
     let res = loop {
-        match stream.message().await {
+        let next = tokio::select! {
+            why = &mut lost => break Err(anyhow!("{}", why.unwrap_or_else(|_| "the heartbeat stopped".into()))),
+            m = stream.message() => m,
+        };
+        match next {
             Ok(Some(ev)) => match ev.kind {
                 Some(pb::event::Kind::Assignment(a)) => {
                     tracing::info!("generation {}: rank {} of {}, {} scenes", a.generation, a.rank, a.world, a.scenes.len());

@@ -15,7 +15,7 @@ use navthinker_runs::{BufferedSink, TrainStats};
 use navthinker_train::{Collected, Control, StragglerPolicy, Trainer, UpdateError, load_splits};
 use serde_json::json;
 
-use crate::{CALL_DEADLINE, Faults, Next, Work, WorkerOutcome};
+use crate::{Faults, Next, Work, WorkerOutcome};
 
 /// The fault tests' knobs for one update (inert without the `faults` feature).
 pub(crate) struct Knobs {
@@ -148,6 +148,7 @@ impl Work<'_> {
             let dies = knobs.dies_in_allreduce();
             let Some(t) = self.trainer.as_mut() else { return Ok(None) };
             let id = shared.worker_id.load(Ordering::SeqCst);
+            let deadline = shared.call_deadline();
             let (rt, client) = (self.rt, &mut *self.client);
             let mut control = |done: usize| {
                 knobs.before_step(done);
@@ -161,7 +162,7 @@ impl Work<'_> {
             };
             let mut after_rollout = |c: &Collected| {
                 let done = pb::RolloutDoneRequest { worker_id: id, generation, update: target, steps: c.steps as u32, preempted: c.preempted };
-                let _ = rt.block_on(client.rollout_done(request(done, CALL_DEADLINE)));
+                let _ = rt.block_on(client.rollout_done(request(done, deadline)));
             };
             #[cfg(feature = "faults")]
             let stepped = if dies { t.step(&mut crate::faults::Dying::new(ring), &mut control, &mut after_rollout) } else { t.step(ring, &mut control, &mut after_rollout) };
@@ -212,17 +213,14 @@ impl Work<'_> {
             generation: a.generation,
             rank: a.rank,
             update,
-            stats_json: match stats {
-                Some(s) => serde_json::to_string(&s)?,
-                None => String::new(),
-            },
+            stats: stats.as_ref().map(crate::stats::to_pb),
             messages: sink.messages.into_iter().map(|(topic, v)| pb::MetricsMessage { topic, json: v.to_string() }).collect(),
             eval,
             checkpoint,
             param_hash: hash,
             env_steps,
         };
-        if let Err(s) = self.rt.block_on(self.client.report_update(request(r, CALL_DEADLINE))) {
+        if let Err(s) = self.rt.block_on(self.client.report_update(request(r, self.shared.call_deadline()))) {
             tracing::warn!("report of update {update}: {}", s.message());
         }
         Ok(())
@@ -240,7 +238,7 @@ impl Work<'_> {
                 _ => String::new(),
             };
             let r = pb::UpdateReport { worker_id: self.id(), generation: a.generation, rank: 0, update, checkpoint: ckpt, env_steps, ..Default::default() };
-            let _ = self.rt.block_on(self.client.report_update(request(r, CALL_DEADLINE)));
+            let _ = self.rt.block_on(self.client.report_update(request(r, self.shared.call_deadline())));
         }
         Ok(WorkerOutcome { update, env_steps, reason: s.reason.clone() })
     }
