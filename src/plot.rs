@@ -27,22 +27,37 @@ pub struct PlotArgs {
     table: bool,
 }
 
-/// `(env_step, value)` points of `field` on `topic` in a run's metrics.
+/// `(env_step, value)` points of `field` on `topic` in a run's metrics. A
+/// message of a newer `cluster/timeline`, or of an update before one
+/// already read, starts over from its update (a cluster that went back to
+/// an older checkpoint redid those updates): the abandoned points are dropped.
 fn series(run: &std::path::Path, topic: &str, field: &str) -> Result<Vec<(f64, f64)>> {
     let p = run.join("metrics.mcap");
     let bytes = std::fs::read(&p).with_context(|| format!("reading {}", p.display()))?;
     let mut pts = Vec::new();
+    let (mut last_update, mut current_timeline) = (None, 0u64);
     for m in mcap::MessageStream::new(&bytes).with_context(|| format!("{}: not an MCAP file", p.display()))? {
         let m = m.with_context(|| format!("reading {}", p.display()))?;
         if m.channel.topic != topic {
             continue;
         }
         let v: Value = serde_json::from_slice(&m.data).with_context(|| format!("{}: a message on {topic} is not JSON", p.display()))?;
+        let update = v.get("update").and_then(Value::as_u64);
+        let timeline = v.get("cluster/timeline").and_then(Value::as_u64);
+        if let Some(u) = update {
+            // A newer timeline, or an update before one already read: the points from here on were abandoned.
+            let redone = timeline.is_some_and(|t| t > current_timeline) || last_update.is_some_and(|l| u < l);
+            if redone {
+                pts.retain(|&(pu, _, _): &(Option<u64>, f64, f64)| pu.is_none_or(|pu| pu < u));
+            }
+            last_update = Some(u);
+        }
+        current_timeline = current_timeline.max(timeline.unwrap_or(0));
         if let (Some(x), Some(y)) = (v.get("env_step").and_then(Value::as_f64), v.get(field).and_then(Value::as_f64)) {
-            pts.push((x, y));
+            pts.push((update, x, y));
         }
     }
-    Ok(pts)
+    Ok(pts.into_iter().map(|(_, x, y)| (x, y)).collect())
 }
 
 /// The run's method and name, from its config.toml.
@@ -104,4 +119,24 @@ pub fn run(a: PlotArgs) -> Result<()> {
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn redone_updates_replace_the_abandoned_ones() {
+        let dir = std::env::temp_dir().join(format!("navthinker-plot-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("dir");
+        let mut w = navthinker_runs::MetricsWriter::create(&dir.join("metrics.mcap"), None).expect("metrics");
+        // Updates 1–3, then a rollback to 2: update 3 redone on timeline 1, then 4.
+        for (u, t, y) in [(1u64, 0u64, 1.0), (2, 0, 2.0), (3, 0, 30.0), (3, 1, 3.0), (4, 1, 4.0)] {
+            w.json("/train/stats", &serde_json::json!({"update": u, "env_step": u * 10, "cluster/timeline": t, "charts/recent_sr": y})).expect("write");
+        }
+        w.finish().expect("finish");
+        let pts = series(&dir, "/train/stats", "charts/recent_sr").expect("series");
+        assert_eq!(pts, vec![(10.0, 1.0), (20.0, 2.0), (30.0, 3.0), (40.0, 4.0)]);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }

@@ -305,3 +305,26 @@ fn a_stopped_coordinator_is_noticed_and_the_run_goes_on_after_it_continues() {
     assert_eq!(ups.last(), Some(&8));
     assert!(out["generations"].as_u64().unwrap() >= 2, "the workers rejoined in a new generation: {out}");
 }
+
+/// Members that go back to a checkpoint older than updates already merged
+/// redo those updates: `metrics.mcap` says which is which (a rollback
+/// record in `/cluster/generations`, a higher `cluster/timeline` on the
+/// redone `/train/stats`).
+#[test]
+fn a_rollback_past_merged_updates_is_marked_in_the_metrics() {
+    let d = dir("rollback");
+    let rd = d.join("run");
+    let envs = [("NAVTHINKER__TRAIN__CLUSTER__HEARTBEAT_TIMEOUT_S", "5"), ("NAVTHINKER__TRAIN__CHECKPOINT__EVERY", "2"), ("NAVTHINKER__TRAIN__EVAL__EVERY", "0"), ("NAVTHINKER__TRAIN__CLUSTER__SYNC_FRAC", "1.0")];
+    let c = Coordinator::start(&["--config", "configs/smoke.toml", "coordinator", "--listen", "127.0.0.1:0", "--run-dir", rd.to_str().unwrap(), "--updates", "5", "--workers", "2", "--json"], &envs);
+    // w1 dies inside update 4's all-reduce: update 3 is merged, the newest checkpoint is ckpt-2.
+    let ws = vec![worker(&c.addr, &["--name", "w0"]), worker(&c.addr, &["--name", "w1", "--die-at", "4:allreduce"])];
+    let out = c.finish(300);
+    reap(ws);
+    assert_eq!(out["updates"], 5);
+    let m = metrics(&rd.join("metrics.mcap"));
+    let back: Vec<&Value> = m["/cluster/generations"].iter().filter(|g| g.get("rolled_back_from").is_some()).collect();
+    assert_eq!(back.len(), 1, "{:?}", m["/cluster/generations"]);
+    assert_eq!((back[0]["rolled_back_from"].as_u64(), back[0]["update"].as_u64(), back[0]["timeline"].as_u64()), (Some(3), Some(2), Some(1)));
+    let seen: Vec<(u64, u64)> = m["/train/stats"].iter().map(|s| (s["update"].as_u64().unwrap(), s["cluster/timeline"].as_u64().unwrap())).collect();
+    assert_eq!(seen, vec![(1, 0), (2, 0), (3, 0), (3, 1), (4, 1), (5, 1)], "the abandoned update 3 and its redone twin, told apart");
+}

@@ -156,6 +156,7 @@ pub async fn serve(spec: CoordinatorSpec, listener: tokio::net::TcpListener, sto
             stop_deadline: None,
             idle_since: None,
             failed: None,
+            timeline: 0,
         }),
         spec,
         done: Notify::new(),

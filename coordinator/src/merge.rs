@@ -70,6 +70,7 @@ impl Shared {
         stats.reports = Some(reps.len() as u32);
         stats.param_hashes = Some(hashes);
         stats.params_identical = Some(identical);
+        stats.timeline = Some(st.timeline);
         for (r, _) in reps.values() {
             for m in &r.messages {
                 match serde_json::from_str::<Value>(&m.json) {

@@ -152,8 +152,12 @@ impl Coordinator for Service {
                 // Rank 0 after the state sync of a generation: where the members now are
                 // (behind the last merged update when they went back to a checkpoint).
                 if r.update < st.update {
+                    // Updates after the checkpoint were merged and are redone: a new timeline.
                     tracing::warn!("generation {}: the members went back to update {} (from {})", r.generation, r.update, st.update);
                     st.reports.retain(|&u, _| u <= r.update);
+                    st.timeline += 1;
+                    let msg = serde_json::json!({"generation": r.generation, "world": st.members.len(), "update": r.update, "rolled_back_from": st.update, "timeline": st.timeline});
+                    self.0.log(&mut st, "/cluster/generations", &msg);
                 }
                 st.update = r.update;
                 st.env_steps = r.env_steps;

@@ -62,6 +62,8 @@ pub(crate) struct State {
     pub(crate) stop_deadline: Option<Instant>,
     pub(crate) idle_since: Option<Instant>,
     pub(crate) failed: Option<String>,
+    /// Rollbacks so far (see `TrainStats::timeline`).
+    pub(crate) timeline: u64,
 }
 
 /// The reports of one update: merged once every member of its generation
