@@ -1,11 +1,12 @@
-//! `navthinker`: the command-line front end. Parses arguments and calls the
-//! libraries; all behaviour lives in the crates.
+//! `navthinker`: the command-line front end. `main` parses and dispatches;
+//! each subcommand is a module of [`cmd`] (its arguments and a thin body over
+//! the crates), results are printed through [`summary`], and [`launcher`]
+//! starts a coordinator and workers on loopback.
 
-mod cluster;
-mod commands;
-mod plot;
+mod cmd;
+mod launcher;
 mod run_dir;
-mod train;
+mod summary;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -26,26 +27,26 @@ struct Cli {
 #[derive(Debug, Subcommand)]
 enum Command {
     /// Evaluate controllers on an episode set and print SR, SPL, PSC, H-Coll (T-SR, T-SPL).
-    Eval(commands::EvalArgs),
+    Eval(cmd::eval::EvalArgs),
     /// Generate episode datasets.
     #[command(subcommand)]
-    Episodes(commands::EpisodesCmd),
+    Episodes(cmd::episodes::EpisodesCmd),
     /// Export or describe procedural scenes.
     #[command(subcommand)]
-    Scene(commands::SceneCmd),
+    Scene(cmd::scene::SceneCmd),
     /// Render one depth frame of a static scene to .npy and .png.
-    Render(commands::RenderArgs),
+    Render(cmd::render::RenderArgs),
     /// Train a policy (and world model): encoder pre-training, world model, PPO; MCAP metrics and checkpoints.
-    Train(train::TrainArgs),
+    Train(cmd::train::TrainArgs),
     /// Serve a job's coordinator: membership, generations, scene shards, rollout counts, metrics, checkpoints.
-    Coordinator(cluster::CoordinatorArgs),
+    Coordinator(cmd::coordinator::CoordinatorArgs),
     /// Join a coordinator's job as a rollout worker.
-    Worker(cluster::WorkerArgs),
+    Worker(cmd::worker::WorkerArgs),
     /// Learning curves of runs as a PNG.
-    Plot(plot::PlotArgs),
+    Plot(cmd::plot::PlotArgs),
     /// Throughput benchmarks.
     #[command(subcommand)]
-    Bench(commands::BenchCmd),
+    Bench(cmd::bench::BenchCmd),
 }
 
 fn main() -> ExitCode {
@@ -55,18 +56,18 @@ fn main() -> ExitCode {
         .init();
     let cli = Cli::parse();
     let cmd = match cli.command {
-        Command::Train(a) => return finish(train::run(&cli.config, a)),
-        Command::Plot(a) => return finish(plot::run(a)),
-        Command::Coordinator(a) => return finish(cluster::coordinator(&cli.config, a)),
-        Command::Worker(a) => return finish(cluster::worker(a)),
+        Command::Train(a) => return finish(cmd::train::run(&cli.config, a)),
+        Command::Plot(a) => return finish(cmd::plot::run(a)),
+        Command::Coordinator(a) => return finish(cmd::coordinator::coordinator(&cli.config, a)),
+        Command::Worker(a) => return finish(cmd::worker::worker(a)),
         other => other,
     };
     let result = navthinker_train::AppConfig::load(&cli.config).map_err(anyhow::Error::from).and_then(|cfg| match cmd {
-        Command::Eval(a) => commands::eval(&cfg, a),
-        Command::Episodes(c) => commands::episodes(&cfg, c),
-        Command::Scene(c) => commands::scene(&cfg, c),
-        Command::Render(a) => commands::render(&cfg, a),
-        Command::Bench(c) => commands::bench(&cfg, c),
+        Command::Eval(a) => cmd::eval::eval(&cfg, a),
+        Command::Episodes(c) => cmd::episodes::episodes(&cfg, c),
+        Command::Scene(c) => cmd::scene::scene(&cfg, c),
+        Command::Render(a) => cmd::render::render(&cfg, a),
+        Command::Bench(c) => cmd::bench::bench(&cfg, c),
         Command::Train(_) | Command::Plot(_) | Command::Coordinator(_) | Command::Worker(_) => Ok(()), // returned above
     });
     finish(result)

@@ -96,23 +96,23 @@ impl PpoTrainer {
         }
     }
 
-    /// GAE and the PPO epochs over `st`, splitting its rows into minibatches by
+    /// GAE and the PPO epochs over `rollout`, splitting its rows into minibatches by
     /// environment (`robots` rows per environment).
     pub fn update(
         &mut self,
-        st: &mut RolloutStorage,
+        rollout: &mut RolloutStorage,
         robots: usize,
         lr: f64,
         collective: &mut dyn Collective,
         rng: &mut impl Rng,
     ) -> Result<PpoStats, LearnerError> {
         let c = self.cfg.clone();
-        st.compute_gae(c.gamma, c.gae_lambda);
-        let mut stats = PpoStats { explained_variance: st.explained_variance(), ..Default::default() };
+        rollout.compute_gae(c.gamma, c.gae_lambda);
+        let mut stats = PpoStats { explained_variance: rollout.explained_variance(), ..Default::default() };
         if c.normalize_advantage {
-            st.normalize_advantages();
+            rollout.normalize_advantages();
         }
-        let envs = st.rows / robots.max(1);
+        let envs = rollout.rows / robots.max(1);
         let mb = c.minibatches.min(envs).max(1);
         let mut count = 0.0f32;
         for _ in 0..c.epochs {
@@ -122,7 +122,7 @@ impl PpoTrainer {
                 let lo = chunk * envs / mb;
                 let hi = (chunk + 1) * envs / mb;
                 let rows: Vec<usize> = order[lo..hi].iter().flat_map(|&e| e * robots..(e + 1) * robots).collect();
-                if let Some(s) = self.minibatch(st, &rows, lr, collective)? {
+                if let Some(s) = self.minibatch(rollout, &rows, lr, collective)? {
                     stats.policy += s.policy;
                     stats.value += s.value;
                     stats.entropy += s.entropy;
@@ -154,30 +154,30 @@ impl PpoTrainer {
         Ok(stats)
     }
 
-    fn minibatch(&mut self, st: &RolloutStorage, rows: &[usize], lr: f64, collective: &mut dyn Collective) -> Result<Option<PpoStats>, LearnerError> {
-        let (t_len, m, dev) = (st.len, rows.len(), self.device.clone());
+    fn minibatch(&mut self, rollout: &RolloutStorage, rows: &[usize], lr: f64, collective: &mut dyn Collective) -> Result<Option<PpoStats>, LearnerError> {
+        let (t_len, m, dev) = (rollout.len, rows.len(), self.device.clone());
         let n = t_len * m;
-        let px = st.side * st.side;
+        let px = rollout.side * rollout.side;
         let mut depth = Vec::with_capacity(n * px);
         let mut goal = Vec::with_capacity(n * 3);
         let (mut prev, mut keep, mut acts) = (Vec::with_capacity(n), Vec::with_capacity(n), Vec::with_capacity(n));
         let (mut logp, mut adv, mut ret, mut val) = (Vec::with_capacity(n), Vec::with_capacity(n), Vec::with_capacity(n), Vec::with_capacity(n));
-        let mut look = Vec::with_capacity(n * st.lookahead_dim);
+        let mut look = Vec::with_capacity(n * rollout.lookahead_dim);
         let mut active = Vec::new();
         for t in 0..t_len {
             for (k, &r) in rows.iter().enumerate() {
-                let j = t * st.rows + r;
-                depth.extend_from_slice(&st.depth[j * px..(j + 1) * px]);
-                goal.extend_from_slice(&st.goal[j * 3..j * 3 + 3]);
-                look.extend_from_slice(&st.lookahead[j * st.lookahead_dim..(j + 1) * st.lookahead_dim]);
-                prev.push(st.prev_action[j]);
-                keep.push(st.keep[j]);
-                acts.push(st.actions[j]);
-                logp.push(st.log_probs[j]);
-                adv.push(st.advantages[j]);
-                ret.push(st.returns[j]);
-                val.push(st.values[j]);
-                if st.active[j] {
+                let j = t * rollout.rows + r;
+                depth.extend_from_slice(&rollout.depth[j * px..(j + 1) * px]);
+                goal.extend_from_slice(&rollout.goal[j * 3..j * 3 + 3]);
+                look.extend_from_slice(&rollout.lookahead[j * rollout.lookahead_dim..(j + 1) * rollout.lookahead_dim]);
+                prev.push(rollout.prev_action[j]);
+                keep.push(rollout.keep[j]);
+                acts.push(rollout.actions[j]);
+                logp.push(rollout.log_probs[j]);
+                adv.push(rollout.advantages[j]);
+                ret.push(rollout.returns[j]);
+                val.push(rollout.values[j]);
+                if rollout.active[j] {
                     active.push((t * m + k) as i64);
                 }
             }
@@ -191,10 +191,10 @@ impl PpoTrainer {
             }
             return Ok(None);
         }
-        let hs = st.hidden_size;
-        let h0: Vec<f32> = rows.iter().flat_map(|&r| st.hidden[r * hs..(r + 1) * hs].iter().copied()).collect();
+        let hs = rollout.hidden_size;
+        let h0: Vec<f32> = rows.iter().flat_map(|&r| rollout.hidden[r * hs..(r + 1) * hs].iter().copied()).collect();
         let ac = self.ac.take().expect("the actor-critic is present between updates");
-        let lookahead = match (&ac.lookahead, st.lookahead_dim) {
+        let lookahead = match (&ac.lookahead, rollout.lookahead_dim) {
             (Some(l), dim) if dim > 0 => {
                 let d = dim / ac.policy.num_actions();
                 Some(l.forward_pooled(tensor(look, [n, ac.policy.num_actions(), d], &dev)))
@@ -202,7 +202,7 @@ impl PpoTrainer {
             _ => None,
         };
         let obs = PolicyInput {
-            depth: tensor(depth, [n, 1, st.side, st.side], &dev),
+            depth: tensor(depth, [n, 1, rollout.side, rollout.side], &dev),
             goal: tensor(goal, [n, 3], &dev),
             prev_action: int_tensor(prev, [n], &dev),
             lookahead,
@@ -237,14 +237,14 @@ impl PpoTrainer {
         };
         let mut total = l.total;
         if let Some(heads) = &ac.falcon {
-            let (nh, hz) = (st.humans, st.horizon);
+            let (nh, hz) = (rollout.humans, rollout.horizon);
             let fo = heads.forward(out.hidden.select(0, idx.clone()));
             let (mut pos, mut fut, mut mask, mut cnt) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
             for &a in &active {
                 let (t, k) = (a as usize / m, a as usize % m);
-                let j = t * st.rows + rows[k];
-                let hf = &st.human_future[j * nh * (hz + 1) * 2..(j + 1) * nh * (hz + 1) * 2];
-                let hm = &st.human_mask[j * nh..(j + 1) * nh];
+                let j = t * rollout.rows + rows[k];
+                let hf = &rollout.human_future[j * nh * (hz + 1) * 2..(j + 1) * nh * (hz + 1) * 2];
+                let hm = &rollout.human_mask[j * nh..(j + 1) * nh];
                 for h in 0..nh {
                     let o = h * (hz + 1) * 2;
                     pos.extend_from_slice(&hf[o..o + 2]);

@@ -195,14 +195,12 @@ fn parity_two_in_memory_ranks_take_the_one_rank_step() {
     let net = small_model().networks(32, 3, 5).unwrap();
     for method in [Method::Ppo, Method::NavthinkerLookahead] {
         let cfg = PpoConfig { minibatches: 1, epochs: 1, ..PpoConfig::default() };
-        let make = || {
-            let device = Device::flex().autodiff();
-            device.seed(7);
-            let tr = PpoTrainer::new(ActorCritic::init(method, &net, &device), &cfg, 0.1, &device);
-            let _ = param_hash(tr.model()); // burn initialises parameters on first use: now, from seed 7
-            tr
-        };
-        let (mut one, r0, r1) = (make(), make(), make());
+        // Three copies of one set of weights (the tests of this file run in parallel
+        // threads, so a device seed cannot promise the same draw twice).
+        let device = Device::flex().autodiff();
+        let mut one = PpoTrainer::new(ActorCritic::init(method, &net, &device), &cfg, 0.1, &device);
+        let before = flatten_params(one.model());
+        let (r0, r1) = (PpoTrainer::new(one.model().clone(), &cfg, 0.1, &device), PpoTrainer::new(one.model().clone(), &cfg, 0.1, &device));
         assert_eq!(param_hash(one.model()), param_hash(r0.model()), "same initial weights");
         let st = random_rollout(method, &mut ChaCha8Rng::seed_from_u64(5));
         let mut all = st.clone();
@@ -224,7 +222,6 @@ fn parity_two_in_memory_ranks_take_the_one_rank_step() {
         });
         assert_eq!(ranks[0], ranks[1], "{method}: the ranks' weights are bit-identical");
         let single = flatten_params(one.model());
-        let before = flatten_params(make().model());
         let step = single.iter().zip(&before).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
         let moved = single.iter().zip(&before).filter(|(a, b)| a != b).count();
         assert!(moved > 0 && step > 1e-5, "{method}: the step moved the weights ({moved} of {}, at most {step})", single.len());

@@ -198,13 +198,13 @@ impl Collector {
         let hs = learner.networks().policy.hidden;
         let nets = learner.acting_nets();
         let mut out = Collected::default();
-        let st = &mut self.storage;
-        let look_dim = st.lookahead_dim;
-        st.clear();
-        st.hidden[..rows * hs].copy_from_slice(&self.hidden);
+        let rollout = &mut self.storage;
+        let look_dim = rollout.lookahead_dim;
+        rollout.clear();
+        rollout.hidden[..rows * hs].copy_from_slice(&self.hidden);
         let at = |t: usize, per: usize| t * rows * per..(t + 1) * rows * per;
-        while !st.is_full() {
-            match control(st.len) {
+        while !rollout.is_full() {
+            match control(rollout.len) {
                 Control::Continue => {}
                 Control::Preempt => {
                     out.preempted = true;
@@ -215,7 +215,7 @@ impl Collector {
                     break;
                 }
             }
-            let t = st.len;
+            let t = rollout.len;
             let b = &self.venv.buffers;
             for x in self.uniforms.iter_mut() {
                 *x = learner.rng.random::<f32>();
@@ -225,22 +225,22 @@ impl Collector {
             out.world_seconds += a.world_seconds;
             out.policy_seconds += a.policy_seconds;
             // The observation side of step t.
-            st.depth[at(t, px)].copy_from_slice(&b.depth);
-            st.goal[at(t, 3)].copy_from_slice(&goal_features(&b.gps_compass));
-            st.prev_action[at(t, 1)].copy_from_slice(&self.prev);
-            st.keep[at(t, 1)].copy_from_slice(&self.keep);
+            rollout.depth[at(t, px)].copy_from_slice(&b.depth);
+            rollout.goal[at(t, 3)].copy_from_slice(&goal_features(&b.gps_compass));
+            rollout.prev_action[at(t, 1)].copy_from_slice(&self.prev);
+            rollout.keep[at(t, 1)].copy_from_slice(&self.keep);
             if t > 0 {
-                st.hidden[at(t, hs)].copy_from_slice(&self.hidden);
+                rollout.hidden[at(t, hs)].copy_from_slice(&self.hidden);
             }
             if look_dim > 0 {
-                st.lookahead[at(t, look_dim)].copy_from_slice(&a.pooled);
+                rollout.lookahead[at(t, look_dim)].copy_from_slice(&a.pooled);
             }
-            st.human_future[at(t, humans * (horizon + 1) * 2)].copy_from_slice(&b.human_future);
-            st.human_mask[at(t, humans)].copy_from_slice(&b.human_mask);
-            st.active[at(t, 1)].copy_from_slice(&b.active);
-            st.actions[at(t, 1)].copy_from_slice(&a.actions);
-            st.log_probs[at(t, 1)].copy_from_slice(&a.log_probs);
-            st.values[at(t, 1)].copy_from_slice(&a.values);
+            rollout.human_future[at(t, humans * (horizon + 1) * 2)].copy_from_slice(&b.human_future);
+            rollout.human_mask[at(t, humans)].copy_from_slice(&b.human_mask);
+            rollout.active[at(t, 1)].copy_from_slice(&b.active);
+            rollout.actions[at(t, 1)].copy_from_slice(&a.actions);
+            rollout.log_probs[at(t, 1)].copy_from_slice(&a.log_probs);
+            rollout.values[at(t, 1)].copy_from_slice(&a.values);
             let actions: Vec<Action> = a
                 .actions
                 .iter()
@@ -253,19 +253,19 @@ impl Collector {
             self.venv.step(&actions, self.traj.as_ref().map(|_| extra.as_slice()))?;
             out.env_seconds += te.elapsed().as_secs_f64();
             let b = &self.venv.buffers;
-            st.rewards[at(t, 1)].copy_from_slice(&b.reward);
-            st.dones[at(t, 1)].copy_from_slice(&b.done);
-            st.len += 1;
+            rollout.rewards[at(t, 1)].copy_from_slice(&b.reward);
+            rollout.dones[at(t, 1)].copy_from_slice(&b.done);
+            rollout.len += 1;
             if learner.has_replay() {
                 let j = at(t, 1);
                 let step = StepRows {
-                    depth: st.depth[at(t, px)].to_vec(),
-                    future: future_after_now(&st.human_future[at(t, humans * (horizon + 1) * 2)], rows, humans, horizon),
-                    mask: st.human_mask[at(t, humans)].to_vec(),
-                    keep: st.keep[j.clone()].to_vec(),
-                    actions: st.actions[j.clone()].to_vec(),
-                    rewards: st.rewards[j.clone()].to_vec(),
-                    active: st.active[j].to_vec(),
+                    depth: rollout.depth[at(t, px)].to_vec(),
+                    future: future_after_now(&rollout.human_future[at(t, humans * (horizon + 1) * 2)], rows, humans, horizon),
+                    mask: rollout.human_mask[at(t, humans)].to_vec(),
+                    keep: rollout.keep[j.clone()].to_vec(),
+                    actions: rollout.actions[j.clone()].to_vec(),
+                    rewards: rollout.rewards[j.clone()].to_vec(),
+                    active: rollout.active[j].to_vec(),
                 };
                 learner.push_replay(&a.z, &step);
             }
@@ -290,15 +290,15 @@ impl Collector {
                 out.episodes.push(rec);
             }
         }
-        out.steps = st.len;
-        out.robot_steps = (st.len * rows) as u64;
-        if !out.aborted && st.len > 0 {
+        out.steps = rollout.len;
+        out.robot_steps = (rollout.len * rows) as u64;
+        if !out.aborted && rollout.len > 0 {
             // Bootstrap values of the observation after the rollout (the context is not advanced).
             let b = &self.venv.buffers;
             let mut ctx_peek = self.ctx.clone();
             let obs = Observation { depth: &b.depth, gps: &b.gps_compass, prev_action: &self.prev, keep: &self.keep };
             let last = nets.act(&obs, &self.hidden, ctx_peek.as_mut(), ActionChoice::Greedy, None, &self.uniforms);
-            st.last_values.copy_from_slice(&last.values);
+            rollout.last_values.copy_from_slice(&last.values);
         }
         out.seconds = t_update.elapsed().as_secs_f64();
         Ok(out)

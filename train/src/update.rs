@@ -73,8 +73,8 @@ pub fn update(
 
 /// This rank's stats of the update just learned.
 fn stats(learner: &Learner, collector: &Collector, c: &Collected, l: &Learned) -> TrainStats {
-    let st = &collector.storage;
-    let n = (st.len * st.rows).max(1) as f64;
+    let rollout = &collector.storage;
+    let n = (rollout.len * rollout.rows).max(1) as f64;
     let p = &l.ppo;
     let falcon = learner.method().uses_falcon_heads();
     let w = l.world;
@@ -94,10 +94,10 @@ fn stats(learner: &Learner, collector: &Collector, c: &Collected, l: &Learned) -
         aux_future: falcon.then_some(p.aux_future.into()),
         sps: Some(collector.sps(learner.env_steps)),
         lr: l.lr,
-        rollout_steps: st.len as f64,
+        rollout_steps: rollout.len as f64,
         recent_sr: collector.recent_sr(),
         episodes: c.episodes.len() as f64,
-        reward_mean: st.rewards[..st.len * st.rows].iter().map(|&x| f64::from(x)).sum::<f64>() / n,
+        reward_mean: rollout.rewards[..rollout.len * rollout.rows].iter().map(|&x| f64::from(x)).sum::<f64>() / n,
         social_reward_mean: c.social_sum / n,
         collect_s: c.seconds,
         env_s: c.env_seconds,

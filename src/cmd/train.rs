@@ -1,17 +1,16 @@
-//! `navthinker train` and the checkpoint agent of `navthinker eval`.
+//! `navthinker train`: the cluster on loopback (the launcher), or `--in-process`.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 
 use anyhow::{Context, Result};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
-use navthinker_env::{AssetCache, Dataset, EpisodeRecord};
-use navthinker_learner::ActionChoice;
-use navthinker_train::{Progress, RunSpec, load_checkpoint_agent, run_episodes, train};
+use navthinker_train::{Progress, RunSpec, train};
 
 use crate::run_dir::resolve_run;
+use crate::summary::TrainOutcome;
 
 #[derive(Debug, Args)]
 pub struct TrainArgs {
@@ -40,7 +39,7 @@ pub struct TrainArgs {
 
 pub fn run(files: &[PathBuf], a: TrainArgs) -> Result<()> {
     if !a.in_process {
-        return crate::cluster::train_local(files, a.run_dir.as_deref(), a.updates, a.resume.as_deref(), a.workers, a.json, a.slow_worker);
+        return crate::launcher::train_local(files, a.run_dir.as_deref(), a.updates, a.resume.as_deref(), a.workers, a.json, a.slow_worker);
     }
     let (mut cfg, run_dir, resume) = resolve_run(files, a.run_dir.as_deref(), a.resume.as_deref())?;
     if let Some(u) = a.updates {
@@ -69,29 +68,17 @@ pub fn run(files: &[PathBuf], a: TrainArgs) -> Result<()> {
     for w in &out.warnings {
         eprintln!("warning: {w}");
     }
-    let ck = out.last_checkpoint.as_ref().map(|p| p.display().to_string());
-    if a.json {
-        let ev = out.last_eval.map(|s| serde_json::json!({"sr": s.sr, "spl": s.spl, "psc": s.psc, "h_coll": s.h_coll, "episodes": s.episodes}));
-        println!(
-            "{}",
-            serde_json::json!({"run_dir": run_dir.display().to_string(), "method": cfg.train.method.name(), "updates": out.updates, "env_steps": out.env_steps, "interrupted": out.interrupted, "checkpoint": ck, "eval": ev})
-        );
-    } else {
-        println!("run {}: {} updates, {} env steps{}", run_dir.display(), out.updates, out.env_steps, if out.interrupted { " (interrupted)" } else { "" });
-        if let Some(c) = ck {
-            println!("checkpoint: {c}");
-        }
-        if let Some(s) = out.last_eval {
-            println!("held-out eval: SR {:.1} SPL {:.1} PSC {:.1} H-Coll {:.1} ({} episodes)", 100.0 * s.sr, 100.0 * s.spl, 100.0 * s.psc, 100.0 * s.h_coll, s.episodes);
-        }
+    TrainOutcome {
+        run_dir: run_dir.display().to_string(),
+        method: Some(cfg.train.method.name().to_string()),
+        updates: out.updates,
+        env_steps: out.env_steps,
+        interrupted: out.interrupted,
+        checkpoint: out.last_checkpoint.as_ref().map(|p| p.display().to_string()),
+        eval: out.last_eval,
+        ..Default::default()
     }
+    .print(a.json);
     Ok(())
 }
 
-/// Evaluate a checkpoint on `data`: the networks and environment settings come from the checkpoint's own configuration.
-pub fn eval_checkpoint(path: &Path, data: &Dataset, greedy: bool, progress: &(dyn Fn() + Sync)) -> Result<Vec<EpisodeRecord>> {
-    let (nets, cfg) = load_checkpoint_agent(path)?;
-    let assets = AssetCache::new(cfg.env.clone());
-    let choice = if greedy { ActionChoice::Greedy } else { ActionChoice::Sample };
-    Ok(run_episodes(&nets, &assets, data, cfg.train.num_envs.max(8), choice, cfg.train.seed, progress)?)
-}

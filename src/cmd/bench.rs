@@ -1,0 +1,220 @@
+//! `navthinker bench`: throughput of the simulator, the networks, the ring.
+
+use std::io::{BufRead, BufReader, Write};
+use std::process::{Command, Stdio};
+use std::time::Instant;
+
+use anyhow::{Context, Result, anyhow, bail};
+use clap::Subcommand;
+use navthinker_env::orca;
+use navthinker_train::AppConfig;
+use serde_json::json;
+
+#[derive(Debug, Subcommand)]
+pub enum BenchCmd {
+    /// Robot-steps/s of the vectorized environment (depth, humans, resets).
+    Env {
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
+        #[arg(long, default_value_t = 6)]
+        humans: usize,
+        /// Environments in the VecEnv (default: 4 per thread).
+        #[arg(long)]
+        envs: Option<usize>,
+        #[arg(long, default_value_t = 2000)]
+        steps: usize,
+        #[arg(long, default_value_t = 5)]
+        repeats: usize,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Policy, encoder and world-model timings, and the PyTorch-comparable reference net.
+    Model {
+        /// Backend: flex (default), tch, tch-cuda[:N], cuda[:N] (the last three need their cargo feature).
+        #[arg(long, default_value = "flex")]
+        backend: String,
+        /// Timed repetitions per figure (medians are reported).
+        #[arg(long, default_value_t = 10)]
+        iters: usize,
+        #[arg(long, default_value_t = 2)]
+        warmup: usize,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Ring all-reduce throughput between real processes on loopback.
+    Allreduce {
+        #[arg(long, default_value_t = 2)]
+        workers: usize,
+        #[arg(long, default_value_t = 16_000_000)]
+        floats: usize,
+        /// Timed all-reduces (the median is reported).
+        #[arg(long, default_value_t = 20)]
+        iters: usize,
+        #[arg(long)]
+        json: bool,
+    },
+    /// One peer of `bench allreduce` (started by it).
+    #[command(hide = true)]
+    AllreducePeer {
+        #[arg(long)]
+        rank: usize,
+        #[arg(long)]
+        world: usize,
+        #[arg(long)]
+        floats: usize,
+        #[arg(long)]
+        iters: usize,
+    },
+    /// RVO2's Circle example through our ORCA.
+    OrcaCircle {
+        #[arg(long, default_value_t = 250)]
+        agents: usize,
+        #[arg(long, default_value_t = 20000)]
+        max_steps: usize,
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+pub fn bench(cfg: &AppConfig, c: BenchCmd) -> Result<()> {
+    match c {
+        BenchCmd::Allreduce { workers, floats, iters, json } => bench_allreduce(workers, floats, iters, json),
+        BenchCmd::AllreducePeer { rank, world, floats, iters } => bench_allreduce_peer(rank, world, floats, iters),
+        BenchCmd::Env { threads, humans, envs, steps, repeats, json } => {
+            if threads == 0 || steps == 0 || repeats == 0 {
+                bail!("--threads, --steps and --repeats must be >= 1");
+            }
+            let envs = envs.unwrap_or(4 * threads);
+            let r = navthinker_env::bench::bench_env(&cfg.env, threads, envs, humans, steps, repeats)?;
+            if json {
+                println!("{}", json!({"robot_steps_per_s": r.robot_steps_per_s, "threads": r.threads, "humans": r.humans, "resolution": r.resolution, "envs": r.envs, "cold_reset_ms": r.cold_reset_ms}));
+            } else {
+                println!("{:.0} robot-steps/s ({} thread(s), {} envs, {} humans, {}² depth; median of {}); a reset into a new episode costs {:.1} ms", r.robot_steps_per_s, r.threads, r.envs, r.humans, r.resolution, r.repeats, r.cold_reset_ms);
+            }
+            Ok(())
+        }
+        BenchCmd::Model { backend, iters, warmup, json } => {
+            if iters == 0 {
+                bail!("--iters must be >= 1");
+            }
+            let backend: navthinker_model::Backend = backend.parse()?;
+            let opts = navthinker_model::bench::BenchOptions { backend, iters, warmup, ..Default::default() };
+            let r = navthinker_model::bench::bench_model(&opts)?;
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                println!("backend {} ({} threads), medians of {} (ms):", r.backend, r.threads, r.iters);
+                for (name, v) in [
+                    ("policy inference, batch 8", r.policy_infer_ms_b8),
+                    ("policy inference, batch 32", r.policy_infer_ms_b32),
+                    ("policy PPO step, batch 256", r.policy_train_ms_b256),
+                    ("imagine 4 actions, batch 8", r.wm_imagine_ms_b8),
+                    ("world-model step", r.wm_train_ms),
+                    ("patch encoder, batch 8", r.encoder_ms_b8),
+                    ("reference PPO step, batch 256", r.ref_train_ms_b256),
+                    ("reference inference, batch 256", r.ref_infer_ms_b256),
+                ] {
+                    println!("  {name:32} {v:9.2}");
+                }
+            }
+            Ok(())
+        }
+        BenchCmd::OrcaCircle { agents, max_steps, json } => {
+            if agents == 0 {
+                bail!("--agents must be >= 1");
+            }
+            let r = orca::circle_benchmark(agents, max_steps);
+            if json {
+                println!("{}", json!({"agents": r.agents, "steps_to_finish": r.steps_to_finish, "agent_steps_per_s": r.agent_steps_per_s, "min_center_distance": r.min_center_distance}));
+            } else {
+                let steps = r.steps_to_finish.map_or("did not finish".to_string(), |s| format!("{s} steps"));
+                println!("circle of {} agents: {steps}, {:.0} agent-steps/s, min centre distance {:.3}", r.agents, r.agent_steps_per_s, r.min_center_distance);
+            }
+            Ok(())
+        }
+    }
+}
+
+
+/// `navthinker bench allreduce`: `workers` processes on loopback form a ring and all-reduce `floats` floats.
+pub fn bench_allreduce(workers: usize, floats: usize, iters: usize, json: bool) -> Result<()> {
+    if workers < 2 || floats == 0 || iters == 0 {
+        bail!("--workers must be >= 2, --floats and --iters >= 1");
+    }
+    let exe = std::env::current_exe()?;
+    let mut kids = Vec::new();
+    for r in 0..workers {
+        let c = Command::new(&exe)
+            .args(["bench", "allreduce-peer", "--rank", &r.to_string(), "--world", &workers.to_string(), "--floats", &floats.to_string(), "--iters", &iters.to_string()])
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .spawn()
+            .context("starting a bench peer")?;
+        kids.push(c);
+    }
+    let mut readers = Vec::new();
+    let mut ports = Vec::new();
+    for k in &mut kids {
+        let mut rd = BufReader::new(k.stdout.take().ok_or_else(|| anyhow!("no peer stdout"))?);
+        let mut line = String::new();
+        rd.read_line(&mut line)?;
+        ports.push(line.trim().strip_prefix("port ").ok_or_else(|| anyhow!("a bench peer said `{}`", line.trim()))?.to_string());
+        readers.push(rd);
+    }
+    let peers = ports.iter().map(|p| format!("127.0.0.1:{p}")).collect::<Vec<_>>().join(",");
+    for k in &mut kids {
+        let mut i = k.stdin.take().ok_or_else(|| anyhow!("no peer stdin"))?;
+        writeln!(i, "{peers}")?;
+    }
+    let mut results = Vec::new();
+    for (k, mut rd) in kids.into_iter().zip(readers) {
+        let mut line = String::new();
+        rd.read_line(&mut line)?;
+        let mut k = k;
+        let st = k.wait()?;
+        if !st.success() {
+            bail!("a bench peer failed ({st})");
+        }
+        let v: serde_json::Value = serde_json::from_str(line.trim()).with_context(|| format!("a bench peer said `{}`", line.trim()))?;
+        results.push(v);
+    }
+    // Each all-reduce ends when the slowest rank has all the data: take the slowest rank's median.
+    let secs = results.iter().filter_map(|v| v["median_s"].as_f64()).fold(0.0, f64::max);
+    let alg = floats as f64 * 4.0 / secs / 1e9;
+    let bus = alg * 2.0 * (workers as f64 - 1.0) / workers as f64;
+    if json {
+        println!("{}", json!({"workers": workers, "floats": floats, "alg_gbps": alg, "bus_gbps": bus, "median_ms": secs * 1e3, "iters": iters}));
+    } else {
+        println!("{workers} processes, {floats} floats: {:.2} ms per all-reduce (median of {iters}), algorithm {alg:.2} GB/s, bus {bus:.2} GB/s", secs * 1e3);
+    }
+    Ok(())
+}
+
+/// One peer of the all-reduce benchmark (started by `bench allreduce`).
+pub fn bench_allreduce_peer(rank: usize, world: usize, floats: usize, iters: usize) -> Result<()> {
+    use navthinker_collective::{Ring, RingAbort, RingOptions, RingPlace};
+    let listener = std::net::TcpListener::bind("127.0.0.1:0")?;
+    println!("port {}", listener.local_addr()?.port());
+    std::io::stdout().flush()?;
+    let mut line = String::new();
+    std::io::stdin().read_line(&mut line)?;
+    let peers: Vec<&str> = line.trim().split(',').collect();
+    let next = peers.get((rank + 1) % world).ok_or_else(|| anyhow!("no peer list"))?.parse()?;
+    let place = RingPlace { rank, world, generation: 1, next: Some(next), token: String::new() };
+    let mut ring = Ring::form(&listener, &place, &RingOptions::default(), RingAbort::default())?;
+    let mut buf: Vec<f32> = (0..floats).map(|i| (i % 1000) as f32 * 1e-3 + rank as f32).collect();
+    for _ in 0..2 {
+        ring.all_reduce_sum(&mut buf)?;
+    }
+    let mut times = Vec::with_capacity(iters);
+    for _ in 0..iters {
+        // A barrier first, so each timing starts together on every rank.
+        ring.all_gather(&[0.0])?;
+        let t = Instant::now();
+        ring.all_reduce_sum(&mut buf)?;
+        times.push(t.elapsed().as_secs_f64());
+    }
+    times.sort_by(f64::total_cmp);
+    println!("{}", json!({"rank": rank, "median_s": times[times.len() / 2]}));
+    Ok(())
+}

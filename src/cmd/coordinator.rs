@@ -1,0 +1,215 @@
+//! `navthinker coordinator`: serve a training or eval job's coordinator.
+
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+use anyhow::{Context, Result, anyhow, bail};
+use clap::Args;
+use navthinker_coordinator::{CoordinatorSpec, Job, resume_point};
+use navthinker_env::{AssetCache, Dataset};
+use navthinker_proto::pb;
+use navthinker_runs::{list_checkpoints, read_checkpoint, write_atomic};
+use navthinker_train::{AppConfig, load_splits};
+use serde_json::json;
+
+use crate::launcher::ADDR_LINE;
+use crate::run_dir::resolve_run;
+use crate::summary::TrainOutcome;
+
+#[derive(Debug, Args)]
+pub struct CoordinatorArgs {
+    /// Address to serve on (port 0: any free port; the chosen one is printed first on stdout).
+    #[arg(long, default_value = "127.0.0.1:50051")]
+    listen: String,
+    /// Run directory (default: runs/<train.run_name>); shared by all workers.
+    #[arg(long)]
+    run_dir: Option<PathBuf>,
+    /// Number of PPO updates (overrides train.updates).
+    #[arg(long)]
+    updates: Option<u64>,
+    /// Workers to wait for before the first generation (overrides train.cluster.workers).
+    #[arg(long)]
+    workers: Option<usize>,
+    /// Continue the run in DIR from its newest readable checkpoint (its config.toml is the configuration).
+    #[arg(long, value_name = "DIR", conflicts_with = "run_dir")]
+    resume: Option<PathBuf>,
+    /// File with the shared secret (else NAVTHINKER_TOKEN); required unless listening on loopback.
+    #[arg(long)]
+    token_file: Option<PathBuf>,
+    /// An eval job instead of training: run this checkpoint's networks on --episodes.
+    #[arg(long, value_name = "CHECKPOINT", requires = "episodes")]
+    eval: Option<PathBuf>,
+    /// Eval jobs: an episode file.
+    #[arg(long)]
+    episodes: Option<PathBuf>,
+    /// Eval jobs: greedy actions instead of sampled ones.
+    #[arg(long)]
+    greedy: bool,
+    /// Print the outcome as one JSON object (eval jobs: with every episode's record).
+    #[arg(long)]
+    json: bool,
+}
+
+pub(crate) fn read_token(file: Option<&Path>) -> Result<Option<String>> {
+    if let Some(f) = file {
+        let t = std::fs::read_to_string(f).with_context(|| format!("reading the token file {}", f.display()))?;
+        let t = t.trim().to_string();
+        if t.is_empty() {
+            bail!("the token file {} is empty", f.display());
+        }
+        return Ok(Some(t));
+    }
+    Ok(std::env::var("NAVTHINKER_TOKEN").ok().filter(|t| !t.is_empty()))
+}
+
+fn runtime() -> Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().context("starting the async runtime")
+}
+
+/// `navthinker coordinator`.
+pub fn coordinator(files: &[PathBuf], a: CoordinatorArgs) -> Result<()> {
+    let token = read_token(a.token_file.as_deref())?;
+    let spec = if let Some(ck_path) = &a.eval {
+        eval_spec(ck_path, &a)?
+    } else {
+        train_spec(files, &a)?
+    };
+    let spec = CoordinatorSpec { token, ..spec };
+    let rt = runtime()?;
+    let listener = rt.block_on(tokio::net::TcpListener::bind(&a.listen)).with_context(|| format!("binding {}", a.listen))?;
+    let addr = listener.local_addr()?;
+    {
+        let mut out = std::io::stdout().lock();
+        writeln!(out, "{ADDR_LINE}{addr}")?;
+        out.flush()?;
+    }
+    let stop = Arc::new(tokio::sync::Notify::new());
+    let requeue = Arc::new(AtomicBool::new(false));
+    let (s2, r2) = (stop.clone(), requeue.clone());
+    rt.spawn(async move {
+        use tokio::signal::unix::{SignalKind, signal};
+        let (Ok(mut int), Ok(mut term), Ok(mut usr1)) = (signal(SignalKind::interrupt()), signal(SignalKind::terminate()), signal(SignalKind::user_defined1())) else { return };
+        loop {
+            tokio::select! {
+                _ = int.recv() => {}
+                _ = term.recv() => {}
+                _ = usr1.recv() => r2.store(true, Ordering::SeqCst),
+            }
+            s2.notify_one();
+        }
+    });
+    let eval_job = matches!(spec.job, Job::Eval { .. });
+    let run_dir = spec.run_dir.clone();
+    let out = rt.block_on(navthinker_coordinator::serve(spec, listener, stop, requeue))?;
+    rt.shutdown_timeout(Duration::from_secs(1));
+    if let Some(f) = &out.failed {
+        bail!("the job failed: {f}");
+    }
+    if eval_job {
+        println!("{}", serde_json::to_string(&json!({"records": out.records}))?);
+        return Ok(());
+    }
+    // Updates per second: the median interval between merged updates (the first interval, after warm-up, counts too).
+    let mut dts = out.update_seconds.clone();
+    dts.sort_by(f64::total_cmp);
+    TrainOutcome {
+        run_dir: run_dir.display().to_string(),
+        method: None,
+        updates: out.updates,
+        env_steps: out.env_steps,
+        interrupted: out.interrupted,
+        generations: Some(out.generations),
+        checkpoint: out.last_checkpoint.clone(),
+        eval: out.last_eval,
+        updates_per_s_median: dts.get(dts.len() / 2).map(|d| 1.0 / d.max(1e-9)),
+    }
+    .print(a.json);
+    if out.requeue {
+        // Stopped by SIGUSR1 (Slurm's warning before the time limit): the checkpoint is written, requeue the job.
+        std::io::stdout().flush()?;
+        std::process::exit(REQUEUE_EXIT);
+    }
+    Ok(())
+}
+
+/// Exit status of a coordinator stopped by SIGUSR1 (the job should be requeued).
+pub const REQUEUE_EXIT: i32 = 3;
+
+fn train_spec(files: &[PathBuf], a: &CoordinatorArgs) -> Result<CoordinatorSpec> {
+    let (mut cfg, run_dir, resume) = resolve_run(files, a.run_dir.as_deref(), a.resume.as_deref())?;
+    if let Some(u) = a.updates {
+        cfg.train.updates = u;
+    }
+    if let Some(w) = a.workers {
+        cfg.train.cluster.workers = w;
+    }
+    cfg.train.validate()?;
+    let resume_at = if resume {
+        Some(resume_point(&run_dir)?.ok_or_else(|| anyhow!("{}: no readable checkpoint to resume from", run_dir.join("checkpoints").display()))?)
+    } else {
+        if !list_checkpoints(&run_dir.join("checkpoints"))?.is_empty() {
+            bail!("{}: the run directory already has checkpoints: use --resume to continue it, or another --run-dir", run_dir.display());
+        }
+        None
+    };
+    let text = cfg.to_toml()?;
+    std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
+    write_atomic(&run_dir.join("config.toml"), text.as_bytes())?;
+    let assets = AssetCache::new(cfg.env.clone());
+    let (train, val) = load_splits(&cfg, &assets)?;
+    let mut scenes: BTreeMap<String, usize> = BTreeMap::new();
+    for e in &train.episodes {
+        *scenes.entry(e.scene.to_string()).or_default() += 1;
+    }
+    let c = &cfg.train.cluster;
+    Ok(CoordinatorSpec {
+        config_toml: text,
+        run_dir: std::path::absolute(&run_dir).unwrap_or(run_dir),
+        job: Job::Train { updates: cfg.train.updates, val_episodes: val.episodes.len() },
+        expected_workers: c.workers,
+        heartbeat_timeout: Duration::from_secs_f32(c.heartbeat_timeout_s),
+        heartbeat_interval: Duration::from_millis(u64::from(c.heartbeat_interval_ms)),
+        scenes: scenes.into_iter().collect(),
+        token: None,
+        resume: resume_at,
+        idle_timeout: Duration::from_secs_f32(c.reconnect_s),
+    })
+}
+
+fn eval_spec(ck_path: &Path, a: &CoordinatorArgs) -> Result<CoordinatorSpec> {
+    let ck = read_checkpoint(ck_path)?;
+    let text = ck.resume.get("config").with_context(|| format!("{}: the `resume` record has no config", ck_path.display()))?.clone();
+    let cfg = AppConfig::from_toml(&text, &format!("{} (stored config)", ck_path.display()))?;
+    let episodes = a.episodes.clone().ok_or_else(|| anyhow!("--eval needs --episodes FILE"))?;
+    let data = Dataset::read(&episodes)?;
+    if data.episodes.is_empty() {
+        bail!("{}: no episodes", episodes.display());
+    }
+    let task = pb::EvalTask {
+        checkpoint: std::path::absolute(ck_path).unwrap_or(ck_path.to_path_buf()).display().to_string(),
+        episodes: std::path::absolute(&episodes).unwrap_or(episodes.clone()).display().to_string(),
+        indices: Vec::new(),
+        greedy: a.greedy,
+        seed: cfg.train.seed,
+        batch: cfg.train.num_envs.max(8) as u32,
+        count: 0,
+    };
+    let c = &cfg.train.cluster;
+    Ok(CoordinatorSpec {
+        config_toml: text,
+        run_dir: std::env::temp_dir(),
+        job: Job::Eval { task, episodes: data.episodes.len() },
+        expected_workers: a.workers.unwrap_or(c.workers),
+        heartbeat_timeout: Duration::from_secs_f32(c.heartbeat_timeout_s),
+        heartbeat_interval: Duration::from_millis(u64::from(c.heartbeat_interval_ms)),
+        scenes: Vec::new(),
+        token: None,
+        resume: None,
+        idle_timeout: Duration::from_secs_f32(c.reconnect_s),
+    })
+}
+

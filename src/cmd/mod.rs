@@ -1,0 +1,11 @@
+//! One module per subcommand: its arguments and a thin body over the crates.
+
+pub mod bench;
+pub mod coordinator;
+pub mod episodes;
+pub mod eval;
+pub mod plot;
+pub mod render;
+pub mod scene;
+pub mod train;
+pub mod worker;

@@ -1,0 +1,125 @@
+//! `navthinker scene`: export a procedural scene, or measure a family.
+
+use std::path::PathBuf;
+
+use anyhow::{Result, bail};
+use clap::{Args, Subcommand};
+use navthinker_env::scene::{Family, PrismKind, Scene, SceneId, Split};
+use navthinker_env::{Vec2, export};
+use navthinker_train::AppConfig;
+use serde_json::json;
+
+#[derive(Debug, Args)]
+pub struct SceneArgs {
+    #[arg(long)]
+    pub family: String,
+    #[arg(long)]
+    pub split: String,
+    #[arg(long)]
+    pub index: u32,
+}
+
+impl SceneArgs {
+    pub fn id(&self) -> Result<SceneId> {
+        Ok(SceneId { family: self.family.parse()?, split: self.split.parse()?, index: self.index })
+    }
+}
+
+#[derive(Debug, Subcommand)]
+pub enum SceneCmd {
+    /// Write a scene as a Wavefront OBJ mesh and/or a ROS map_server map (.yaml + .pgm).
+    Export {
+        #[command(flatten)]
+        scene: SceneArgs,
+        #[arg(long)]
+        obj: Option<PathBuf>,
+        /// The map's YAML path; the PGM is written next to it.
+        #[arg(long)]
+        map: Option<PathBuf>,
+        /// Map resolution, metres per pixel.
+        #[arg(long, default_value_t = 0.05)]
+        resolution: f32,
+    },
+    /// Measure a family's distributions over many scenes.
+    Stats {
+        #[arg(long)]
+        family: String,
+        #[arg(long, default_value = "train")]
+        split: String,
+        #[arg(long, default_value_t = 100)]
+        count: u32,
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+pub fn scene(cfg: &AppConfig, c: SceneCmd) -> Result<()> {
+    match c {
+        SceneCmd::Export { scene, obj, map, resolution } => {
+            if obj.is_none() && map.is_none() {
+                bail!("give --obj FILE and/or --map FILE.yaml");
+            }
+            if !(resolution > 0.0 && resolution <= 1.0) {
+                bail!("--resolution {resolution} must be in (0, 1] m");
+            }
+            let s = Scene::generate(scene.id()?);
+            if let Some(p) = obj {
+                export::write_obj(&s, &p)?;
+            }
+            if let Some(p) = map {
+                export::write_ros_map(&s, &p, resolution)?;
+            }
+            Ok(())
+        }
+        SceneCmd::Stats { family, split, count, json } => scene_stats(cfg, family.parse()?, split.parse()?, count, json),
+    }
+}
+
+fn scene_stats(cfg: &AppConfig, family: Family, split: Split, count: u32, as_json: bool) -> Result<()> {
+    let mut cols: Vec<(&str, Vec<f64>)> = ["extent_x_m", "extent_y_m", "area_m2", "rooms", "door_width_m", "furniture_per_m2", "furniture_cover", "low_furniture_frac", "ceiling_m", "navigable_m2"].iter().map(|n| (*n, Vec::new())).collect();
+    for i in 0..count {
+        let s = Scene::generate(SceneId { family, split, index: i });
+        let e = s.extent();
+        let area = (e.x * e.y) as f64;
+        let furn: Vec<_> = s.prisms.iter().filter(|p| p.kind == PrismKind::Furniture).collect();
+        let cover: f64 = furn.iter().map(|p| poly_area(&p.footprint)).sum();
+        let low = furn.iter().filter(|p| p.height < cfg.env.depth.height).count() as f64 / furn.len().max(1) as f64;
+        let free = navigable_area(&s, cfg);
+        let vals = [e.x as f64, e.y as f64, area, s.rooms.len() as f64, f64::NAN, furn.len() as f64 / area, cover / area, low, s.ceiling_height as f64, free];
+        for (c, v) in cols.iter_mut().zip(vals) {
+            if !v.is_nan() {
+                c.1.push(v);
+            }
+        }
+        cols[4].1.extend(s.doors.iter().map(|&d| d as f64));
+    }
+    let stat = |v: &Vec<f64>| {
+        let mut s = v.clone();
+        s.sort_by(f64::total_cmp);
+        let mean = s.iter().sum::<f64>() / s.len().max(1) as f64;
+        (mean, s.first().copied().unwrap_or(0.0), s.get(s.len() / 2).copied().unwrap_or(0.0), s.last().copied().unwrap_or(0.0))
+    };
+    if as_json {
+        let m: serde_json::Map<_, _> = cols.iter().map(|(n, v)| { let (mean, min, med, max) = stat(v); (n.to_string(), json!({"mean": mean, "min": min, "median": med, "max": max})) }).collect();
+        println!("{}", json!({"family": family.name(), "split": split.name(), "scenes": count, "stats": m}));
+    } else {
+        println!("{family} / {split}, {count} scenes");
+        println!("| quantity | mean | min | median | max |\n|---|---|---|---|---|");
+        for (n, v) in &cols {
+            let (mean, min, med, max) = stat(v);
+            println!("| {n} | {mean:.2} | {min:.2} | {med:.2} | {max:.2} |");
+        }
+    }
+    Ok(())
+}
+
+fn poly_area(p: &[Vec2]) -> f64 {
+    (0..p.len()).map(|i| p[i].perp_dot(p[(i + 1) % p.len()]) as f64).sum::<f64>().abs() * 0.5
+}
+
+fn navigable_area(s: &Scene, cfg: &AppConfig) -> f64 {
+    let m = navthinker_env::grid::FreeMask::new(s, cfg.env.grid_resolution, cfg.env.robot.radius);
+    let c = m.components();
+    c.first().map_or(0, Vec::len) as f64 * (m.grid.resolution as f64).powi(2)
+}
+

@@ -1,0 +1,173 @@
+//! The local launcher: a coordinator and N workers as child processes of
+//! this one on loopback (`navthinker train`, `navthinker eval --workers N`).
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, anyhow, bail};
+use navthinker_env::{Dataset, EpisodeRecord};
+use navthinker_train::AppConfig;
+
+/// The line a coordinator prints first on stdout.
+pub const ADDR_LINE: &str = "coordinator listening on ";
+
+/// Children of a local launch: the coordinator first, then the workers.
+struct Local {
+    coordinator: Child,
+    workers: Vec<Child>,
+    addr: String,
+    stdout: Option<std::thread::JoinHandle<Vec<String>>>,
+}
+
+impl Local {
+    /// Start `navthinker [--config ..] coordinator ARGS` and `workers` workers on loopback.
+    fn start(files: &[PathBuf], coordinator_args: &[String], workers: usize, slowdown: Option<f32>, capture: bool) -> Result<Local> {
+        let exe = std::env::current_exe().context("locating the navthinker binary")?;
+        let mut c = Command::new(&exe);
+        for f in files {
+            c.arg("--config").arg(f);
+        }
+        c.arg("coordinator").arg("--listen").arg("127.0.0.1:0").args(coordinator_args).stdout(Stdio::piped());
+        let mut coordinator = c.spawn().context("starting the coordinator")?;
+        let out = coordinator.stdout.take().ok_or_else(|| anyhow!("no coordinator stdout"))?;
+        let mut rd = BufReader::new(out);
+        let mut first = String::new();
+        rd.read_line(&mut first)?;
+        let Some(addr) = first.trim().strip_prefix(ADDR_LINE).map(str::to_string) else {
+            let status = coordinator.wait()?;
+            bail!("the coordinator did not start ({status})");
+        };
+        // Relay (or keep) the rest of the coordinator's stdout.
+        let stdout = std::thread::spawn(move || {
+            let mut kept = Vec::new();
+            for line in rd.lines().map_while(Result::ok) {
+                if capture {
+                    kept.push(line);
+                } else {
+                    println!("{line}");
+                }
+            }
+            kept
+        });
+        let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(2);
+        let threads = (cores / workers.max(1)).max(1);
+        let mut ws = Vec::new();
+        for i in 0..workers {
+            let mut w = Command::new(&exe);
+            w.arg("worker").arg("--coordinator").arg(&addr).arg("--name").arg(format!("worker-{i}"));
+            if let (Some(s), true) = (slowdown, i + 1 == workers) {
+                w.arg("--slowdown").arg(s.to_string());
+            }
+            if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+                w.env("RAYON_NUM_THREADS", threads.to_string());
+            }
+            ws.push(w.stdout(Stdio::null()).spawn().context("starting a worker")?);
+        }
+        Ok(Local { coordinator, workers: ws, addr, stdout: Some(stdout) })
+    }
+
+    /// Wait for the coordinator (forwarding SIGINT/SIGTERM to it), then for the workers.
+    fn wait(mut self, signal: &AtomicBool) -> Result<(std::process::ExitStatus, Vec<String>)> {
+        let mut forwarded = false;
+        let status = loop {
+            if let Some(s) = self.coordinator.try_wait()? {
+                break s;
+            }
+            if signal.load(Ordering::SeqCst) && !forwarded {
+                forwarded = true;
+                let pid = nix::unistd::Pid::from_raw(self.coordinator.id() as i32);
+                let _ = nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGTERM);
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        };
+        let deadline = Instant::now() + Duration::from_secs(30);
+        for w in &mut self.workers {
+            loop {
+                match w.try_wait()? {
+                    Some(_) => break,
+                    None if Instant::now() > deadline => {
+                        let _ = w.kill();
+                        let _ = w.wait();
+                        break;
+                    }
+                    None => std::thread::sleep(Duration::from_millis(50)),
+                }
+            }
+        }
+        let lines = self.stdout.take().and_then(|h| h.join().ok()).unwrap_or_default();
+        Ok((status, lines))
+    }
+}
+
+/// `navthinker train` (the cluster on loopback): a coordinator and N workers.
+pub fn train_local(files: &[PathBuf], run_dir: Option<&Path>, updates: Option<u64>, resume: Option<&Path>, workers: Option<usize>, json: bool, slowdown: Option<f32>) -> Result<()> {
+    let n = match (workers, resume) {
+        (Some(n), _) => n,
+        (None, Some(dir)) => {
+            let p = dir.join("config.toml");
+            let text = std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?;
+            AppConfig::from_toml(&text, &p.display().to_string())?.train.cluster.workers
+        }
+        (None, None) => AppConfig::load(files)?.train.cluster.workers,
+    };
+    if n == 0 {
+        bail!("--workers must be >= 1");
+    }
+    let mut args = vec!["--workers".to_string(), n.to_string()];
+    if let Some(d) = run_dir {
+        args.extend(["--run-dir".to_string(), d.display().to_string()]);
+    }
+    if let Some(u) = updates {
+        args.extend(["--updates".to_string(), u.to_string()]);
+    }
+    if let Some(d) = resume {
+        args.extend(["--resume".to_string(), d.display().to_string()]);
+    }
+    if json {
+        args.push("--json".into());
+    }
+    let signal = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        signal_hook::flag::register(sig, signal.clone()).context("installing signal handlers")?;
+    }
+    let local = Local::start(files, &args, n, slowdown, false)?;
+    tracing::info!("coordinator at {} with {n} workers", local.addr);
+    let (status, _) = local.wait(&signal)?;
+    if !status.success() {
+        bail!("the coordinator exited with {status}");
+    }
+    Ok(())
+}
+
+/// `navthinker eval --agent checkpoint:PATH --workers N`: the episodes dealt to N workers through a coordinator.
+pub fn eval_local(checkpoint: &Path, data: &Dataset, greedy: bool, workers: usize) -> Result<Vec<EpisodeRecord>> {
+    // The exact episodes the caller loaded, so the result matches a single-process evaluation.
+    let file = std::env::temp_dir().join(format!("navthinker-eval-{}.json.gz", std::process::id()));
+    data.write(&file)?;
+    let mut args = vec!["--workers".to_string(), workers.to_string(), "--eval".into(), checkpoint.display().to_string(), "--episodes".into(), file.display().to_string()];
+    if greedy {
+        args.push("--greedy".into());
+    }
+    let signal = Arc::new(AtomicBool::new(false));
+    let res = (|| {
+        let local = Local::start(&[], &args, workers, None, true)?;
+        let (status, lines) = local.wait(&signal)?;
+        if !status.success() {
+            bail!("the eval coordinator exited with {status}");
+        }
+        let last = lines.last().ok_or_else(|| anyhow!("the eval coordinator printed no result"))?;
+        let v: serde_json::Value = serde_json::from_str(last).context("the eval coordinator's result")?;
+        let recs: Vec<EpisodeRecord> = serde_json::from_value(v["records"].clone()).context("the eval coordinator's records")?;
+        if recs.len() != data.episodes.len() {
+            bail!("the eval job returned {} of {} episodes", recs.len(), data.episodes.len());
+        }
+        Ok(recs)
+    })();
+    let _ = std::fs::remove_file(&file);
+    res
+}
+
