@@ -5,7 +5,7 @@
 //! checkpoint registry, and evaluation jobs. The protocol is the `proto`
 //! crate's; gradients never pass through here (the workers' ring is peer to
 //! peer). It compiles no ML code: its inputs are the protocol, the run
-//! files (`runs`) and the simulator's episode records (`env`).
+//! files (`runfiles`) and the simulator's episode records (`env`).
 
 mod generations;
 mod lifecycle;
@@ -24,7 +24,7 @@ use std::time::{Duration, Instant};
 use navthinker_env::{EpisodeRecord, Summary};
 use navthinker_proto::pb::coordinator_server::CoordinatorServer;
 use navthinker_proto::{JobKind, MAX_MESSAGE_BYTES, TokenCheck, pb};
-use navthinker_runs::{MetricsWriter, ResumeRecord, newest_checkpoint, read_checkpoint};
+use navthinker_runfiles::{MetricsWriter, ResumeRecord, newest_checkpoint, read_checkpoint};
 use tokio::sync::Notify;
 use tonic::service::interceptor::InterceptedService;
 
@@ -38,7 +38,7 @@ pub enum CoordinatorError {
     #[error("{0}")]
     Config(String),
     #[error(transparent)]
-    Runs(#[from] navthinker_runs::RunsError),
+    Runs(#[from] navthinker_runfiles::RunsError),
     #[error("gRPC server: {0}")]
     Serve(String),
 }

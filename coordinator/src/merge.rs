@@ -9,7 +9,7 @@ use std::time::Instant;
 
 use navthinker_env::{EpisodeRecord, Summary};
 use navthinker_proto::pb;
-use navthinker_runs::{EvalMessage, TrainStats};
+use navthinker_runfiles::{EvalMessage, TrainStats};
 use serde_json::Value;
 
 use crate::Job;

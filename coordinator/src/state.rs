@@ -7,7 +7,7 @@ use std::time::Instant;
 
 use navthinker_env::Summary;
 use navthinker_proto::pb;
-use navthinker_runs::{MetricsWriter, TrainStats};
+use navthinker_runfiles::{MetricsWriter, TrainStats};
 use serde_json::Value;
 use tokio::sync::{Notify, mpsc};
 use tonic::Status;

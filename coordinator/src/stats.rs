@@ -1,7 +1,7 @@
 //! A rank's stats from the wire, checked before they are merged.
 
 use navthinker_proto::pb;
-use navthinker_runs::TrainStats;
+use navthinker_runfiles::TrainStats;
 
 /// The stats of a report; `rank` is the report's. Non-finite values
 /// (other than an absent explained variance) are refused by field name.

@@ -13,7 +13,7 @@ pub enum LearnerError {
     File { path: PathBuf, message: String },
     /// A run-directory file could not be read or written.
     #[error(transparent)]
-    Runs(#[from] navthinker_runs::RunsError),
+    Runs(#[from] navthinker_runfiles::RunsError),
     /// A collective operation across ranks failed.
     #[error("collective operation: {0}")]
     Collective(#[from] navthinker_collective::CollectiveError),

@@ -17,7 +17,7 @@ use burn::tensor::{Bytes, Device};
 use navthinker_collective::Collective;
 use navthinker_model::grads::param_hash;
 use navthinker_model::{NetworksConfig, PatchEncoder};
-use navthinker_runs::{Checkpoint, ResumeRecord, config_hash};
+use navthinker_runfiles::{Checkpoint, ResumeRecord, config_hash};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 

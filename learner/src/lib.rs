@@ -5,7 +5,7 @@
 //! social reward, and [`Learner`], one rank's state.
 //!
 //! Dependencies: the networks (`model`), the [`Collective`] trait
-//! (`collective`) every gradient goes through, and the run files (`runs`)
+//! (`collective`) every gradient goes through, and the run files (`runfiles`)
 //! for checkpoints. Never the simulator, never a socket: the `train` crate
 //! feeds rollouts in, the drivers choose the collective.
 //!

@@ -12,7 +12,7 @@ use clap::Args;
 use navthinker_coordinator::{CoordinatorSpec, Job, resume_point};
 use navthinker_env::{AssetCache, Dataset};
 use navthinker_proto::pb;
-use navthinker_runs::{list_checkpoints, read_checkpoint, write_atomic};
+use navthinker_runfiles::{list_checkpoints, read_checkpoint, write_atomic};
 use navthinker_train::{AppConfig, load_splits};
 use serde_json::json;
 

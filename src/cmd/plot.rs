@@ -129,7 +129,7 @@ mod tests {
     fn redone_updates_replace_the_abandoned_ones() {
         let dir = std::env::temp_dir().join(format!("navthinker-plot-{}", std::process::id()));
         std::fs::create_dir_all(&dir).expect("dir");
-        let mut w = navthinker_runs::MetricsWriter::create(&dir.join("metrics.mcap"), None).expect("metrics");
+        let mut w = navthinker_runfiles::MetricsWriter::create(&dir.join("metrics.mcap"), None).expect("metrics");
         // Updates 1–3, then a rollback to 2: update 3 redone on timeline 1, then 4.
         for (u, t, y) in [(1u64, 0u64, 1.0), (2, 0, 2.0), (3, 0, 30.0), (3, 1, 3.0), (4, 1, 4.0)] {
             w.json("/train/stats", &serde_json::json!({"update": u, "env_step": u * 10, "cluster/timeline": t, "charts/recent_sr": y})).expect("write");

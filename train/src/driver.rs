@@ -8,7 +8,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use navthinker_collective::Local;
 use navthinker_env::{AssetCache, EpisodeRecord, Summary};
-use navthinker_runs::{MetricsWriter, list_checkpoints, newest_checkpoint, write_atomic};
+use navthinker_runfiles::{MetricsWriter, list_checkpoints, newest_checkpoint, write_atomic};
 
 use crate::collector::Control;
 use crate::config::AppConfig;
@@ -61,7 +61,7 @@ pub fn train(spec: &RunSpec, stop: &AtomicBool, on_progress: &mut dyn FnMut(&Pro
     let tc = &cfg.train;
     let dir = &spec.run_dir;
     let ck_dir = dir.join("checkpoints");
-    std::fs::create_dir_all(&ck_dir).map_err(|e| navthinker_runs::RunsError::io(&ck_dir, e))?;
+    std::fs::create_dir_all(&ck_dir).map_err(|e| navthinker_runfiles::RunsError::io(&ck_dir, e))?;
     let mut warnings = Vec::new();
     // Resume state first: it decides what the run directory's files become.
     let resumed = if spec.resume {
@@ -70,11 +70,11 @@ pub fn train(spec: &RunSpec, stop: &AtomicBool, on_progress: &mut dyn FnMut(&Pro
                 warnings.extend(w);
                 Some((p, ck))
             }
-            None => return Err(navthinker_runs::RunsError::file(&ck_dir, "no readable checkpoint to resume from").into()),
+            None => return Err(navthinker_runfiles::RunsError::file(&ck_dir, "no readable checkpoint to resume from").into()),
         }
     } else {
         if !list_checkpoints(&ck_dir)?.is_empty() {
-            return Err(navthinker_runs::RunsError::file(dir, "the run directory already has checkpoints: use --resume to continue it, or another --run-dir").into());
+            return Err(navthinker_runfiles::RunsError::file(dir, "the run directory already has checkpoints: use --resume to continue it, or another --run-dir").into());
         }
         None
     };

@@ -15,7 +15,7 @@ pub enum TrainError {
     Learner(#[from] navthinker_learner::LearnerError),
     /// A run-directory file could not be read or written.
     #[error(transparent)]
-    Runs(#[from] navthinker_runs::RunsError),
+    Runs(#[from] navthinker_runfiles::RunsError),
     /// A collective operation across ranks failed.
     #[error("collective operation: {0}")]
     Collective(#[from] navthinker_collective::CollectiveError),

@@ -11,7 +11,7 @@
 //!   the cluster's workers both call, through a [`Trainer`].
 //!
 //! It depends on the simulator (`env`), the algorithms (`learner`), the
-//! collective trait (`collective`) and the run files (`runs`); never on
+//! collective trait (`collective`) and the run files (`runfiles`); never on
 //! gRPC: a cluster worker hands it a ring as its collective.
 
 mod error;
@@ -42,8 +42,8 @@ pub use update::{UpdateError, Updated, update};
 /// The networks of a checkpoint and the configuration they were trained
 /// with (its stored `config`), ready to act.
 pub fn load_checkpoint_agent(path: &std::path::Path) -> Result<(navthinker_learner::ActingNets, AppConfig), TrainError> {
-    let ck = navthinker_runs::read_checkpoint(path)?;
-    let text = ck.resume.get("config").ok_or_else(|| navthinker_runs::RunsError::file(path, "the `resume` record has no config"))?;
+    let ck = navthinker_runfiles::read_checkpoint(path)?;
+    let text = ck.resume.get("config").ok_or_else(|| navthinker_runfiles::RunsError::file(path, "the `resume` record has no config"))?;
     let cfg = AppConfig::from_toml(text, &format!("{} (stored config)", path.display()))?;
     let (nets, _) = navthinker_learner::load_acting(&ck, path, &cfg.train.learner(), cfg.obs_shape())?;
     Ok((nets, cfg))

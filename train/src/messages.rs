@@ -4,7 +4,7 @@
 
 use navthinker_env::{EpisodeRecord, Summary};
 use navthinker_learner::Learner;
-use navthinker_runs::{EvalMessage, MetricsSink, raw_image};
+use navthinker_runfiles::{EvalMessage, MetricsSink, raw_image};
 use serde_json::{Value, json};
 
 use crate::TrainError;

@@ -10,7 +10,7 @@ use std::sync::Arc;
 use navthinker_collective::Collective;
 use navthinker_env::{AssetCache, Dataset, EpisodeRecord};
 use navthinker_learner::{ActionChoice, Learner};
-use navthinker_runs::{Checkpoint, MetricsSink, write_checkpoint};
+use navthinker_runfiles::{Checkpoint, MetricsSink, write_checkpoint};
 
 use crate::collector::{Collected, Collector, Control};
 use crate::config::AppConfig;

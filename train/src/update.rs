@@ -9,7 +9,7 @@
 
 use navthinker_collective::{Collective, CollectiveError};
 use navthinker_learner::{Learned, Learner, LearnerError};
-use navthinker_runs::TrainStats;
+use navthinker_runfiles::TrainStats;
 
 use crate::TrainError;
 use crate::collector::{Collected, Collector, Control};

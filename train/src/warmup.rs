@@ -11,7 +11,7 @@ use navthinker_collective::Collective;
 use navthinker_env::baselines::{Agent, Baseline};
 use navthinker_env::{Action, VecEnv};
 use navthinker_learner::{Learner, StepRows};
-use navthinker_runs::MetricsSink;
+use navthinker_runfiles::MetricsSink;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use serde_json::json;

@@ -7,7 +7,7 @@ use anyhow::Result;
 use navthinker_env::AssetCache;
 use navthinker_learner::{ActionChoice, load_acting};
 use navthinker_proto::{pb, request};
-use navthinker_runs::read_checkpoint;
+use navthinker_runfiles::read_checkpoint;
 use navthinker_train::{load_dataset, run_episodes_at};
 
 use crate::{Next, Work, WorkerOutcome};

@@ -12,7 +12,7 @@ use anyhow::{Context, Result, anyhow};
 use navthinker_collective::{Ring, RingAbort, RingOptions, RingPlace};
 use navthinker_env::Dataset;
 use navthinker_proto::pb;
-use navthinker_runs::{checkpoint_bytes, newest_checkpoint, parse_checkpoint, read_checkpoint};
+use navthinker_runfiles::{checkpoint_bytes, newest_checkpoint, parse_checkpoint, read_checkpoint};
 
 use crate::Work;
 

@@ -1,7 +1,7 @@
 //! A rank's [`TrainStats`] as the protocol carries them.
 
 use navthinker_proto::pb;
-use navthinker_runs::TrainStats;
+use navthinker_runfiles::TrainStats;
 
 /// The wire form of a rank's stats (the cluster fields are the coordinator's to set).
 pub(crate) fn to_pb(s: &TrainStats) -> pb::TrainStats {

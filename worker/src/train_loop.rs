@@ -11,7 +11,7 @@ use anyhow::{Result, bail};
 use navthinker_collective::Ring;
 use navthinker_env::{AssetCache, Dataset};
 use navthinker_proto::{pb, request};
-use navthinker_runs::{BufferedSink, TrainStats};
+use navthinker_runfiles::{BufferedSink, TrainStats};
 use navthinker_train::{Collected, Control, StragglerPolicy, Trainer, UpdateError, load_splits};
 use serde_json::json;
 

@@ -1,0 +1,29 @@
+//! A NavThinker run directory and the files in it, with no ML dependency
+//! (the coordinator writes them without compiling burn):
+//!
+//! * `metrics.mcap`: JSON messages with JSON schemas on fixed channels, plus
+//!   `foxglove.RawImage` frames in Foxglove's JSON encoding ([`MetricsWriter`]);
+//!   the typed messages of its channels ([`TrainStats`], [`EvalMessage`]);
+//! * `checkpoints/ckpt-<update>.mcap`: named records as attachments and a
+//!   `resume` metadata record ([`Checkpoint`], [`ResumeRecord`]);
+//! * one atomic write (temp file, fsync, rename, directory fsync) for every
+//!   file of a run ([`write_atomic`]).
+//!
+//! Attachments carry CRCs, which reading checks, so a damaged checkpoint is
+//! skipped, never loaded.
+
+mod atomic;
+mod checkpoint;
+mod error;
+mod hash;
+mod image;
+mod metrics;
+mod stats;
+
+pub use atomic::write_atomic;
+pub use checkpoint::{Checkpoint, ResumeRecord, checkpoint_bytes, checkpoint_path, list_checkpoints, newest_checkpoint, parse_checkpoint, read_checkpoint, write_checkpoint};
+pub use error::RunsError;
+pub use hash::{config_hash, fnv1a};
+pub use image::raw_image;
+pub use metrics::{BufferedSink, CHANNELS, MetricsSink, MetricsWriter, now_ns};
+pub use stats::{EvalMessage, Merge, TrainStats};
