@@ -117,6 +117,9 @@ pub fn train_local(files: &[PathBuf], run_dir: Option<&Path>, updates: Option<u6
     if n == 0 {
         bail!("--workers must be >= 1");
     }
+    if slowdown.is_some() && !navthinker_worker::FAULTS {
+        bail!("--slow-worker is a fault-test knob: build with `--features faults` (the test build has it)");
+    }
     let mut args = vec!["--workers".to_string(), n.to_string()];
     if let Some(d) = run_dir {
         args.extend(["--run-dir".to_string(), d.display().to_string()]);

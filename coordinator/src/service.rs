@@ -55,6 +55,7 @@ impl Coordinator for Service {
             config_toml: spec.config_toml.clone(),
             run_dir: spec.run_dir.display().to_string(),
             heartbeat_interval_ms: spec.heartbeat_interval.as_millis() as u32,
+            heartbeat_timeout_ms: spec.heartbeat_timeout.as_millis() as u32,
             job: spec.job.kind() as i32,
             protocol_version: PROTOCOL_VERSION,
         }))
@@ -130,13 +131,7 @@ impl Coordinator for Service {
             w.state_update = r.update as i64;
             w.last_seen = Instant::now();
         }
-        let stats = match &r.stats {
-            None => None,
-            Some(p) => match crate::stats::from_pb(p, r.rank) {
-                Ok(s) => Some(s),
-                Err(e) => return Err(error(ErrorKind::Invalid, Code::InvalidArgument, format!("stats of update {}: {e}", r.update))),
-            },
-        };
+        let stats = r.stats.as_ref().map(|p| crate::stats::from_pb(p, r.rank));
         let Some(stats) = stats else {
             // Not an update: warm-up messages, or the final checkpoint of a stopped job.
             for m in &r.messages {
@@ -158,9 +153,20 @@ impl Coordinator for Service {
                     st.timeline += 1;
                     let msg = serde_json::json!({"generation": r.generation, "world": st.members.len(), "update": r.update, "rolled_back_from": st.update, "timeline": st.timeline});
                     self.0.log(&mut st, "/cluster/generations", &msg);
+                    // SPS counts again from here (the env steps went back too).
+                    st.t_start = Some(Instant::now());
+                    st.steps_at_start = r.env_steps;
                 }
                 st.update = r.update;
                 st.env_steps = r.env_steps;
+                if let Job::Train { updates, .. } = self.0.spec.job
+                    && r.update >= updates
+                {
+                    // The members hold the last update, whose reports were lost (a coordinator
+                    // that stopped answering): nothing is left to merge.
+                    tracing::warn!("generation {}: the members are at update {} of {updates}: finishing", r.generation, r.update);
+                    self.0.finish(&mut st, "finished", false);
+                }
             }
             if st.phase == Phase::Stopping && r.rank == 0 {
                 st.final_report = true;

@@ -3,10 +3,11 @@
 use navthinker_proto::pb;
 use navthinker_runfiles::TrainStats;
 
-/// The stats of a report; `rank` is the report's. Non-finite values
-/// (other than an absent explained variance) are refused by field name.
-pub(crate) fn from_pb(p: &pb::TrainStats, rank: u32) -> Result<TrainStats, String> {
-    let s = TrainStats {
+/// The stats of a report; `rank` is the report's. Non-finite values are
+/// kept (`metrics.mcap` writes them as `null`): a diverging loss is exactly
+/// what a run must go on reporting.
+pub(crate) fn from_pb(p: &pb::TrainStats, rank: u32) -> TrainStats {
+    TrainStats {
         update: p.update,
         env_step: p.env_step,
         policy: p.policy,
@@ -41,13 +42,7 @@ pub(crate) fn from_pb(p: &pb::TrainStats, rank: u32) -> Result<TrainStats, Strin
         wm_grad_norm: p.wm_grad_norm,
         rank: Some(rank),
         ..Default::default()
-    };
-    let v = serde_json::to_value(&s).map_err(|e| e.to_string())?;
-    let bad: Vec<&String> = v.as_object().into_iter().flatten().filter(|(k, x)| x.is_null() && k.as_str() != "losses/explained_variance" && k.as_str() != "charts/sps").map(|(k, _)| k).collect();
-    if !bad.is_empty() {
-        return Err(format!("non-finite values in {bad:?}"));
     }
-    Ok(s)
 }
 
 #[cfg(test)]
@@ -55,11 +50,11 @@ mod tests {
     use super::*;
 
     #[test]
-    fn every_field_arrives_and_non_finite_values_are_named() {
+    fn every_field_arrives_and_non_finite_values_are_kept() {
         let p = pb::TrainStats { update: 3, env_step: 48, policy: 0.5, episodes: 2.0, collect_s: 1.5, wm_latent: Some(0.25), preempted: Some(1.0), ..Default::default() };
-        let s = from_pb(&p, 1).expect("finite");
+        let s = from_pb(&p, 1);
         assert_eq!((s.update, s.env_step, s.policy, s.episodes, s.collect_s, s.wm_latent, s.preempted, s.rank), (3, 48, 0.5, 2.0, 1.5, Some(0.25), Some(1.0), Some(1)));
-        let e = from_pb(&pb::TrainStats { value: f64::INFINITY, ..p }, 0).expect_err("infinite value loss");
-        assert!(e.contains("losses/value"), "{e}");
+        let s = from_pb(&pb::TrainStats { value: f64::INFINITY, ..p }, 0);
+        assert_eq!(serde_json::to_value(&s).expect("json")["losses/value"], serde_json::Value::Null, "written as null, the report still merged");
     }
 }

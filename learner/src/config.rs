@@ -95,6 +95,12 @@ pub struct PpoConfig {
     pub normalize_advantage: bool,
     /// Decay the learning rate linearly to 0 over `updates`.
     pub linear_lr_decay: bool,
+    /// Read only from configurations written before these moved to
+    /// `[train.cluster]` (the config loader moves them there); never written.
+    #[serde(skip_serializing)]
+    pub sync_frac: Option<f32>,
+    #[serde(skip_serializing)]
+    pub min_fraction: Option<f32>,
 }
 
 impl Default for PpoConfig {
@@ -114,6 +120,8 @@ impl Default for PpoConfig {
             minibatches: 2,
             normalize_advantage: false,
             linear_lr_decay: false,
+            sync_frac: None,
+            min_fraction: None,
         }
     }
 }

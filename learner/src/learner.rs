@@ -125,10 +125,10 @@ fn rng_of(ck: &Checkpoint, rec: &ResumeRecord, path: &Path) -> Result<ChaCha8Rng
     for (i, b) in s.iter_mut().enumerate() {
         *b = seed.get(i * 2..i * 2 + 2).and_then(|h| u8::from_str_radix(h, 16).ok()).ok_or_else(|| LearnerError::file(path, "`resume` record: bad `rng_seed`"))?;
     }
-    let num = |k: &str| -> Result<u128, LearnerError> { get(k)?.parse().map_err(|_| LearnerError::file(path, format!("`resume` record: bad `{k}`"))) };
+    let bad = |k: &str| LearnerError::file(path, format!("`resume` record: bad `{k}`"));
     let mut rng = ChaCha8Rng::from_seed(s);
-    rng.set_stream(num("rng_stream")? as u64);
-    rng.set_word_pos(num("rng_word_pos")?);
+    rng.set_stream(get("rng_stream")?.parse::<u64>().map_err(|_| bad("rng_stream"))?);
+    rng.set_word_pos(get("rng_word_pos")?.parse::<u128>().map_err(|_| bad("rng_word_pos"))?);
     Ok(rng)
 }
 
@@ -208,11 +208,6 @@ impl Learner {
     pub fn rollout_storage(&self) -> RolloutStorage {
         let s = self.shape;
         RolloutStorage::new(self.cfg.ppo.num_steps, self.rows, s.side, self.lookahead_dim(), s.humans, s.horizon, self.net.policy.hidden)
-    }
-
-    /// The inference (non-autodiff) device.
-    pub fn inner_device(&self) -> &Device {
-        &self.inner
     }
 
     /// Whether the warm-up (encoder pre-training, first world-model updates) is still to run.
@@ -384,6 +379,15 @@ impl Learner {
         Some((ev, self.holdout.is_some(), wb.target_depth[..px].to_vec(), predicted))
     }
 
+    /// Move the sampling stream to rank `offset`'s (a rank whose state
+    /// the others copied keeps its draws but takes its new rank's stream,
+    /// so no two ranks of a generation share one).
+    pub fn set_stream_offset(&mut self, offset: u64) {
+        let base = self.rng.get_stream().wrapping_sub(self.stream_offset);
+        self.rng.set_stream(base.wrapping_add(offset));
+        self.stream_offset = offset;
+    }
+
     /// The whole learner state as a checkpoint (what [`Learner::restore`] reads);
     /// `config_toml` is the run's resolved configuration, stored with it.
     pub fn snapshot(&self, config_toml: &str) -> Result<Checkpoint, LearnerError> {
@@ -403,7 +407,7 @@ impl Learner {
         let rec = ResumeRecord {
             update: self.update,
             env_steps: self.env_steps,
-            wm_updates: self.world.as_ref().map(|w| w.updates).unwrap_or(0),
+            wm_updates: Some(self.world.as_ref().map(|w| w.updates).unwrap_or(0)),
             method: self.cfg.method.name().to_string(),
             rng: serde_json::to_string(&rng).map_err(|e| LearnerError::config("rng", e.to_string()))?,
             config: config_toml.to_string(),
@@ -429,7 +433,8 @@ impl Learner {
         if let Some(w) = self.world.as_mut() {
             let wm = w.model().clone().try_load_record(module_record(ck, "world-model.bpk", p)?).map_err(|e| LearnerError::file(p, format!("world-model.bpk: {e}")))?;
             let optim = AdamConfig::new().with_epsilon(1e-8).init().load_record(optim_record(ck, "world-model-optim.bpk", p)?);
-            w.restore(wm, optim, rec.wm_updates);
+            let wm_updates = rec.wm_updates.ok_or_else(|| LearnerError::file(p, "`resume` record: missing `wm_updates`"))?;
+            w.restore(wm, optim, wm_updates);
             if ck.records.contains_key("encoder.bpk") {
                 let enc = self.net.encoder.init(&self.inner).try_load_record(module_record(ck, "encoder.bpk", p)?).map_err(|e| LearnerError::file(p, format!("encoder.bpk: {e}")))?;
                 self.encoder = Some(enc);

@@ -230,3 +230,34 @@ fn parity_two_in_memory_ranks_take_the_one_rank_step() {
         eprintln!("{method}: {moved} of {} weights moved, by at most {step:.2e}; two ranks vs one: {worst:.2e}", single.len());
     }
 }
+
+/// A rank whose state the others copied takes its new rank's sampling
+/// stream; a restored state takes the restoring rank's. No two ranks of a
+/// generation draw the same actions, minibatches or replay windows.
+#[test]
+fn every_rank_samples_from_its_own_stream() {
+    use navthinker_learner::{Learner, LearnerConfig, ObsShape};
+    let cfg = LearnerConfig {
+        method: Method::Ppo,
+        seed: 3,
+        backend: "flex".into(),
+        updates: 10,
+        ppo: PpoConfig::default(),
+        model: small_model(),
+        encoder: Default::default(),
+        world_model: Default::default(),
+        traj_reward: Default::default(),
+        falcon: Default::default(),
+    };
+    let shape = ObsShape { side: 32, humans: 3, horizon: 5 };
+    let stream = |offset: u64| Learner::new(&cfg, shape, 2, offset).unwrap().rng.get_stream();
+    assert_ne!(stream(1), stream(2));
+    let mut moved = Learner::new(&cfg, shape, 2, 1).unwrap();
+    moved.set_stream_offset(2);
+    assert_eq!(moved.rng.get_stream(), stream(2), "old rank 1, now rank 2");
+    let ck = moved.snapshot("[train]").unwrap();
+    let mut other = Learner::new(&cfg, shape, 2, 5).unwrap();
+    other.restore(&ck, std::path::Path::new("rank 2's state"), 0).unwrap();
+    assert_eq!(other.rng.get_stream(), stream(0), "restored as rank 0");
+    assert_eq!(other.rng.get_word_pos(), moved.rng.get_word_pos(), "the same position in the stream");
+}

@@ -113,8 +113,8 @@ pub struct ResumeRecord {
     pub update: u64,
     /// Robot-steps learned from, over all workers.
     pub env_steps: u64,
-    /// World-model optimizer steps taken.
-    pub wm_updates: u64,
+    /// World-model optimizer steps taken (`None` when the record has none).
+    pub wm_updates: Option<u64>,
     /// The method's name (`ppo`, `falcon`, …).
     pub method: String,
     /// The sampling RNG's state (serde JSON of the RNG type; the trainer reads it back).
@@ -132,7 +132,7 @@ impl ResumeRecord {
         BTreeMap::from([
             ("update".to_string(), self.update.to_string()),
             ("env_steps".to_string(), self.env_steps.to_string()),
-            ("wm_updates".to_string(), self.wm_updates.to_string()),
+            ("wm_updates".to_string(), self.wm_updates.unwrap_or(0).to_string()),
             ("method".to_string(), self.method.clone()),
             ("rng".to_string(), self.rng.clone()),
             ("config".to_string(), self.config.clone()),
@@ -153,7 +153,7 @@ impl ResumeRecord {
         Ok(ResumeRecord {
             update: num("update")?,
             env_steps: num("env_steps")?,
-            wm_updates: m.get("wm_updates").map_or(Ok(0), |_| num("wm_updates"))?,
+            wm_updates: m.get("wm_updates").map(|_| num("wm_updates")).transpose()?,
             method: text("method"),
             rng: text("rng"),
             config: text("config"),

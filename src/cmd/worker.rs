@@ -63,7 +63,7 @@ pub fn worker(a: WorkerArgs) -> Result<()> {
         } },
     };
     if !navthinker_worker::FAULTS && (opts.faults.slowdown > 1.0 || opts.faults.die_at.is_some()) {
-        bail!("--slowdown and --die-at are fault-test knobs: this binary was built without the worker's `faults` feature");
+        bail!("--slowdown and --die-at are fault-test knobs: build with `--features faults` (the test build has it)");
     }
     // The first SIGINT/SIGTERM/SIGUSR1 asks the coordinator to stop the job (it checkpoints;
     // USR1 also asks for a requeue); a second one exits at once.

@@ -58,7 +58,15 @@ impl AppConfig {
                 .with_list_parse_key("episodes.humans"),
         );
         let bad = |message: String| TrainError::Config { origin: origin.to_string(), message };
-        let cfg: AppConfig = b.build().map_err(|e| bad(e.to_string()))?.try_deserialize().map_err(|e| bad(e.to_string()))?;
+        let mut cfg: AppConfig = b.build().map_err(|e| bad(e.to_string()))?.try_deserialize().map_err(|e| bad(e.to_string()))?;
+        // Configurations (and checkpoints) written before the preemption rule moved to [train.cluster].
+        let ppo = &mut cfg.train.ppo;
+        if let Some(v) = ppo.sync_frac.take() {
+            cfg.train.cluster.sync_frac = v;
+        }
+        if let Some(v) = ppo.min_fraction.take() {
+            cfg.train.cluster.min_fraction = v;
+        }
         cfg.validate().map_err(|e| bad(e.to_string()))?;
         Ok(cfg)
     }
@@ -314,6 +322,17 @@ mod tests {
         cfg.train.method = Method::Falcon;
         cfg.train.ppo.num_steps = 17;
         let text = cfg.to_toml().unwrap();
+        assert_eq!(AppConfig::from_toml(&text, "test").unwrap(), cfg);
+    }
+
+    #[test]
+    fn the_preemption_rule_of_older_configs_moves_to_the_cluster_section() {
+        let cfg = AppConfig::from_toml("[train.ppo]\nsync_frac = 0.8\nmin_fraction = 0.5\n", "an older config.toml").unwrap();
+        assert_eq!((cfg.train.cluster.sync_frac, cfg.train.cluster.min_fraction), (0.8, 0.5));
+        assert_eq!((cfg.train.ppo.sync_frac, cfg.train.ppo.min_fraction), (None, None));
+        let text = cfg.to_toml().unwrap();
+        let t: toml::Table = text.parse().unwrap();
+        assert!(t["train"]["ppo"].get("sync_frac").is_none() && t["train"]["cluster"]["sync_frac"].as_float() == Some(0.8), "written under [train.cluster] only:\n{text}");
         assert_eq!(AppConfig::from_toml(&text, "test").unwrap(), cfg);
     }
 

@@ -44,7 +44,10 @@ impl Trainer {
             return Err(TrainError::field("train.episodes.train", "no training episodes in this shard"));
         }
         let tc = &cfg.train;
-        let robots = train_data.episodes[0].robots.len().max(1);
+        let robots = train_data.episodes[0].robots.len();
+        if robots == 0 {
+            return Err(TrainError::field("train.episodes.train", format!("episode {} has no robots", train_data.episodes[0].episode_id)));
+        }
         let learner = Learner::new(&tc.learner(), cfg.obs_shape(), tc.num_envs * robots, rank)?;
         let collector = Collector::new(&learner, assets.clone(), train_data, tc.num_envs, tc.seed, rank)?;
         Ok(Trainer { learner, collector, schedule: Schedule::of(tc), cfg, config_toml, run_dir: run_dir.to_path_buf(), assets, val })

@@ -66,7 +66,9 @@ impl Work<'_> {
                 let t0 = Instant::now();
                 let data = if rank as usize == best { Some(checkpoint_bytes(&t.snapshot()?)?) } else { None };
                 let bytes = ring.broadcast(best, data)?;
-                if rank as usize != best {
+                if rank as usize == best {
+                    t.learner.set_stream_offset(rank);
+                } else {
                     let what = format!("rank {best}'s state");
                     let ck = parse_checkpoint(&bytes, Path::new(&what))?;
                     t.restore(&ck, Path::new(&what), rank)?;

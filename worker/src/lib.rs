@@ -123,7 +123,6 @@ pub fn run(opts: WorkerOptions, signals: Arc<AtomicBool>, usr1: Arc<AtomicBool>)
     let run_dir = PathBuf::from(&reply.run_dir);
     let cfg = AppConfig::from_toml(&reply.config_toml, "the coordinator's configuration").context("the job's configuration")?;
     shared.reconnect_ms.store((cfg.train.cluster.reconnect_s * 1000.0) as u64, Ordering::SeqCst);
-    shared.heartbeat_timeout_ms.store((cfg.train.cluster.heartbeat_timeout_s * 1000.0) as u64, Ordering::SeqCst);
     let mut w = Work { shared: shared.clone(), opts: opts.clone(), cfg: Arc::new(cfg), config_toml: reply.config_toml.as_str().into(), run_dir, listener, rt: &rt, client: &mut client, trainer: None, usable: false, stop_sent: false };
     let out = if reply.job() == JobKind::Eval { w.eval_loop() } else { w.train_loop() };
     shared.stopping.store(true, Ordering::SeqCst);

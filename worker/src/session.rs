@@ -44,8 +44,9 @@ pub(crate) struct Shared {
     /// How long to keep trying to reach a lost coordinator, in milliseconds
     /// (the options' value until the job's `train.cluster.reconnect_s` is known).
     pub(crate) reconnect_ms: AtomicU64,
-    /// The job's heartbeat timeout in milliseconds: the deadline of every
-    /// call, and how long the coordinator may leave heartbeats unanswered.
+    /// The job's heartbeat timeout in milliseconds (from the registration
+    /// reply; the default before the first): the deadline of every call, and
+    /// how long the coordinator may leave heartbeats unanswered.
     pub(crate) heartbeat_timeout_ms: AtomicU64,
 }
 
@@ -134,6 +135,9 @@ async fn run_session(shared: &Arc<Shared>, opts: &WorkerOptions, ring_port: u16)
     shared.worker_id.store(id, Ordering::SeqCst);
     let session = shared.session.fetch_add(1, Ordering::SeqCst) + 1;
     let hb = Duration::from_millis(u64::from(reply.heartbeat_interval_ms.max(50)));
+    if reply.heartbeat_timeout_ms > 0 {
+        shared.heartbeat_timeout_ms.store(u64::from(reply.heartbeat_timeout_ms), Ordering::SeqCst);
+    }
     {
         let mut ib = shared.inbox();
         ib.reply = Some(reply);
