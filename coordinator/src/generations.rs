@@ -58,6 +58,7 @@ impl Shared {
                     .collect()
             }
         };
+        st.eval_assigned = members.iter().zip(&eval_shares).map(|(&id, t)| (id, t.iter().flat_map(|t| t.indices.iter().copied()).collect())).collect();
         let gen_msg = json!({
             "generation": st.generation,
             "update": st.update,

@@ -136,6 +136,7 @@ pub async fn serve(spec: CoordinatorSpec, listener: tokio::net::TcpListener, sto
             generation: 0,
             members: Vec::new(),
             num_done: HashMap::new(),
+            eval_assigned: BTreeMap::new(),
             reports: BTreeMap::new(),
             update,
             env_steps,
@@ -283,6 +284,84 @@ mod tests {
         let s2 = stop.clone();
         rt.spawn(async move { serve(spec, listener, s2, Arc::new(std::sync::atomic::AtomicBool::new(false))).await });
         (addr, stop)
+    }
+
+    /// A report of `update` from `worker` as `rank` of `generation`, with stats and `topics`.
+    fn report(worker: u64, generation: u64, rank: u32, update: u64, stats: bool, topics: &[&str]) -> pb::UpdateReport {
+        pb::UpdateReport {
+            worker_id: worker,
+            generation,
+            rank,
+            update,
+            stats: stats.then(|| pb::TrainStats { update, env_step: 16 * update, policy: 0.5, ..Default::default() }),
+            messages: topics.iter().map(|t| pb::MetricsMessage { topic: t.to_string(), json: format!(r#"{{"update": {update}, "env_step": 0, "sr": 1.0, "robots": []}}"#) }).collect(),
+            env_steps: 16 * update,
+            ..Default::default()
+        }
+    }
+
+    /// Nothing is merged that the coordinator did not ask for: reports from a
+    /// registered worker that is not a member, for another rank, for an
+    /// invented generation or a far update; topics workers do not write;
+    /// rollout counts from outside the membership. The member's own report merges.
+    #[test]
+    fn only_the_membership_reports() {
+        let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().expect("runtime");
+        let dir = std::env::temp_dir().join(format!("navthinker-coordinator-trust-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let listener = rt.block_on(tokio::net::TcpListener::bind("127.0.0.1:0")).expect("bind");
+        let addr = listener.local_addr().expect("addr").to_string();
+        let spec = CoordinatorSpec {
+            config_toml: String::new(),
+            run_dir: dir.clone(),
+            job: Job::Train { updates: 1, val_episodes: 0 },
+            expected_workers: 1,
+            heartbeat_timeout: Duration::from_secs(30),
+            heartbeat_interval: Duration::from_secs(1),
+            scenes: vec![("hm3d-like/train/0".into(), 1)],
+            token: None,
+            resume: None,
+            idle_timeout: Duration::from_secs(60),
+        };
+        let job = rt.spawn(async move { serve(spec, listener, Arc::new(Notify::new()), Arc::new(std::sync::atomic::AtomicBool::new(false))).await });
+        rt.block_on(async {
+            let mut c = navthinker_proto::connect(&addr, None).await.expect("connect");
+            let member = c.register(register(PROTOCOL_VERSION)).await.expect("register").into_inner().worker_id;
+            let mut events = c.events(pb::EventsRequest { worker_id: member }).await.expect("events").into_inner();
+            let Some(pb::event::Kind::Assignment(a)) = events.message().await.expect("event").and_then(|e| e.kind) else { panic!("no assignment") };
+            assert_eq!((a.generation, a.rank, a.world), (1, 0, 1));
+            let outsider = c.register(register(PROTOCOL_VERSION)).await.expect("register").into_inner().worker_id;
+            for (what, r, code) in [
+                ("an outsider", report(outsider, 1, 0, 1, true, &[]), tonic::Code::PermissionDenied),
+                ("another rank", report(member, 1, 1, 1, true, &[]), tonic::Code::PermissionDenied),
+                ("an invented generation", report(member, 7, 0, 1, true, &[]), tonic::Code::PermissionDenied),
+                ("a far update", report(member, 1, 0, 1_000_000_000_000, true, &[]), tonic::Code::InvalidArgument),
+                ("an outsider's messages", report(outsider, 1, 0, 0, false, &["/train/episodes"]), tonic::Code::PermissionDenied),
+            ] {
+                let e = c.report_update(r).await.expect_err(what);
+                assert_eq!(e.code(), code, "{what}: {}", e.message());
+                assert!(navthinker_proto::error_kind(&e).is_some(), "{what}: a typed refusal");
+            }
+            let e = c.rollout_done(pb::RolloutDoneRequest { worker_id: outsider, generation: 1, update: 1, steps: 8, preempted: false }).await.expect_err("outsider's count");
+            assert_eq!(navthinker_proto::error_kind(&e), Some(navthinker_proto::ErrorKind::NotMember));
+            // The member's report merges; its message on /eval/val (the coordinator's own topic) does not.
+            c.report_update(report(member, 1, 0, 1, true, &["/train/episodes", "/eval/val"])).await.expect("the member's report");
+            drop(events);
+        });
+        let out = rt.block_on(job).expect("join").expect("serve");
+        assert_eq!((out.updates, out.env_steps), (1, 16));
+        let bytes = std::fs::read(dir.join("metrics.mcap")).expect("metrics");
+        let mut topics: BTreeMap<String, Vec<serde_json::Value>> = BTreeMap::new();
+        for m in mcap::MessageStream::new(&bytes).expect("mcap") {
+            let m = m.expect("message");
+            topics.entry(m.channel.topic.clone()).or_default().push(serde_json::from_slice(&m.data).expect("json"));
+        }
+        let stats = &topics["/train/stats"];
+        assert_eq!(stats.len(), 1, "{stats:?}");
+        assert_eq!((stats[0]["update"].as_u64(), stats[0]["losses/policy"].as_f64(), stats[0]["cluster/world"].as_u64()), (Some(1), Some(0.5), Some(1)));
+        assert_eq!(topics.get("/train/episodes").map(Vec::len), Some(1));
+        assert!(!topics.contains_key("/eval/val"), "a worker cannot write /eval/val");
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     fn register(version: u32) -> pb::RegisterRequest {

@@ -16,7 +16,7 @@ use tokio_stream::Stream;
 use tonic::{Code, Request, Response, Status};
 
 use crate::Job;
-use crate::state::{Pending, Phase, Shared, Worker, lock};
+use crate::state::{Pending, Phase, Shared, WORKER_TOPICS, Worker, lock};
 
 pub(crate) struct Service(pub(crate) Arc<Shared>);
 
@@ -113,9 +113,12 @@ impl Coordinator for Service {
         if r.generation != st.generation {
             return Ok(Response::new(pb::Ack {}));
         }
-        let c = st.num_done.entry((r.generation, r.update)).or_insert(0);
-        *c += 1;
-        let count = *c;
+        if !st.members.contains(&r.worker_id) {
+            return Err(not_member(r.worker_id, r.generation));
+        }
+        let done = st.num_done.entry((r.generation, r.update)).or_default();
+        done.insert(r.worker_id);
+        let count = done.len() as u32;
         st.num_done.retain(|&(g, u), _| g == r.generation && u + 2 > r.update);
         let members = st.members.clone();
         for id in members {
@@ -125,15 +128,31 @@ impl Coordinator for Service {
     }
 
     async fn report_update(&self, req: Request<pb::UpdateReport>) -> Result<Response<pb::Ack>, Status> {
-        let r = req.into_inner();
+        let mut r = req.into_inner();
         let mut st = lock(&self.0);
+        // Only what the coordinator asked for: a member's report, for its rank, of an
+        // update it can be at; messages only on the topics workers write.
+        let member = st.is_member(r.generation, r.rank, r.worker_id);
+        let pending_member = st.reports.get(&r.update).is_some_and(|p| p.generation == r.generation && p.expected.get(r.rank as usize) == Some(&r.worker_id));
+        if !member && !pending_member {
+            tracing::warn!("report of update {} from worker {} as rank {} of generation {}: not a member, dropped", r.update, r.worker_id, r.rank, r.generation);
+            return Err(not_member(r.worker_id, r.generation));
+        }
+        let before = r.messages.len();
+        r.messages.retain(|m| WORKER_TOPICS.contains(&m.topic.as_str()));
+        if r.messages.len() < before {
+            tracing::warn!("worker {}: {} messages on topics workers do not write, dropped", r.worker_id, before - r.messages.len());
+        }
         if let Some(w) = st.workers.get_mut(&r.worker_id) {
             w.state_update = r.update as i64;
             w.last_seen = Instant::now();
         }
         let stats = r.stats.as_ref().map(|p| crate::stats::from_pb(p, r.rank));
         let Some(stats) = stats else {
-            // Not an update: warm-up messages, or the final checkpoint of a stopped job.
+            if r.rank != 0 || !member {
+                return Err(error(ErrorKind::Invalid, Code::FailedPrecondition, "only rank 0 of the current generation reports outside an update"));
+            }
+            // Not an update: rank 0's state sync or warm-up messages, or the final checkpoint of a stopped job.
             for m in &r.messages {
                 if let Ok(v) = serde_json::from_str::<Value>(&m.json) {
                     self.0.log(&mut st, &m.topic, &v);
@@ -177,6 +196,15 @@ impl Coordinator for Service {
         if r.update <= st.update {
             tracing::warn!("late report of update {} from generation {} (now at update {}): dropped", r.update, r.generation, st.update);
             return Ok(Response::new(pb::Ack {}));
+        }
+        // Members are at most one update apart (the ring keeps them in step): the
+        // next update, or the one after while a slower member's report is in flight.
+        if r.update > st.update + 2 {
+            return Err(error(ErrorKind::Invalid, Code::InvalidArgument, format!("report of update {} while the job is at update {}", r.update, st.update)));
+        }
+        if !member && !st.reports.contains_key(&r.update) {
+            // A superseded generation's report opens no update of its own.
+            return Err(not_member(r.worker_id, r.generation));
         }
         let u = r.update;
         let members = if r.generation == st.generation { st.members.clone() } else { Vec::new() };
@@ -234,6 +262,9 @@ impl Coordinator for Service {
         let r = req.into_inner();
         let mut st = lock(&self.0);
         let Job::Eval { episodes, .. } = self.0.spec.job else { return Err(error(ErrorKind::Invalid, Code::FailedPrecondition, "not an eval job")) };
+        if r.generation != st.generation || !st.members.contains(&r.worker_id) {
+            return Err(not_member(r.worker_id, r.generation));
+        }
         if !r.error.is_empty() {
             tracing::error!("worker {} failed its evaluation share: {}", r.worker_id, r.error);
             st.failed = Some(r.error.clone());
@@ -246,8 +277,10 @@ impl Coordinator for Service {
                 self.0.finish(&mut st, "evaluation failed", false);
                 return Ok(Response::new(pb::Ack {}));
             }
-            if (e.index as usize) < episodes {
+            if (e.index as usize) < episodes && st.eval_assigned.get(&r.worker_id).is_some_and(|a| a.contains(&e.index)) {
                 st.eval_results.insert(e.index, e.json);
+            } else {
+                tracing::warn!("worker {} sent episode {}, which is not its share: dropped", r.worker_id, e.index);
             }
         }
         tracing::info!("{} of {episodes} episodes evaluated", st.eval_results.len());
@@ -283,3 +316,8 @@ impl Coordinator for Service {
     }
 }
 
+
+/// The refusal of a call from a worker that is not a member of the generation it names.
+fn not_member(worker: u64, generation: u64) -> Status {
+    error(ErrorKind::NotMember, Code::PermissionDenied, format!("worker {worker} is not a member of generation {generation}"))
+}

@@ -1,7 +1,7 @@
 //! The coordinator's state: the workers it knows, the current generation,
 //! the pending reports of each update, the metrics file, the job's phase.
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::sync::Mutex;
 use std::time::Instant;
 
@@ -39,7 +39,10 @@ pub(crate) struct State {
     pub(crate) next_id: u64,
     pub(crate) generation: u64,
     pub(crate) members: Vec<u64>,
-    pub(crate) num_done: HashMap<(u64, u64), u32>,
+    /// Members done collecting, per (generation, update): each counted once.
+    pub(crate) num_done: HashMap<(u64, u64), BTreeSet<u64>>,
+    /// Eval jobs: the episodes each member of the current generation was given.
+    pub(crate) eval_assigned: BTreeMap<u64, BTreeSet<u32>>,
     /// Reports of updates not merged yet.
     pub(crate) reports: BTreeMap<u64, Pending>,
     pub(crate) update: u64,
@@ -106,4 +109,15 @@ impl Shared {
         }
     }
 
+}
+
+/// Topics a worker may put in a report's messages (the coordinator writes
+/// `/train/stats` and `/eval/val` itself, from what it merged).
+pub(crate) const WORKER_TOPICS: [&str; 5] = ["/train/episodes", "/worldmodel/eval", "/cluster/generations", "/images/depth", "/images/predicted_depth"];
+
+impl State {
+    /// Whether `worker` holds `rank` in the current generation `generation`.
+    pub(crate) fn is_member(&self, generation: u64, rank: u32, worker: u64) -> bool {
+        generation == self.generation && self.members.get(rank as usize) == Some(&worker) && self.workers.get(&worker).is_some_and(|w| w.alive)
+    }
 }
