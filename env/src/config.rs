@@ -163,26 +163,27 @@ impl EnvConfig {
     pub fn validate(&self) -> Result<(), EnvError> {
         let r = &self.robot;
         check(r.radius > 0.0 && r.radius < 1.0, "env.robot.radius", format!("{} must be in (0, 1) m", r.radius))?;
-        check(r.height > 0.0, "env.robot.height", "must be > 0")?;
+        check(r.height > 0.0 && r.height <= 3.0, "env.robot.height", format!("{} must be in (0, 3] m", r.height))?;
         check(r.forward_step > 0.0 && r.forward_step <= 1.0, "env.robot.forward_step", format!("{} must be in (0, 1] m", r.forward_step))?;
         check(r.turn_degrees > 0.0 && r.turn_degrees <= 90.0, "env.robot.turn_degrees", format!("{} must be in (0, 90]", r.turn_degrees))?;
-        check(r.success_distance > 0.0, "env.robot.success_distance", "must be > 0")?;
-        check(r.max_steps > 0, "env.robot.max_steps", "must be > 0")?;
+        check(r.success_distance > 0.0 && r.success_distance <= 5.0, "env.robot.success_distance", format!("{} must be in (0, 5] m", r.success_distance))?;
+        check(r.max_steps > 0 && r.max_steps <= 100_000, "env.robot.max_steps", format!("{} must be in 1..=100000", r.max_steps))?;
         let h = &self.humans;
         check(h.radius > 0.0 && h.radius < 1.0, "env.humans.radius", format!("{} must be in (0, 1) m", h.radius))?;
-        check(h.speed_ratio > 0.0, "env.humans.speed_ratio", "must be > 0")?;
+        check(h.speed_ratio > 0.0 && h.speed_ratio <= 10.0, "env.humans.speed_ratio", format!("{} must be in (0, 10]", h.speed_ratio))?;
         check((0.0..1.0).contains(&h.robot_margin), "env.humans.robot_margin", "must be in [0, 1) m")?;
-        check(h.speed_scale[0] > 0.0 && h.speed_scale[0] <= h.speed_scale[1], "env.humans.speed_scale", "must be [lo, hi] with 0 < lo <= hi")?;
-        check(h.neighbor_dist > 0.0 && h.time_horizon > 0.0 && h.time_horizon_obst > 0.0, "env.humans.neighbor_dist", "ORCA distances and horizons must be > 0")?;
+        check(h.speed_scale[0] > 0.0 && h.speed_scale[0] <= h.speed_scale[1] && h.speed_scale[1] <= 10.0, "env.humans.speed_scale", "must be [lo, hi] with 0 < lo <= hi <= 10")?;
+        check(h.neighbor_dist > 0.0 && h.neighbor_dist <= 50.0, "env.humans.neighbor_dist", format!("{} must be in (0, 50] m", h.neighbor_dist))?;
+        check(h.time_horizon > 0.0 && h.time_horizon <= 60.0 && h.time_horizon_obst > 0.0 && h.time_horizon_obst <= 60.0, "env.humans.time_horizon", "ORCA horizons must be in (0, 60] s")?;
         check(h.max_count <= 64, "env.humans.max_count", "must be <= 64")?;
         check(h.future_steps >= 1 && h.future_steps <= 50, "env.humans.future_steps", "must be in 1..=50")?;
         let d = &self.depth;
         check((32..=256).contains(&d.resolution), "env.depth.resolution", format!("{} must be in 32..=256", d.resolution))?;
         check(d.hfov_degrees > 10.0 && d.hfov_degrees < 170.0, "env.depth.hfov_degrees", "must be in (10, 170)")?;
-        check(d.height > 0.0, "env.depth.height", "must be > 0")?;
-        check(d.max_depth > 0.0, "env.depth.max_depth", "must be > 0")?;
+        check(d.height > 0.0 && d.height <= 3.0, "env.depth.height", format!("{} must be in (0, 3] m", d.height))?;
+        check(d.max_depth > 0.0 && d.max_depth <= 100.0, "env.depth.max_depth", format!("{} must be in (0, 100] m", d.max_depth))?;
         check(self.grid_resolution >= 0.01 && self.grid_resolution <= 0.25, "env.grid_resolution", format!("{} must be in [0.01, 0.25] m", self.grid_resolution))?;
-        check(self.step_seconds > 0.0, "env.step_seconds", "must be > 0")?;
+        check(self.step_seconds > 0.0 && self.step_seconds <= 10.0, "env.step_seconds", format!("{} must be in (0, 10] s", self.step_seconds))?;
         Ok(())
     }
 

@@ -369,28 +369,34 @@ impl LearnerConfig {
         check((0.0..=1.0).contains(&p.gamma), "train.ppo.gamma", "must be in [0, 1]")?;
         check((0.0..=1.0).contains(&p.gae_lambda), "train.ppo.gae_lambda", "must be in [0, 1]")?;
         check(p.clip > 0.0 && p.clip < 1.0, "train.ppo.clip", "must be in (0, 1)")?;
-        check(p.value_coef >= 0.0 && p.entropy_coef >= 0.0, "train.ppo.value_coef", "loss coefficients must be >= 0")?;
+        check((0.0..=100.0).contains(&p.value_coef), "train.ppo.value_coef", "must be in [0, 100]")?;
+        check((0.0..=100.0).contains(&p.entropy_coef), "train.ppo.entropy_coef", "must be in [0, 100]")?;
         check(p.lr > 0.0 && p.lr < 1.0, "train.ppo.lr", "must be in (0, 1)")?;
-        check(p.eps > 0.0, "train.ppo.eps", "must be > 0")?;
-        check(p.max_grad_norm > 0.0, "train.ppo.max_grad_norm", "must be > 0")?;
-        check(p.epochs >= 1, "train.ppo.epochs", "must be >= 1")?;
+        check(p.eps > 0.0 && p.eps <= 1.0, "train.ppo.eps", "must be in (0, 1]")?;
+        check(p.max_grad_norm > 0.0 && p.max_grad_norm <= 1000.0, "train.ppo.max_grad_norm", "must be in (0, 1000]")?;
+        check(p.num_steps <= 100_000, "train.ppo.num_steps", "must be <= 100000")?;
+        check(p.epochs >= 1 && p.epochs <= 1000, "train.ppo.epochs", "must be in 1..=1000")?;
         check(p.minibatches >= 1 && p.minibatches <= num_envs, "train.ppo.minibatches", "must be in 1..=num_envs (minibatches are split by environment)")?;
         let e = &self.encoder;
         if e.file.is_empty() && self.method.uses_world_model() {
             check(e.frames >= e.batch && e.batch >= 1, "train.encoder.frames", "must be >= batch >= 1")?;
         }
-        check(e.lr > 0.0, "train.encoder.lr", "must be > 0")?;
+        check(e.lr > 0.0 && e.lr < 1.0, "train.encoder.lr", "must be in (0, 1)")?;
         check((0.0..=1.0).contains(&e.astar_noise), "train.encoder.astar_noise", "must be in [0, 1]")?;
         let w = &self.world_model;
         check(w.batch >= 1, "train.world_model.batch", "must be >= 1")?;
         check(w.replay_capacity >= 64, "train.world_model.replay_capacity", "must be >= 64")?;
-        check(w.lr > 0.0, "train.world_model.lr", "must be > 0")?;
-        check(w.max_grad_norm > 0.0, "train.world_model.max_grad_norm", "must be > 0")?;
+        check(w.lr > 0.0 && w.lr < 1.0, "train.world_model.lr", "must be in (0, 1)")?;
+        check(w.max_grad_norm > 0.0 && w.max_grad_norm <= 1000.0, "train.world_model.max_grad_norm", "must be in (0, 1000]")?;
+        for (f, v) in [("depth_weight", w.depth_weight), ("traj_weight", w.traj_weight), ("presence_weight", w.presence_weight), ("reward_weight", w.reward_weight)] {
+            check((0.0..=1000.0).contains(&v), &format!("train.world_model.{f}"), "must be in [0, 1000]")?;
+        }
         check((0.0..0.9).contains(&w.holdout_fraction), "train.world_model.holdout_fraction", "must be in [0, 0.9)")?;
         check(w.eval_windows >= 1, "train.world_model.eval_windows", "must be >= 1")?;
-        check(self.traj_reward.c_soc >= 0.0 && self.traj_reward.margin >= 0.0, "train.traj_reward", "c_soc and margin must be >= 0")?;
+        check((0.0..=100.0).contains(&self.traj_reward.c_soc), "train.traj_reward.c_soc", "must be in [0, 100]")?;
+        check((0.0..=10.0).contains(&self.traj_reward.margin), "train.traj_reward.margin", "must be in [0, 10] m")?;
         check((0.0..=1.0).contains(&self.traj_reward.presence_threshold), "train.traj_reward.presence_threshold", "must be in [0, 1]")?;
-        check(self.falcon.aux_coef >= 0.0, "train.falcon.aux_coef", "must be >= 0")?;
+        check((0.0..=100.0).contains(&self.falcon.aux_coef), "train.falcon.aux_coef", "must be in [0, 100]")?;
         Ok(())
     }
 }

@@ -271,19 +271,21 @@ impl TrainConfig {
     /// Range checks; each error names the field.
     pub fn validate(&self) -> Result<(), TrainError> {
         let check = |ok: bool, f: &str, m: &str| if ok { Ok(()) } else { Err(TrainError::field(f, m)) };
-        check(self.num_envs >= 1, "train.num_envs", "must be >= 1")?;
+        check(self.num_envs >= 1 && self.num_envs <= 1024, "train.num_envs", "must be in 1..=1024")?;
         self.learner().validate(self.num_envs)?;
         check(self.checkpoint.every >= 1, "train.checkpoint.every", "must be >= 1")?;
         check(self.checkpoint.keep >= 1, "train.checkpoint.keep", "must be >= 1")?;
         let c = &self.cluster;
         check(c.workers >= 1, "train.cluster.workers", "must be >= 1")?;
-        check(c.heartbeat_timeout_s > 0.0, "train.cluster.heartbeat_timeout_s", "must be > 0")?;
+        check(c.heartbeat_timeout_s > 0.0 && c.heartbeat_timeout_s <= 3600.0, "train.cluster.heartbeat_timeout_s", "must be in (0, 3600] s")?;
         check(c.heartbeat_interval_ms >= 10, "train.cluster.heartbeat_interval_ms", "must be >= 10")?;
         check(f64::from(c.heartbeat_interval_ms) / 1000.0 < f64::from(c.heartbeat_timeout_s), "train.cluster.heartbeat_interval_ms", "must be shorter than heartbeat_timeout_s")?;
-        check(c.ring_timeout_s > 0.0 && c.connect_timeout_s > 0.0 && c.reconnect_s > 0.0, "train.cluster", "timeouts must be > 0")?;
+        for (f, v) in [("ring_timeout_s", c.ring_timeout_s), ("connect_timeout_s", c.connect_timeout_s), ("reconnect_s", c.reconnect_s)] {
+            check(v > 0.0 && v <= 86_400.0, &format!("train.cluster.{f}"), "must be in (0, 86400] s")?;
+        }
         check(c.sync_frac > 0.0 && c.sync_frac <= 1.0, "train.cluster.sync_frac", "must be in (0, 1]")?;
         check(c.min_fraction > 0.0 && c.min_fraction <= 1.0, "train.cluster.min_fraction", "must be in (0, 1]")?;
-        check(!self.run_name.is_empty() && !self.run_name.contains(['/', '\\']), "train.run_name", "must be a non-empty name without slashes")?;
+        check(!self.run_name.is_empty() && !self.run_name.contains(['/', '\\']) && self.run_name != "." && self.run_name != "..", "train.run_name", "must be one path component (not empty, `.` or `..`, no slashes)")?;
         Ok(())
     }
 }
@@ -334,6 +336,25 @@ mod tests {
         let t: toml::Table = text.parse().unwrap();
         assert!(t["train"]["ppo"].get("sync_frac").is_none() && t["train"]["cluster"]["sync_frac"].as_float() == Some(0.8), "written under [train.cluster] only:\n{text}");
         assert_eq!(AppConfig::from_toml(&text, "test").unwrap(), cfg);
+    }
+
+    #[test]
+    fn numbers_that_would_fail_later_are_refused_by_field() {
+        for (toml, field) in [
+            ("[train.cluster]\nheartbeat_timeout_s = inf\n", "train.cluster.heartbeat_timeout_s"),
+            ("[train.cluster]\nreconnect_s = 1e30\n", "train.cluster.reconnect_s"),
+            ("[train.ppo]\nlr = inf\n", "train.ppo.lr"),
+            ("[train.ppo]\nmax_grad_norm = inf\n", "train.ppo.max_grad_norm"),
+            ("[train.world_model]\nlr = nan\n", "train.world_model.lr"),
+            ("[train.world_model]\ndepth_weight = inf\n", "train.world_model.depth_weight"),
+            ("[env]\nstep_seconds = inf\n", "env.step_seconds"),
+            ("[env.depth]\nmax_depth = inf\n", "env.depth.max_depth"),
+            ("[train]\nnum_envs = 100000000\n", "train.num_envs"),
+            ("[train]\nrun_name = \"..\"\n", "train.run_name"),
+        ] {
+            let e = AppConfig::from_toml(toml, "bad.toml").expect_err(toml).to_string();
+            assert!(e.contains(field) && e.contains("bad.toml"), "{toml}: {e}");
+        }
     }
 
     #[test]
