@@ -209,14 +209,31 @@ impl Dataset {
 
     /// Reads a `.json.gz` (or plain `.json`) dataset.
     pub fn read(path: &Path) -> Result<Dataset, EnvError> {
+        Dataset::read_limited(path, GenerateConfig::default().max_file_mib << 20)
+    }
+
+    /// [`Dataset::read`] with a limit on the file's size after decompression
+    /// (`max_bytes`); only regular files are read.
+    pub fn read_limited(path: &Path, max_bytes: u64) -> Result<Dataset, EnvError> {
+        let too_big = || EnvError::Episode { path: path.to_path_buf(), field: "(file)".into(), message: format!("larger than {} MiB after decompression (episodes.max_file_mib)", max_bytes >> 20) };
+        let meta = std::fs::metadata(path).map_err(|e| EnvError::io(path, e))?;
+        if !meta.is_file() {
+            return Err(EnvError::Episode { path: path.to_path_buf(), field: "(file)".into(), message: "not a regular file".into() });
+        }
+        if meta.len() > max_bytes {
+            return Err(too_big());
+        }
         let bytes = std::fs::read(path).map_err(|e| EnvError::io(path, e))?;
         let text = if bytes.starts_with(&[0x1f, 0x8b]) {
             let mut out = Vec::new();
-            flate2::read::GzDecoder::new(&bytes[..]).read_to_end(&mut out).map_err(|e| EnvError::Episode {
+            flate2::read::GzDecoder::new(&bytes[..]).take(max_bytes + 1).read_to_end(&mut out).map_err(|e| EnvError::Episode {
                 path: path.to_path_buf(),
                 field: "(gzip stream)".into(),
                 message: format!("corrupt or truncated gzip data: {e}"),
             })?;
+            if out.len() as u64 > max_bytes {
+                return Err(too_big());
+            }
             out
         } else {
             bytes

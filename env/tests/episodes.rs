@@ -136,3 +136,22 @@ proptest! {
         prop_assert!((d.episodes[0].robots[0].start.y - 2.0).abs() < 1e-6);
     }
 }
+
+#[test]
+fn oversized_or_special_files_are_refused_before_they_are_read_whole() {
+    let dir = std::env::temp_dir().join(format!("navthinker-episodes-big-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    // 3 MiB of zeros compress to a few KiB: the limit applies to what they decompress to.
+    let p = dir.join("bomb.json.gz");
+    let mut gz = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::best());
+    std::io::Write::write_all(&mut gz, &vec![b' '; 3 << 20]).unwrap();
+    std::fs::write(&p, gz.finish().unwrap()).unwrap();
+    assert!(std::fs::metadata(&p).unwrap().len() < 1 << 20);
+    let e = Dataset::read_limited(&p, 2 << 20).unwrap_err().to_string();
+    assert!(e.contains("bomb.json.gz") && e.contains("2 MiB"), "{e}");
+    let e = Dataset::read_limited(Path::new("/dev/zero"), 2 << 20).unwrap_err().to_string();
+    assert!(e.contains("not a regular file"), "{e}");
+    let e = Dataset::read(&dir).unwrap_err().to_string();
+    assert!(e.contains("not a regular file"), "{e}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -185,7 +185,7 @@ fn eval_spec(ck_path: &Path, a: &CoordinatorArgs) -> Result<CoordinatorSpec> {
     let text = ck.resume.get("config").with_context(|| format!("{}: the `resume` record has no config", ck_path.display()))?.clone();
     let cfg = AppConfig::from_toml(&text, &format!("{} (stored config)", ck_path.display()))?;
     let episodes = a.episodes.clone().ok_or_else(|| anyhow!("--eval needs --episodes FILE"))?;
-    let data = Dataset::read(&episodes)?;
+    let data = Dataset::read_limited(&episodes, cfg.episodes.max_file_mib << 20)?;
     if data.episodes.is_empty() {
         bail!("{}: no episodes", episodes.display());
     }

@@ -24,7 +24,7 @@ pub fn load_dataset(assets: &AssetCache, gcfg: &GenerateConfig, spec: &str, max_
         }
         Ok(set.generate(assets, &g)?)
     } else {
-        let mut d = Dataset::read(Path::new(spec))?;
+        let mut d = Dataset::read_limited(Path::new(spec), gcfg.max_file_mib << 20)?;
         if count > 0 {
             d.episodes.truncate(count);
         }

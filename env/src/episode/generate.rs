@@ -32,6 +32,9 @@ pub struct GenerateConfig {
     pub waypoints: usize,
     /// Least distance between a human's start and any robot start, metres.
     pub human_clearance: f32,
+    /// Largest episode file accepted, after decompression, in MiB (a gzip
+    /// of a few MB can expand to GiB).
+    pub max_file_mib: u64,
 }
 
 impl Default for GenerateConfig {
@@ -45,6 +48,7 @@ impl Default for GenerateConfig {
             humans: [0, 6],
             waypoints: 2,
             human_clearance: 2.0,
+            max_file_mib: 1024,
         }
     }
 }
@@ -56,6 +60,7 @@ impl GenerateConfig {
         c(self.min_geodesic > 0.0 && self.min_geodesic < self.max_geodesic, "episodes.min_geodesic", "need 0 < min_geodesic < max_geodesic")?;
         c(self.humans[0] <= self.humans[1], "episodes.humans", "must be [lo, hi] with lo <= hi")?;
         c((0.0..=1.0).contains(&self.trivial_keep), "episodes.trivial_keep", "must be in [0, 1]")?;
+        c((1..=65_536).contains(&self.max_file_mib), "episodes.max_file_mib", "must be in 1..=65536")?;
         Ok(())
     }
 }
