@@ -40,6 +40,7 @@ pub struct MetricsWriter {
     channels: BTreeMap<&'static str, u16>,
     seq: u32,
     path: PathBuf,
+    set_aside: Option<PathBuf>,
 }
 
 impl std::fmt::Debug for MetricsWriter {
@@ -65,23 +66,51 @@ impl MetricsWriter {
             let c = w.add_channel(s, topic, "json", &BTreeMap::new()).map_err(|e| mcap_err(&tmp, e))?;
             channels.insert(topic, c);
         }
-        let mut mw = MetricsWriter { w, channels, seq: 0, path: path.to_path_buf() };
+        let mut mw = MetricsWriter { w, channels, seq: 0, path: path.to_path_buf(), set_aside: None };
+        let mut unreadable = None;
         if let (Some(bytes), Some(until)) = (old, keep_until) {
             let mut copied = 0usize;
-            for m in mcap::MessageStream::new(&bytes).map_err(|e| mcap_err(path, e))? {
-                let Ok(m) = m else { break };
-                let Some(&ch) = mw.channels.get(m.channel.topic.as_str()) else { continue };
-                let upd = serde_json::from_slice::<Value>(&m.data).ok().and_then(|v| v.get("update").and_then(Value::as_u64));
-                if upd.is_some_and(|u| u > until) {
-                    continue;
+            match mcap::MessageStream::new(&bytes) {
+                Err(e) => unreadable = Some(e.to_string()),
+                Ok(stream) => {
+                    for m in stream {
+                        // A file cut short by a crash ends in an error: what came before it is kept.
+                        let m = match m {
+                            Ok(m) => m,
+                            Err(e) => {
+                                if copied == 0 {
+                                    unreadable = Some(e.to_string());
+                                }
+                                break;
+                            }
+                        };
+                        let Some(&ch) = mw.channels.get(m.channel.topic.as_str()) else { continue };
+                        let upd = serde_json::from_slice::<Value>(&m.data).ok().and_then(|v| v.get("update").and_then(Value::as_u64));
+                        if upd.is_some_and(|u| u > until) {
+                            continue;
+                        }
+                        mw.raw(ch, m.log_time, &m.data)?;
+                        copied += 1;
+                    }
                 }
-                mw.raw(ch, m.log_time, &m.data)?;
-                copied += 1;
             }
             tracing::info!("{}: kept {copied} messages up to update {until}", path.display());
         }
+        if let Some(why) = unreadable {
+            // Nothing of the old file could be read: keep it, under a name of its own, rather than lose it.
+            let aside = (0..).map(|i| path.with_extension(if i == 0 { "mcap.unreadable".to_string() } else { format!("mcap.unreadable.{i}") })).find(|p| !p.exists()).unwrap_or_else(|| path.with_extension("mcap.unreadable"));
+            std::fs::rename(path, &aside).map_err(|e| RunsError::io(&aside, e))?;
+            tracing::warn!("{}: not readable ({why}); kept as {} and started a new file", path.display(), aside.display());
+            mw.set_aside = Some(aside);
+        }
         std::fs::rename(&tmp, path).map_err(|e| RunsError::io(path, e))?;
         Ok(mw)
+    }
+
+    /// Where [`MetricsWriter::create`] moved an old file it could not read
+    /// anything from (kept, not replaced), if it did.
+    pub fn set_aside(&self) -> Option<&Path> {
+        self.set_aside.as_deref()
     }
 
     fn raw(&mut self, channel_id: u16, log_time: u64, data: &[u8]) -> Result<(), RunsError> {
@@ -170,6 +199,24 @@ mod tests {
             .map(|m| serde_json::from_slice::<Value>(&m.expect("message").data).expect("json")["update"].as_u64().unwrap_or(0))
             .collect();
         assert_eq!(ups, vec![1, 2, 3, 4]);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn an_unreadable_old_file_is_kept_aside_not_replaced() {
+        let dir = std::env::temp_dir().join(format!("navthinker-metrics-aside-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap_or_default();
+        let p = dir.join("metrics.mcap");
+        for (i, old) in [b"not an mcap file at all".to_vec(), Vec::new()].into_iter().enumerate() {
+            std::fs::write(&p, &old).expect("write");
+            let mut w = MetricsWriter::create(&p, Some(3)).expect("resume over an unreadable file");
+            let aside = w.set_aside().expect("set aside").to_path_buf();
+            assert_eq!(std::fs::read(&aside).expect("kept"), old, "the old bytes, untouched");
+            assert!(aside.to_string_lossy().ends_with(if i == 0 { ".mcap.unreadable" } else { ".mcap.unreadable.1" }), "{}", aside.display());
+            w.json("/train/stats", &serde_json::json!({"update": 4, "env_step": 40})).expect("write");
+            w.finish().expect("finish");
+            assert!(mcap::Summary::read(&std::fs::read(&p).expect("read")).expect("mcap").is_some(), "a new, valid file");
+        }
         let _ = std::fs::remove_dir_all(&dir);
     }
 }

@@ -87,6 +87,9 @@ pub fn train(spec: &RunSpec, stop: &AtomicBool, on_progress: &mut dyn FnMut(&Pro
         tracing::info!("resuming {} at update {}, {} env steps", p.display(), t.learner.update, t.learner.env_steps);
     }
     let mut metrics = MetricsWriter::create(&dir.join("metrics.mcap"), resumed.as_ref().map(|_| t.learner.update))?;
+    if let Some(p) = metrics.set_aside() {
+        warnings.push(format!("{}: not readable, kept as {}; the run's metrics start again here", dir.join("metrics.mcap").display(), p.display()));
+    }
     let updates = tc.updates;
     let mut collective = Local::single();
     t.warmup(&mut collective, &mut metrics, true, &mut |stage| on_progress(&Progress { updates, stage, ..Default::default() }))?;
