@@ -37,9 +37,6 @@ impl Shared {
         st.generation += 1;
         st.members = members.clone();
         st.phase = Phase::Running;
-        if st.t_start.is_none() {
-            st.t_start = Some(Instant::now());
-        }
         // A resumed job: every member loads the checkpoint (until an update is done).
         // Otherwise the members agree among themselves on the newest state (see the worker).
         let resume = st.resume.clone();

@@ -53,10 +53,6 @@ impl Trainer {
         Ok(Trainer { learner, collector, schedule: Schedule::of(tc), cfg, config_toml, run_dir: run_dir.to_path_buf(), assets, val })
     }
 
-    pub fn config(&self) -> &AppConfig {
-        &self.cfg
-    }
-
     pub fn val_data(&self) -> &Dataset {
         &self.val
     }

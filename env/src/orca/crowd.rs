@@ -1,6 +1,9 @@
 //! The crowd: agents, their neighbour search and the ORCA velocity
 //! computation (RVO2's `RVOSimulator::doStep`, `Agent::computeNeighbors`,
 //! `Agent::computeNewVelocity` and `Agent::update`).
+//!
+//! One file over the usual size on purpose: it follows RVO2's simulator and
+//! agent step by step, so the port can be checked against RVO2 side by side.
 
 use std::sync::Arc;
 
