@@ -231,11 +231,7 @@ fn tokens_are_checked() {
 fn checkpoint_hashes(run: &std::path::Path) -> BTreeMap<u64, String> {
     let mut out = BTreeMap::new();
     for e in std::fs::read_dir(run.join("checkpoints")).unwrap() {
-        let path = e.unwrap().path();
-        let bytes = std::fs::read(&path).unwrap();
-        let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
-        let idx = summary.metadata_indexes.iter().find(|m| m.name == "resume").unwrap();
-        let meta = mcap::read::metadata(&bytes, idx).unwrap().metadata;
+        let meta = common::checkpoint_meta(&e.unwrap().path());
         out.insert(meta["update"].parse().unwrap(), meta["param_hash"].clone());
     }
     out
@@ -265,7 +261,8 @@ fn parity_in_process_and_a_one_worker_cluster_are_bit_identical() {
 /// A coordinator that hangs (SIGSTOP) stalls nobody forever: the workers
 /// notice within the heartbeat timeout (their calls have deadlines), and
 /// after SIGCONT they rejoin and the run goes on to its end, every update
-/// in `metrics.mcap` at most once and in order.
+/// in `metrics.mcap` at most once and in order. The coordinator does not
+/// evict anyone for the silence its own pause caused.
 #[test]
 fn a_stopped_coordinator_is_noticed_and_the_run_goes_on_after_it_continues() {
     let d = dir("sigstop");
@@ -296,9 +293,14 @@ fn a_stopped_coordinator_is_noticed_and_the_run_goes_on_after_it_continues() {
     };
     assert!(noticed < Duration::from_secs(3 + 3), "noticed after {noticed:?}: the heartbeat timeout is 3 s");
     signal(c.child.id(), Signal::SIGCONT);
-    let out = c.finish(300);
+    let (status, out, log) = c.exit(300);
     reap(vec![w0, w1]);
+    assert!(status.success());
+    let out: Value = serde_json::from_str(out.last().unwrap()).unwrap();
     assert_eq!(out["updates"], 8, "{out}");
+    // Its own late watchdog tick is not the workers' silence: nobody is evicted for the pause.
+    assert!(log.iter().any(|l| l.contains("the watchdog ran late")), "{log:?}");
+    assert!(!log.iter().any(|l| l.contains("no heartbeat within the timeout")), "{log:?}");
     let m = metrics(&rd.join("metrics.mcap"));
     let ups: Vec<u64> = m["/train/stats"].iter().map(|s| s["update"].as_u64().unwrap()).collect();
     assert!(ups.windows(2).all(|w| w[0] < w[1]), "each update at most once, in order: {ups:?}");

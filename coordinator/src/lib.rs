@@ -183,10 +183,21 @@ pub async fn serve(spec: CoordinatorSpec, listener: tokio::net::TcpListener, sto
     // The watchdog: heartbeat deaths, the stop deadline, idleness.
     let sh = shared.clone();
     let watchdog = tokio::spawn(async move {
+        let tick = Duration::from_millis(250);
+        let mut last_tick = Instant::now();
         loop {
-            tokio::time::sleep(Duration::from_millis(250)).await;
+            tokio::time::sleep(tick).await;
+            // A tick far behind its time (this process was paused, or starved): the
+            // workers' silence is ours, not theirs. Count their time from now.
+            let late = last_tick.elapsed() > (sh.spec.heartbeat_timeout / 2).max(tick * 8);
+            last_tick = Instant::now();
             let dead: Vec<u64> = {
                 let mut st = lock(&sh);
+                if late {
+                    tracing::warn!("the watchdog ran late (this process was paused?): heartbeats are counted from now, nobody is evicted for it");
+                    st.workers.values_mut().filter(|w| w.alive).for_each(|w| w.last_seen = Instant::now());
+                }
+                st.prune_departed();
                 if st.phase == Phase::Done {
                     break;
                 }
@@ -362,6 +373,44 @@ mod tests {
         assert_eq!(topics.get("/train/episodes").map(Vec::len), Some(1));
         assert!(!topics.contains_key("/eval/val"), "a worker cannot write /eval/val");
         let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// Workers that register and vanish are forgotten once they are declared
+    /// gone: under churn the registry stays as large as the live cluster.
+    #[test]
+    fn departed_workers_leave_the_registry() {
+        let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().expect("runtime");
+        let listener = rt.block_on(tokio::net::TcpListener::bind("127.0.0.1:0")).expect("bind");
+        let addr = listener.local_addr().expect("addr").to_string();
+        let spec = CoordinatorSpec {
+            config_toml: String::new(),
+            run_dir: std::env::temp_dir(),
+            job: Job::Eval { task: pb::EvalTask::default(), episodes: 1 },
+            expected_workers: 1000,
+            heartbeat_timeout: Duration::from_millis(500),
+            heartbeat_interval: Duration::from_millis(100),
+            scenes: Vec::new(),
+            token: None,
+            resume: None,
+            idle_timeout: Duration::from_secs(60),
+        };
+        rt.spawn(async move { serve(spec, listener, Arc::new(Notify::new()), Arc::new(std::sync::atomic::AtomicBool::new(false))).await });
+        rt.block_on(async {
+            let mut c = navthinker_proto::connect(&addr, None).await.expect("connect");
+            for _ in 0..40 {
+                c.register(register(PROTOCOL_VERSION)).await.expect("register");
+            }
+            assert_eq!(c.status(pb::StatusRequest {}).await.expect("status").into_inner().registered, 40);
+            let deadline = Instant::now() + Duration::from_secs(10);
+            loop {
+                let n = c.status(pb::StatusRequest {}).await.expect("status").into_inner().registered;
+                if n == 0 {
+                    break;
+                }
+                assert!(Instant::now() < deadline, "{n} departed workers still registered");
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+        });
     }
 
     fn register(version: u32) -> pb::RegisterRequest {

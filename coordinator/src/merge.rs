@@ -101,9 +101,15 @@ impl Shared {
                 tracing::warn!("update {update}: evaluation incomplete ({} of {val_episodes} episodes): not logged", recs.len());
             }
         }
+        let mut checkpoint_failed = None;
         for (r, _) in reps.values() {
             if !r.checkpoint.is_empty() {
                 st.checkpoints.push(r.checkpoint.clone());
+            }
+            if !r.checkpoint_error.is_empty() {
+                // A full disk or a read-only directory: the job goes on, the next checkpoint is tried at its time.
+                tracing::warn!("update {update}: rank {} could not write its checkpoint: {}", r.rank, r.checkpoint_error);
+                checkpoint_failed = Some(r.checkpoint_error.clone());
             }
         }
         if let Some(m) = st.metrics.as_mut()
@@ -121,6 +127,9 @@ impl Shared {
             if partial { format!(" ({} reported)", reps.len()) } else { String::new() }
         );
         if update >= updates {
+            if let Some(e) = checkpoint_failed {
+                st.failed = Some(format!("update {update}: the final checkpoint could not be written ({e}); {}", st.last_checkpoint_words()));
+            }
             self.finish(st, "finished", false);
         }
     }

@@ -162,6 +162,11 @@ impl Coordinator for Service {
                 tracing::info!("checkpoint {} (update {})", r.checkpoint, r.update);
                 st.checkpoints.push(r.checkpoint.clone());
             }
+            if !r.checkpoint_error.is_empty() && st.phase == Phase::Stopping {
+                // The checkpoint of a stop: what was learned since the last one is lost.
+                tracing::error!("update {}: rank 0 could not write the final checkpoint: {}", r.update, r.checkpoint_error);
+                st.failed = Some(format!("update {}: the final checkpoint could not be written ({}); {}", r.update, r.checkpoint_error, st.last_checkpoint_words()));
+            }
             if st.phase == Phase::Running && r.generation == st.generation && r.rank == 0 {
                 // Rank 0 after the state sync of a generation: where the members now are
                 // (behind the last merged update when they went back to a checkpoint).
@@ -254,7 +259,20 @@ impl Coordinator for Service {
     async fn request_stop(&self, req: Request<pb::StopRequest>) -> Result<Response<pb::Ack>, Status> {
         let r = req.into_inner();
         let mut st = lock(&self.0);
-        self.0.stop(&mut st, &format!("worker {} asked: {}", r.worker_id, r.reason), r.requeue);
+        if !st.workers.get(&r.worker_id).is_some_and(|w| w.alive) {
+            return Err(not_member(r.worker_id, st.generation));
+        }
+        let reason = format!("worker {} asked: {}", r.worker_id, r.reason);
+        if r.failed {
+            if matches!(st.phase, Phase::Done) {
+                return Ok(Response::new(pb::Ack {}));
+            }
+            tracing::error!("stopping: {reason}");
+            st.failed = Some(format!("{}; {}", r.reason, st.last_checkpoint_words()));
+            self.0.finish(&mut st, &reason, false);
+        } else {
+            self.0.stop(&mut st, &reason, r.requeue);
+        }
         Ok(Response::new(pb::Ack {}))
     }
 
@@ -312,6 +330,7 @@ impl Coordinator for Service {
             env_steps: st.env_steps,
             state: state as i32,
             checkpoint: st.checkpoints.last().cloned().unwrap_or_default(),
+            registered: st.workers.len() as u32,
         }))
     }
 }

@@ -116,6 +116,22 @@ impl Shared {
 pub(crate) const WORKER_TOPICS: [&str; 5] = ["/train/episodes", "/worldmodel/eval", "/cluster/generations", "/images/depth", "/images/predicted_depth"];
 
 impl State {
+    /// "its last checkpoint is …" for the messages that end a job.
+    pub(crate) fn last_checkpoint_words(&self) -> String {
+        match self.checkpoints.last() {
+            Some(p) => format!("its last checkpoint is {p}"),
+            None => "it has no checkpoint".to_string(),
+        }
+    }
+
+    /// Forget workers that left and that nothing waits for (not a member of
+    /// the current generation, not expected in an update being collected):
+    /// the registry stays as large as the live cluster under churn.
+    pub(crate) fn prune_departed(&mut self) {
+        let waited: BTreeSet<u64> = self.members.iter().chain(self.reports.values().flat_map(|p| p.expected.iter())).copied().collect();
+        self.workers.retain(|id, w| w.alive || waited.contains(id));
+    }
+
     /// Whether `worker` holds `rank` in the current generation `generation`.
     pub(crate) fn is_member(&self, generation: u64, rank: u32, worker: u64) -> bool {
         generation == self.generation && self.members.get(rank as usize) == Some(&worker) && self.workers.get(&worker).is_some_and(|w| w.alive)

@@ -17,6 +17,7 @@ pub(crate) fn from_pb(p: &pb::TrainStats, rank: u32) -> TrainStats {
         clipfrac: p.clipfrac,
         explained_variance: p.explained_variance,
         grad_norm: p.grad_norm,
+        nonfinite_steps: p.nonfinite_steps,
         aux_count: p.aux_count,
         aux_position: p.aux_position,
         aux_future: p.aux_future,

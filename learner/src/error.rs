@@ -14,6 +14,9 @@ pub enum LearnerError {
     /// A run-directory file could not be read or written.
     #[error(transparent)]
     Runs(#[from] navthinker_runfiles::RunsError),
+    /// The weights are not finite: no checkpoint is written of them.
+    #[error("update {0}: the weights are not finite; no checkpoint is written of them")]
+    NonFinite(u64),
     /// A collective operation across ranks failed.
     #[error("collective operation: {0}")]
     Collective(#[from] navthinker_collective::CollectiveError),

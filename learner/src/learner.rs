@@ -15,7 +15,7 @@ use burn::optim::{AdamConfig, OptimizerRecord};
 use burn::store::ModuleRecord;
 use burn::tensor::{Bytes, Device};
 use navthinker_collective::Collective;
-use navthinker_model::grads::param_hash;
+use navthinker_model::grads::{flatten_params, param_hash};
 use navthinker_model::{NetworksConfig, PatchEncoder};
 use navthinker_runfiles::{Checkpoint, ResumeRecord, config_hash};
 use rand::SeedableRng;
@@ -66,6 +66,8 @@ pub struct Learned {
     pub world: Option<WorldStats>,
     pub ppo_seconds: f64,
     pub world_seconds: f64,
+    /// Optimizer steps (PPO and world model) skipped for a non-finite gradient.
+    pub nonfinite_steps: u32,
 }
 
 /// One rank's algorithm state.
@@ -82,6 +84,9 @@ pub struct Learner {
     pub update: u64,
     /// Robot-steps learned from, over all ranks.
     pub env_steps: u64,
+    /// Updates in a row, up to the last, in which an optimizer step was
+    /// skipped for a non-finite gradient (the same on every rank).
+    pub nonfinite_in_row: u32,
     /// The sampling stream (actions, minibatch order, replay windows).
     pub rng: ChaCha8Rng,
     /// This rank's stream offset (0 for rank 0: its stream is the checkpoint's own).
@@ -170,7 +175,7 @@ impl Learner {
         let rshape = |r: usize| ReplayShape { rows: r, history: net.transition.history, frame, pixels: shape.side * shape.side, humans: shape.humans, horizon: shape.horizon };
         let replay = world.as_ref().map(|_| Replay::new(rshape(rows - held_out_rows), cfg.world_model.replay_capacity));
         let holdout = (held_out_rows > 0).then(|| Replay::new(rshape(held_out_rows), (cfg.world_model.replay_capacity / 8).max(64)));
-        let learner = Learner { cfg: cfg.clone(), net, shape, device, inner, ppo, world, encoder: None, update: 0, env_steps: 0, rng, stream_offset, rows, held_out_rows, replay, holdout };
+        let learner = Learner { cfg: cfg.clone(), net, shape, device, inner, ppo, world, encoder: None, update: 0, env_steps: 0, nonfinite_in_row: 0, rng, stream_offset, rows, held_out_rows, replay, holdout };
         // burn initialises a parameter on its first use, from the device's
         // random state at that moment: touch them all now, so the initial
         // weights depend on the seed alone (not on what a driver did first).
@@ -230,6 +235,12 @@ impl Learner {
             h = h.rotate_left(17) ^ param_hash(e);
         }
         h
+    }
+
+    /// Whether every trainable weight (policy, world model, encoder) is finite.
+    pub fn params_finite(&self) -> bool {
+        let finite = |v: Vec<f32>| v.iter().all(|x| x.is_finite());
+        finite(flatten_params(self.ppo.model())) && self.world.as_ref().is_none_or(|w| finite(flatten_params(w.model()))) && self.encoder.as_ref().is_none_or(|e| finite(flatten_params(e)))
     }
 
     /// Inference copies of the current networks, for acting.
@@ -360,7 +371,12 @@ impl Learner {
         let world_seconds = tw.elapsed().as_secs_f64();
         self.update += 1;
         self.env_steps += global_robot_steps;
-        Ok(Learned { lr, ppo, world, ppo_seconds, world_seconds })
+        let nonfinite_steps = ppo.skipped_steps + self.world.as_mut().map(WorldTrainer::take_skipped).unwrap_or(0);
+        self.nonfinite_in_row = if nonfinite_steps > 0 { self.nonfinite_in_row + 1 } else { 0 };
+        if nonfinite_steps > 0 {
+            tracing::warn!("update {}: {nonfinite_steps} optimizer steps skipped for a non-finite gradient ({} updates in a row)", self.update, self.nonfinite_in_row);
+        }
+        Ok(Learned { lr, ppo, world, ppo_seconds, world_seconds, nonfinite_steps })
     }
 
     /// Held-out world-model metrics on up to `train.world_model.eval_windows`
@@ -391,6 +407,9 @@ impl Learner {
     /// The whole learner state as a checkpoint (what [`Learner::restore`] reads);
     /// `config_toml` is the run's resolved configuration, stored with it.
     pub fn snapshot(&self, config_toml: &str) -> Result<Checkpoint, LearnerError> {
+        if !self.params_finite() {
+            return Err(LearnerError::NonFinite(self.update));
+        }
         let mut records = BTreeMap::new();
         records.insert("policy.bpk".to_string(), bytes_of(self.ppo.model().clone().into_record().into_bytes(), "policy")?);
         records.insert("policy-optim.bpk".to_string(), bytes_of(self.ppo.optimizer().to_record().into_bytes(), "policy optimizer")?);

@@ -38,6 +38,9 @@ pub struct PpoStats {
     pub aux_count: f32,
     pub aux_position: f32,
     pub aux_future: f32,
+    /// Optimizer steps skipped because some rank's gradient was not finite
+    /// (the same on every rank; their losses and non-finite norms are in the means).
+    pub skipped_steps: u32,
 }
 
 /// The actor-critic with its Adam state.
@@ -114,7 +117,7 @@ impl PpoTrainer {
         }
         let envs = rollout.rows / robots.max(1);
         let mb = c.minibatches.min(envs).max(1);
-        let mut count = 0.0f32;
+        let (mut count, mut empty_skipped) = (0.0f32, 0u32);
         for _ in 0..c.epochs {
             let mut order: Vec<usize> = (0..envs).collect();
             order.shuffle(rng);
@@ -122,7 +125,8 @@ impl PpoTrainer {
                 let lo = chunk * envs / mb;
                 let hi = (chunk + 1) * envs / mb;
                 let rows: Vec<usize> = order[lo..hi].iter().flat_map(|&e| e * robots..(e + 1) * robots).collect();
-                if let Some(s) = self.minibatch(rollout, &rows, lr, collective)? {
+                if let Some(s) = self.minibatch(rollout, &rows, lr, collective, &mut empty_skipped)? {
+                    stats.skipped_steps += s.skipped_steps;
                     stats.policy += s.policy;
                     stats.value += s.value;
                     stats.entropy += s.entropy;
@@ -136,6 +140,7 @@ impl PpoTrainer {
                 }
             }
         }
+        stats.skipped_steps += empty_skipped;
         if count > 0.0 {
             for v in [
                 &mut stats.policy,
@@ -154,7 +159,9 @@ impl PpoTrainer {
         Ok(stats)
     }
 
-    fn minibatch(&mut self, rollout: &RolloutStorage, rows: &[usize], lr: f64, collective: &mut dyn Collective) -> Result<Option<PpoStats>, LearnerError> {
+    /// One minibatch step; `None` when this rank had no active rows (it took
+    /// part with weight 0, adding to `empty_skipped` if that step was skipped).
+    fn minibatch(&mut self, rollout: &RolloutStorage, rows: &[usize], lr: f64, collective: &mut dyn Collective, empty_skipped: &mut u32) -> Result<Option<PpoStats>, LearnerError> {
         let (t_len, m, dev) = (rollout.len, rows.len(), self.device.clone());
         let n = t_len * m;
         let px = rollout.side * rollout.side;
@@ -186,8 +193,9 @@ impl PpoTrainer {
             if collective.world_size() > 1 {
                 // The other ranks step: step with them, contributing nothing.
                 let ac = self.ac.take().expect("the actor-critic is present between updates");
-                let (ac, _) = reduce_clip_step_empty(ac, collective, self.cfg.max_grad_norm, &mut self.optim, lr, &self.inner)?;
+                let (ac, info) = reduce_clip_step_empty(ac, collective, self.cfg.max_grad_norm, &mut self.optim, lr, &self.inner)?;
                 self.ac = Some(ac);
+                *empty_skipped += u32::from(info.skipped);
             }
             return Ok(None);
         }
@@ -268,6 +276,7 @@ impl PpoTrainer {
         let (ac, info) = reduce_clip_step(ac, &grads, collective, na as f32, self.cfg.max_grad_norm, &mut self.optim, lr, &self.inner)?;
         self.ac = Some(ac);
         s.grad_norm = info.grad_norm;
+        s.skipped_steps = u32::from(info.skipped);
         Ok(Some(s))
     }
 }

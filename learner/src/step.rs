@@ -5,6 +5,13 @@
 //!
 //! burn's `GradientClipping::Norm` clips each tensor on its own, which is not
 //! PPO's rule; the clip here is PyTorch's `clip_grad_norm_` over everything.
+//!
+//! A non-finite gradient on any rank skips the step on every rank. NaN and
+//! Inf survive the weighted sum (a NaN times any weight, 0 included, is NaN;
+//! an overflow is Inf), and the reduced buffer is bit-identical on every
+//! rank, so the reduced buffer's norm is itself the all-reduced "all finite"
+//! flag: every rank reaches the same decision without another round. The
+//! optimizer's state is left as it was, so the weights stay finite and equal.
 
 use burn::module::Module;
 use burn::optim::{GradientsParams, ModuleOptimizer};
@@ -18,8 +25,10 @@ use crate::LearnerError;
 /// What one optimizer step saw.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct StepInfo {
-    /// Global gradient norm after the reduction, before clipping.
+    /// Global gradient norm after the reduction, before clipping (not finite when skipped).
     pub grad_norm: f32,
+    /// Some rank's gradient was not finite: no rank took the step.
+    pub skipped: bool,
 }
 
 /// Flatten `grads` of `module`, reduce across the ranks, clip to `max_norm` by the global
@@ -38,13 +47,19 @@ pub fn reduce_clip_step<M: Module>(
     inner: &Device,
 ) -> Result<(M, StepInfo), LearnerError> {
     let mut flat = flatten_grads(&module, grads);
+    let mine_finite = flat.iter().all(|x| x.is_finite());
     let total = collective.all_reduce_mean(&mut flat, weight)?;
     if total <= 0.0 {
-        return Ok((module, StepInfo { grad_norm: 0.0 }));
+        return Ok((module, StepInfo { grad_norm: 0.0, skipped: false }));
     }
     let grad_norm = clip_global_norm(&mut flat, max_norm);
+    if !grad_norm.is_finite() {
+        let whose = if mine_finite { "another rank's" } else { "this rank's" };
+        tracing::warn!("rank {}: a non-finite gradient ({whose}): the step is skipped on every rank", collective.rank());
+        return Ok((module, StepInfo { grad_norm, skipped: true }));
+    }
     let g = unflatten_grads(&module, &flat, inner);
-    Ok((optim.step(lr, module, g), StepInfo { grad_norm }))
+    Ok((optim.step(lr, module, g), StepInfo { grad_norm, skipped: false }))
 }
 
 /// Take part in a reduction with nothing to contribute (weight 0): a rank

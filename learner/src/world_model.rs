@@ -87,6 +87,8 @@ pub struct WorldTrainer {
     patches: usize,
     d_model: usize,
     pub updates: u64,
+    /// Steps skipped for a non-finite gradient since the last [`WorldTrainer::take_skipped`].
+    skipped: u32,
 }
 
 impl std::fmt::Debug for WorldTrainer {
@@ -107,6 +109,7 @@ impl WorldTrainer {
             patches: net.transition.patches,
             d_model: net.transition.d_model,
             updates: 0,
+            skipped: 0,
         }
     }
 
@@ -161,6 +164,7 @@ impl WorldTrainer {
         let (wm, info) = reduce_clip_step(wm, &grads, collective, b.size as f32, c.max_grad_norm, &mut self.optim, c.lr, &self.inner)?;
         self.wm = Some(wm);
         self.updates += 1;
+        self.skipped += u32::from(info.skipped);
         s.grad_norm = info.grad_norm;
         Ok(s)
     }
@@ -169,10 +173,16 @@ impl WorldTrainer {
     /// rank that just joined): the other ranks' mean gradient is applied here too.
     pub fn step_empty(&mut self, collective: &mut dyn Collective) -> Result<(), LearnerError> {
         let wm = self.wm.take().expect("the world model is present between updates");
-        let (wm, _) = reduce_clip_step_empty(wm, collective, self.cfg.max_grad_norm, &mut self.optim, self.cfg.lr, &self.inner)?;
+        let (wm, info) = reduce_clip_step_empty(wm, collective, self.cfg.max_grad_norm, &mut self.optim, self.cfg.lr, &self.inner)?;
         self.wm = Some(wm);
         self.updates += 1;
+        self.skipped += u32::from(info.skipped);
         Ok(())
+    }
+
+    /// Steps skipped for a non-finite gradient since the last call (the same on every rank).
+    pub fn take_skipped(&mut self) -> u32 {
+        std::mem::take(&mut self.skipped)
     }
 }
 

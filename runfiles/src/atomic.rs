@@ -23,7 +23,10 @@ pub fn write_atomic(path: &Path, data: &[u8]) -> Result<(), RunsError> {
         let _ = std::fs::remove_file(&tmp);
         return Err(RunsError::io(&tmp, e));
     }
-    std::fs::rename(&tmp, path).map_err(|e| RunsError::io(path, e))?;
+    if let Err(e) = std::fs::rename(&tmp, path) {
+        let _ = std::fs::remove_file(&tmp);
+        return Err(RunsError::io(path, e));
+    }
     File::open(dir).and_then(|d| d.sync_all()).map_err(|e| RunsError::io(dir, e))
 }
 
@@ -42,6 +45,13 @@ mod tests {
         let names: Vec<String> = std::fs::read_dir(&dir).expect("list").map(|e| e.expect("entry").file_name().to_string_lossy().into_owned()).collect();
         assert_eq!(names, vec!["config.toml".to_string()]);
         assert!(write_atomic(&dir.join("no/such/dir/f"), b"x").is_err(), "a missing directory is an error naming the file");
+        // A path taken by a directory: the rename fails, and the temporary file goes.
+        std::fs::create_dir_all(dir.join("taken/x")).expect("dir");
+        let e = write_atomic(&dir.join("taken"), b"data").expect_err("a directory is in the way");
+        assert!(e.to_string().contains("taken"), "{e}");
+        let mut names: Vec<String> = std::fs::read_dir(&dir).expect("list").map(|e| e.expect("entry").file_name().to_string_lossy().into_owned()).collect();
+        names.sort();
+        assert_eq!(names, vec!["config.toml".to_string(), "taken".to_string()]);
         let _ = std::fs::remove_dir_all(&dir);
     }
 }

@@ -31,6 +31,10 @@ pub struct TrainStats {
     pub explained_variance: Option<f64>,
     #[serde(rename = "losses/grad_norm")]
     pub grad_norm: f64,
+    /// Optimizer steps (PPO and world model) skipped on every rank because
+    /// some rank's gradient was not finite; `None` when there were none.
+    #[serde(rename = "losses/nonfinite_steps", skip_serializing_if = "Option::is_none")]
+    pub nonfinite_steps: Option<f64>,
     /// Falcon's auxiliary losses before the `0.1·sigmoid` weighting.
     #[serde(rename = "losses/aux_count", skip_serializing_if = "Option::is_none")]
     pub aux_count: Option<f64>,
@@ -163,6 +167,8 @@ impl TrainStats {
             clipfrac: f(|s| s.clipfrac, Mean),
             explained_variance: o(|s| s.explained_variance, Mean),
             grad_norm: f(|s| s.grad_norm, Mean),
+            // The same on every rank (the skip is decided on the reduced gradient).
+            nonfinite_steps: o(|s| s.nonfinite_steps, Max),
             aux_count: o(|s| s.aux_count, Mean),
             aux_position: o(|s| s.aux_position, Mean),
             aux_future: o(|s| s.aux_future, Mean),

@@ -32,6 +32,9 @@ pub struct WorkerArgs {
     /// Test knob: SIGKILL this worker at UPDATE:rollout or UPDATE:allreduce.
     #[arg(long, hide = true)]
     die_at: Option<String>,
+    /// Test knob: from update UPDATE on, every gradient of this worker is NaN.
+    #[arg(long, hide = true, value_name = "UPDATE")]
+    nan_from: Option<u64>,
 }
 
 /// `navthinker worker`.
@@ -60,10 +63,10 @@ pub fn worker(a: WorkerArgs) -> Result<()> {
                 };
                 Some((u, w))
             }
-        } },
+        }, nan_from: a.nan_from },
     };
-    if !navthinker_worker::FAULTS && (opts.faults.slowdown > 1.0 || opts.faults.die_at.is_some()) {
-        bail!("--slowdown and --die-at are fault-test knobs: build with `--features faults` (the test build has it)");
+    if !navthinker_worker::FAULTS && (opts.faults.slowdown > 1.0 || opts.faults.die_at.is_some() || opts.faults.nan_from.is_some()) {
+        bail!("--slowdown, --die-at and --nan-from are fault-test knobs: build with `--features faults` (the test build has it)");
     }
     // The first SIGINT/SIGTERM/SIGUSR1 asks the coordinator to stop the job (it checkpoints;
     // USR1 also asks for a requeue); a second one exits at once.

@@ -110,6 +110,14 @@ pub fn checkpoints(run: &Path) -> Vec<String> {
     v
 }
 
+/// The `resume` record of a checkpoint file.
+pub fn checkpoint_meta(path: &Path) -> BTreeMap<String, String> {
+    let bytes = std::fs::read(path).unwrap();
+    let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
+    let idx = summary.metadata_indexes.iter().find(|m| m.name == "resume").unwrap();
+    mcap::read::metadata(&bytes, idx).unwrap().metadata
+}
+
 /// Send `sig` to process `pid`.
 pub fn signal(pid: u32, sig: Signal) {
     nix::sys::signal::kill(nix::unistd::Pid::from_raw(pid as i32), sig).expect("signal the process");
@@ -161,6 +169,29 @@ impl Coordinator {
                 Err(_) => panic!("no log line with `{what}` within {secs} s"),
             }
         }
+    }
+
+    /// Wait for the exit (killing it after `secs`): its status, its stdout
+    /// lines, and the log lines not yet read by [`Coordinator::wait_for`].
+    pub fn exit(mut self, secs: u64) -> (std::process::ExitStatus, Vec<String>, Vec<String>) {
+        let deadline = Instant::now() + Duration::from_secs(secs);
+        let status = loop {
+            if let Some(s) = self.child.try_wait().unwrap() {
+                break s;
+            }
+            if Instant::now() > deadline {
+                let _ = self.child.kill();
+                panic!("the coordinator did not finish within {secs} s");
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        };
+        let out = self.stdout.join().unwrap();
+        // The relay thread ends at the pipe's end.
+        let mut log = Vec::new();
+        while let Ok(l) = self.lines.recv_timeout(Duration::from_secs(5)) {
+            log.push(l);
+        }
+        (status, out, log)
     }
 
     /// Wait for a successful exit and return the JSON outcome on its last stdout line.

@@ -106,6 +106,10 @@ pub struct TrainConfig {
     pub updates: u64,
     /// Run name under `runs/` when `--run-dir` is not given.
     pub run_name: String,
+    /// A non-finite gradient on any rank skips that optimizer step on every
+    /// rank; after this many updates in a row with a skipped step the run
+    /// stops (it is diverging), naming its last checkpoint.
+    pub max_nonfinite_updates: u32,
     pub episodes: EpisodesConfig,
     pub ppo: PpoConfig,
     pub model: ModelConfig,
@@ -128,6 +132,7 @@ impl Default for TrainConfig {
             num_envs: 8,
             updates: 1000,
             run_name: "navthinker".into(),
+            max_nonfinite_updates: 3,
             episodes: EpisodesConfig::default(),
             ppo: PpoConfig::default(),
             model: ModelConfig::default(),
@@ -274,6 +279,7 @@ impl TrainConfig {
         check(self.num_envs >= 1 && self.num_envs <= 1024, "train.num_envs", "must be in 1..=1024")?;
         self.learner().validate(self.num_envs)?;
         check(self.checkpoint.every >= 1, "train.checkpoint.every", "must be >= 1")?;
+        check((1..=1000).contains(&self.max_nonfinite_updates), "train.max_nonfinite_updates", "must be in 1..=1000")?;
         check(self.checkpoint.keep >= 1, "train.checkpoint.keep", "must be >= 1")?;
         let c = &self.cluster;
         check(c.workers >= 1, "train.cluster.workers", "must be >= 1")?;

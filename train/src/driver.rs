@@ -94,7 +94,9 @@ pub fn train(spec: &RunSpec, stop: &AtomicBool, on_progress: &mut dyn FnMut(&Pro
     let mut collective = Local::single();
     t.warmup(&mut collective, &mut metrics, true, &mut |stage| on_progress(&Progress { updates, stage, ..Default::default() }))?;
 
-    let (mut last_ckpt, mut last_eval, mut interrupted) = (None, None, false);
+    // The newest checkpoint known to be good: the one resumed from, then each written.
+    let (mut last_ckpt, mut last_eval, mut interrupted) = (resumed.as_ref().map(|(p, _)| p.clone()), None, false);
+    let started_at = t.learner.update;
     while t.learner.update < updates {
         let stepped = t.step(&mut collective, &mut |_| if stop.load(Ordering::Relaxed) { Control::Abort } else { Control::Continue }, &mut |_| {});
         let Some(done) = stepped.map_err(|e| match e {
@@ -108,6 +110,10 @@ pub fn train(spec: &RunSpec, stop: &AtomicBool, on_progress: &mut dyn FnMut(&Pro
         };
         t.step_messages(&done.collected, true, &mut metrics)?;
         metrics.json("/train/stats", &serde_json::to_value(&done.stats).unwrap_or_default())?;
+        if t.diverged() {
+            metrics.finish()?;
+            return Err(TrainError::Diverged { update: t.learner.update, in_row: t.learner.nonfinite_in_row, last_checkpoint: last_ckpt });
+        }
         let prog = |t: &Trainer, stage| Progress { update: t.learner.update, updates, env_steps: t.learner.env_steps, sps: done.stats.sps.unwrap_or(0.0), recent_sr: t.collector.recent_sr(), stage };
         if t.eval_due() {
             on_progress(&prog(&t, "eval"));
@@ -117,14 +123,32 @@ pub fn train(spec: &RunSpec, stop: &AtomicBool, on_progress: &mut dyn FnMut(&Pro
             metrics.json("/eval/val", &serde_json::to_value(&m).unwrap_or_default())?;
             last_eval = Some(s);
         }
-        if t.checkpoint_due() {
-            last_ckpt = Some(t.save_checkpoint()?);
+        if t.checkpoint_due() && t.learner.update < updates {
+            // A failed periodic checkpoint (a full disk, a read-only directory) does not end
+            // the run: it is said, and the next one is tried at its time. The final one must be written.
+            match t.save_checkpoint() {
+                Ok(p) => last_ckpt = Some(p),
+                Err(e) => {
+                    let w = format!("update {}: checkpoint not written ({e}); training goes on, the next one is due in {} updates", t.learner.update, tc.checkpoint.every);
+                    tracing::warn!("{w}");
+                    warnings.push(w);
+                }
+            }
         }
-        metrics.flush()?;
+        if let Err(e) = metrics.flush() {
+            // A full disk: the messages wait in memory, the next flush tries again.
+            tracing::warn!("update {}: {e} ({} messages kept in memory)", t.learner.update, metrics.pending());
+        }
         on_progress(&prog(&t, "train"));
     }
-    if interrupted && t.learner.update > 0 {
-        last_ckpt = Some(t.save_checkpoint()?);
+    if t.learner.update > 0 && (interrupted || (t.learner.update > started_at && t.checkpoint_due())) {
+        match t.save_checkpoint() {
+            Ok(p) => last_ckpt = Some(p),
+            Err(e) => {
+                metrics.finish()?;
+                return Err(TrainError::FinalCheckpoint { update: t.learner.update, message: e.to_string(), last_checkpoint: last_ckpt });
+            }
+        }
     }
     metrics.finish()?;
     Ok(RunOutcome { updates: t.learner.update, env_steps: t.learner.env_steps, interrupted, last_checkpoint: last_ckpt, last_eval, warnings })

@@ -1,3 +1,5 @@
+use std::path::PathBuf;
+
 /// Errors of a training run's inputs and steps. Each names what was wrong.
 #[derive(Debug, thiserror::Error)]
 pub enum TrainError {
@@ -19,6 +21,21 @@ pub enum TrainError {
     /// A collective operation across ranks failed.
     #[error("collective operation: {0}")]
     Collective(#[from] navthinker_collective::CollectiveError),
+    /// `train.max_nonfinite_updates` updates in a row had a step skipped for
+    /// a non-finite gradient: the run is diverging and stopped.
+    #[error("update {update}: {in_row} updates in a row had a non-finite gradient (those optimizer steps were skipped on every rank; the weights are finite): the run stops (train.max_nonfinite_updates); {}", last_checkpoint_words(.last_checkpoint))]
+    Diverged { update: u64, in_row: u32, last_checkpoint: Option<PathBuf> },
+    /// The checkpoint at the end of a run could not be written.
+    #[error("update {update}: the final checkpoint could not be written ({message}); {}", last_checkpoint_words(.last_checkpoint))]
+    FinalCheckpoint { update: u64, message: String, last_checkpoint: Option<PathBuf> },
+}
+
+/// "its last checkpoint is …" for the errors that end a run.
+fn last_checkpoint_words(p: &Option<PathBuf>) -> String {
+    match p {
+        Some(p) => format!("its last checkpoint is {}", p.display()),
+        None => "it has no checkpoint".to_string(),
+    }
 }
 
 impl TrainError {

@@ -84,6 +84,12 @@ impl Trainer {
         !self.val.episodes.is_empty() && self.schedule.eval_due(self.learner.update)
     }
 
+    /// `train.max_nonfinite_updates` updates in a row had a step skipped
+    /// for a non-finite gradient: the run must stop.
+    pub fn diverged(&self) -> bool {
+        self.learner.nonfinite_in_row >= self.cfg.train.max_nonfinite_updates
+    }
+
     pub fn checkpoint_due(&self) -> bool {
         self.schedule.checkpoint_due(self.learner.update)
     }

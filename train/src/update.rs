@@ -89,6 +89,7 @@ fn stats(learner: &Learner, collector: &Collector, c: &Collected, l: &Learned) -
         clipfrac: p.clipfrac.into(),
         explained_variance: ev.is_finite().then_some(ev),
         grad_norm: p.grad_norm.into(),
+        nonfinite_steps: (l.nonfinite_steps > 0).then_some(f64::from(l.nonfinite_steps)),
         aux_count: falcon.then_some(p.aux_count.into()),
         aux_position: falcon.then_some(p.aux_position.into()),
         aux_future: falcon.then_some(p.aux_future.into()),

@@ -1,6 +1,7 @@
 //! The fault tests' knobs (feature `faults`): a worker whose environment
-//! steps are slowed down, and one that SIGKILLs itself half-way through a
-//! chosen update's rollout or inside its gradient all-reduce.
+//! steps are slowed down, one that SIGKILLs itself half-way through a
+//! chosen update's rollout or inside its gradient all-reduce, and one whose
+//! gradients turn NaN from a chosen update on.
 
 use std::time::{Duration, Instant};
 
@@ -21,13 +22,14 @@ fn die() -> ! {
 pub(crate) struct Active {
     slowdown: f32,
     die: Option<DieAt>,
+    nan: bool,
     num_steps: usize,
     last: Instant,
 }
 
 impl Active {
     pub(crate) fn new(f: &Faults, update: u64, num_steps: usize) -> Active {
-        Active { slowdown: f.slowdown, die: f.die_at.filter(|&(u, _)| u == update).map(|(_, d)| d), num_steps, last: Instant::now() }
+        Active { slowdown: f.slowdown, die: f.die_at.filter(|&(u, _)| u == update).map(|(_, d)| d), nan: f.nan_from.is_some_and(|u| update >= u), num_steps, last: Instant::now() }
     }
 
     /// Stretch the step just taken; die half-way through the rollout when set to.
@@ -43,6 +45,43 @@ impl Active {
 
     pub(crate) fn dies_in_allreduce(&self) -> bool {
         self.die == Some(DieAt::AllReduce)
+    }
+
+    pub(crate) fn poisons_gradients(&self) -> bool {
+        self.nan
+    }
+}
+
+/// Passes everything to the ring, with this rank's every weighted gradient
+/// replaced by NaN first.
+pub(crate) struct Poisoning<'a> {
+    ring: &'a mut Ring,
+}
+
+impl<'a> Poisoning<'a> {
+    pub(crate) fn new(ring: &'a mut Ring) -> Poisoning<'a> {
+        Poisoning { ring }
+    }
+}
+
+impl Collective for Poisoning<'_> {
+    fn rank(&self) -> usize {
+        self.ring.rank()
+    }
+    fn world_size(&self) -> usize {
+        self.ring.world()
+    }
+    fn all_reduce_mean(&mut self, flat: &mut [f32], weight: f32) -> Result<f32, CollectiveError> {
+        if weight > 0.0 {
+            flat.iter_mut().for_each(|x| *x = f32::NAN);
+        }
+        self.ring.all_reduce_mean(flat, weight)
+    }
+    fn all_gather(&mut self, mine: &[f64]) -> Result<Vec<Vec<f64>>, CollectiveError> {
+        Collective::all_gather(self.ring, mine)
+    }
+    fn broadcast(&mut self, root: usize, data: Option<Vec<u8>>) -> Result<Vec<u8>, CollectiveError> {
+        Collective::broadcast(self.ring, root, data)
     }
 }
 

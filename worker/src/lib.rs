@@ -62,6 +62,9 @@ pub struct Faults {
     /// SIGKILL this process at update `.0`, in the middle of the rollout or
     /// in the middle of the gradient all-reduce.
     pub die_at: Option<(u64, DieAt)>,
+    /// From this update on, this worker's every gradient goes into the
+    /// all-reduce as NaN (one rank's diverged loss).
+    pub nan_from: Option<u64>,
 }
 
 /// Whether this build acts on [`Faults`] (the `faults` feature).
@@ -164,7 +167,7 @@ impl Work<'_> {
             let id = self.id();
             let requeue = self.shared.usr1.load(Ordering::SeqCst);
             let reason = if requeue { "SIGUSR1" } else { "signal" };
-            let _ = self.rt.block_on(self.client.request_stop(request(pb::StopRequest { worker_id: id, reason: reason.into(), requeue }, self.shared.call_deadline())));
+            let _ = self.rt.block_on(self.client.request_stop(request(pb::StopRequest { worker_id: id, reason: reason.into(), requeue, failed: false }, self.shared.call_deadline())));
         }
     }
 

@@ -15,6 +15,7 @@ pub(crate) fn to_pb(s: &TrainStats) -> pb::TrainStats {
         clipfrac: s.clipfrac,
         explained_variance: s.explained_variance,
         grad_norm: s.grad_norm,
+        nonfinite_steps: s.nonfinite_steps,
         aux_count: s.aux_count,
         aux_position: s.aux_position,
         aux_future: s.aux_future,

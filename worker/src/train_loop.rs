@@ -46,6 +46,14 @@ impl Knobs {
         #[cfg(not(feature = "faults"))]
         false
     }
+
+    /// Whether this worker's gradients are set to be NaN in this update.
+    pub(crate) fn poisons_gradients(&self) -> bool {
+        #[cfg(feature = "faults")]
+        return self.inner.poisons_gradients();
+        #[cfg(not(feature = "faults"))]
+        false
+    }
 }
 
 impl Work<'_> {
@@ -94,7 +102,7 @@ impl Work<'_> {
             if rank == 0 {
                 let mut sink = BufferedSink::default();
                 sink.messages.push(("/cluster/generations".into(), json!({"generation": a.generation, "world": world, "synced_update": at, "env_steps": env_steps, "source": source, "param_hash": format!("{hash:016x}")})));
-                self.report(&a, at, None, sink, Vec::new(), String::new(), hash)?;
+                self.report(&a, at, None, sink, Vec::new(), Ok(String::new()), hash)?;
             }
             let Some(t) = self.trainer.as_mut() else { continue };
             if t.learner.needs_warmup() {
@@ -104,7 +112,7 @@ impl Work<'_> {
                     continue;
                 }
                 if rank == 0 {
-                    self.report(&a, 0, None, sink, Vec::new(), String::new(), 0)?;
+                    self.report(&a, 0, None, sink, Vec::new(), Ok(String::new()), 0)?;
                 }
             }
             match self.updates(key, &a, &mut ring, world, rank) {
@@ -145,7 +153,7 @@ impl Work<'_> {
             let target = at + 1;
             let faults = self.opts.faults.clone();
             let mut knobs = Knobs::new(&faults, target, num_steps);
-            let dies = knobs.dies_in_allreduce();
+            let (dies, poisons) = (knobs.dies_in_allreduce(), knobs.poisons_gradients());
             let Some(t) = self.trainer.as_mut() else { return Ok(None) };
             let id = shared.worker_id.load(Ordering::SeqCst);
             let deadline = shared.call_deadline();
@@ -165,10 +173,16 @@ impl Work<'_> {
                 let _ = rt.block_on(client.rollout_done(request(done, deadline)));
             };
             #[cfg(feature = "faults")]
-            let stepped = if dies { t.step(&mut crate::faults::Dying::new(ring), &mut control, &mut after_rollout) } else { t.step(ring, &mut control, &mut after_rollout) };
+            let stepped = if dies {
+                t.step(&mut crate::faults::Dying::new(ring), &mut control, &mut after_rollout)
+            } else if poisons {
+                t.step(&mut crate::faults::Poisoning::new(ring), &mut control, &mut after_rollout)
+            } else {
+                t.step(ring, &mut control, &mut after_rollout)
+            };
             #[cfg(not(feature = "faults"))]
             let stepped = {
-                let _ = dies;
+                let _ = (dies, poisons);
                 t.step(ring, &mut control, &mut after_rollout)
             };
             let done = match stepped {
@@ -194,19 +208,44 @@ impl Work<'_> {
                     eval.push(pb::EpisodeResult { index: i as u32, json: serde_json::to_string(&r)? });
                 }
             }
-            let ckpt = if rank == 0 && t.checkpoint_due() { t.save_checkpoint()?.display().to_string() } else { String::new() };
+            // A checkpoint that cannot be written (a full disk, a read-only directory) is
+            // told to the coordinator; the job goes on and tries again at the next one.
+            let ckpt = if rank == 0 && t.checkpoint_due() { t.save_checkpoint().map(|p| p.display().to_string()).map_err(|e| e.to_string()) } else { Ok(String::new()) };
             let (hash, update) = (t.learner.param_hash(), t.learner.update);
+            let diverged = t.diverged().then(|| (t.learner.nonfinite_in_row, self.cfg.train.max_nonfinite_updates));
             let mut stats = done.stats;
             stats.preempted = Some(f64::from(u8::from(done.collected.preempted)));
             stats.rank = Some(rank as u32);
             tracing::info!("update {update}: parameter hash {hash:016x}");
             self.shared.state_update.store(update as i64, Ordering::SeqCst);
+            if let Err(e) = &ckpt {
+                tracing::warn!("update {update}: checkpoint not written: {e}");
+            }
             self.report(a, update, Some(stats), sink, eval, ckpt, hash)?;
+            if let Some((in_row, max)) = diverged {
+                // Every rank skipped the same steps: rank 0 says so, all wait for the stop.
+                if rank == 0 {
+                    let reason = format!("update {update}: {in_row} updates in a row had a non-finite gradient (those optimizer steps were skipped on every rank; the weights are finite): the run stops (train.max_nonfinite_updates = {max})");
+                    tracing::error!("{reason}");
+                    let stop = pb::StopRequest { worker_id: self.id(), reason, requeue: false, failed: true };
+                    if let Err(s) = self.rt.block_on(self.client.request_stop(request(stop, self.shared.call_deadline()))) {
+                        tracing::warn!("asking the coordinator to stop: {}", s.message());
+                    }
+                }
+                return match self.next(u64::MAX)? {
+                    Next::Stop(s) => self.stopped(&s).map(Some),
+                    Next::Assignment(..) => Ok(None),
+                };
+            }
         }
     }
 
     #[allow(clippy::too_many_arguments)]
-    fn report(&mut self, a: &pb::Assignment, update: u64, stats: Option<TrainStats>, sink: BufferedSink, eval: Vec<pb::EpisodeResult>, checkpoint: String, hash: u64) -> Result<()> {
+    fn report(&mut self, a: &pb::Assignment, update: u64, stats: Option<TrainStats>, sink: BufferedSink, eval: Vec<pb::EpisodeResult>, checkpoint: Result<String, String>, hash: u64) -> Result<()> {
+        let (checkpoint, checkpoint_error) = match checkpoint {
+            Ok(p) => (p, String::new()),
+            Err(e) => (String::new(), e),
+        };
         let env_steps = self.trainer.as_ref().map(|t| t.learner.env_steps).unwrap_or(0);
         let r = pb::UpdateReport {
             worker_id: self.id(),
@@ -219,6 +258,7 @@ impl Work<'_> {
             checkpoint,
             param_hash: hash,
             env_steps,
+            checkpoint_error,
         };
         if let Err(s) = self.rt.block_on(self.client.report_update(request(r, self.shared.call_deadline()))) {
             tracing::warn!("report of update {update}: {}", s.message());
@@ -233,11 +273,17 @@ impl Work<'_> {
         if let (true, Some(a)) = (s.checkpoint, a.as_ref())
             && a.rank == 0
         {
-            let ckpt = match self.trainer.as_ref() {
-                Some(t) if t.learner.update > 0 => t.save_checkpoint()?.display().to_string(),
-                _ => String::new(),
+            let (ckpt, checkpoint_error) = match self.trainer.as_ref() {
+                Some(t) if t.learner.update > 0 => match t.save_checkpoint() {
+                    Ok(p) => (p.display().to_string(), String::new()),
+                    Err(e) => {
+                        tracing::error!("update {update}: the final checkpoint could not be written: {e}");
+                        (String::new(), e.to_string())
+                    }
+                },
+                _ => (String::new(), String::new()),
             };
-            let r = pb::UpdateReport { worker_id: self.id(), generation: a.generation, rank: 0, update, checkpoint: ckpt, env_steps, ..Default::default() };
+            let r = pb::UpdateReport { worker_id: self.id(), generation: a.generation, rank: 0, update, checkpoint: ckpt, env_steps, checkpoint_error, ..Default::default() };
             let _ = self.rt.block_on(self.client.report_update(request(r, self.shared.call_deadline())));
         }
         Ok(WorkerOutcome { update, env_steps, reason: s.reason.clone() })
