@@ -20,6 +20,11 @@ done
 logs="${run_dir:-runs}/logs"
 mkdir -p "$logs"
 threads=$(( $(nproc) / n )); [ "$threads" -ge 1 ] || threads=1
+# One token for this job, in the environment of its processes (not on their command lines).
+if [ -z "${NAVTHINKER_TOKEN:-}" ]; then
+  NAVTHINKER_TOKEN="$(head -c 32 /dev/urandom | od -An -tx1 | tr -d ' \n')"
+fi
+export NAVTHINKER_TOKEN
 
 # The coordinator prints "coordinator listening on ADDR" first.
 coproc COORD { exec "$bin" coordinator --listen 127.0.0.1:0 --workers "$n" "$@" 2>"$logs/coordinator.log"; }

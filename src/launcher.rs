@@ -27,7 +27,11 @@ impl Local {
     /// Start `navthinker [--config ..] coordinator ARGS` and `workers` workers on loopback.
     fn start(files: &[PathBuf], coordinator_args: &[String], workers: usize, slowdown: Option<f32>, capture: bool) -> Result<Local> {
         let exe = std::env::current_exe().context("locating the navthinker binary")?;
+        // One token per job, handed to the coordinator and the workers through their
+        // environment (not their command lines, which every local user can read).
+        let token = crate::cmd::coordinator::new_token()?;
         let mut c = Command::new(&exe);
+        c.env("NAVTHINKER_TOKEN", &token);
         for f in files {
             c.arg("--config").arg(f);
         }
@@ -58,6 +62,7 @@ impl Local {
         let mut ws = Vec::new();
         for i in 0..workers {
             let mut w = Command::new(&exe);
+            w.env("NAVTHINKER_TOKEN", &token);
             w.arg("worker").arg("--coordinator").arg(&addr).arg("--name").arg(format!("worker-{i}"));
             if let (Some(s), true) = (slowdown, i + 1 == workers) {
                 w.arg("--slowdown").arg(s.to_string());

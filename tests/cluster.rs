@@ -213,16 +213,37 @@ fn usr1_to_a_worker_checkpoints_and_asks_for_a_requeue() {
 fn tokens_are_checked() {
     let d = dir("token");
     let rd = d.0.join("run");
-    // Not loopback and no token: refused before serving.
-    let o = bin().args(["--config", "configs/smoke.toml", "coordinator", "--listen", "0.0.0.0:0", "--run-dir", rd.to_str().unwrap()]).env_remove("NAVTHINKER_TOKEN").output().unwrap();
-    assert!(!o.status.success());
-    assert!(String::from_utf8_lossy(&o.stderr).contains("needs a token"), "{}", String::from_utf8_lossy(&o.stderr));
-    // A worker with the wrong token is rejected by name.
-    let mut c = Coordinator::start(&["--config", "configs/smoke.toml", "coordinator", "--listen", "127.0.0.1:0", "--run-dir", rd.to_str().unwrap(), "--workers", "1"], &[("NAVTHINKER_TOKEN", "right")]);
-    let o = bin().args(["worker", "--coordinator", &c.addr]).env("NAVTHINKER_TOKEN", "wrong").output().unwrap();
-    assert!(!o.status.success());
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert!(err.contains("wrong token"), "{err}");
+    let rds = rd.to_str().unwrap();
+    // No token: refused before serving, on any address; --insecure-loopback only on loopback.
+    for (listen, extra, want) in [
+        ("0.0.0.0:0", None, "a token is required"),
+        ("127.0.0.1:0", None, "a token is required"),
+        ("0.0.0.0:0", Some("--insecure-loopback"), "for loopback addresses only"),
+    ] {
+        let o = bin().args(["--config", "configs/smoke.toml", "coordinator", "--listen", listen, "--run-dir", rds]).args(extra).env_remove("NAVTHINKER_TOKEN").output().unwrap();
+        assert!(!o.status.success(), "{listen} {extra:?}");
+        assert!(String::from_utf8_lossy(&o.stderr).contains(want), "{listen} {extra:?}: {}", String::from_utf8_lossy(&o.stderr));
+    }
+    let o = bin().args(["worker", "--coordinator", "127.0.0.1:1"]).env_remove("NAVTHINKER_TOKEN").output().unwrap();
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("a token is required"), "{}", String::from_utf8_lossy(&o.stderr));
+    // A worker with the wrong token, or none, is rejected by name.
+    let mut c = Coordinator::start(&["--config", "configs/smoke.toml", "coordinator", "--listen", "127.0.0.1:0", "--run-dir", rds, "--workers", "1"], &[("NAVTHINKER_TOKEN", "right")]);
+    for (env, extra) in [(Some("wrong"), None), (None, Some("--insecure-loopback"))] {
+        let mut w = bin();
+        w.args(["worker", "--coordinator", &c.addr]).args(extra);
+        match env {
+            Some(t) => w.env("NAVTHINKER_TOKEN", t),
+            None => w.env_remove("NAVTHINKER_TOKEN"),
+        };
+        let o = w.output().unwrap();
+        assert!(!o.status.success());
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(err.contains("wrong token"), "{err}");
+    }
+    let _ = c.child.kill();
+    let _ = c.child.wait();
+    // --insecure-loopback on loopback serves.
+    let mut c = Coordinator::start(&["--config", "configs/smoke.toml", "coordinator", "--listen", "127.0.0.1:0", "--run-dir", d.0.join("open").to_str().unwrap(), "--workers", "1", "--insecure-loopback"], &[("NAVTHINKER_TOKEN", "")]);
     let _ = c.child.kill();
     let _ = c.child.wait();
 }

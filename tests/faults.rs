@@ -90,7 +90,8 @@ fn a_checkpoint_that_cannot_be_written_does_not_end_the_job() {
     let d = dir("ckpt");
     let rd = d.join("run");
     std::fs::create_dir_all(rd.join("checkpoints/.ckpt-2.mcap.tmp/taken")).unwrap();
-    let envs = [("NAVTHINKER__TRAIN__EVAL__EVERY", "0")];
+    // With MACs on every ring frame, too.
+    let envs = [("NAVTHINKER__TRAIN__EVAL__EVERY", "0"), ("NAVTHINKER__TRAIN__CLUSTER__RING_MACS", "true")];
     let c = start(&rd, 4, 2, &envs);
     let ws = vec![worker(&c.addr, &[]), worker(&c.addr, &[])];
     c.wait_for("could not write its checkpoint", 180);

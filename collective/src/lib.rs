@@ -16,11 +16,12 @@
 
 mod error;
 mod local;
+mod auth;
 pub mod ring;
 
 pub use error::CollectiveError;
 pub use local::Local;
-pub use ring::{Ring, RingAbort, RingOptions, RingPlace, token_hash};
+pub use ring::{Ring, RingAbort, RingOptions, RingPlace};
 
 /// The collective operations of a group of ranks. Every rank of the group
 /// calls the same operations in the same order (a rank with nothing to add

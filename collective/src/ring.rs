@@ -6,14 +6,21 @@
 //!
 //! # Wire format (all integers little-endian)
 //!
-//! * Handshake, connector → acceptor: `b"NTRG"`, `u32` wire version
-//!   ([`WIRE_VERSION`]), `u64` generation, `u64` FNV-1a hash of the shared
-//!   token, `u32` the connector's rank. The acceptor answers one byte: `1`
-//!   accepted, `0` refused (wrong version, token or generation), then closes
-//!   a refused connection.
-//! * Data: a sequence of frames `u32` sequence number, `u32` payload length in
-//!   bytes, payload. Both sides know the schedule, so a frame with an
-//!   unexpected number or length is an error that names both.
+//! * Handshake (see [`crate::auth`]), connector → acceptor: `b"NTRG"`,
+//!   `u32` wire version ([`WIRE_VERSION`]), `u64` generation, `u32` the
+//!   connector's rank, `u32` flags (bit 0: frames carry MACs), 16-byte nonce.
+//!   The acceptor answers `0` (refused: another version, generation, rank or
+//!   flag; then it closes) or `1`, its own nonce and its proof of the token
+//!   (a keyed BLAKE3 MAC over the hello and its nonce). The connector checks
+//!   it and sends its proof; the acceptor answers `1` accepted or `0` refused.
+//!   The token itself never crosses the wire.
+//! * Data: frames of `u32` sequence number, `u32` payload length in bytes,
+//!   payload, then (with [`RingOptions::frame_macs`]) a 16-byte MAC over a
+//!   per-connection counter and the frame (under the connection's own key,
+//!   derived from the token and both nonces). Both sides know the schedule, so a frame with an unexpected
+//!   number or length is an error that names both, and one whose MAC is
+//!   wrong (forged, altered, replayed, reordered) an error that says so.
+//!   A broadcast's pieces are frames without the 8-byte header.
 //!
 //! # The all-reduce
 //!
@@ -36,22 +43,15 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
+use crate::auth::{self, FrameError, FrameMac};
 use crate::{Collective, CollectiveError, weighted_mean};
 
 #[cfg(not(target_endian = "little"))]
 compile_error!("the ring's wire format sends f32 in the machine's byte order, which must be little-endian");
 
 /// Version of the peer wire format above.
-pub const WIRE_VERSION: u32 = 1;
+pub const WIRE_VERSION: u32 = 2;
 const MAGIC: &[u8; 4] = b"NTRG";
-
-/// FNV-1a of a token (what the handshake carries).
-pub fn token_hash(token: &str) -> u64 {
-    use std::hash::Hasher;
-    let mut h = fnv::FnvHasher::default();
-    h.write(token.as_bytes());
-    h.finish()
-}
 
 /// How a ring is formed and run.
 #[derive(Debug, Clone)]
@@ -62,11 +62,15 @@ pub struct RingOptions {
     pub io_timeout: Duration,
     /// Floats per chunk (the pipelining grain).
     pub chunk_floats: usize,
+    /// Every frame carries a MAC (`train.cluster.ring_macs`). Off by
+    /// default: on loopback it halves the ring's bandwidth (`BENCHMARKS.md`).
+    /// Both ends must agree (the handshake refuses a mismatch).
+    pub frame_macs: bool,
 }
 
 impl Default for RingOptions {
     fn default() -> Self {
-        RingOptions { connect_timeout: Duration::from_secs(30), io_timeout: Duration::from_secs(120), chunk_floats: 1 << 18 }
+        RingOptions { connect_timeout: Duration::from_secs(30), io_timeout: Duration::from_secs(120), chunk_floats: 1 << 18, frame_macs: false }
     }
 }
 
@@ -120,6 +124,9 @@ pub struct Ring {
     opts: RingOptions,
     abort: RingAbort,
     seq: u32,
+    /// Frames to the next rank, and from the previous one.
+    tx_mac: FrameMac,
+    rx_mac: FrameMac,
 }
 
 fn err(msg: impl Into<String>) -> CollectiveError {
@@ -142,21 +149,26 @@ impl Ring {
         if world == 0 || rank >= world {
             return Err(form_err(format!("rank {rank} outside a world of {world}")));
         }
-        let mut ring = Ring { rank, world, to_next: None, from_prev: None, opts: opts.clone(), abort: abort.clone(), seq: 0 };
+        let mut ring = Ring { rank, world, to_next: None, from_prev: None, opts: opts.clone(), abort: abort.clone(), seq: 0, tx_mac: FrameMac::new(None), rx_mac: FrameMac::new(None) };
         if world == 1 {
             return Ok(ring);
         }
         let next = place.next.ok_or_else(|| form_err("no address for the next rank"))?;
         let deadline = Instant::now() + opts.connect_timeout;
-        let th = token_hash(&place.token);
+        let key_tok = auth::token_key(&place.token);
+        let flags = if opts.frame_macs { FLAG_MACS } else { 0 };
         let prev_rank = (rank + world - 1) % world;
+        let mine = Agreed { key_tok, generation: place.generation, rank: rank as u32, flags };
+        let theirs = Agreed { rank: prev_rank as u32, ..mine };
         let (out, inp) = std::thread::scope(|s| {
-            let conn = s.spawn(|| connect_next(next, place.generation, th, rank as u32, deadline, &abort));
-            let acc = accept_prev(listener, place.generation, th, prev_rank as u32, deadline, &abort);
+            let conn = s.spawn(|| connect_next(next, &mine, deadline, &abort));
+            let acc = accept_prev(listener, &theirs, deadline, &abort);
             let conn = conn.join().unwrap_or_else(|_| Err(err("the connecting thread panicked")));
             (conn, acc)
         });
-        let (out, inp) = (out?, inp?);
+        let ((out, out_key), (inp, in_key)) = (out?, inp?);
+        ring.tx_mac = FrameMac::new(opts.frame_macs.then_some(out_key));
+        ring.rx_mac = FrameMac::new(opts.frame_macs.then_some(in_key));
         for s in [&out, &inp] {
             s.set_read_timeout(Some(opts.io_timeout)).map_err(|e| io_err("socket option", e))?;
             s.set_write_timeout(Some(opts.io_timeout)).map_err(|e| io_err("socket option", e))?;
@@ -190,6 +202,7 @@ impl Ring {
             return Ok(());
         }
         let (Some(out), Some(inp)) = (self.to_next.as_ref(), self.from_prev.as_ref()) else { return Err(err("ring not formed")) };
+        let (txm, rxm) = (&mut self.tx_mac, &mut self.rx_mac);
         let len = buf.len();
         let per_seg = len.div_ceil(n);
         let m = per_seg.div_ceil(self.opts.chunk_floats.max(1)).max(1);
@@ -232,7 +245,7 @@ impl Ring {
                     let mut head = [0u8; 8];
                     head[..4].copy_from_slice(&base.wrapping_add(i as u32).to_le_bytes());
                     head[4..].copy_from_slice(&(bytes.len() as u32).to_le_bytes());
-                    w.write_all(&head).and_then(|_| w.write_all(bytes)).map_err(|e| io_err("sending to the next rank", e))?;
+                    txm.send(&mut w, &[&head, bytes]).map_err(|e| io_err("sending to the next rank", e))?;
                 }
                 w.flush().map_err(|e| io_err("sending to the next rank", e))
             });
@@ -252,6 +265,7 @@ impl Ring {
                     }
                     tmp.resize(want / 4, 0.0);
                     rd.read_exact(bytemuck::cast_slice_mut(&mut tmp[..])).map_err(|e| io_err("receiving from the previous rank", e))?;
+                    rxm.check(&mut rd, &[&head, bytemuck::cast_slice(&tmp[..])]).map_err(frame_err)?;
                     {
                         let mut chunk = chunks[idx].lock().map_err(|_| err("poisoned"))?;
                         if s < n - 1 {
@@ -297,6 +311,7 @@ impl Ring {
             return Ok(all);
         }
         let (Some(out), Some(inp)) = (self.to_next.as_mut(), self.from_prev.as_mut()) else { return Err(err("ring not formed")) };
+        let (txm, rxm) = (&mut self.tx_mac, &mut self.rx_mac);
         let r = self.rank;
         let want = mine.len() * 8;
         for s in 0..n - 1 {
@@ -308,7 +323,7 @@ impl Ring {
             for v in &all[send_rank] {
                 frame.extend_from_slice(&v.to_le_bytes());
             }
-            out.write_all(&frame).map_err(|e| io_err("sending to the next rank", e))?;
+            txm.send(out, &[&frame]).map_err(|e| io_err("sending to the next rank", e))?;
             let mut head = [0u8; 8];
             inp.read_exact(&mut head).map_err(|e| io_err("receiving from the previous rank", e))?;
             let seq = u32::from_le_bytes([head[0], head[1], head[2], head[3]]);
@@ -318,6 +333,7 @@ impl Ring {
             }
             let mut body = vec![0u8; want];
             inp.read_exact(&mut body).map_err(|e| io_err("receiving from the previous rank", e))?;
+            rxm.check(inp, &[&head, &body]).map_err(frame_err)?;
             all[recv_rank] = body.chunks_exact(8).map(|b| f64::from_le_bytes(b.try_into().unwrap_or([0; 8]))).collect();
             self.seq = self.seq.wrapping_add(1);
         }
@@ -336,38 +352,87 @@ impl Ring {
             return data.ok_or_else(|| err("the broadcast root has nothing to send"));
         }
         let (Some(out), Some(inp)) = (self.to_next.as_mut(), self.from_prev.as_mut()) else { return Err(err("ring not formed")) };
+        let (txm, rxm) = (&mut self.tx_mac, &mut self.rx_mac);
         let pos = (self.rank + n - root) % n;
         let last = pos == n - 1;
         const PIECE: usize = 1 << 20;
+        let send = |txm: &mut FrameMac, out: &mut TcpStream, p: &[u8]| txm.send(out, &[p]).map_err(|e| io_err("sending to the next rank", e));
         if pos == 0 {
             let data = data.ok_or_else(|| err("the broadcast root has nothing to send"))?;
-            out.write_all(&(data.len() as u64).to_le_bytes()).map_err(|e| io_err("sending to the next rank", e))?;
+            send(txm, out, &(data.len() as u64).to_le_bytes())?;
             for p in data.chunks(PIECE) {
-                out.write_all(p).map_err(|e| io_err("sending to the next rank", e))?;
+                send(txm, out, p)?;
             }
             return Ok(data);
         }
         let mut len = [0u8; 8];
         inp.read_exact(&mut len).map_err(|e| io_err("receiving from the previous rank", e))?;
+        rxm.check(inp, &[&len]).map_err(frame_err)?;
         let len = u64::from_le_bytes(len) as usize;
         if len > (8usize << 30) {
             return Err(err(format!("broadcast of {len} bytes is over the 8 GiB limit")));
         }
         if !last {
-            out.write_all(&(len as u64).to_le_bytes()).map_err(|e| io_err("sending to the next rank", e))?;
+            send(txm, out, &(len as u64).to_le_bytes())?;
         }
         let mut data = vec![0u8; len];
         for p in data.chunks_mut(PIECE) {
             inp.read_exact(p).map_err(|e| io_err("receiving from the previous rank", e))?;
+            rxm.check(inp, &[p]).map_err(frame_err)?;
             if !last {
-                out.write_all(p).map_err(|e| io_err("sending to the next rank", e))?;
+                send(txm, out, p)?;
             }
         }
         Ok(data)
     }
 }
 
-fn connect_next(next: SocketAddr, generation: u64, th: u64, rank: u32, deadline: Instant, abort: &RingAbort) -> Result<TcpStream, CollectiveError> {
+fn frame_err(e: FrameError) -> CollectiveError {
+    match e {
+        FrameError::Io(e) => io_err("receiving from the previous rank", e),
+        FrameError::Forged(c) => err(format!("frame {c} from the previous rank failed its MAC: altered, replayed, or not from a holder of the job's token")),
+    }
+}
+
+/// Bytes of the connector's hello: magic, wire version, generation, rank, flags, nonce.
+const HELLO: usize = 4 + 4 + 8 + 4 + 4 + auth::NONCE;
+/// Flag bit of the hello: frames carry MACs.
+const FLAG_MACS: u32 = 1;
+/// Handshakes the listener runs at once, at most (more connections wait to be accepted).
+const MAX_HANDSHAKES: usize = 32;
+
+/// What both ends of one connection agree on.
+#[derive(Clone, Copy)]
+struct Agreed {
+    key_tok: [u8; 32],
+    generation: u64,
+    /// The connector's rank.
+    rank: u32,
+    flags: u32,
+}
+
+impl Agreed {
+    fn hello(&self, nonce: &[u8; auth::NONCE]) -> [u8; HELLO] {
+        let mut h = [0u8; HELLO];
+        h[..4].copy_from_slice(MAGIC);
+        h[4..8].copy_from_slice(&WIRE_VERSION.to_le_bytes());
+        h[8..16].copy_from_slice(&self.generation.to_le_bytes());
+        h[16..20].copy_from_slice(&self.rank.to_le_bytes());
+        h[20..24].copy_from_slice(&self.flags.to_le_bytes());
+        h[24..].copy_from_slice(nonce);
+        h
+    }
+
+    /// The frame key of the connection whose handshake was `hello` and `nonce_a`.
+    fn frame_key(&self, hello: &[u8], nonce_a: &[u8]) -> [u8; 32] {
+        auth::proof(&self.key_tok, "frames", &[hello, nonce_a])
+    }
+}
+
+/// Connect to the next rank and run the handshake as the connector:
+/// hello with a fresh nonce → the acceptor's verdict, nonce and proof →
+/// our proof → the acceptor's final verdict. Returns the stream and its frame key.
+fn connect_next(next: SocketAddr, agreed: &Agreed, deadline: Instant, abort: &RingAbort) -> Result<(TcpStream, [u8; 32]), CollectiveError> {
     let mut last_err = String::from("no attempt");
     while Instant::now() < deadline {
         if abort.is_aborted() {
@@ -376,16 +441,32 @@ fn connect_next(next: SocketAddr, generation: u64, th: u64, rank: u32, deadline:
         match TcpStream::connect_timeout(&next, Duration::from_secs(2)) {
             Ok(mut s) => {
                 let _ = s.set_read_timeout(Some(Duration::from_secs(5)));
-                let mut hello = Vec::with_capacity(28);
-                hello.extend_from_slice(MAGIC);
-                hello.extend_from_slice(&WIRE_VERSION.to_le_bytes());
-                hello.extend_from_slice(&generation.to_le_bytes());
-                hello.extend_from_slice(&th.to_le_bytes());
-                hello.extend_from_slice(&rank.to_le_bytes());
-                let mut ack = [0u8; 1];
-                match s.write_all(&hello).and_then(|_| s.read_exact(&mut ack)) {
-                    Ok(()) if ack[0] == 1 => return Ok(s),
-                    Ok(()) => return Err(form_err(format!("the next rank at {next} refused the handshake (generation {generation}; a different token or wire version?)"))),
+                let nonce_c = auth::nonce().map_err(form_err)?;
+                let hello = agreed.hello(&nonce_c);
+                let mut verdict = [0u8; 1];
+                match s.write_all(&hello).and_then(|_| s.read_exact(&mut verdict)) {
+                    Ok(()) if verdict[0] == 1 => {}
+                    Ok(()) => return Err(form_err(format!("the next rank at {next} refused the handshake (generation {}; a different wire version, rank or frame-MAC setting?)", agreed.generation))),
+                    Err(e) => {
+                        last_err = e.to_string();
+                        std::thread::sleep(Duration::from_millis(20));
+                        continue;
+                    }
+                }
+                let mut reply = [0u8; auth::NONCE + auth::PROOF];
+                if let Err(e) = s.read_exact(&mut reply) {
+                    last_err = e.to_string();
+                    continue;
+                }
+                let (nonce_a, proof_a) = reply.split_at(auth::NONCE);
+                if !auth::same(proof_a, &auth::proof(&agreed.key_tok, "acceptor", &[&hello, nonce_a])) {
+                    return Err(form_err(format!("the next rank at {next} did not prove it holds the job's token")));
+                }
+                let proof_c = auth::proof(&agreed.key_tok, "connector", &[&hello, nonce_a]);
+                let mut fin = [0u8; 1];
+                match s.write_all(&proof_c).and_then(|_| s.read_exact(&mut fin)) {
+                    Ok(()) if fin[0] == 1 => return Ok((s, agreed.frame_key(&hello, nonce_a))),
+                    Ok(()) => return Err(form_err(format!("the next rank at {next} refused this rank's proof of the token (a different token?)"))),
                     Err(e) => last_err = e.to_string(),
                 }
             }
@@ -396,37 +477,72 @@ fn connect_next(next: SocketAddr, generation: u64, th: u64, rank: u32, deadline:
     Err(form_err(format!("could not connect to the next rank at {next}: {last_err}")))
 }
 
-fn accept_prev(listener: &TcpListener, generation: u64, th: u64, prev: u32, deadline: Instant, abort: &RingAbort) -> Result<TcpStream, CollectiveError> {
+/// The acceptor's side of one handshake, on its own thread: `Some` for the
+/// previous rank of this generation holding the token.
+fn answer_handshake(mut s: TcpStream, agreed: &Agreed, deadline: Instant) -> Option<(TcpStream, [u8; 32])> {
+    let _ = s.set_nonblocking(false);
+    let left = deadline.saturating_duration_since(Instant::now()).min(Duration::from_secs(5)).max(Duration::from_millis(10));
+    let _ = s.set_read_timeout(Some(left));
+    let mut hello = [0u8; HELLO];
+    s.read_exact(&mut hello).ok()?;
+    let u32_at = |i: usize| u32::from_le_bytes([hello[i], hello[i + 1], hello[i + 2], hello[i + 3]]);
+    let u64_at = |i: usize| u64::from_le_bytes(hello[i..i + 8].try_into().unwrap_or([0; 8]));
+    let ok = &hello[..4] == MAGIC && u32_at(4) == WIRE_VERSION && u64_at(8) == agreed.generation && u32_at(16) == agreed.rank && u32_at(20) == agreed.flags;
+    if !ok {
+        let _ = s.write_all(&[0]);
+        return None;
+    }
+    let nonce_a = auth::nonce().ok()?;
+    let proof_a = auth::proof(&agreed.key_tok, "acceptor", &[&hello, &nonce_a]);
+    s.write_all(&[1]).and_then(|_| s.write_all(&nonce_a)).and_then(|_| s.write_all(&proof_a)).ok()?;
+    let mut proof_c = [0u8; auth::PROOF];
+    s.read_exact(&mut proof_c).ok()?;
+    if !auth::same(&proof_c, &auth::proof(&agreed.key_tok, "connector", &[&hello, &nonce_a])) {
+        tracing::warn!("ring: refused a connection that did not prove it holds the job's token");
+        let _ = s.write_all(&[0]);
+        return None;
+    }
+    s.write_all(&[1]).ok()?;
+    Some((s, agreed.frame_key(&hello, &nonce_a)))
+}
+
+/// Accept the previous rank: every incoming connection's handshake runs on
+/// its own thread (at most [`MAX_HANDSHAKES`] at once), so idle or slow
+/// sockets delay nobody; the first that proves itself the previous rank wins.
+fn accept_prev(listener: &TcpListener, agreed: &Agreed, deadline: Instant, abort: &RingAbort) -> Result<(TcpStream, [u8; 32]), CollectiveError> {
     listener.set_nonblocking(true).map_err(|e| io_err("listener", e))?;
+    let (tx, rx) = std::sync::mpsc::channel();
+    let in_flight = Arc::new(std::sync::atomic::AtomicUsize::new(0));
     let res = (|| {
         while Instant::now() < deadline {
             if abort.is_aborted() {
                 return Err(CollectiveError::Aborted);
             }
+            if let Ok(won) = rx.try_recv() {
+                return Ok(won);
+            }
+            if in_flight.load(Ordering::SeqCst) >= MAX_HANDSHAKES {
+                std::thread::sleep(Duration::from_millis(5));
+                continue;
+            }
             match listener.accept() {
-                Ok((mut s, _)) => {
-                    let _ = s.set_nonblocking(false);
-                    let _ = s.set_read_timeout(Some(Duration::from_secs(5)));
-                    let mut hello = [0u8; 28];
-                    if s.read_exact(&mut hello).is_err() {
-                        continue;
-                    }
-                    let u32_at = |i: usize| u32::from_le_bytes([hello[i], hello[i + 1], hello[i + 2], hello[i + 3]]);
-                    let u64_at = |i: usize| u64::from_le_bytes(hello[i..i + 8].try_into().unwrap_or([0; 8]));
-                    let ok = &hello[..4] == MAGIC && u32_at(4) == WIRE_VERSION && u64_at(8) == generation && u64_at(16) == th && u32_at(24) == prev;
-                    let _ = s.write_all(&[u8::from(ok)]);
-                    if ok {
-                        return Ok(s);
-                    }
-                    if &hello[..4] == MAGIC && u64_at(16) != th {
-                        tracing::warn!("ring: refused a connection with a wrong token");
-                    }
+                Ok((s, _)) => {
+                    let (tx, in_flight) = (tx.clone(), in_flight.clone());
+                    let agreed = *agreed;
+                    in_flight.fetch_add(1, Ordering::SeqCst);
+                    std::thread::spawn(move || {
+                        if let Some(won) = answer_handshake(s, &agreed, deadline) {
+                            // Nobody listens once another connection won (or the ring gave up): it is dropped.
+                            let _ = tx.send(won);
+                        }
+                        in_flight.fetch_sub(1, Ordering::SeqCst);
+                    });
                 }
                 Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => std::thread::sleep(Duration::from_millis(5)),
                 Err(e) => return Err(io_err("accepting the previous rank", e)),
             }
         }
-        Err(form_err(format!("rank {prev} did not connect in time")))
+        Err(form_err(format!("rank {} did not connect in time", agreed.rank)))
     })();
     let _ = listener.set_nonblocking(false);
     res
@@ -457,5 +573,49 @@ impl Collective for Ring {
 
     fn broadcast(&mut self, root: usize, data: Option<Vec<u8>>) -> Result<Vec<u8>, CollectiveError> {
         Ring::broadcast(self, root, data)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// What an eavesdropper recorded of a good handshake (the hello and the
+    /// connector's proof) is refused when replayed: the acceptor's nonce is new.
+    #[test]
+    fn a_recorded_handshake_cannot_be_replayed() {
+        let l = TcpListener::bind("127.0.0.1:0").expect("bind");
+        let addr = l.local_addr().expect("addr");
+        let agreed = Agreed { key_tok: auth::token_key("secret"), generation: 4, rank: 1, flags: FLAG_MACS };
+        let acceptor = std::thread::spawn(move || {
+            let deadline = Instant::now() + Duration::from_secs(5);
+            let mut verdicts = Vec::new();
+            for _ in 0..2 {
+                let (s, _) = l.accept().expect("accept");
+                verdicts.push(answer_handshake(s, &agreed, deadline).is_some());
+            }
+            verdicts
+        });
+        // The genuine connector, recorded.
+        let mut s = TcpStream::connect(addr).expect("connect");
+        let hello = agreed.hello(&auth::nonce().expect("nonce"));
+        s.write_all(&hello).expect("hello");
+        let mut reply = [0u8; 1 + auth::NONCE + auth::PROOF];
+        s.read_exact(&mut reply).expect("reply");
+        assert_eq!(reply[0], 1);
+        let proof_c = auth::proof(&agreed.key_tok, "connector", &[&hello, &reply[1..1 + auth::NONCE]]);
+        s.write_all(&proof_c).expect("proof");
+        let mut fin = [0u8; 1];
+        s.read_exact(&mut fin).expect("verdict");
+        assert_eq!(fin[0], 1, "the genuine handshake is accepted");
+        // The replay: the same bytes, without the token.
+        let mut s = TcpStream::connect(addr).expect("connect");
+        s.write_all(&hello).expect("hello");
+        s.read_exact(&mut reply).expect("reply");
+        s.write_all(&proof_c).expect("proof");
+        let mut fin = [9u8; 1];
+        s.read_exact(&mut fin).expect("verdict");
+        assert_eq!(fin[0], 0, "the replayed proof is refused");
+        assert_eq!(acceptor.join().expect("acceptor"), vec![true, false]);
     }
 }

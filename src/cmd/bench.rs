@@ -50,6 +50,9 @@ pub enum BenchCmd {
         /// Timed all-reduces (the median is reported).
         #[arg(long, default_value_t = 20)]
         iters: usize,
+        /// Frames with their MAC (`train.cluster.ring_macs`), to measure what it costs.
+        #[arg(long)]
+        macs: bool,
         #[arg(long)]
         json: bool,
     },
@@ -64,6 +67,8 @@ pub enum BenchCmd {
         floats: usize,
         #[arg(long)]
         iters: usize,
+        #[arg(long)]
+        macs: bool,
     },
     /// RVO2's Circle example through our ORCA.
     OrcaCircle {
@@ -78,8 +83,8 @@ pub enum BenchCmd {
 
 pub fn bench(cfg: &AppConfig, c: BenchCmd) -> Result<()> {
     match c {
-        BenchCmd::Allreduce { workers, floats, iters, json } => bench_allreduce(workers, floats, iters, json),
-        BenchCmd::AllreducePeer { rank, world, floats, iters } => bench_allreduce_peer(rank, world, floats, iters),
+        BenchCmd::Allreduce { workers, floats, iters, macs, json } => bench_allreduce(workers, floats, iters, macs, json),
+        BenchCmd::AllreducePeer { rank, world, floats, iters, macs } => bench_allreduce_peer(rank, world, floats, iters, macs),
         BenchCmd::Env { threads, humans, envs, steps, repeats, json } => {
             if threads == 0 || steps == 0 || repeats == 0 {
                 bail!("--threads, --steps and --repeats must be >= 1");
@@ -137,15 +142,19 @@ pub fn bench(cfg: &AppConfig, c: BenchCmd) -> Result<()> {
 
 
 /// `navthinker bench allreduce`: `workers` processes on loopback form a ring and all-reduce `floats` floats.
-pub fn bench_allreduce(workers: usize, floats: usize, iters: usize, json: bool) -> Result<()> {
+pub fn bench_allreduce(workers: usize, floats: usize, iters: usize, macs: bool, json: bool) -> Result<()> {
     if workers < 2 || floats == 0 || iters == 0 {
         bail!("--workers must be >= 2, --floats and --iters >= 1");
     }
     let exe = std::env::current_exe()?;
     let mut kids = Vec::new();
     for r in 0..workers {
-        let c = Command::new(&exe)
-            .args(["bench", "allreduce-peer", "--rank", &r.to_string(), "--world", &workers.to_string(), "--floats", &floats.to_string(), "--iters", &iters.to_string()])
+        let mut c = Command::new(&exe);
+        c.args(["bench", "allreduce-peer", "--rank", &r.to_string(), "--world", &workers.to_string(), "--floats", &floats.to_string(), "--iters", &iters.to_string()]);
+        if macs {
+            c.arg("--macs");
+        }
+        let c = c
             .stdin(Stdio::piped())
             .stdout(Stdio::piped())
             .spawn()
@@ -183,15 +192,16 @@ pub fn bench_allreduce(workers: usize, floats: usize, iters: usize, json: bool) 
     let alg = floats as f64 * 4.0 / secs / 1e9;
     let bus = alg * 2.0 * (workers as f64 - 1.0) / workers as f64;
     if json {
-        println!("{}", json!({"workers": workers, "floats": floats, "alg_gbps": alg, "bus_gbps": bus, "median_ms": secs * 1e3, "iters": iters}));
+        println!("{}", json!({"workers": workers, "floats": floats, "alg_gbps": alg, "bus_gbps": bus, "median_ms": secs * 1e3, "iters": iters, "frame_macs": macs}));
     } else {
-        println!("{workers} processes, {floats} floats: {:.2} ms per all-reduce (median of {iters}), algorithm {alg:.2} GB/s, bus {bus:.2} GB/s", secs * 1e3);
+        let mac = if macs { "frame MACs" } else { "no frame MACs" };
+        println!("{workers} processes, {floats} floats, {mac}: {:.2} ms per all-reduce (median of {iters}), algorithm {alg:.2} GB/s, bus {bus:.2} GB/s", secs * 1e3);
     }
     Ok(())
 }
 
 /// One peer of the all-reduce benchmark (started by `bench allreduce`).
-pub fn bench_allreduce_peer(rank: usize, world: usize, floats: usize, iters: usize) -> Result<()> {
+pub fn bench_allreduce_peer(rank: usize, world: usize, floats: usize, iters: usize, macs: bool) -> Result<()> {
     use navthinker_collective::{Ring, RingAbort, RingOptions, RingPlace};
     let listener = std::net::TcpListener::bind("127.0.0.1:0")?;
     println!("port {}", listener.local_addr()?.port());
@@ -200,8 +210,9 @@ pub fn bench_allreduce_peer(rank: usize, world: usize, floats: usize, iters: usi
     std::io::stdin().read_line(&mut line)?;
     let peers: Vec<&str> = line.trim().split(',').collect();
     let next = peers.get((rank + 1) % world).ok_or_else(|| anyhow!("no peer list"))?.parse()?;
-    let place = RingPlace { rank, world, generation: 1, next: Some(next), token: String::new() };
-    let mut ring = Ring::form(&listener, &place, &RingOptions::default(), RingAbort::default())?;
+    let place = RingPlace { rank, world, generation: 1, next: Some(next), token: "bench".into() };
+    let opts = RingOptions { frame_macs: macs, ..RingOptions::default() };
+    let mut ring = Ring::form(&listener, &place, &opts, RingAbort::default())?;
     let mut buf: Vec<f32> = (0..floats).map(|i| (i % 1000) as f32 * 1e-3 + rank as f32).collect();
     for _ in 0..2 {
         ring.all_reduce_sum(&mut buf)?;

@@ -37,9 +37,13 @@ pub struct CoordinatorArgs {
     /// Continue the run in DIR from its newest readable checkpoint (its config.toml is the configuration).
     #[arg(long, value_name = "DIR", conflicts_with = "run_dir")]
     resume: Option<PathBuf>,
-    /// File with the shared secret (else NAVTHINKER_TOKEN); required unless listening on loopback.
+    /// File with the job's shared secret (else NAVTHINKER_TOKEN); every worker needs the same.
     #[arg(long)]
     token_file: Option<PathBuf>,
+    /// Serve without a token. Only on a loopback address, and only where every
+    /// local user is trusted: any local process could then join or report.
+    #[arg(long)]
+    insecure_loopback: bool,
     /// An eval job instead of training: run this checkpoint's networks on --episodes.
     #[arg(long, value_name = "CHECKPOINT", requires = "episodes")]
     eval: Option<PathBuf>,
@@ -52,6 +56,25 @@ pub struct CoordinatorArgs {
     /// Print the outcome as one JSON object (eval jobs: with every episode's record).
     #[arg(long)]
     json: bool,
+}
+
+/// The token a coordinator or worker uses: required, unless `insecure_loopback`
+/// (allowed only when `loopback`) says to go without one.
+pub(crate) fn job_token(file: Option<&Path>, insecure_loopback: bool, loopback: bool, who: &str) -> Result<Option<String>> {
+    let token = read_token(file)?;
+    match (&token, insecure_loopback) {
+        (Some(_), true) => bail!("--insecure-loopback and a token (--token-file or NAVTHINKER_TOKEN) both given: pick one"),
+        (None, true) if !loopback => bail!("--insecure-loopback is for loopback addresses only ({who} is not one): use --token-file FILE or NAVTHINKER_TOKEN"),
+        (None, false) => bail!("{who}: a token is required (--token-file FILE or NAVTHINKER_TOKEN; `navthinker train` makes one per job). On a single-user machine, --insecure-loopback goes without on loopback"),
+        _ => Ok(token),
+    }
+}
+
+/// A fresh random token for one job (32 bytes, hex).
+pub(crate) fn new_token() -> Result<String> {
+    let mut b = [0u8; 32];
+    getrandom::fill(&mut b).map_err(|e| anyhow!("no randomness for a job token: {e}"))?;
+    Ok(b.iter().map(|x| format!("{x:02x}")).collect())
 }
 
 pub(crate) fn read_token(file: Option<&Path>) -> Result<Option<String>> {
@@ -72,7 +95,8 @@ fn runtime() -> Result<tokio::runtime::Runtime> {
 
 /// `navthinker coordinator`.
 pub fn coordinator(files: &[PathBuf], a: CoordinatorArgs) -> Result<()> {
-    let token = read_token(a.token_file.as_deref())?;
+    let loopback = a.listen.parse::<std::net::SocketAddr>().is_ok_and(|s| s.ip().is_loopback()) || a.listen.starts_with("localhost:");
+    let token = job_token(a.token_file.as_deref(), a.insecure_loopback, loopback, &format!("listening on {}", a.listen))?;
     let spec = if let Some(ck_path) = &a.eval {
         eval_spec(ck_path, &a)?
     } else {

@@ -14,9 +14,12 @@ pub struct WorkerArgs {
     /// The coordinator's address (host:port).
     #[arg(long)]
     coordinator: String,
-    /// File with the shared secret (else NAVTHINKER_TOKEN).
+    /// File with the job's shared secret (else NAVTHINKER_TOKEN).
     #[arg(long)]
     token_file: Option<PathBuf>,
+    /// Join without a token: only a coordinator on loopback started with --insecure-loopback.
+    #[arg(long)]
+    insecure_loopback: bool,
     /// A name for logs (default: host-pid).
     #[arg(long)]
     name: Option<String>,
@@ -39,8 +42,8 @@ pub struct WorkerArgs {
 
 /// `navthinker worker`.
 pub fn worker(a: WorkerArgs) -> Result<()> {
-    let token = crate::cmd::coordinator::read_token(a.token_file.as_deref())?;
     let loopback = a.coordinator.starts_with("127.") || a.coordinator.starts_with("localhost") || a.coordinator.starts_with("[::1]");
+    let token = crate::cmd::coordinator::job_token(a.token_file.as_deref(), a.insecure_loopback, loopback, &format!("the coordinator at {}", a.coordinator))?;
     let ring_bind = a.ring_bind.clone().unwrap_or_else(|| if loopback { "127.0.0.1:0".into() } else { "0.0.0.0:0".into() });
     let host = std::env::var("HOSTNAME").unwrap_or_else(|_| "worker".into());
     let opts = WorkerOptions {

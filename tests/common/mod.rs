@@ -21,10 +21,14 @@ pub fn bin() -> Command {
     c
 }
 
-/// The binary as the cluster tests run it: the coordinator's log on, one thread per process.
+/// The token the cluster tests' coordinators and workers share.
+pub const TEST_TOKEN: &str = "a-test-token";
+
+/// The binary as the cluster tests run it: the coordinator's log on, one
+/// thread per process, the tests' token.
 pub fn cluster_bin() -> Command {
     let mut c = bin();
-    c.env("RUST_LOG", "warn,navthinker_coordinator=info").env("RAYON_NUM_THREADS", "1");
+    c.env("RUST_LOG", "warn,navthinker_coordinator=info").env("RAYON_NUM_THREADS", "1").env("NAVTHINKER_TOKEN", TEST_TOKEN);
     c
 }
 
@@ -137,7 +141,12 @@ impl Coordinator {
         let mut c = cluster_bin();
         c.args(args).stdout(Stdio::piped()).stderr(Stdio::piped());
         for (k, v) in envs {
-            c.env(k, v);
+            // An empty value removes the variable.
+            if v.is_empty() {
+                c.env_remove(k);
+            } else {
+                c.env(k, v);
+            }
         }
         let mut child = c.spawn().unwrap();
         let mut out = BufReader::new(child.stdout.take().unwrap());

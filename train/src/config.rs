@@ -215,11 +215,16 @@ pub struct ClusterConfig {
     pub sync_frac: f32,
     /// …and it has at least `min_fraction · num_steps` steps (habitat's 0.6 and 0.25).
     pub min_fraction: f32,
+    /// Every ring frame carries a MAC keyed by the job's token, so nobody
+    /// without it can alter or inject gradients. Off by default: on 2-core
+    /// loopback it halves the all-reduce's bandwidth (`BENCHMARKS.md`). The
+    /// ring's handshake is authenticated either way.
+    pub ring_macs: bool,
 }
 
 impl Default for ClusterConfig {
     fn default() -> Self {
-        ClusterConfig { workers: 2, heartbeat_timeout_s: 10.0, heartbeat_interval_ms: 1000, ring_timeout_s: 300.0, connect_timeout_s: 20.0, reconnect_s: 120.0, sync_frac: 0.6, min_fraction: 0.25 }
+        ClusterConfig { workers: 2, heartbeat_timeout_s: 10.0, heartbeat_interval_ms: 1000, ring_timeout_s: 300.0, connect_timeout_s: 20.0, reconnect_s: 120.0, sync_frac: 0.6, min_fraction: 0.25, ring_macs: false }
     }
 }
 

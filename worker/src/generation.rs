@@ -27,7 +27,7 @@ impl Work<'_> {
             None
         };
         let c = &self.cfg.train.cluster;
-        let opts = RingOptions { connect_timeout: Duration::from_secs_f32(c.connect_timeout_s), io_timeout: Duration::from_secs_f32(c.ring_timeout_s), ..RingOptions::default() };
+        let opts = RingOptions { connect_timeout: Duration::from_secs_f32(c.connect_timeout_s), io_timeout: Duration::from_secs_f32(c.ring_timeout_s), frame_macs: c.ring_macs, ..RingOptions::default() };
         let abort = RingAbort::default();
         *self.shared.abort.lock().unwrap_or_else(|p| p.into_inner()) = abort.clone();
         if self.shared.generation.load(Ordering::SeqCst) != key {
