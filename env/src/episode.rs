@@ -154,6 +154,9 @@ fn finite3(p: [f32; 3], field: &str) -> Result<Vec2, String> {
     }
 }
 
+/// The longest geodesic an episode may store (metres): no indoor scene is wider.
+pub const MAX_GEODESIC: f32 = 1000.0;
+
 fn robot_from_raw(start: [f32; 3], rot: [f32; 4], goals: &[RawGoal], info: &RawInfo, at: &str) -> Result<RobotTask, (String, String)> {
     let e = |f: &str, m: String| (format!("{at}.{f}"), m);
     let startv = finite3(start, "start_position").map_err(|m| e("start_position", m))?;
@@ -161,8 +164,8 @@ fn robot_from_raw(start: [f32; 3], rot: [f32; 4], goals: &[RawGoal], info: &RawI
     let goal = goals.first().ok_or_else(|| e("goals", "at least one goal is required".into()))?;
     let goalv = finite3(goal.position, "position").map_err(|m| e("goals[0].position", m))?;
     let g = info.geodesic_distance;
-    if !(g.is_finite() && g >= 0.0) {
-        return Err(e("info.geodesic_distance", format!("{g} must be a finite distance >= 0")));
+    if !(g.is_finite() && (0.0..=MAX_GEODESIC).contains(&g)) {
+        return Err(e("info.geodesic_distance", format!("{g} must be a distance in [0, {MAX_GEODESIC}] metres")));
     }
     Ok(RobotTask { start: startv, yaw, goal: goalv, geodesic: g })
 }
@@ -312,6 +315,8 @@ mod tests {
         assert!(e.contains("bad.json") && e.contains("episodes[0]") && e.contains("start_position"), "{e}");
         let e = Dataset::from_json(br#"{"episodes": [{"episode_id": "0", "scene_id": "gibson/val/1", "start_position": [0,0,0], "start_rotation": [0,0,0,1], "goals": [{"position": [1,0,1]}], "info": {"geodesic_distance": 1.4}}]}"#, p).unwrap_err().to_string();
         assert!(e.contains("episodes[0].scene_id") && e.contains("gibson"), "{e}");
+        let e = Dataset::from_json(br#"{"episodes": [{"episode_id": "0", "scene_id": "hm3d-like/val/1", "start_position": [0,0,0], "start_rotation": [0,0,0,1], "goals": [{"position": [1,0,1]}], "info": {"geodesic_distance": 1e38}}]}"#, p).unwrap_err().to_string();
+        assert!(e.contains("episodes[0].info.geodesic_distance") && e.contains("[0, 1000]"), "{e}");
         let e = Dataset::from_json(br#"{"episodes": [{"episode_id": "0", "scene_id": "hm3d-like/val/1", "start_position": [0,0,0], "start_rotation": [0,0,0,1], "goals": [], "info": {"geodesic_distance": 1.4}}]}"#, p).unwrap_err().to_string();
         assert!(e.contains("episodes[0].goals"), "{e}");
         let e = Dataset::from_json(br#"{"episodes": [{"episode_id": "0", "scene_id": "hm3d-like/val/1", "start_position": [0,0,0], "start_rotation": [0,0,0,1], "goals": [{"position": [1,0,1]}], "info": {"geodesic_distance": 1.4}, "humans": [{"route": [[0,0,0]], "speed_scale": -1}]}]}"#, p).unwrap_err().to_string();

@@ -170,6 +170,10 @@ impl Env {
         if episode.scene != self.assets.scene.id {
             return Err(EnvError::config("episode.scene_id", format!("{} given to an environment of scene {}", episode.scene, self.assets.scene.id)));
         }
+        if episode.humans.len() > self.cfg.humans.max_count {
+            // The privileged slots (the auxiliary and world-model targets) hold max_count humans: more would be dropped unseen.
+            return Err(EnvError::config("env.humans.max_count", format!("episode {} has {} humans, more than env.humans.max_count = {}: raise it", episode.episode_id, episode.humans.len(), self.cfg.humans.max_count)));
+        }
         let a = &self.assets;
         for (k, r) in episode.robots.iter().enumerate() {
             check_point(&format!("episode {} robot {k} start", episode.episode_id), r.start, a.robot_nav.is_navigable(r.start))?;

@@ -261,3 +261,18 @@ fn privileged_future_positions_follow_the_route_in_the_robot_frame() {
         }
     }
 }
+
+/// More humans than `env.humans.max_count` would be simulated but dropped
+/// from the privileged slots unseen: the episode is refused by name.
+#[test]
+fn more_humans_than_max_count_is_an_error() {
+    let assets = AssetCache::new(small_cfg());
+    let data = dataset(&assets, 1, 1, [3, 3], 8);
+    let ep = data.episodes[0].clone();
+    assert_eq!(ep.humans.len(), 3);
+    let mut cfg = assets.config().clone();
+    cfg.humans.max_count = 2;
+    let e = Env::new(Arc::new(cfg), assets.get(ep.scene), ep).err().expect("3 humans, max_count 2");
+    let e = e.to_string();
+    assert!(e.contains("env.humans.max_count") && e.contains("3 humans"), "{e}");
+}
