@@ -153,3 +153,27 @@ fn an_evicted_worker_registers_again_and_rejoins() {
     updates_once_and_identical(&m);
     assert_eq!(m["/train/stats"].last().unwrap()["cluster/world"], 2, "w1 is back in the last generation");
 }
+
+/// A member that heartbeats but never joins the ring (its training stuck)
+/// used to stall the job forever: every new generation kept it. Now its
+/// neighbours name it in their ring faults, it reported none itself, so it
+/// is evicted; when it comes back it is evicted again, and then refused.
+#[test]
+fn a_member_that_never_joins_the_ring_is_evicted_and_the_job_goes_on() {
+    let d = dir("no-ring");
+    let rd = d.join("run");
+    let envs = [("NAVTHINKER__TRAIN__CLUSTER__CONNECT_TIMEOUT_S", "3"), ("NAVTHINKER__TRAIN__EVAL__EVERY", "0")];
+    let c = start(&rd, 6, 3, &envs);
+    let ws = vec![worker(&c.addr, &["--name", "w0"]), worker(&c.addr, &["--name", "w1"]), worker(&c.addr, &["--name", "stuck", "--no-ring"])];
+    c.wait_for("(stuck) evicted", 120);
+    let (status, out, log) = c.exit(300);
+    reap(ws);
+    assert!(status.success(), "{log:?}");
+    let out: Value = serde_json::from_str(out.last().unwrap()).unwrap();
+    assert_eq!(out["updates"], 6, "{out}");
+    let m = metrics(&rd.join("metrics.mcap"));
+    assert_eq!(updates_once_and_identical(&m), (1..=6).collect::<Vec<_>>());
+    assert_eq!(m["/train/stats"].last().unwrap()["cluster/world"], 2);
+    let evictions = log.iter().filter(|l| l.contains("(stuck) evicted")).count() + 1;
+    assert!(evictions <= 2, "evicted at most twice: {log:?}");
+}

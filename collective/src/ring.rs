@@ -166,7 +166,7 @@ impl Ring {
             let conn = conn.join().unwrap_or_else(|_| Err(err("the connecting thread panicked")));
             (conn, acc)
         });
-        let ((out, out_key), (inp, in_key)) = (out?, inp?);
+        let ((out, out_key), (inp, in_key)) = (out.map_err(|e| e.blame((rank + 1) % world))?, inp.map_err(|e| e.blame(prev_rank))?);
         ring.tx_mac = FrameMac::new(opts.frame_macs.then_some(out_key));
         ring.rx_mac = FrameMac::new(opts.frame_macs.then_some(in_key));
         for s in [&out, &inp] {

@@ -30,6 +30,8 @@ impl Shared {
             return;
         }
         st.idle_since = None;
+        st.ring_faults.reporters.clear();
+        st.ring_faults.named.clear();
         // Rank 0 is the member with the newest state (ties: the oldest member).
         alive.sort_by(|a, b| b.0.cmp(&a.0).then(a.1.cmp(&b.1)));
         let members: Vec<u64> = alive.iter().map(|&(_, id)| id).collect();

@@ -158,6 +158,7 @@ pub async fn serve(spec: CoordinatorSpec, listener: tokio::net::TcpListener, sto
             idle_since: None,
             failed: None,
             timeline: 0,
+            ring_faults: Default::default(),
         }),
         spec,
         done: Notify::new(),

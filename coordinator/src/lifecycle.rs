@@ -6,7 +6,7 @@ use std::time::{Duration, Instant};
 use navthinker_proto::pb;
 
 use crate::Job;
-use crate::state::{Phase, Shared, State, lock};
+use crate::state::{MAX_RING_EVICTIONS, MAX_RING_FAILURES, Phase, Shared, State, lock};
 
 impl Shared {
     pub(crate) fn finish(&self, st: &mut State, reason: &str, checkpoint: bool) {
@@ -56,4 +56,29 @@ impl Shared {
         }
     }
 
+
+    /// Before the ring of a failed generation is re-formed: evict the
+    /// members that keep it from forming (see [`crate::state::RingFaults`]).
+    pub(crate) fn evict_ring_blockers(&self, st: &mut State) {
+        let rf = &mut st.ring_faults;
+        rf.failures_in_row += 1;
+        let mut out: Vec<(u64, &'static str)> = rf.named.keys().filter(|id| !rf.reporters.contains(id)).map(|&id| (id, "its neighbours could not form the ring with it, and it reported no fault")).collect();
+        if out.is_empty() && rf.failures_in_row >= MAX_RING_FAILURES {
+            // Everyone blames everyone: the most-named member goes (ties: the newest).
+            if let Some((&id, _)) = rf.named.iter().max_by_key(|&(&id, &n)| (n, id)) {
+                out.push((id, "the most named of ring faults in several generations in a row"));
+            }
+        }
+        for (id, why) in out {
+            let Some(w) = st.workers.get_mut(&id) else { continue };
+            if !w.alive {
+                continue;
+            }
+            w.alive = false;
+            w.tx = None;
+            let n = st.ring_faults.evictions.entry(w.name.clone()).or_default();
+            *n += 1;
+            tracing::warn!("worker {id} ({}) evicted: {why} (eviction {n} of at most {MAX_RING_EVICTIONS})", w.name);
+        }
+    }
 }

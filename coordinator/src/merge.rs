@@ -119,6 +119,7 @@ impl Shared {
         }
         st.update = st.update.max(update);
         st.resume = None;
+        st.ring_faults.failures_in_row = 0;
         let sps = stats.sps.unwrap_or(0.0);
         tracing::info!(
             "update {update}/{updates}: {} env steps, {sps:.1} SPS, recent SR {:.2}, {world} workers{}",

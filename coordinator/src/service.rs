@@ -16,7 +16,7 @@ use tokio_stream::Stream;
 use tonic::{Code, Request, Response, Status};
 
 use crate::Job;
-use crate::state::{Pending, Phase, Shared, WORKER_TOPICS, Worker, lock};
+use crate::state::{MAX_RING_EVICTIONS, Pending, Phase, Shared, WORKER_TOPICS, Worker, lock};
 
 pub(crate) struct Service(pub(crate) Arc<Shared>);
 
@@ -44,6 +44,9 @@ impl Coordinator for Service {
         let mut st = lock(&self.0);
         if st.phase == Phase::Done {
             return Err(error(ErrorKind::JobOver, Code::Unavailable, "the job is over"));
+        }
+        if !r.name.is_empty() && st.ring_faults.evictions.get(&r.name).is_some_and(|&n| n >= MAX_RING_EVICTIONS) {
+            return Err(error(ErrorKind::Invalid, Code::FailedPrecondition, format!("worker {} was evicted {MAX_RING_EVICTIONS} times for keeping the ring from forming: not taken again", r.name)));
         }
         let id = st.next_id;
         st.next_id += 1;
@@ -236,19 +239,30 @@ impl Coordinator for Service {
         let r = req.into_inner();
         let generation = {
             let mut st = lock(&self.0);
+            if !st.workers.get(&r.worker_id).is_some_and(|w| w.alive) {
+                return Err(not_member(r.worker_id, r.generation));
+            }
             if let Some(w) = st.workers.get_mut(&r.worker_id) {
                 w.state_update = r.state_update;
                 tracing::warn!("worker {} ({}) reports a fault in generation {}: {}", r.worker_id, w.name, r.generation, r.error);
             }
+            if r.generation == st.generation && st.members.contains(&r.worker_id) {
+                st.ring_faults.reporters.insert(r.worker_id);
+                if let Some(&named) = r.suspect_rank.and_then(|k| st.members.get(k as usize)) {
+                    *st.ring_faults.named.entry(named).or_default() += 1;
+                }
+            }
             st.generation
         };
         if r.generation == generation {
-            // Give death detection a moment, then re-form the ring over whoever is left.
+            // Give death detection (and the other members' reports) a moment, then
+            // re-form the ring over whoever is left.
             let shared = self.0.clone();
             tokio::spawn(async move {
                 tokio::time::sleep(Duration::from_millis(1500)).await;
                 let mut st = lock(&shared);
                 if st.generation == generation && st.phase == Phase::Running {
+                    shared.evict_ring_blockers(&mut st);
                     shared.regenerate(&mut st, "ring fault");
                 }
             });

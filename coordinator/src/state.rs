@@ -67,7 +67,29 @@ pub(crate) struct State {
     pub(crate) failed: Option<String>,
     /// Rollbacks so far (see `TrainStats::timeline`).
     pub(crate) timeline: u64,
+    /// The ring faults of the current generation: who reported one, and how
+    /// often each member was named as the peer that kept the ring from forming.
+    pub(crate) ring_faults: RingFaults,
 }
+
+/// Who keeps a generation's ring from forming. A member that its
+/// neighbours name and that reports no fault itself is not joining the
+/// ring (it heartbeats, but its training is stuck): it is evicted. A worker
+/// (by name) evicted [`MAX_RING_EVICTIONS`] times is refused when it
+/// registers again, and after [`MAX_RING_FAILURES`] generations in a row
+/// whose ring did not form the most-named member is evicted whatever it said.
+#[derive(Debug, Default)]
+pub(crate) struct RingFaults {
+    pub(crate) reporters: BTreeSet<u64>,
+    pub(crate) named: BTreeMap<u64, u32>,
+    /// Generations in a row whose ring did not form (reset when an update merges).
+    pub(crate) failures_in_row: u32,
+    /// Evictions for ring faults, by worker name.
+    pub(crate) evictions: BTreeMap<String, u32>,
+}
+
+pub(crate) const MAX_RING_EVICTIONS: u32 = 2;
+pub(crate) const MAX_RING_FAILURES: u32 = 3;
 
 /// The reports of one update: merged once every member of its generation
 /// has reported or died.

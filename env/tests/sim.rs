@@ -272,7 +272,7 @@ fn more_humans_than_max_count_is_an_error() {
     assert_eq!(ep.humans.len(), 3);
     let mut cfg = assets.config().clone();
     cfg.humans.max_count = 2;
-    let e = Env::new(Arc::new(cfg), assets.get(ep.scene), ep).err().expect("3 humans, max_count 2");
+    let e = Env::new(Arc::new(cfg), assets.get(ep.scene), ep).map(|_| ()).expect_err("3 humans, max_count 2");
     let e = e.to_string();
     assert!(e.contains("env.humans.max_count") && e.contains("3 humans"), "{e}");
 }

@@ -38,6 +38,9 @@ pub struct WorkerArgs {
     /// Test knob: from update UPDATE on, every gradient of this worker is NaN.
     #[arg(long, hide = true, value_name = "UPDATE")]
     nan_from: Option<u64>,
+    /// Test knob: heartbeat, but never join a ring.
+    #[arg(long, hide = true)]
+    no_ring: bool,
 }
 
 /// `navthinker worker`.
@@ -66,10 +69,10 @@ pub fn worker(a: WorkerArgs) -> Result<()> {
                 };
                 Some((u, w))
             }
-        }, nan_from: a.nan_from },
+        }, nan_from: a.nan_from, no_ring: a.no_ring },
     };
-    if !navthinker_worker::FAULTS && (opts.faults.slowdown > 1.0 || opts.faults.die_at.is_some() || opts.faults.nan_from.is_some()) {
-        bail!("--slowdown, --die-at and --nan-from are fault-test knobs: build with `--features faults` (the test build has it)");
+    if !navthinker_worker::FAULTS && (opts.faults.slowdown > 1.0 || opts.faults.die_at.is_some() || opts.faults.nan_from.is_some() || opts.faults.no_ring) {
+        bail!("--slowdown, --die-at, --nan-from and --no-ring are fault-test knobs: build with `--features faults` (the test build has it)");
     }
     // The first SIGINT/SIGTERM/SIGUSR1 asks the coordinator to stop the job (it checkpoints;
     // USR1 also asks for a requeue); a second one exits at once.

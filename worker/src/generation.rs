@@ -34,6 +34,15 @@ impl Work<'_> {
             abort.abort();
         }
         let place = RingPlace { rank, world, generation: a.generation, next: next.map(|n: SocketAddr| n), token: self.opts.token.clone().unwrap_or_default() };
+        #[cfg(feature = "faults")]
+        if self.opts.faults.no_ring {
+            // The test knob: heartbeats go on, the ring is never joined.
+            tracing::warn!("test knob: not joining the ring of generation {}", a.generation);
+            while !abort.is_aborted() && self.shared.generation.load(Ordering::SeqCst) == key && !self.shared.stopping.load(Ordering::SeqCst) {
+                std::thread::sleep(Duration::from_millis(50));
+            }
+            return Err(navthinker_collective::CollectiveError::Aborted.into());
+        }
         Ok(Ring::form(&self.listener, &place, &opts, abort)?)
     }
 

@@ -65,6 +65,8 @@ pub struct Faults {
     /// From this update on, this worker's every gradient goes into the
     /// all-reduce as NaN (one rank's diverged loss).
     pub nan_from: Option<u64>,
+    /// Never join a ring (while heartbeating: a worker whose training is stuck).
+    pub no_ring: bool,
 }
 
 /// Whether this build acts on [`Faults`] (the `faults` feature).
@@ -190,7 +192,7 @@ impl Work<'_> {
         }
     }
 
-    pub(crate) fn fault(&mut self, key: u64, generation: u64, error: &str, usable: bool) {
+    pub(crate) fn fault(&mut self, key: u64, generation: u64, error: &str, usable: bool, suspect_rank: Option<u32>) {
         if !usable {
             // Half an optimizer step: this state must come from a peer or a checkpoint.
             self.trainer = None;
@@ -203,6 +205,6 @@ impl Work<'_> {
         }
         tracing::warn!("generation {generation}: {error}");
         let id = self.id();
-        let _ = self.rt.block_on(self.client.report_fault(request(pb::FaultReport { worker_id: id, generation, error: error.to_string(), state_update }, self.shared.call_deadline())));
+        let _ = self.rt.block_on(self.client.report_fault(request(pb::FaultReport { worker_id: id, generation, error: error.to_string(), state_update, suspect_rank }, self.shared.call_deadline())));
     }
 }

@@ -83,7 +83,8 @@ impl Work<'_> {
             let mut ring = match self.form_ring(key, &a) {
                 Ok(r) => r,
                 Err(e) => {
-                    self.fault(key, a.generation, &format!("forming the ring: {e:#}"), true);
+                    let suspect = e.downcast_ref::<navthinker_collective::CollectiveError>().and_then(|c| c.peer()).map(|r| r as u32);
+                    self.fault(key, a.generation, &format!("forming the ring: {e:#}"), true, suspect);
                     continue;
                 }
             };
@@ -91,7 +92,7 @@ impl Work<'_> {
             let source = match self.sync_state(&a, &mut ring, shard.clone()) {
                 Ok(s) => s,
                 Err(e) => {
-                    self.fault(key, a.generation, &format!("state sync: {e:#}"), false);
+                    self.fault(key, a.generation, &format!("state sync: {e:#}"), false, None);
                     continue;
                 }
             };
@@ -108,7 +109,7 @@ impl Work<'_> {
             if t.learner.needs_warmup() {
                 let mut sink = BufferedSink::default();
                 if let Err(e) = t.warmup(&mut ring, &mut sink, rank == 0, &mut |stage| tracing::info!("{stage}")) {
-                    self.fault(key, a.generation, &format!("warm-up: {e}"), false);
+                    self.fault(key, a.generation, &format!("warm-up: {e}"), false, None);
                     continue;
                 }
                 if rank == 0 {
@@ -190,11 +191,11 @@ impl Work<'_> {
                 Ok(None) => continue,
                 Err(UpdateError::Collect(e)) => return Err(e.into()),
                 Err(UpdateError::Counters(e)) => {
-                    self.fault(key, generation, &e.to_string(), true);
+                    self.fault(key, generation, &e.to_string(), true, None);
                     return Ok(None);
                 }
                 Err(UpdateError::Learn(e)) => {
-                    self.fault(key, generation, &e.to_string(), false);
+                    self.fault(key, generation, &e.to_string(), false, None);
                     return Ok(None);
                 }
             };
