@@ -249,6 +249,44 @@ fn tokens_are_checked() {
 }
 
 /// The `param_hash` of every checkpoint of a run, by update.
+/// TLS on the gRPC channel: a job trains with its workers checking the
+/// coordinator's certificate; a worker without the CA, or one talking TLS to
+/// a plain coordinator, fails with an error that says so.
+#[test]
+fn tls_between_the_coordinator_and_its_workers() {
+    let d = dir("tls");
+    let rd = d.0.join("run");
+    let (cert, key, ca) = ("tests/data/tls/server.pem", "tests/data/tls/server.key", "tests/data/tls/ca.pem");
+    let envs = [("NAVTHINKER__TRAIN__EVAL__EVERY", "0")];
+    let c = Coordinator::start(&["--config", "configs/smoke.toml", "coordinator", "--listen", "127.0.0.1:0", "--run-dir", rd.to_str().unwrap(), "--updates", "2", "--workers", "2", "--tls-cert", cert, "--tls-key", key, "--json"], &envs);
+    // Without the CA a worker speaks plain HTTP/2 to a TLS server: it never registers.
+    let mut plain = bin().args(["worker", "--coordinator", &c.addr, "--name", "plain"]).stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap();
+    let ws = vec![worker(&c.addr, &["--tls-ca", ca]), worker(&c.addr, &["--tls-ca", ca, "--tls-domain", "localhost"])];
+    let (status, out, log) = c.exit(300);
+    let _ = plain.kill();
+    let _ = plain.wait();
+    reap(ws);
+    assert!(status.success());
+    let out: Value = serde_json::from_str(out.last().unwrap()).unwrap();
+    assert_eq!(out["updates"], 2, "{out}");
+    assert!(!log.iter().any(|l| l.contains("(plain) registered")), "{log:?}");
+    check_stats(&metrics(&rd.join("metrics.mcap")), 2, 16);
+    // TLS to a coordinator that does not serve it: it never registers either.
+    let rd2 = d.0.join("plain");
+    let mut c = Coordinator::start(&["--config", "configs/smoke.toml", "coordinator", "--listen", "127.0.0.1:0", "--run-dir", rd2.to_str().unwrap(), "--workers", "1"], &[]);
+    let mut w = bin().args(["worker", "--coordinator", &c.addr, "--tls-ca", ca, "--name", "tls"]).stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap();
+    std::thread::sleep(Duration::from_secs(3));
+    let _ = w.kill();
+    let _ = w.wait();
+    let _ = c.child.kill();
+    let _ = c.child.wait();
+    let seen: Vec<String> = c.lines.try_iter().collect();
+    assert!(!seen.iter().any(|l| l.contains("(tls) registered")), "{seen:?}");
+    // Not PEM: named.
+    let o = bin().args(["worker", "--coordinator", "127.0.0.1:1", "--tls-ca", "configs/smoke.toml"]).output().unwrap();
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--tls-ca: configs/smoke.toml is not a PEM file"), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
 fn checkpoint_hashes(run: &std::path::Path) -> BTreeMap<u64, String> {
     let mut out = BTreeMap::new();
     for e in std::fs::read_dir(run.join("checkpoints")).unwrap() {

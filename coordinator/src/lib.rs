@@ -75,6 +75,8 @@ pub struct CoordinatorSpec {
     pub scenes: Vec<(String, usize)>,
     /// Required on every call when set.
     pub token: Option<String>,
+    /// Serve over TLS with this identity.
+    pub tls: Option<navthinker_proto::ServerTls>,
     /// A resumed job: the checkpoint every worker loads first, and its update.
     pub resume: Option<(PathBuf, u64)>,
     /// Give up when no worker is connected for this long after the first generation.
@@ -173,8 +175,12 @@ pub async fn serve(spec: CoordinatorSpec, listener: tokio::net::TcpListener, sto
     let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
     let done = Arc::new(Notify::new());
     let d2 = done.clone();
+    let mut builder = tonic::transport::Server::builder();
+    if let Some(t) = &shared.spec.tls {
+        builder = builder.tls_config(t.config()).map_err(|e| CoordinatorError::Config(format!("the TLS certificate or key: {e}")))?;
+    }
     let server = tokio::spawn(async move {
-        tonic::transport::Server::builder()
+        builder
             .initial_stream_window_size(Some(4 << 20))
             .initial_connection_window_size(Some(8 << 20))
             .add_service(svc)
@@ -289,6 +295,7 @@ mod tests {
             heartbeat_interval: Duration::from_secs(1),
             scenes: Vec::new(),
             token: token.map(str::to_string),
+            tls: None,
             resume: None,
             idle_timeout: Duration::from_secs(60),
         };
@@ -332,6 +339,7 @@ mod tests {
             heartbeat_interval: Duration::from_secs(1),
             scenes: vec![("hm3d-like/train/0".into(), 1)],
             token: None,
+            tls: None,
             resume: None,
             idle_timeout: Duration::from_secs(60),
         };
@@ -392,6 +400,7 @@ mod tests {
             heartbeat_interval: Duration::from_millis(100),
             scenes: Vec::new(),
             token: None,
+            tls: None,
             resume: None,
             idle_timeout: Duration::from_secs(60),
         };

@@ -21,25 +21,62 @@ pub mod pb {
 pub use pb::{ErrorKind, JobKind, JobState};
 
 /// Version of the protocol in the `.proto`; a worker of another version is refused.
-pub const PROTOCOL_VERSION: u32 = 3;
+/// (4: checkpoint errors, failed stops, ring suspects, non-finite step counts;
+/// the ring's wire version 2 with its authenticated handshake.)
+pub const PROTOCOL_VERSION: u32 = 4;
 /// Upper bound on any message, both directions.
 pub const MAX_MESSAGE_BYTES: usize = 64 << 20;
 
 /// The coordinator's client with the message limits and the token attached.
 pub type Client = pb::coordinator_client::CoordinatorClient<InterceptedService<Channel, Auth>>;
 
+/// How a worker checks the coordinator's TLS certificate.
+#[derive(Debug, Clone)]
+pub struct ClientTls {
+    /// The CA certificate(s) the coordinator's certificate must chain to (PEM).
+    pub ca_pem: Vec<u8>,
+    /// The name the certificate must carry (default: the host of the address).
+    pub domain: Option<String>,
+}
+
+/// The coordinator's TLS identity.
+#[derive(Debug, Clone)]
+pub struct ServerTls {
+    /// Certificate chain and private key (PEM).
+    pub cert_pem: Vec<u8>,
+    pub key_pem: Vec<u8>,
+}
+
+impl ServerTls {
+    pub fn config(&self) -> tonic::transport::ServerTlsConfig {
+        tonic::transport::ServerTlsConfig::new().identity(tonic::transport::Identity::from_pem(&self.cert_pem, &self.key_pem))
+    }
+}
+
 /// Connect to a coordinator at `addr` (`host:port` or a URI); `token` goes
 /// on every call. Calls carry no deadline of their own: give each one with
 /// [`request`].
 pub async fn connect(addr: &str, token: Option<String>) -> Result<Client, tonic::transport::Error> {
-    let uri = if addr.starts_with("http") { addr.to_string() } else { format!("http://{addr}") };
-    let ch = tonic::transport::Endpoint::from_shared(uri)?
+    connect_with(addr, token, None).await
+}
+
+/// [`connect`], over TLS when `tls` is given (the token then never travels in clear).
+pub async fn connect_with(addr: &str, token: Option<String>, tls: Option<&ClientTls>) -> Result<Client, tonic::transport::Error> {
+    let bare = addr.strip_prefix("http://").or_else(|| addr.strip_prefix("https://")).unwrap_or(addr);
+    let uri = format!("{}://{bare}", if tls.is_some() { "https" } else { "http" });
+    let mut ep = tonic::transport::Endpoint::from_shared(uri)?
         .connect_timeout(Duration::from_secs(5))
         .initial_stream_window_size(Some(4 << 20))
         .initial_connection_window_size(Some(8 << 20))
-        .tcp_nodelay(true)
-        .connect()
-        .await?;
+        .tcp_nodelay(true);
+    if let Some(t) = tls {
+        let mut c = tonic::transport::ClientTlsConfig::new().ca_certificate(tonic::transport::Certificate::from_pem(&t.ca_pem));
+        if let Some(d) = &t.domain {
+            c = c.domain_name(d.clone());
+        }
+        ep = ep.tls_config(c)?;
+    }
+    let ch = ep.connect().await?;
     Ok(pb::coordinator_client::CoordinatorClient::with_interceptor(ch, Auth(token)).max_decoding_message_size(MAX_MESSAGE_BYTES).max_encoding_message_size(MAX_MESSAGE_BYTES))
 }
 

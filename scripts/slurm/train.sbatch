@@ -10,6 +10,8 @@
 #
 # The run directory must be on a filesystem every node sees. The shared
 # secret comes from $NAVTHINKER_TOKEN or is generated into the run directory.
+# TLS on the gRPC channel: set NAVTHINKER_TLS_CERT and NAVTHINKER_TLS_KEY
+# (the coordinator's certificate for the first node) and NAVTHINKER_TLS_CA.
 #SBATCH --job-name=navthinker
 #SBATCH --signal=USR1@90
 #SBATCH --requeue
@@ -27,6 +29,11 @@ if [ -z "${NAVTHINKER_TOKEN:-}" ]; then
 fi
 export NAVTHINKER_TOKEN
 head_node="$(scontrol show hostnames "$SLURM_JOB_NODELIST" | head -n 1)"
+tls_coord=(); tls_worker=()
+if [ -n "${NAVTHINKER_TLS_CERT:-}" ]; then
+  tls_coord=(--tls-cert "$NAVTHINKER_TLS_CERT" --tls-key "${NAVTHINKER_TLS_KEY:?NAVTHINKER_TLS_KEY goes with NAVTHINKER_TLS_CERT}")
+  tls_worker=(--tls-ca "${NAVTHINKER_TLS_CA:?NAVTHINKER_TLS_CA goes with NAVTHINKER_TLS_CERT}")
+fi
 workers="${SLURM_NTASKS:-1}"
 
 if ls "$run_dir"/checkpoints/ckpt-*.mcap >/dev/null 2>&1; then
@@ -35,7 +42,7 @@ else
   coord_args=(--config "$config" coordinator --run-dir "$run_dir")
 fi
 # The coordinator runs in this batch step, on the first node.
-"$bin" "${coord_args[@]}" --listen "0.0.0.0:$port" --workers "$workers" &
+"$bin" "${coord_args[@]}" --listen "0.0.0.0:$port" --workers "$workers" "${tls_coord[@]}" &
 coord=$!
 
 requeue=0
@@ -45,7 +52,7 @@ trap on_usr1 USR1
 trap on_term TERM
 
 srun --kill-on-bad-exit=0 --cpus-per-task="${SLURM_CPUS_PER_TASK:-1}" \
-  "$bin" worker --coordinator "$head_node:$port" &
+  "$bin" worker --coordinator "$head_node:$port" "${tls_worker[@]}" &
 workers_step=$!
 
 # `wait` returns early when a trapped signal arrives: keep waiting for the coordinator.

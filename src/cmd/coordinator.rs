@@ -44,6 +44,12 @@ pub struct CoordinatorArgs {
     /// local user is trusted: any local process could then join or report.
     #[arg(long)]
     insecure_loopback: bool,
+    /// Serve over TLS with this certificate chain (PEM; workers need --tls-ca).
+    #[arg(long, requires = "tls_key", value_name = "PEM")]
+    tls_cert: Option<PathBuf>,
+    /// The TLS certificate's private key (PEM).
+    #[arg(long, requires = "tls_cert", value_name = "PEM")]
+    tls_key: Option<PathBuf>,
     /// An eval job instead of training: run this checkpoint's networks on --episodes.
     #[arg(long, value_name = "CHECKPOINT", requires = "episodes")]
     eval: Option<PathBuf>,
@@ -68,6 +74,15 @@ pub(crate) fn job_token(file: Option<&Path>, insecure_loopback: bool, loopback: 
         (None, false) => bail!("{who}: a token is required (--token-file FILE or NAVTHINKER_TOKEN; `navthinker train` makes one per job). On a single-user machine, --insecure-loopback goes without on loopback"),
         _ => Ok(token),
     }
+}
+
+/// A PEM file named by `flag`, checked to hold PEM.
+pub(crate) fn read_pem(p: &Path, flag: &str) -> Result<Vec<u8>> {
+    let b = std::fs::read(p).with_context(|| format!("{flag}: reading {}", p.display()))?;
+    if !String::from_utf8_lossy(&b).contains("-----BEGIN ") {
+        bail!("{flag}: {} is not a PEM file", p.display());
+    }
+    Ok(b)
 }
 
 /// A fresh random token for one job (32 bytes, hex).
@@ -102,7 +117,11 @@ pub fn coordinator(files: &[PathBuf], a: CoordinatorArgs) -> Result<()> {
     } else {
         train_spec(files, &a)?
     };
-    let spec = CoordinatorSpec { token, ..spec };
+    let tls = match (&a.tls_cert, &a.tls_key) {
+        (Some(c), Some(k)) => Some(navthinker_proto::ServerTls { cert_pem: read_pem(c, "--tls-cert")?, key_pem: read_pem(k, "--tls-key")? }),
+        _ => None,
+    };
+    let spec = CoordinatorSpec { token, tls, ..spec };
     let rt = runtime()?;
     let listener = rt.block_on(tokio::net::TcpListener::bind(&a.listen)).with_context(|| format!("binding {}", a.listen))?;
     let addr = listener.local_addr()?;
@@ -199,6 +218,7 @@ fn train_spec(files: &[PathBuf], a: &CoordinatorArgs) -> Result<CoordinatorSpec>
         heartbeat_interval: Duration::from_millis(u64::from(c.heartbeat_interval_ms)),
         scenes: scenes.into_iter().collect(),
         token: None,
+        tls: None,
         resume: resume_at,
         idle_timeout: Duration::from_secs_f32(c.reconnect_s),
     })
@@ -232,6 +252,7 @@ fn eval_spec(ck_path: &Path, a: &CoordinatorArgs) -> Result<CoordinatorSpec> {
         heartbeat_interval: Duration::from_millis(u64::from(c.heartbeat_interval_ms)),
         scenes: Vec::new(),
         token: None,
+        tls: None,
         resume: None,
         idle_timeout: Duration::from_secs_f32(c.reconnect_s),
     })

@@ -20,6 +20,12 @@ pub struct WorkerArgs {
     /// Join without a token: only a coordinator on loopback started with --insecure-loopback.
     #[arg(long)]
     insecure_loopback: bool,
+    /// Talk TLS to the coordinator, whose certificate must chain to this CA (PEM).
+    #[arg(long, value_name = "PEM")]
+    tls_ca: Option<PathBuf>,
+    /// The name the coordinator's certificate must carry (default: the host of --coordinator).
+    #[arg(long, requires = "tls_ca")]
+    tls_domain: Option<String>,
     /// A name for logs (default: host-pid).
     #[arg(long)]
     name: Option<String>,
@@ -57,6 +63,10 @@ pub fn worker(a: WorkerArgs) -> Result<()> {
         ring_host: a.ring_host.clone(),
         // Until the job's configuration arrives: train.cluster.reconnect_s's default.
         reconnect: Duration::from_secs_f32(navthinker_train::ClusterConfig::default().reconnect_s),
+        tls: match &a.tls_ca {
+            Some(p) => Some(navthinker_proto::ClientTls { ca_pem: crate::cmd::coordinator::read_pem(p, "--tls-ca")?, domain: a.tls_domain.clone() }),
+            None => None,
+        },
         faults: Faults { slowdown: a.slowdown, die_at: match a.die_at.as_deref() {
             None => None,
             Some(s) => {

@@ -50,6 +50,8 @@ pub struct WorkerOptions {
     /// How long to keep trying to reach a lost coordinator before the job's
     /// configuration (its `train.cluster.reconnect_s`) is known.
     pub reconnect: Duration,
+    /// Check the coordinator's certificate and talk TLS (the coordinator serves TLS).
+    pub tls: Option<navthinker_proto::ClientTls>,
     /// Fault injection for the tests (acted on only with the `faults` feature).
     pub faults: Faults,
 }
@@ -111,7 +113,7 @@ pub fn run(opts: WorkerOptions, signals: Arc<AtomicBool>, usr1: Arc<AtomicBool>)
         heartbeat_timeout_ms: AtomicU64::new((ClusterConfig::default().heartbeat_timeout_s * 1000.0) as u64),
     });
     let session_task = rt.spawn(session(shared.clone(), opts.clone(), ring_port));
-    let mut client = rt.block_on(navthinker_proto::connect(&opts.coordinator, opts.token.clone())).with_context(|| format!("connecting to the coordinator at {}", opts.coordinator))?;
+    let mut client = rt.block_on(navthinker_proto::connect_with(&opts.coordinator, opts.token.clone(), opts.tls.as_ref())).with_context(|| format!("connecting to the coordinator at {}", opts.coordinator))?;
     // Wait for the registration.
     let reply = {
         let mut ib = shared.inbox();

@@ -113,7 +113,7 @@ impl std::fmt::Display for Fatal {
 impl std::error::Error for Fatal {}
 
 async fn run_session(shared: &Arc<Shared>, opts: &WorkerOptions, ring_port: u16) -> Result<()> {
-    let mut client = navthinker_proto::connect(&opts.coordinator, opts.token.clone()).await.with_context(|| format!("connecting to {}", opts.coordinator))?;
+    let mut client = navthinker_proto::connect_with(&opts.coordinator, opts.token.clone(), opts.tls.as_ref()).await.with_context(|| format!("connecting to {}", opts.coordinator))?;
     let req = pb::RegisterRequest {
         protocol_version: navthinker_proto::PROTOCOL_VERSION,
         name: opts.name.clone(),
