@@ -76,7 +76,10 @@ pub async fn connect_with(addr: &str, token: Option<String>, tls: Option<&Client
         }
         ep = ep.tls_config(c)?;
     }
-    let ch = ep.connect().await?;
+    // Lazy: the channel connects at its first call and reconnects after a loss, so a
+    // worker started before its coordinator (srun's tasks, a restarted coordinator)
+    // waits for it through its callers' retries instead of failing here.
+    let ch = ep.connect_lazy();
     Ok(pb::coordinator_client::CoordinatorClient::with_interceptor(ch, Auth(token)).max_decoding_message_size(MAX_MESSAGE_BYTES).max_encoding_message_size(MAX_MESSAGE_BYTES))
 }
 

@@ -51,15 +51,21 @@ on_term() { kill -TERM "$coord" 2>/dev/null || true; }
 trap on_usr1 USR1
 trap on_term TERM
 
-srun --kill-on-bad-exit=0 --cpus-per-task="${SLURM_CPUS_PER_TASK:-1}" \
-  "$bin" worker --coordinator "$head_node:$port" "${tls_worker[@]}" &
-workers_step=$!
+# One step per worker: Slurm cancels a whole step when one of its tasks is
+# killed (even with --kill-on-bad-exit=0), so a worker that dies must be a
+# step of its own for the others to go on.
+steps=()
+for i in $(seq 0 $((workers - 1))); do
+  srun --ntasks=1 --nodes=1 --exact --kill-on-bad-exit=0 --cpus-per-task="${SLURM_CPUS_PER_TASK:-1}" \
+    "$bin" worker --coordinator "$head_node:$port" --name "$SLURM_JOB_ID-$i" "${tls_worker[@]}" &
+  steps+=($!)
+done
 
 # `wait` returns early when a trapped signal arrives: keep waiting for the coordinator.
 # Its exit status 3 means "stopped by USR1 after a checkpoint": requeue.
 rc=0
 while kill -0 "$coord" 2>/dev/null; do wait "$coord" && rc=0 || rc=$?; done
-wait "$workers_step" || true
+for p in "${steps[@]}"; do wait "$p" || true; done
 if [ "$requeue" = 1 ] || [ "$rc" = 3 ]; then
   echo "checkpointed before the time limit: requeueing $SLURM_JOB_ID"
   scontrol requeue "$SLURM_JOB_ID"
