@@ -177,3 +177,43 @@ fn a_member_that_never_joins_the_ring_is_evicted_and_the_job_goes_on() {
     let evictions = log.iter().filter(|l| l.contains("(stuck) evicted")).count() + 1;
     assert!(evictions <= 2, "evicted at most twice: {log:?}");
 }
+
+/// Peak resident memory of process `pid` so far, in KiB.
+fn peak_rss_kib(pid: u32) -> u64 {
+    let s = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
+    s.lines().find_map(|l| l.strip_prefix("VmHWM:")).and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok()).unwrap()
+}
+
+/// Calls without the right token are refused before their message is
+/// decoded (or even received): eight 60 MiB reports at once from a process
+/// without it leave the coordinator's peak memory where it was. Before,
+/// they raised it from 16 MB to 223 MB. (With the token, the same calls
+/// raise the peak by several hundred MB: they are decoded, then refused as
+/// not from a member.)
+#[test]
+fn calls_without_the_token_are_refused_before_their_messages_are_read() {
+    use navthinker_proto::pb;
+    let d = dir("memory");
+    let mut c = start(&d.join("run"), 3, 1, &[]);
+    let pid = c.child.id();
+    let before = peak_rss_kib(pid);
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+    rt.block_on(async {
+        let cl = navthinker_proto::connect(&c.addr, Some("not the token".into())).await.unwrap();
+        let big = pb::UpdateReport { messages: vec![pb::MetricsMessage { topic: "/train/episodes".into(), json: "x".repeat(60 << 20) }], ..Default::default() };
+        let calls: Vec<_> = (0..8)
+            .map(|_| {
+                let (mut cl, big) = (cl.clone(), big.clone());
+                tokio::spawn(async move { cl.report_update(big).await })
+            })
+            .collect();
+        for call in calls {
+            let e = call.await.unwrap().expect_err("no token");
+            assert_eq!(e.code(), tonic::Code::Unauthenticated, "{}", e.message());
+        }
+    });
+    let after = peak_rss_kib(pid);
+    let _ = c.child.kill();
+    let _ = c.child.wait();
+    assert!(after < before + 32 * 1024, "the coordinator grew from {before} KiB to {after} KiB");
+}
