@@ -138,3 +138,25 @@ fn bench_model_rejects_unknown_and_unbuilt_backends() {
     assert!(!o.status.success());
     assert!(stderr(&o).contains("--iters"), "{}", stderr(&o));
 }
+
+/// `bench train` times real updates after the warm-up: its robot-steps per
+/// update are the configuration's (2 envs × 8 steps in smoke.toml), the
+/// breakdown has every piece, and the pieces fit inside the update.
+#[test]
+fn bench_train_times_updates_and_breaks_them_down() {
+    let o = common::succeed(bin().args(["--config", "configs/smoke.toml", "bench", "train", "--updates", "2", "--json"]));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!((v["updates"].as_u64(), v["robot_steps_per_update"].as_f64(), v["method"].as_str()), (Some(2), Some(16.0), Some("navthinker")));
+    assert!(v["sps"].as_f64().unwrap() > 0.0);
+    let b = &v["breakdown"];
+    for k in ["update", "collect", "env", "policy_acting", "world_model_acting", "ppo_update", "world_model_update", "other"] {
+        assert!(b[k].as_f64().is_some_and(|x| x >= 0.0), "{k}: {b}");
+    }
+    let f = |k: &str| b[k].as_f64().unwrap();
+    assert!(f("collect") + f("ppo_update") + f("world_model_update") <= f("update") * 1.05 + 1e-3, "{b}");
+    assert!(f("env") + f("policy_acting") + f("world_model_acting") <= f("collect") * 1.05 + 1e-3, "{b}");
+    let o = output(&["bench", "train", "--updates", "0"]);
+    assert!(!o.status.success() && stderr(&o).contains("--updates"), "{}", stderr(&o));
+    let o = output(&["bench", "train", "--method", "nope"]);
+    assert!(!o.status.success() && stderr(&o).contains("--method"), "{}", stderr(&o));
+}

@@ -41,6 +41,18 @@ pub enum BenchCmd {
         #[arg(long)]
         json: bool,
     },
+    /// The training step of one rank in this process: robot-steps/s after the
+    /// warm-up and where each update's time goes (medians).
+    Train {
+        /// The method to time (default: train.method of the configuration).
+        #[arg(long)]
+        method: Option<String>,
+        /// Timed updates after the warm-up.
+        #[arg(long, default_value_t = 5)]
+        updates: u64,
+        #[arg(long)]
+        json: bool,
+    },
     /// Ring all-reduce throughput between real processes on loopback.
     Allreduce {
         #[arg(long, default_value_t = 2)]
@@ -83,6 +95,22 @@ pub enum BenchCmd {
 
 pub fn bench(cfg: &AppConfig, c: BenchCmd) -> Result<()> {
     match c {
+        BenchCmd::Train { method, updates, json } => {
+            let mut cfg = cfg.clone();
+            if let Some(m) = method {
+                cfg.train.method = m.parse().map_err(|e| anyhow!("--method: {e}"))?;
+            }
+            let r = navthinker_train::bench_train(&cfg, updates)?;
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                println!("{}: {:.0} robot-steps/s ({} updates after a {:.1} s warm-up, {:.0} robot-steps each, {} threads); medians per update:", r.method, r.sps, r.updates, r.warmup_s, r.robot_steps_per_update, r.threads);
+                for (k, v) in &r.breakdown {
+                    println!("  {k:<20} {v:>8.3} s");
+                }
+            }
+            Ok(())
+        }
         BenchCmd::Allreduce { workers, floats, iters, macs, json } => bench_allreduce(workers, floats, iters, macs, json),
         BenchCmd::AllreducePeer { rank, world, floats, iters, macs } => bench_allreduce_peer(rank, world, floats, iters, macs),
         BenchCmd::Env { threads, humans, envs, steps, repeats, json } => {

@@ -16,6 +16,7 @@
 
 mod error;
 
+pub mod bench;
 pub mod collector;
 pub mod config;
 pub mod dataset;
@@ -28,6 +29,7 @@ pub mod trainer;
 pub mod update;
 pub mod warmup;
 
+pub use bench::{TrainBench, bench_train};
 pub use collector::{Collected, Collector, Control};
 pub use config::{AppConfig, ClusterConfig, TrainConfig};
 pub use dataset::{load_dataset, load_splits};

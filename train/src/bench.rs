@@ -1,0 +1,107 @@
+//! `navthinker bench train`: the training step of one rank, timed. After the
+//! warm-up, `updates` updates run in this process (the one-rank collective,
+//! no evaluation, no files) and each one's wall time and the `time/*`
+//! breakdown of its `/train/stats` are kept; the figures are medians over
+//! the updates.
+
+use std::collections::BTreeMap;
+use std::sync::Arc;
+use std::time::Instant;
+
+use navthinker_collective::Local;
+use navthinker_env::AssetCache;
+use navthinker_runfiles::BufferedSink;
+
+use crate::collector::Control;
+use crate::config::AppConfig;
+use crate::dataset::load_splits;
+use crate::trainer::Trainer;
+use crate::{TrainError, UpdateError};
+
+/// What `bench train` measured.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct TrainBench {
+    /// Robot-steps per second over the timed updates (all of their wall time).
+    pub sps: f64,
+    /// Timed updates (after the warm-up).
+    pub updates: u64,
+    pub method: String,
+    /// Robot-steps collected per update.
+    pub robot_steps_per_update: f64,
+    /// Median seconds per update: `update` (wall), `collect` (the rollout),
+    /// `env` (simulator steps), `policy_acting`, `world_model_acting`,
+    /// `ppo_update`, `world_model_update`, and `other` (the wall time of the
+    /// update outside collecting and learning: GAE, stats, messages).
+    pub breakdown: BTreeMap<String, f64>,
+    /// rayon threads of this process.
+    pub threads: usize,
+    /// Seconds the warm-up took (not in the figures above).
+    pub warmup_s: f64,
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    if v.is_empty() {
+        return 0.0;
+    }
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    if n % 2 == 1 { v[n / 2] } else { 0.5 * (v[n / 2 - 1] + v[n / 2]) }
+}
+
+/// Run the warm-up, then `updates` timed updates of `cfg`'s method, in this process.
+pub fn bench_train(cfg: &AppConfig, updates: u64) -> Result<TrainBench, TrainError> {
+    if updates == 0 {
+        return Err(TrainError::field("--updates", "must be >= 1"));
+    }
+    let mut cfg = cfg.clone();
+    // Enough updates in the schedule for the learning-rate decay to stay where a run is.
+    cfg.train.updates = cfg.train.updates.max(updates);
+    cfg.validate()?;
+    let assets = Arc::new(AssetCache::new(cfg.env.clone()));
+    let (train_data, val) = load_splits(&cfg, &assets)?;
+    let toml = cfg.to_toml()?;
+    let dir = std::env::temp_dir();
+    let mut t = Trainer::new(Arc::new(cfg.clone()), toml.as_str().into(), &dir, assets, Arc::new(train_data), Arc::new(val), 0)?;
+    let mut collective = Local::single();
+    let tw = Instant::now();
+    t.warmup(&mut collective, &mut BufferedSink::default(), false, &mut |_| {})?;
+    let warmup_s = tw.elapsed().as_secs_f64();
+    let mut rows: BTreeMap<&'static str, Vec<f64>> = BTreeMap::new();
+    let (mut steps, t0) = (0.0f64, Instant::now());
+    for _ in 0..updates {
+        let tu = Instant::now();
+        let done = t
+            .step(&mut collective, &mut |_| Control::Continue, &mut |_| {})
+            .map_err(|e| match e {
+                UpdateError::Collect(e) => e,
+                UpdateError::Counters(e) => e.into(),
+                UpdateError::Learn(e) => e.into(),
+            })?
+            .ok_or_else(|| TrainError::field("bench train", "the rollout was aborted"))?;
+        let wall = tu.elapsed().as_secs_f64();
+        let s = &done.stats;
+        steps += done.collected.robot_steps as f64;
+        for (k, v) in [
+            ("update", wall),
+            ("collect", s.collect_s),
+            ("env", s.env_s),
+            ("policy_acting", s.policy_acting_s),
+            ("world_model_acting", s.world_model_acting_s),
+            ("ppo_update", s.ppo_update_s),
+            ("world_model_update", s.wm_update_s),
+            ("other", (wall - s.collect_s - s.ppo_update_s - s.wm_update_s).max(0.0)),
+        ] {
+            rows.entry(k).or_default().push(v);
+        }
+    }
+    let total = t0.elapsed().as_secs_f64().max(1e-9);
+    Ok(TrainBench {
+        sps: steps / total,
+        updates,
+        method: cfg.train.method.name().to_string(),
+        robot_steps_per_update: steps / updates as f64,
+        breakdown: rows.into_iter().map(|(k, v)| (k.to_string(), median(v))).collect(),
+        threads: rayon::current_num_threads(),
+        warmup_s,
+    })
+}
