@@ -237,6 +237,12 @@ impl Learner {
         h
     }
 
+    /// Trainable floats of the actor-critic, the world model and the patch
+    /// encoder: the lengths of the gradient buffers their all-reduces carry.
+    pub fn param_counts(&self) -> (usize, usize, usize) {
+        (flatten_params(self.ppo.model()).len(), self.world.as_ref().map(|w| flatten_params(w.model()).len()).unwrap_or(0), self.encoder.as_ref().map(|e| flatten_params(e).len()).unwrap_or(0))
+    }
+
     /// Whether every trainable weight (policy, world model, encoder) is finite.
     pub fn params_finite(&self) -> bool {
         let finite = |v: Vec<f32>| v.iter().all(|x| x.is_finite());

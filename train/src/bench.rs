@@ -35,6 +35,12 @@ pub struct TrainBench {
     pub breakdown: BTreeMap<String, f64>,
     /// rayon threads of this process.
     pub threads: usize,
+    /// Trainable floats: `actor_critic`, `world_model`, `encoder` (frozen
+    /// after its pre-training: never all-reduced during updates).
+    pub params: BTreeMap<String, usize>,
+    /// Gradient all-reduces per update: PPO optimizer steps (epochs ×
+    /// minibatches) of the actor-critic, world-model steps.
+    pub allreduces_per_update: BTreeMap<String, usize>,
     /// Seconds the warm-up took (not in the figures above).
     pub warmup_s: f64,
 }
@@ -95,7 +101,14 @@ pub fn bench_train(cfg: &AppConfig, updates: u64) -> Result<TrainBench, TrainErr
         }
     }
     let total = t0.elapsed().as_secs_f64().max(1e-9);
+    let (ac, wm, enc) = t.learner.param_counts();
+    let tc = &cfg.train;
+    let envs = tc.num_envs;
+    let ppo_steps = tc.ppo.epochs * tc.ppo.minibatches.min(envs).max(1);
+    let wm_steps = if wm > 0 { tc.world_model.updates_per_ppo_update } else { 0 };
     Ok(TrainBench {
+        params: [("actor_critic".to_string(), ac), ("world_model".to_string(), wm), ("encoder".to_string(), enc)].into_iter().collect(),
+        allreduces_per_update: [("actor_critic".to_string(), ppo_steps), ("world_model".to_string(), wm_steps)].into_iter().collect(),
         sps: steps / total,
         updates,
         method: cfg.train.method.name().to_string(),
