@@ -284,15 +284,20 @@ mod tests {
 
     /// A running eval-job coordinator on a free loopback port (eval jobs write no files).
     fn serve_eval(rt: &tokio::runtime::Runtime, token: Option<&str>) -> (String, Arc<Notify>) {
+        serve_eval_with(rt, token, 1, Duration::from_secs(10), Duration::from_secs(1))
+    }
+
+    /// [`serve_eval`] waiting for `expected` workers, with these heartbeat settings.
+    fn serve_eval_with(rt: &tokio::runtime::Runtime, token: Option<&str>, expected: usize, heartbeat_timeout: Duration, heartbeat_interval: Duration) -> (String, Arc<Notify>) {
         let listener = rt.block_on(tokio::net::TcpListener::bind("127.0.0.1:0")).expect("bind");
         let addr = listener.local_addr().expect("addr").to_string();
         let spec = CoordinatorSpec {
             config_toml: String::new(),
             run_dir: std::env::temp_dir(),
             job: Job::Eval { task: pb::EvalTask::default(), episodes: 1 },
-            expected_workers: 1,
-            heartbeat_timeout: Duration::from_secs(10),
-            heartbeat_interval: Duration::from_secs(1),
+            expected_workers: expected,
+            heartbeat_timeout,
+            heartbeat_interval,
             scenes: Vec::new(),
             token: token.map(str::to_string),
             tls: None,
@@ -389,22 +394,7 @@ mod tests {
     #[test]
     fn departed_workers_leave_the_registry() {
         let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().expect("runtime");
-        let listener = rt.block_on(tokio::net::TcpListener::bind("127.0.0.1:0")).expect("bind");
-        let addr = listener.local_addr().expect("addr").to_string();
-        let spec = CoordinatorSpec {
-            config_toml: String::new(),
-            run_dir: std::env::temp_dir(),
-            job: Job::Eval { task: pb::EvalTask::default(), episodes: 1 },
-            expected_workers: 1000,
-            heartbeat_timeout: Duration::from_millis(500),
-            heartbeat_interval: Duration::from_millis(100),
-            scenes: Vec::new(),
-            token: None,
-            tls: None,
-            resume: None,
-            idle_timeout: Duration::from_secs(60),
-        };
-        rt.spawn(async move { serve(spec, listener, Arc::new(Notify::new()), Arc::new(std::sync::atomic::AtomicBool::new(false))).await });
+        let (addr, _stop) = serve_eval_with(&rt, None, 1000, Duration::from_millis(500), Duration::from_millis(100));
         rt.block_on(async {
             let mut c = navthinker_proto::connect(&addr, None).await.expect("connect");
             for _ in 0..40 {

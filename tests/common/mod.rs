@@ -204,21 +204,10 @@ impl Coordinator {
     }
 
     /// Wait for a successful exit and return the JSON outcome on its last stdout line.
-    pub fn finish(mut self, secs: u64) -> Value {
-        let deadline = Instant::now() + Duration::from_secs(secs);
-        let status = loop {
-            if let Some(s) = self.child.try_wait().unwrap() {
-                break s;
-            }
-            if Instant::now() > deadline {
-                let _ = self.child.kill();
-                panic!("the coordinator did not finish within {secs} s");
-            }
-            std::thread::sleep(Duration::from_millis(100));
-        };
+    pub fn finish(self, secs: u64) -> Value {
+        let (status, out, _) = self.exit(secs);
         assert!(status.success(), "coordinator exited with {status}");
-        let lines = self.stdout.join().unwrap();
-        serde_json::from_str(lines.last().unwrap()).unwrap()
+        serde_json::from_str(out.last().unwrap()).unwrap()
     }
 }
 
