@@ -128,13 +128,14 @@ impl MetricsWriter {
             _ => None,
         };
         let tmp = path.with_extension("mcap.tmp");
+        let abandon = |mw: &mut MetricsWriter, e: RunsError| {
+            mw.w = None;
+            let _ = std::fs::remove_file(&tmp);
+            Err(e)
+        };
         let unreadable = match self.build(&tmp, old.as_deref(), keep) {
             Ok(u) => u,
-            Err(e) => {
-                self.w = None;
-                let _ = std::fs::remove_file(&tmp);
-                return Err(e);
-            }
+            Err(e) => return abandon(self, e),
         };
         if let Some(why) = unreadable {
             // Nothing of the old file could be read: keep it, under a name of its own, rather than lose it.
@@ -144,10 +145,11 @@ impl MetricsWriter {
             self.set_aside = Some(aside);
         }
         if let Err(e) = std::fs::rename(&tmp, &path) {
-            self.w = None;
-            let _ = std::fs::remove_file(&tmp);
-            return Err(RunsError::io(&path, e));
+            return abandon(self, RunsError::io(&path, e));
         }
+        // What was copied is in the file: a later rebuild keeps it.
+        self.flushed = self.seq;
+        self.unflushed.clear();
         Ok(())
     }
 
@@ -197,6 +199,10 @@ impl MetricsWriter {
             if let Keep::UpTo(until) = keep {
                 tracing::info!("{}: kept {copied} messages up to update {until}", self.path.display());
             }
+        }
+        // The copied messages reach the file before it replaces the old one.
+        if let Some(w) = self.w.as_mut() {
+            w.flush().map_err(|e| mcap_err(tmp, e))?;
         }
         Ok(unreadable)
     }
@@ -259,6 +265,7 @@ impl MetricsWriter {
                 tracing::info!("{}: writable again; {} kept messages written", self.path.display(), backlog.len());
                 self.broken = None;
                 self.flushed = self.seq;
+                self.unflushed.clear();
                 Ok(())
             }
             Err(e) => {
@@ -427,6 +434,37 @@ mod tests {
         assert_eq!(ups, (1..=9).collect::<Vec<_>>(), "every message once, in order");
         let names: Vec<String> = std::fs::read_dir(&dir).expect("list").map(|e| e.expect("entry").file_name().to_string_lossy().into_owned()).collect();
         assert_eq!(names, vec!["metrics.mcap".to_string()], "no temporary file left");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// A resumed file whose first flush fails: the messages copied from the
+    /// old file are in the new one before it replaces the old, so the
+    /// rebuild keeps them.
+    #[test]
+    fn a_failed_write_right_after_a_resume_keeps_the_copied_messages() {
+        use std::sync::Arc;
+        use std::sync::atomic::{AtomicU64, Ordering};
+        let dir = std::env::temp_dir().join(format!("navthinker-metrics-resume-full-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap_or_default();
+        let p = dir.join("metrics.mcap");
+        let mut w = MetricsWriter::create(&p, None).expect("create");
+        for u in 1..=3u64 {
+            w.json("/train/stats", &serde_json::json!({"update": u, "env_step": u})).expect("write");
+        }
+        w.finish().expect("finish");
+        let budget = Arc::new(AtomicU64::new(u64::MAX));
+        test_budget::set(Some(budget.clone()));
+        let mut w = MetricsWriter::create(&p, Some(3)).expect("resume");
+        budget.store(0, Ordering::SeqCst);
+        w.json("/train/stats", &serde_json::json!({"update": 4, "env_step": 4})).expect("kept");
+        assert!(w.flush().is_err());
+        budget.store(u64::MAX, Ordering::SeqCst);
+        w.flush().expect("rebuilt");
+        w.finish().expect("finish");
+        test_budget::set(None);
+        let bytes = std::fs::read(&p).expect("read");
+        let ups: Vec<u64> = mcap::MessageStream::new(&bytes).expect("mcap").map(|m| serde_json::from_slice::<Value>(&m.expect("message").data).expect("json")["update"].as_u64().unwrap_or(0)).collect();
+        assert_eq!(ups, vec![1, 2, 3, 4]);
         let _ = std::fs::remove_dir_all(&dir);
     }
 
