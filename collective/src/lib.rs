@@ -17,6 +17,7 @@
 mod error;
 mod local;
 mod auth;
+mod handshake;
 pub mod ring;
 
 pub use error::CollectiveError;

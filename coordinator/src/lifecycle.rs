@@ -56,7 +56,6 @@ impl Shared {
         }
     }
 
-
     /// Before the ring of a failed generation is re-formed: evict the
     /// members that keep it from forming (see [`crate::state::RingFaults`]).
     pub(crate) fn evict_ring_blockers(&self, st: &mut State) {

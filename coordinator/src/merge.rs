@@ -129,7 +129,7 @@ impl Shared {
         );
         if update >= updates {
             if let Some(e) = checkpoint_failed {
-                st.failed = Some(format!("update {update}: the final checkpoint could not be written ({e}); {}", st.last_checkpoint_words()));
+                st.final_checkpoint_failed(update, &e);
             }
             self.finish(st, "finished", false);
         }

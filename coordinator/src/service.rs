@@ -168,7 +168,7 @@ impl Coordinator for Service {
             if !r.checkpoint_error.is_empty() && st.phase == Phase::Stopping {
                 // The checkpoint of a stop: what was learned since the last one is lost.
                 tracing::error!("update {}: rank 0 could not write the final checkpoint: {}", r.update, r.checkpoint_error);
-                st.failed = Some(format!("update {}: the final checkpoint could not be written ({}); {}", r.update, r.checkpoint_error, st.last_checkpoint_words()));
+                st.final_checkpoint_failed(r.update, &r.checkpoint_error);
             }
             if st.phase == Phase::Running && r.generation == st.generation && r.rank == 0 {
                 // Rank 0 after the state sync of a generation: where the members now are
@@ -348,7 +348,6 @@ impl Coordinator for Service {
         }))
     }
 }
-
 
 /// The refusal of a call from a worker that is not a member of the generation it names.
 fn not_member(worker: u64, generation: u64) -> Status {

@@ -138,6 +138,11 @@ impl Shared {
 pub(crate) const WORKER_TOPICS: [&str; 5] = ["/train/episodes", "/worldmodel/eval", "/cluster/generations", "/images/depth", "/images/predicted_depth"];
 
 impl State {
+    /// The job fails: the checkpoint of its last update could not be written.
+    pub(crate) fn final_checkpoint_failed(&mut self, update: u64, why: &str) {
+        self.failed = Some(format!("update {update}: the final checkpoint could not be written ({why}); {}", self.last_checkpoint_words()));
+    }
+
     /// "its last checkpoint is …" for the messages that end a job.
     pub(crate) fn last_checkpoint_words(&self) -> String {
         match self.checkpoints.last() {

@@ -47,15 +47,13 @@ pub fn reduce_clip_step<M: Module>(
     inner: &Device,
 ) -> Result<(M, StepInfo), LearnerError> {
     let mut flat = flatten_grads(&module, grads);
-    let mine_finite = flat.iter().all(|x| x.is_finite());
     let total = collective.all_reduce_mean(&mut flat, weight)?;
     if total <= 0.0 {
         return Ok((module, StepInfo { grad_norm: 0.0, skipped: false }));
     }
     let grad_norm = clip_global_norm(&mut flat, max_norm);
     if !grad_norm.is_finite() {
-        let whose = if mine_finite { "another rank's" } else { "this rank's" };
-        tracing::warn!("rank {}: a non-finite gradient ({whose}): the step is skipped on every rank", collective.rank());
+        tracing::warn!("rank {}: a non-finite gradient on some rank: the step is skipped on every rank", collective.rank());
         return Ok((module, StepInfo { grad_norm, skipped: true }));
     }
     let g = unflatten_grads(&module, &flat, inner);

@@ -16,7 +16,7 @@ use crate::collector::Control;
 use crate::config::AppConfig;
 use crate::dataset::load_splits;
 use crate::trainer::Trainer;
-use crate::{TrainError, UpdateError};
+use crate::TrainError;
 
 /// What `bench train` measured.
 #[derive(Debug, Clone, serde::Serialize)]
@@ -76,14 +76,7 @@ pub fn bench_train(cfg: &AppConfig, updates: u64) -> Result<TrainBench, TrainErr
     let (mut steps, t0) = (0.0f64, Instant::now());
     for _ in 0..updates {
         let tu = Instant::now();
-        let done = t
-            .step(&mut collective, &mut |_| Control::Continue, &mut |_| {})
-            .map_err(|e| match e {
-                UpdateError::Collect(e) => e,
-                UpdateError::Counters(e) => e.into(),
-                UpdateError::Learn(e) => e.into(),
-            })?
-            .ok_or_else(|| TrainError::field("bench train", "the rollout was aborted"))?;
+        let done = t.step(&mut collective, &mut |_| Control::Continue, &mut |_| {})?.ok_or_else(|| TrainError::field("bench train", "the rollout was aborted"))?;
         let wall = tu.elapsed().as_secs_f64();
         let s = &done.stats;
         steps += done.collected.robot_steps as f64;

@@ -99,11 +99,7 @@ pub fn train(spec: &RunSpec, stop: &AtomicBool, on_progress: &mut dyn FnMut(&Pro
     let started_at = t.learner.update;
     while t.learner.update < updates {
         let stepped = t.step(&mut collective, &mut |_| if stop.load(Ordering::Relaxed) { Control::Abort } else { Control::Continue }, &mut |_| {});
-        let Some(done) = stepped.map_err(|e| match e {
-            crate::UpdateError::Collect(e) => e,
-            crate::UpdateError::Counters(e) => e.into(),
-            crate::UpdateError::Learn(e) => e.into(),
-        })?
+        let Some(done) = stepped?
         else {
             interrupted = true;
             break;

@@ -30,6 +30,16 @@ pub enum TrainError {
     FinalCheckpoint { update: u64, message: String, last_checkpoint: Option<PathBuf> },
 }
 
+impl From<crate::UpdateError> for TrainError {
+    fn from(e: crate::UpdateError) -> TrainError {
+        match e {
+            crate::UpdateError::Collect(e) => e,
+            crate::UpdateError::Counters(e) => e.into(),
+            crate::UpdateError::Learn(e) => e.into(),
+        }
+    }
+}
+
 /// "its last checkpoint is …" for the errors that end a run.
 fn last_checkpoint_words(p: &Option<PathBuf>) -> String {
     match p {

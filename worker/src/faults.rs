@@ -52,53 +52,24 @@ impl Active {
     }
 }
 
-/// Passes everything to the ring, with this rank's every weighted gradient
-/// replaced by NaN first.
-pub(crate) struct Poisoning<'a> {
+/// Passes everything to the ring, with the strikes of this update: dying
+/// in the second weighted all-reduce (after the first went through: the
+/// peers are left half a step apart), or this rank's every weighted
+/// gradient replaced by NaN.
+pub(crate) struct Faulty<'a> {
     ring: &'a mut Ring,
-}
-
-impl<'a> Poisoning<'a> {
-    pub(crate) fn new(ring: &'a mut Ring) -> Poisoning<'a> {
-        Poisoning { ring }
-    }
-}
-
-impl Collective for Poisoning<'_> {
-    fn rank(&self) -> usize {
-        self.ring.rank()
-    }
-    fn world_size(&self) -> usize {
-        self.ring.world()
-    }
-    fn all_reduce_mean(&mut self, flat: &mut [f32], weight: f32) -> Result<f32, CollectiveError> {
-        if weight > 0.0 {
-            flat.iter_mut().for_each(|x| *x = f32::NAN);
-        }
-        self.ring.all_reduce_mean(flat, weight)
-    }
-    fn all_gather(&mut self, mine: &[f64]) -> Result<Vec<Vec<f64>>, CollectiveError> {
-        Collective::all_gather(self.ring, mine)
-    }
-    fn broadcast(&mut self, root: usize, data: Option<Vec<u8>>) -> Result<Vec<u8>, CollectiveError> {
-        Collective::broadcast(self.ring, root, data)
-    }
-}
-
-/// Passes everything to the ring, and dies in the second weighted
-/// all-reduce (after the first went through: the peers are left half a step apart).
-pub(crate) struct Dying<'a> {
-    ring: &'a mut Ring,
+    dies: bool,
+    poisons: bool,
     calls: usize,
 }
 
-impl<'a> Dying<'a> {
-    pub(crate) fn new(ring: &'a mut Ring) -> Dying<'a> {
-        Dying { ring, calls: 0 }
+impl<'a> Faulty<'a> {
+    pub(crate) fn new(ring: &'a mut Ring, dies: bool, poisons: bool) -> Faulty<'a> {
+        Faulty { ring, dies, poisons, calls: 0 }
     }
 }
 
-impl Collective for Dying<'_> {
+impl Collective for Faulty<'_> {
     fn rank(&self) -> usize {
         self.ring.rank()
     }
@@ -107,8 +78,11 @@ impl Collective for Dying<'_> {
     }
     fn all_reduce_mean(&mut self, flat: &mut [f32], weight: f32) -> Result<f32, CollectiveError> {
         self.calls += 1;
-        if self.calls == 2 {
+        if self.dies && self.calls == 2 {
             die();
+        }
+        if self.poisons && weight > 0.0 {
+            flat.iter_mut().for_each(|x| *x = f32::NAN);
         }
         self.ring.all_reduce_mean(flat, weight)
     }

@@ -174,10 +174,8 @@ impl Work<'_> {
                 let _ = rt.block_on(client.rollout_done(request(done, deadline)));
             };
             #[cfg(feature = "faults")]
-            let stepped = if dies {
-                t.step(&mut crate::faults::Dying::new(ring), &mut control, &mut after_rollout)
-            } else if poisons {
-                t.step(&mut crate::faults::Poisoning::new(ring), &mut control, &mut after_rollout)
+            let stepped = if dies || poisons {
+                t.step(&mut crate::faults::Faulty::new(ring, dies, poisons), &mut control, &mut after_rollout)
             } else {
                 t.step(ring, &mut control, &mut after_rollout)
             };
