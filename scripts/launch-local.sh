@@ -34,7 +34,7 @@ addr="${line#coordinator listening on }"
 echo "coordinator $coord_pid at $addr (log: $logs/coordinator.log)"
 pids=()
 for i in $(seq 0 $((n - 1))); do
-  RAYON_NUM_THREADS="${RAYON_NUM_THREADS:-$threads}" "$bin" worker --coordinator "$addr" --name "worker-$i" 2>"$logs/worker-$i.log" &
+  RAYON_NUM_THREADS="${RAYON_NUM_THREADS:-$threads}" OMP_NUM_THREADS="${OMP_NUM_THREADS:-$threads}" "$bin" worker --coordinator "$addr" --name "worker-$i" 2>"$logs/worker-$i.log" &
   pids+=($!)
   echo "worker-$i ${pids[-1]} (log: $logs/worker-$i.log)"
 done

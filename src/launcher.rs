@@ -67,8 +67,11 @@ impl Local {
             if let (Some(s), true) = (slowdown, i + 1 == workers) {
                 w.arg("--slowdown").arg(s.to_string());
             }
-            if std::env::var_os("RAYON_NUM_THREADS").is_none() {
-                w.env("RAYON_NUM_THREADS", threads.to_string());
+            // A share of the cores each: rayon's pool for flex, OpenMP's for libtorch (tch).
+            for var in ["RAYON_NUM_THREADS", "OMP_NUM_THREADS"] {
+                if std::env::var_os(var).is_none() {
+                    w.env(var, threads.to_string());
+                }
             }
             ws.push(w.stdout(Stdio::null()).spawn().context("starting a worker")?);
         }

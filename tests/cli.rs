@@ -141,11 +141,29 @@ fn bench_model_rejects_unknown_and_unbuilt_backends() {
 
 /// `bench train` times real updates after the warm-up: its robot-steps per
 /// update are the configuration's (2 envs × 8 steps in smoke.toml), the
-/// breakdown has every piece, and the pieces fit inside the update.
+/// breakdown has every piece, and the pieces fit inside the update. The
+/// parameter hash it prints is the same for the same configuration (the
+/// check that a speed change left results alone), and filling the scene
+/// caches first does not change it.
 #[test]
 fn bench_train_times_updates_and_breaks_them_down() {
-    let o = common::succeed(bin().args(["--config", "configs/smoke.toml", "bench", "train", "--updates", "2", "--json"]));
-    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let run = |extra: &[&str]| {
+        let mut args = vec!["--config", "configs/smoke.toml", "bench", "train", "--updates", "2", "--json"];
+        args.extend_from_slice(extra);
+        let o = common::succeed(bin().env("RAYON_NUM_THREADS", "2").args(&args));
+        serde_json::from_slice::<serde_json::Value>(&o.stdout).unwrap()
+    };
+    let v = run(&[]);
+    let (again, cold) = (run(&[]), run(&["--cold-caches"]));
+    let hash = v["param_hash"].as_str().unwrap();
+    assert_eq!(hash.len(), 16, "{v}");
+    assert_eq!(again["param_hash"].as_str(), Some(hash));
+    assert_eq!(cold["param_hash"].as_str(), Some(hash));
+    assert_eq!((v["warm_caches"].as_bool(), cold["warm_caches"].as_bool()), (Some(true), Some(false)));
+    assert!(v["bound_sps"].as_f64().unwrap() > 0.0, "{v}");
+    for k in ["env", "acting", "ppo_update", "world_model_update"] {
+        assert!(v["bound"][k].as_f64().is_some_and(|x| x >= 0.0), "{k}: {v}");
+    }
     assert_eq!((v["updates"].as_u64(), v["robot_steps_per_update"].as_f64(), v["method"].as_str()), (Some(2), Some(16.0), Some("navthinker")));
     assert!(v["sps"].as_f64().unwrap() > 0.0);
     let b = &v["breakdown"];

@@ -146,4 +146,39 @@ impl AssetCache {
         let built = Arc::new(SceneAssets::build(id, &self.cfg));
         self.map.lock().unwrap_or_else(|e| e.into_inner()).entry(id).or_insert(built).clone()
     }
+
+    /// Build every scene of `data` and fill its caches with what the
+    /// episodes' resets will ask for: each robot's goal field and each
+    /// human's route legs. Caching is a pure function of the scene and the
+    /// points, so this changes no result, only when the work is done (a long
+    /// run reaches the same state after its first visit to every episode).
+    /// Stops filling a scene's caches at their bounds.
+    pub fn warm(&self, data: &crate::Dataset) {
+        use rayon::prelude::*;
+        let mut by_scene: HashMap<SceneId, Vec<&crate::Episode>> = HashMap::new();
+        for e in &data.episodes {
+            by_scene.entry(e.scene).or_default().push(e);
+        }
+        by_scene.into_par_iter().for_each(|(id, eps)| {
+            let a = self.get(id);
+            let (mut goals, mut legs) = (0, 0);
+            for e in eps {
+                for r in &e.robots {
+                    if goals < MAX_FIELDS {
+                        a.goal_field(r.goal);
+                        goals += 1;
+                    }
+                }
+                for h in &e.humans {
+                    let n = h.route.len();
+                    for i in 0..n {
+                        if n > 1 && legs < MAX_PATHS {
+                            a.human_path(h.route[i], h.route[(i + 1) % n], true);
+                            legs += 1;
+                        }
+                    }
+                }
+            }
+        });
+    }
 }

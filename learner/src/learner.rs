@@ -319,20 +319,19 @@ impl Learner {
         let n = self.held_out_rows;
         let (frame, px) = (self.net.transition.patches * self.net.transition.d_model, self.shape.side * self.shape.side);
         let (humans, fut) = (self.shape.humans, self.shape.humans * self.shape.horizon * 2);
-        let cut = |v: &[f32], per: usize| (v[..n * per].to_vec(), v[n * per..].to_vec());
-        let (z_h, z_t) = cut(z, frame);
-        let (d_h, d_t) = cut(&s.depth, px);
-        let (f_h, f_t) = cut(&s.future, fut);
-        let (m_h, m_t) = cut(&s.mask, humans);
-        let (k_h, k_t) = cut(&s.keep, 1);
-        let (r_h, r_t) = cut(&s.rewards, 1);
-        let (a_h, a_t) = (s.actions[..n].to_vec(), s.actions[n..].to_vec());
-        let (v_h, v_t) = (s.active[..n].to_vec(), s.active[n..].to_vec());
+        let (z_h, z_t) = z.split_at(n * frame);
+        let (d_h, d_t) = s.depth.split_at(n * px);
+        let (f_h, f_t) = s.future.split_at(n * fut);
+        let (m_h, m_t) = s.mask.split_at(n * humans);
+        let (k_h, k_t) = s.keep.split_at(n);
+        let (r_h, r_t) = s.rewards.split_at(n);
+        let (a_h, a_t) = s.actions.split_at(n);
+        let (v_h, v_t) = s.active.split_at(n);
         if let Some(rp) = self.replay.as_mut() {
-            rp.push(&ReplayStep { z: &z_t, depth: &d_t, future: &f_t, mask: &m_t, keep: &k_t, actions: &a_t, rewards: &r_t, active: &v_t });
+            rp.push(&ReplayStep { z: z_t, depth: d_t, future: f_t, mask: m_t, keep: k_t, actions: a_t, rewards: r_t, active: v_t });
         }
         if let Some(h) = self.holdout.as_mut() {
-            h.push(&ReplayStep { z: &z_h, depth: &d_h, future: &f_h, mask: &m_h, keep: &k_h, actions: &a_h, rewards: &r_h, active: &v_h });
+            h.push(&ReplayStep { z: z_h, depth: d_h, future: f_h, mask: m_h, keep: k_h, actions: a_h, rewards: r_h, active: v_h });
         }
     }
 
@@ -352,6 +351,27 @@ impl Learner {
             }
         }
         Ok(last)
+    }
+
+    /// The networks' share of one [`Learner::learn`], each piece alone at
+    /// the same shapes (for `bench train`'s bound): seconds of the PPO epochs
+    /// over `rollout` (see [`PpoTrainer::time_update`]) and of the world-model
+    /// steps on windows sampled before each clock starts. The weights take
+    /// these steps: call it when the run is over.
+    pub fn time_learn(&mut self, rollout: &RolloutStorage, robots: usize, collective: &mut dyn Collective) -> Result<(f64, f64), LearnerError> {
+        let lr = self.ppo.lr(self.update, self.cfg.updates);
+        let ppo = self.ppo.time_update(rollout, robots, lr, collective, &mut self.rng)?;
+        let mut world = 0.0;
+        if let (Some(w), Some(rp)) = (self.world.as_mut(), self.replay.as_ref()) {
+            for _ in 0..self.cfg.world_model.updates_per_ppo_update {
+                if let Some(b) = rp.sample(self.cfg.world_model.batch, &mut self.rng) {
+                    let t = Instant::now();
+                    w.step(&b, &rp.shape, collective)?;
+                    world += t.elapsed().as_secs_f64();
+                }
+            }
+        }
+        Ok((ppo, world))
     }
 
     /// Step 2's warm-up: the first world-model updates on the warm-up replay

@@ -162,34 +162,8 @@ impl PpoTrainer {
     /// One minibatch step; `None` when this rank had no active rows (it took
     /// part with weight 0, adding to `empty_skipped` if that step was skipped).
     fn minibatch(&mut self, rollout: &RolloutStorage, rows: &[usize], lr: f64, collective: &mut dyn Collective, empty_skipped: &mut u32) -> Result<Option<PpoStats>, LearnerError> {
-        let (t_len, m, dev) = (rollout.len, rows.len(), self.device.clone());
-        let n = t_len * m;
-        let px = rollout.side * rollout.side;
-        let mut depth = Vec::with_capacity(n * px);
-        let mut goal = Vec::with_capacity(n * 3);
-        let (mut prev, mut keep, mut acts) = (Vec::with_capacity(n), Vec::with_capacity(n), Vec::with_capacity(n));
-        let (mut logp, mut adv, mut ret, mut val) = (Vec::with_capacity(n), Vec::with_capacity(n), Vec::with_capacity(n), Vec::with_capacity(n));
-        let mut look = Vec::with_capacity(n * rollout.lookahead_dim);
-        let mut active = Vec::new();
-        for t in 0..t_len {
-            for (k, &r) in rows.iter().enumerate() {
-                let j = t * rollout.rows + r;
-                depth.extend_from_slice(&rollout.depth[j * px..(j + 1) * px]);
-                goal.extend_from_slice(&rollout.goal[j * 3..j * 3 + 3]);
-                look.extend_from_slice(&rollout.lookahead[j * rollout.lookahead_dim..(j + 1) * rollout.lookahead_dim]);
-                prev.push(rollout.prev_action[j]);
-                keep.push(rollout.keep[j]);
-                acts.push(rollout.actions[j]);
-                logp.push(rollout.log_probs[j]);
-                adv.push(rollout.advantages[j]);
-                ret.push(rollout.returns[j]);
-                val.push(rollout.values[j]);
-                if rollout.active[j] {
-                    active.push((t * m + k) as i64);
-                }
-            }
-        }
-        if active.is_empty() {
+        let mb = Minibatch::gather(rollout, rows);
+        if mb.active.is_empty() {
             if collective.world_size() > 1 {
                 // The other ranks step: step with them, contributing nothing.
                 let ac = self.ac.take().expect("the actor-critic is present between updates");
@@ -199,6 +173,45 @@ impl PpoTrainer {
             }
             return Ok(None);
         }
+        self.step_minibatch(rollout, rows, mb, lr, collective).map(Some)
+    }
+
+    /// Seconds the PPO epochs over `rollout` (its advantages as the last
+    /// [`PpoTrainer::update`] left them) spend in the networks alone: the
+    /// same minibatches, each timed by [`PpoTrainer::time_minibatch`].
+    pub fn time_update(&mut self, rollout: &RolloutStorage, robots: usize, lr: f64, collective: &mut dyn Collective, rng: &mut impl Rng) -> Result<f64, LearnerError> {
+        let envs = rollout.rows / robots.max(1);
+        let mb = self.cfg.minibatches.min(envs).max(1);
+        let mut total = 0.0;
+        for _ in 0..self.cfg.epochs {
+            let mut order: Vec<usize> = (0..envs).collect();
+            order.shuffle(rng);
+            for chunk in 0..mb {
+                let rows: Vec<usize> = order[chunk * envs / mb..(chunk + 1) * envs / mb].iter().flat_map(|&e| e * robots..(e + 1) * robots).collect();
+                total += self.time_minibatch(rollout, &rows, lr, collective)?;
+            }
+        }
+        Ok(total)
+    }
+
+    /// Seconds of one optimizer step on the minibatch of `rows` alone: its
+    /// host buffers are gathered before the clock starts, so what is timed is
+    /// the networks' work (tensor uploads, forward, losses, backward, the
+    /// gradient's flatten and clip, Adam). The weights take the step.
+    pub fn time_minibatch(&mut self, rollout: &RolloutStorage, rows: &[usize], lr: f64, collective: &mut dyn Collective) -> Result<f64, LearnerError> {
+        let mb = Minibatch::gather(rollout, rows);
+        if mb.active.is_empty() {
+            return Ok(0.0);
+        }
+        let t = std::time::Instant::now();
+        self.step_minibatch(rollout, rows, mb, lr, collective)?;
+        Ok(t.elapsed().as_secs_f64())
+    }
+
+    fn step_minibatch(&mut self, rollout: &RolloutStorage, rows: &[usize], mb: Minibatch, lr: f64, collective: &mut dyn Collective) -> Result<PpoStats, LearnerError> {
+        let (t_len, m, dev) = (rollout.len, rows.len(), self.device.clone());
+        let n = t_len * m;
+        let Minibatch { depth, goal, prev, keep, acts, logp, adv, ret, val, look, active } = mb;
         let hs = rollout.hidden_size;
         let h0: Vec<f32> = rows.iter().flat_map(|&r| rollout.hidden[r * hs..(r + 1) * hs].iter().copied()).collect();
         let ac = self.ac.take().expect("the actor-critic is present between updates");
@@ -277,6 +290,62 @@ impl PpoTrainer {
         self.ac = Some(ac);
         s.grad_norm = info.grad_norm;
         s.skipped_steps = u32::from(info.skipped);
-        Ok(Some(s))
+        Ok(s)
+    }
+}
+
+/// One minibatch's rows of a rollout, gathered time-major on the host.
+struct Minibatch {
+    depth: Vec<f32>,
+    goal: Vec<f32>,
+    prev: Vec<i64>,
+    keep: Vec<f32>,
+    acts: Vec<i64>,
+    logp: Vec<f32>,
+    adv: Vec<f32>,
+    ret: Vec<f32>,
+    val: Vec<f32>,
+    look: Vec<f32>,
+    /// Indices (`t·m + k`) of the active robot-steps.
+    active: Vec<i64>,
+}
+
+impl Minibatch {
+    fn gather(rollout: &RolloutStorage, rows: &[usize]) -> Minibatch {
+        let (t_len, m) = (rollout.len, rows.len());
+        let n = t_len * m;
+        let px = rollout.side * rollout.side;
+        let mut b = Minibatch {
+            depth: Vec::with_capacity(n * px),
+            goal: Vec::with_capacity(n * 3),
+            prev: Vec::with_capacity(n),
+            keep: Vec::with_capacity(n),
+            acts: Vec::with_capacity(n),
+            logp: Vec::with_capacity(n),
+            adv: Vec::with_capacity(n),
+            ret: Vec::with_capacity(n),
+            val: Vec::with_capacity(n),
+            look: Vec::with_capacity(n * rollout.lookahead_dim),
+            active: Vec::new(),
+        };
+        for t in 0..t_len {
+            for (k, &r) in rows.iter().enumerate() {
+                let j = t * rollout.rows + r;
+                b.depth.extend_from_slice(&rollout.depth[j * px..(j + 1) * px]);
+                b.goal.extend_from_slice(&rollout.goal[j * 3..j * 3 + 3]);
+                b.look.extend_from_slice(&rollout.lookahead[j * rollout.lookahead_dim..(j + 1) * rollout.lookahead_dim]);
+                b.prev.push(rollout.prev_action[j]);
+                b.keep.push(rollout.keep[j]);
+                b.acts.push(rollout.actions[j]);
+                b.logp.push(rollout.log_probs[j]);
+                b.adv.push(rollout.advantages[j]);
+                b.ret.push(rollout.returns[j]);
+                b.val.push(rollout.values[j]);
+                if rollout.active[j] {
+                    b.active.push((t * m + k) as i64);
+                }
+            }
+        }
+        b
     }
 }

@@ -30,7 +30,8 @@ pub struct RolloutStorage {
     pub keep: Vec<f32>,
     /// The pooled imagined features used at acting time, `[|A|, D]` per row.
     pub lookahead: Vec<f32>,
-    /// Recurrent state *before* each step, `[hidden]` per row.
+    /// Recurrent state before the rollout's first step, `[rows, hidden]`
+    /// (the PPO replay recomputes every later one from it).
     pub hidden: Vec<f32>,
     pub actions: Vec<i64>,
     pub log_probs: Vec<f32>,
@@ -69,7 +70,7 @@ impl RolloutStorage {
             prev_action: vec![0; n],
             keep: vec![0.0; n],
             lookahead: vec![0.0; n * lookahead_dim],
-            hidden: vec![0.0; n * hidden_size],
+            hidden: vec![0.0; rows * hidden_size],
             actions: vec![0; n],
             log_probs: vec![0.0; n],
             values: vec![0.0; n],

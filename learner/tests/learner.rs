@@ -160,6 +160,10 @@ fn rows_of(st: &RolloutStorage, rows: &[usize]) -> RolloutStorage {
     out.len = st.len;
     let px = st.side * st.side;
     let hf = st.humans * (st.horizon + 1) * 2;
+    for (k, &r) in rows.iter().enumerate() {
+        let hs = st.hidden_size;
+        out.hidden[k * hs..(k + 1) * hs].copy_from_slice(&st.hidden[r * hs..(r + 1) * hs]);
+    }
     for t in 0..st.num_steps {
         for (k, &r) in rows.iter().enumerate() {
             let (j, i) = (t * st.rows + r, t * m + k);
@@ -167,7 +171,6 @@ fn rows_of(st: &RolloutStorage, rows: &[usize]) -> RolloutStorage {
             copy(&mut out.depth, &st.depth, px);
             copy(&mut out.goal, &st.goal, 3);
             copy(&mut out.lookahead, &st.lookahead, st.lookahead_dim);
-            copy(&mut out.hidden, &st.hidden, st.hidden_size);
             copy(&mut out.human_future, &st.human_future, hf);
             copy(&mut out.human_mask, &st.human_mask, st.humans);
             out.keep[i] = st.keep[j];

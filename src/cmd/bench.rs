@@ -50,6 +50,13 @@ pub enum BenchCmd {
         /// Timed updates after the warm-up.
         #[arg(long, default_value_t = 5)]
         updates: u64,
+        /// Compute backend (default: train.backend of the configuration).
+        #[arg(long)]
+        backend: Option<String>,
+        /// Leave the scene caches empty: the timed updates then include first
+        /// visits to episodes (goal fields, human route legs) as a run's first updates do.
+        #[arg(long)]
+        cold_caches: bool,
         #[arg(long)]
         json: bool,
     },
@@ -95,19 +102,39 @@ pub enum BenchCmd {
 
 pub fn bench(cfg: &AppConfig, c: BenchCmd) -> Result<()> {
     match c {
-        BenchCmd::Train { method, updates, json } => {
+        BenchCmd::Train { method, updates, backend, cold_caches, json } => {
             let mut cfg = cfg.clone();
             if let Some(m) = method {
                 cfg.train.method = m.parse().map_err(|e| anyhow!("--method: {e}"))?;
             }
-            let r = navthinker_train::bench_train(&cfg, updates)?;
+            if let Some(b) = backend {
+                cfg.train.backend = b;
+            }
+            let r = navthinker_train::bench_train(&cfg, updates, !cold_caches)?;
             if json {
                 println!("{}", serde_json::to_string(&r)?);
             } else {
-                println!("{}: {:.0} robot-steps/s ({} updates after a {:.1} s warm-up, {:.0} robot-steps each, {} threads); medians per update:", r.method, r.sps, r.updates, r.warmup_s, r.robot_steps_per_update, r.threads);
+                println!(
+                    "{} on {}: {:.0} robot-steps/s, bound {:.0} ({:.0} %) ({} updates after a {:.1} s warm-up, {:.0} robot-steps each, {} threads, caches {}); medians per update:",
+                    r.method,
+                    r.backend,
+                    r.sps,
+                    r.bound_sps,
+                    100.0 * r.sps / r.bound_sps.max(1e-9),
+                    r.updates,
+                    r.warmup_s,
+                    r.robot_steps_per_update,
+                    r.threads,
+                    if r.warm_caches { "warm" } else { "cold" }
+                );
                 for (k, v) in &r.breakdown {
                     println!("  {k:<20} {v:>8.3} s");
                 }
+                println!("each piece alone (the bound):");
+                for (k, v) in &r.bound {
+                    println!("  {k:<20} {v:>8.3} s");
+                }
+                println!("parameter hash {}", r.param_hash);
             }
             Ok(())
         }

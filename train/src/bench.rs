@@ -3,6 +3,21 @@
 //! no evaluation, no files) and each one's wall time and the `time/*`
 //! breakdown of its `/train/stats` are kept; the figures are medians over
 //! the updates.
+//!
+//! By default every training episode's scene caches (goal fields, human
+//! route legs) are filled before the warm-up, as a long run's are after its
+//! first visit to each episode: a few timed updates would otherwise measure
+//! the first visits (a cold reset costs tens of milliseconds) rather than
+//! training. `cold_caches` keeps the first visits in the figures.
+//!
+//! The bound: after the timed updates, the same networks run alone at the
+//! same shapes — one rollout's acting steps on a fixed observation, the PPO
+//! epochs on the last rollout's minibatches gathered before each clock
+//! starts, the world-model steps on pre-sampled windows — and
+//! `bound_sps` = robot-steps per update / (simulator seconds + those).
+//! `sps / bound_sps` is the share of an update that is the simulator and
+//! the networks; the rest is overhead between the pieces (host copies,
+//! rollout and replay bookkeeping, window sampling, GAE, statistics).
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -23,6 +38,20 @@ use crate::TrainError;
 pub struct TrainBench {
     /// Robot-steps per second over the timed updates (all of their wall time).
     pub sps: f64,
+    /// What the update would reach with no overhead between the pieces.
+    pub bound_sps: f64,
+    /// Seconds per update of each piece alone: `env` (the median simulator
+    /// time of the timed updates), `acting`, `ppo_update`, `world_model_update`.
+    pub bound: BTreeMap<String, f64>,
+    /// FNV-1a of the trainable state after the timed updates (hex): the same
+    /// configuration and seed give the same hash, so a change that must not
+    /// alter results can be checked against it.
+    pub param_hash: String,
+    /// Compute backend.
+    pub backend: String,
+    /// Whether the scene caches were filled first (see the module docs), and how long that took.
+    pub warm_caches: bool,
+    pub cache_warm_s: f64,
     /// Timed updates (after the warm-up).
     pub updates: u64,
     pub method: String,
@@ -55,7 +84,7 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 /// Run the warm-up, then `updates` timed updates of `cfg`'s method, in this process.
-pub fn bench_train(cfg: &AppConfig, updates: u64) -> Result<TrainBench, TrainError> {
+pub fn bench_train(cfg: &AppConfig, updates: u64, warm_caches: bool) -> Result<TrainBench, TrainError> {
     if updates == 0 {
         return Err(TrainError::field("--updates", "must be >= 1"));
     }
@@ -65,6 +94,11 @@ pub fn bench_train(cfg: &AppConfig, updates: u64) -> Result<TrainBench, TrainErr
     cfg.validate()?;
     let assets = Arc::new(AssetCache::new(cfg.env.clone()));
     let (train_data, val) = load_splits(&cfg, &assets)?;
+    let tc0 = Instant::now();
+    if warm_caches {
+        assets.warm(&train_data);
+    }
+    let cache_warm_s = tc0.elapsed().as_secs_f64();
     let toml = cfg.to_toml()?;
     let dir = std::env::temp_dir();
     let mut t = Trainer::new(Arc::new(cfg.clone()), toml.as_str().into(), &dir, assets, Arc::new(train_data), Arc::new(val), 0)?;
@@ -94,7 +128,23 @@ pub fn bench_train(cfg: &AppConfig, updates: u64) -> Result<TrainBench, TrainErr
         }
     }
     let total = t0.elapsed().as_secs_f64().max(1e-9);
+    let param_hash = format!("{:016x}", t.learner.param_hash());
     let (ac, wm, enc) = t.learner.param_counts();
+    // The bound: each piece alone (this changes the weights; the run is over).
+    let robots = t.collector.robots();
+    let (mut acting, mut ppo, mut world) = (Vec::new(), Vec::new(), Vec::new());
+    for _ in 0..3 {
+        acting.push(t.collector.time_acting(&t.learner));
+        let (p, w) = t.learner.time_learn(&t.collector.storage, robots, &mut collective)?;
+        ppo.push(p);
+        world.push(w);
+    }
+    let env_s = median(rows.get("env").cloned().unwrap_or_default());
+    let bound: BTreeMap<String, f64> = [("env", env_s), ("acting", median(acting)), ("ppo_update", median(ppo)), ("world_model_update", median(world))]
+        .into_iter()
+        .map(|(k, v)| (k.to_string(), v))
+        .collect();
+    let bound_s: f64 = bound.values().sum();
     let tc = &cfg.train;
     let envs = tc.num_envs;
     let ppo_steps = tc.ppo.epochs * tc.ppo.minibatches.min(envs).max(1);
@@ -103,6 +153,12 @@ pub fn bench_train(cfg: &AppConfig, updates: u64) -> Result<TrainBench, TrainErr
         params: [("actor_critic".to_string(), ac), ("world_model".to_string(), wm), ("encoder".to_string(), enc)].into_iter().collect(),
         allreduces_per_update: [("actor_critic".to_string(), ppo_steps), ("world_model".to_string(), wm_steps)].into_iter().collect(),
         sps: steps / total,
+        bound_sps: steps / updates as f64 / bound_s.max(1e-9),
+        bound,
+        param_hash,
+        backend: cfg.train.backend.clone(),
+        warm_caches,
+        cache_warm_s,
         updates,
         method: cfg.train.method.name().to_string(),
         robot_steps_per_update: steps / updates as f64,

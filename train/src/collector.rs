@@ -186,6 +186,24 @@ impl Collector {
         Ok(())
     }
 
+    /// Seconds the acting networks alone take for one rollout: `num_steps`
+    /// acting steps plus the bootstrap step, on the current observation (a
+    /// copy of the world-model context advances as in a rollout; nothing is
+    /// stored and the simulator is not stepped). For `bench train`'s bound.
+    pub fn time_acting(&self, learner: &Learner) -> f64 {
+        let nets = learner.acting_nets();
+        let b = &self.venv.buffers;
+        let mut ctx = self.ctx.clone();
+        let obs = Observation { depth: &b.depth, gps: &b.gps_compass, prev_action: &self.prev, keep: &self.keep };
+        let t = Instant::now();
+        for _ in 0..self.storage.num_steps {
+            nets.act(&obs, &self.hidden, ctx.as_mut(), ActionChoice::Sample, self.traj.as_ref(), &self.uniforms);
+        }
+        let mut peek = ctx.clone();
+        nets.act(&obs, &self.hidden, peek.as_mut(), ActionChoice::Greedy, None, &self.uniforms);
+        t.elapsed().as_secs_f64()
+    }
+
     /// One rollout of up to `train.ppo.num_steps` steps into `self.storage`
     /// (and the learner's replay); `control(steps_done)` is asked before
     /// each step. Actions are sampled from the learner's stream.
@@ -229,9 +247,6 @@ impl Collector {
             rollout.goal[at(t, 3)].copy_from_slice(&goal_features(&b.gps_compass));
             rollout.prev_action[at(t, 1)].copy_from_slice(&self.prev);
             rollout.keep[at(t, 1)].copy_from_slice(&self.keep);
-            if t > 0 {
-                rollout.hidden[at(t, hs)].copy_from_slice(&self.hidden);
-            }
             if look_dim > 0 {
                 rollout.lookahead[at(t, look_dim)].copy_from_slice(&a.pooled);
             }
