@@ -28,6 +28,8 @@ struct Cli {
 enum Command {
     /// Evaluate controllers on an episode set and print SR, SPL, PSC, H-Coll (T-SR, T-SPL).
     Eval(cmd::eval::EvalArgs),
+    /// The rule-based rows (A*, ORCA) on the default sets, or on given episode sets, beside the paper's Tables I and II.
+    Calibrate(cmd::calibrate::CalibrateArgs),
     /// Generate episode datasets.
     #[command(subcommand)]
     Episodes(cmd::episodes::EpisodesCmd),
@@ -64,6 +66,7 @@ fn main() -> ExitCode {
     };
     let result = navthinker_train::AppConfig::load(&cli.config).map_err(anyhow::Error::from).and_then(|cfg| match cmd {
         Command::Eval(a) => cmd::eval::eval(&cfg, a),
+        Command::Calibrate(a) => cmd::calibrate::calibrate(&cfg, a),
         Command::Episodes(c) => cmd::episodes::episodes(&cfg, c),
         Command::Scene(c) => cmd::scene::scene(&cfg, c),
         Command::Render(a) => cmd::render::render(&cfg, a),

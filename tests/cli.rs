@@ -178,3 +178,34 @@ fn bench_train_times_updates_and_breaks_them_down() {
     let o = output(&["bench", "train", "--method", "nope"]);
     assert!(!o.status.success() && stderr(&o).contains("--method"), "{}", stderr(&o));
 }
+
+/// `calibrate` puts each baseline's summary beside the paper's row: the
+/// difference is ours minus the paper's, the verdict follows the
+/// tolerances, a set without a paper row says so, and bad sets are named.
+#[test]
+fn calibrate_compares_the_baselines_with_the_paper_rows() {
+    let o = common::succeed(bin().args(["calibrate", "--episodes", "default:hm3d-like/val,default:mp3d-like/val-multi", "--count", "6", "--seed", "7", "--json"]));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let rows = v["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 4, "{v}");
+    let agents: Vec<&str> = rows.iter().map(|r| r["agent"].as_str().unwrap()).collect();
+    assert_eq!(agents, ["astar", "orca", "astar", "orca"]);
+    for r in &rows[..2] {
+        assert_eq!((r["episodes"].as_u64(), r["robots"].as_u64(), r["seed"].as_u64()), (Some(6), Some(1), Some(7)), "{r}");
+        for k in ["sr", "spl", "psc", "h_coll"] {
+            let (ours, paper, diff) = (r["ours"][k].as_f64().unwrap(), r["paper"][k].as_f64().unwrap(), r["diff"][k].as_f64().unwrap());
+            assert!((ours - paper - diff).abs() < 1e-9, "{k}: {r}");
+        }
+        let d = |k: &str| r["diff"][k].as_f64().unwrap().abs();
+        let within = d("sr") <= 0.05 + 1e-9 && d("h_coll") <= 0.05 + 1e-9 && d("psc") <= 0.03 + 1e-9;
+        assert_eq!(r["within"].as_bool(), Some(within), "{r}");
+    }
+    assert_eq!(rows[0]["paper"]["sr"].as_f64(), Some(0.4481));
+    // mp3d-like multi-robot: the paper has no such row.
+    assert!(rows[2]["paper"].is_null() && rows[2]["within"] == false, "{}", rows[2]);
+    assert_eq!(v["rows_with_paper"].as_u64(), Some(2));
+    let o = output(&["calibrate", "--episodes", "missing-file.json.gz"]);
+    assert!(!o.status.success() && stderr(&o).contains("missing-file.json.gz"), "{}", stderr(&o));
+    let o = output(&["calibrate", "--episodes", "default:nope"]);
+    assert!(!o.status.success() && stderr(&o).contains("unknown default set"), "{}", stderr(&o));
+}

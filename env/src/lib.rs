@@ -18,6 +18,7 @@ mod error;
 pub mod assets;
 pub mod baselines;
 pub mod bench;
+pub mod calibrate;
 pub mod collide;
 pub mod config;
 pub mod episode;

@@ -1,6 +1,7 @@
 //! One module per subcommand: its arguments and a thin body over the crates.
 
 pub mod bench;
+pub mod calibrate;
 pub mod coordinator;
 pub mod episodes;
 pub mod eval;
