@@ -169,10 +169,10 @@ impl AssetCache {
                         goals += 1;
                     }
                 }
-                for h in &e.humans {
+                for h in e.humans.iter().filter(|h| h.route.len() > 1) {
                     let n = h.route.len();
                     for i in 0..n {
-                        if n > 1 && legs < MAX_PATHS {
+                        if legs < MAX_PATHS {
                             a.human_path(h.route[i], h.route[(i + 1) % n], true);
                             legs += 1;
                         }

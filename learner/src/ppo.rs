@@ -115,29 +115,20 @@ impl PpoTrainer {
         if c.normalize_advantage {
             rollout.normalize_advantages();
         }
-        let envs = rollout.rows / robots.max(1);
-        let mb = c.minibatches.min(envs).max(1);
         let (mut count, mut empty_skipped) = (0.0f32, 0u32);
-        for _ in 0..c.epochs {
-            let mut order: Vec<usize> = (0..envs).collect();
-            order.shuffle(rng);
-            for chunk in 0..mb {
-                let lo = chunk * envs / mb;
-                let hi = (chunk + 1) * envs / mb;
-                let rows: Vec<usize> = order[lo..hi].iter().flat_map(|&e| e * robots..(e + 1) * robots).collect();
-                if let Some(s) = self.minibatch(rollout, &rows, lr, collective, &mut empty_skipped)? {
-                    stats.skipped_steps += s.skipped_steps;
-                    stats.policy += s.policy;
-                    stats.value += s.value;
-                    stats.entropy += s.entropy;
-                    stats.approx_kl += s.approx_kl;
-                    stats.clipfrac += s.clipfrac;
-                    stats.grad_norm += s.grad_norm;
-                    stats.aux_count += s.aux_count;
-                    stats.aux_position += s.aux_position;
-                    stats.aux_future += s.aux_future;
-                    count += 1.0;
-                }
+        for rows in self.minibatch_rows(rollout.rows, robots, rng) {
+            if let Some(s) = self.minibatch(rollout, &rows, lr, collective, &mut empty_skipped)? {
+                stats.skipped_steps += s.skipped_steps;
+                stats.policy += s.policy;
+                stats.value += s.value;
+                stats.entropy += s.entropy;
+                stats.approx_kl += s.approx_kl;
+                stats.clipfrac += s.clipfrac;
+                stats.grad_norm += s.grad_norm;
+                stats.aux_count += s.aux_count;
+                stats.aux_position += s.aux_position;
+                stats.aux_future += s.aux_future;
+                count += 1.0;
             }
         }
         stats.skipped_steps += empty_skipped;
@@ -178,34 +169,40 @@ impl PpoTrainer {
 
     /// Seconds the PPO epochs over `rollout` (its advantages as the last
     /// [`PpoTrainer::update`] left them) spend in the networks alone: the
-    /// same minibatches, each timed by [`PpoTrainer::time_minibatch`].
+    /// same minibatches, each timed alone.
+    ///
+    /// Each minibatch's host buffers are gathered before its clock starts, so
+    /// what is timed is the networks' work (tensor uploads, forward, losses,
+    /// backward, the gradient's flatten and clip, Adam). The weights take the steps.
     pub fn time_update(&mut self, rollout: &RolloutStorage, robots: usize, lr: f64, collective: &mut dyn Collective, rng: &mut impl Rng) -> Result<f64, LearnerError> {
-        let envs = rollout.rows / robots.max(1);
-        let mb = self.cfg.minibatches.min(envs).max(1);
         let mut total = 0.0;
-        for _ in 0..self.cfg.epochs {
-            let mut order: Vec<usize> = (0..envs).collect();
-            order.shuffle(rng);
-            for chunk in 0..mb {
-                let rows: Vec<usize> = order[chunk * envs / mb..(chunk + 1) * envs / mb].iter().flat_map(|&e| e * robots..(e + 1) * robots).collect();
-                total += self.time_minibatch(rollout, &rows, lr, collective)?;
+        for rows in self.minibatch_rows(rollout.rows, robots, rng) {
+            let mb = Minibatch::gather(rollout, &rows);
+            if mb.active.is_empty() {
+                continue;
             }
+            let t = std::time::Instant::now();
+            self.step_minibatch(rollout, &rows, mb, lr, collective)?;
+            total += t.elapsed().as_secs_f64();
         }
         Ok(total)
     }
 
-    /// Seconds of one optimizer step on the minibatch of `rows` alone: its
-    /// host buffers are gathered before the clock starts, so what is timed is
-    /// the networks' work (tensor uploads, forward, losses, backward, the
-    /// gradient's flatten and clip, Adam). The weights take the step.
-    pub fn time_minibatch(&mut self, rollout: &RolloutStorage, rows: &[usize], lr: f64, collective: &mut dyn Collective) -> Result<f64, LearnerError> {
-        let mb = Minibatch::gather(rollout, rows);
-        if mb.active.is_empty() {
-            return Ok(0.0);
+    /// The rows of every minibatch of every epoch, in order: each epoch
+    /// shuffles the environments (`robots` rows each) and cuts them into
+    /// `minibatches` near-equal parts.
+    fn minibatch_rows(&self, rows: usize, robots: usize, rng: &mut impl Rng) -> Vec<Vec<usize>> {
+        let envs = rows / robots.max(1);
+        let mb = self.cfg.minibatches.min(envs).max(1);
+        let mut out = Vec::with_capacity(self.cfg.epochs * mb);
+        for _ in 0..self.cfg.epochs {
+            let mut order: Vec<usize> = (0..envs).collect();
+            order.shuffle(rng);
+            for chunk in 0..mb {
+                out.push(order[chunk * envs / mb..(chunk + 1) * envs / mb].iter().flat_map(|&e| e * robots..(e + 1) * robots).collect());
+            }
         }
-        let t = std::time::Instant::now();
-        self.step_minibatch(rollout, rows, mb, lr, collective)?;
-        Ok(t.elapsed().as_secs_f64())
+        out
     }
 
     fn step_minibatch(&mut self, rollout: &RolloutStorage, rows: &[usize], mb: Minibatch, lr: f64, collective: &mut dyn Collective) -> Result<PpoStats, LearnerError> {

@@ -39,13 +39,7 @@ fn load(cfg: &AppConfig, assets: &AssetCache, spec: &str, seed: Option<u64>, cou
             }
             Ok(set.generate(assets, &cfg.episodes)?)
         }
-        _ => {
-            let mut d = load_dataset(assets, &cfg.episodes, spec, 0.0, count)?;
-            if count > 0 {
-                d.episodes.truncate(count);
-            }
-            Ok(d)
-        }
+        _ => Ok(load_dataset(assets, &cfg.episodes, spec, 0.0, count)?),
     }
 }
 
