@@ -52,6 +52,9 @@ fn navthinker_smoke_run_resume_and_eval() {
     assert_eq!(img["data"].as_str().unwrap().len(), (32 * 32 * 4usize).div_ceil(3) * 4);
     assert!(!m["/eval/val"].is_empty());
     assert!(m.contains_key("/images/depth"));
+    let im = &m["/worldmodel/imagined"];
+    assert_eq!(im.len(), 3, "image_every = 1");
+    assert_eq!((im[0]["width"].as_u64(), im[0]["height"].as_u64()), (Some(5 * 32 + 4 * 2), Some(2 * 32 + 2)));
 
     // Resume: exact counters, metrics continue without duplicates.
     let o = json_out(&run(&["train", "--in-process", "--resume", rds, "--updates", "5", "--json"]));
@@ -87,6 +90,30 @@ fn navthinker_smoke_run_resume_and_eval() {
     run(&["--config", "configs/smoke.toml", "episodes", "generate", "--family", "hm3d-like", "--split", "val", "--count", "2", "--robots", "2", "--seed", "5", "--out", epm.to_str().unwrap()]);
     let e = json_out(&run(&["eval", "--agent", &agent, "--episodes", epm.to_str().unwrap(), "--json"]));
     assert!(e["t_sr"].is_f64() && e["episodes"] == 2);
+
+    // The world model on its policy's rollouts (Table V protocol), and its imagination as a picture.
+    let w = json_out(&run(&["wm-eval", "--checkpoint", ck.to_str().unwrap(), "--episodes", ep.to_str().unwrap(), "--json"]));
+    assert!(w["windows"].as_u64().unwrap() > 0, "{w}");
+    for k in ["cos_sim", "cos_sim_copy", "depth_rmse", "depth_rmse_copy", "latent", "latent_copy"] {
+        assert!(w[k].is_f64(), "missing {k} in {w}");
+    }
+    for k in ["ade", "fde", "ade_const_vel"] {
+        assert!(w.get(k).is_some(), "missing {k} in {w}");
+    }
+    let per = w["per_action"].as_object().unwrap();
+    assert_eq!(per.keys().collect::<Vec<_>>(), vec!["forward", "left", "right", "stop"]);
+    assert_eq!(per.values().map(|m| m["windows"].as_u64().unwrap()).sum::<u64>(), w["windows"].as_u64().unwrap());
+    assert_eq!(w["settings"]["trajectory_targets"], "visible");
+    let o = bin().args(["wm-eval", "--checkpoint", ck.to_str().unwrap(), "--trajectory-targets", "some"]).output().unwrap();
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("--trajectory-targets"));
+    let png = d.0.join("imagined.png");
+    let im = json_out(&run(&["imagine", "--checkpoint", ck.to_str().unwrap(), "--episodes", ep.to_str().unwrap(), "--step", "3", "--scale", "1", "--png", png.to_str().unwrap(), "--json"]));
+    assert_eq!(im["actions"].as_array().unwrap().len(), 4);
+    let b = std::fs::read(&png).unwrap();
+    assert_eq!(&b[..8], b"\x89PNG\r\n\x1a\n");
+    // IHDR: width, height as big-endian u32 at bytes 16..24: 5 tiles of 32 with 2-pixel gaps, 2 rows.
+    assert_eq!(u32::from_be_bytes(b[16..20].try_into().unwrap()), 5 * 32 + 4 * 2);
+    assert_eq!(u32::from_be_bytes(b[20..24].try_into().unwrap()), 2 * 32 + 2);
 
     // Learning curves as a PNG.
     let png = d.0.join("curves.png");

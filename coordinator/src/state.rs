@@ -135,7 +135,7 @@ impl Shared {
 
 /// Topics a worker may put in a report's messages (the coordinator writes
 /// `/train/stats` and `/eval/val` itself, from what it merged).
-pub(crate) const WORKER_TOPICS: [&str; 5] = ["/train/episodes", "/worldmodel/eval", "/cluster/generations", "/images/depth", "/images/predicted_depth"];
+pub(crate) const WORKER_TOPICS: [&str; 6] = ["/train/episodes", "/worldmodel/eval", "/cluster/generations", "/images/depth", "/images/predicted_depth", "/worldmodel/imagined"];
 
 impl State {
     /// The job fails: the checkpoint of its last update could not be written.

@@ -214,6 +214,29 @@ pub fn write_depth_png(path: &Path, depth: &[f32], n: usize, max_depth: f32) -> 
     write_atomic(path, |w| w.write_all(&png))
 }
 
+/// Write `values` in [0, 1] (row-major, `width × height`) as a 16-bit
+/// grayscale PNG, each pixel repeated `scale × scale` times; atomically.
+pub fn write_gray_png(path: &Path, values: &[f32], width: usize, height: usize, scale: usize) -> Result<(), EnvError> {
+    use image::ImageEncoder;
+    if width == 0 || height == 0 || values.len() != width * height {
+        return Err(EnvError::config("image", format!("{}: {} values for a {width}×{height} image", path.display(), values.len())));
+    }
+    let s = scale.max(1);
+    let (w, h) = (width * s, height * s);
+    let mut bytes = Vec::with_capacity(w * h * 2);
+    for y in 0..h {
+        for x in 0..w {
+            let v = values[(y / s) * width + x / s].clamp(0.0, 1.0) * 65535.0;
+            bytes.extend_from_slice(&(v.round() as u16).to_ne_bytes());
+        }
+    }
+    let mut png = Vec::new();
+    image::codecs::png::PngEncoder::new(&mut png)
+        .write_image(&bytes, w as u32, h as u32, image::ExtendedColorType::L16)
+        .map_err(|e| EnvError::io(path, io::Error::other(e)))?;
+    write_atomic(path, |wr| wr.write_all(&png))
+}
+
 /// The explicit little-endian float32 type string `<f4`.
 fn little_f4() -> io::Result<npyz::TypeStr> {
     "<f4".parse().map_err(|e| io::Error::new(io::ErrorKind::InvalidData, format!("{e:?}")))

@@ -42,6 +42,9 @@ pub struct Buffers {
     pub human_future: Vec<f32>,
     /// 1 for a real human in the slot, `[N·K, max_count]`.
     pub human_mask: Vec<f32>,
+    /// 1 where the robot's camera sees the slot's human in this frame
+    /// (see [`Env::visible_humans`]), `[N·K, max_count]`.
+    pub human_visible: Vec<f32>,
     pub reward: Vec<f32>,
     /// The robot's episode ended on the last step.
     pub done: Vec<bool>,
@@ -59,6 +62,7 @@ struct Rows<'a> {
     pose: &'a mut [f32],
     future: &'a mut [f32],
     mask: &'a mut [f32],
+    visible: &'a mut [f32],
     reward: &'a mut [f32],
     done: &'a mut [bool],
     active: &'a mut [bool],
@@ -77,11 +81,12 @@ impl Buffers {
             .zip(self.pose.chunks_mut(3 * k))
             .zip(self.human_future.chunks_mut(f))
             .zip(self.human_mask.chunks_mut(m))
+            .zip(self.human_visible.chunks_mut(m))
             .zip(self.reward.chunks_mut(k))
             .zip(self.done.chunks_mut(k))
             .zip(self.active.chunks_mut(k))
             .zip(self.reset.iter_mut())
-            .map(|((((((((depth, gps), pose), future), mask), reward), done), active), reset)| Rows { depth, gps, pose, future, mask, reward, done, active, reset })
+            .map(|(((((((((depth, gps), pose), future), mask), visible), reward), done), active), reset)| Rows { depth, gps, pose, future, mask, visible, reward, done, active, reset })
             .collect()
     }
 }
@@ -124,6 +129,7 @@ impl VecEnv {
             pose: vec![0.0; n * 3],
             human_future: vec![0.0; n * m * t * 2],
             human_mask: vec![0.0; n * m],
+            human_visible: vec![0.0; n * m],
             reward: vec![0.0; n],
             done: vec![false; n],
             active: vec![true; n],
@@ -218,5 +224,6 @@ fn observe(s: &mut Slot, r: &mut Rows<'_>) {
         let robot = &s.env.robots()[j];
         r.pose[j * 3..j * 3 + 3].copy_from_slice(&[robot.position.x, robot.position.y, robot.yaw]);
         s.env.privileged(j, &mut r.future[j * fx..(j + 1) * fx], &mut r.mask[j * mx..(j + 1) * mx]);
+        s.env.visible_humans(j, &r.depth[j * px..(j + 1) * px], inv, &mut r.visible[j * mx..(j + 1) * mx]);
     }
 }

@@ -479,3 +479,58 @@ fn humans_turn_on_the_spot_at_a_corner_of_their_route() {
     // A zero threshold still walks: the last step of a turn is taken walking.
     assert!((15..=20).contains(&longest_stand(turn, 0.0)));
 }
+
+/// `visible_humans` against an independent criterion: a human is seen when
+/// taking its cylinder out of the frame changes some pixel.
+#[test]
+fn visible_humans_are_the_ones_whose_removal_changes_the_frame() {
+    use navthinker_env::render::{Cylinder, RenderScratch};
+    let assets = AssetCache::new(small_cfg());
+    let data = dataset(&assets, 16, 1, [4, 6], 21);
+    let (mut agree, mut seen, mut unseen, mut total) = (0, 0, 0, 0);
+    for ep in &data.episodes {
+        let mut env = Env::new(Arc::new(assets.config().clone()), assets.get(ep.scene), ep.clone()).unwrap();
+        let mut out = [StepResult::default()];
+        let n = env.config().depth.resolution;
+        let (md, hc) = (env.config().depth.max_depth, env.config().humans.clone());
+        let mut scratch = RenderScratch::new();
+        for step in 0..60 {
+            let mut depth = vec![0.0; n * n];
+            env.render_depth_scaled(0, &mut scratch, &mut depth, 1.0 / md);
+            let mut vis = vec![0.0; env.config().humans.max_count];
+            env.visible_humans(0, &depth, 1.0 / md, &mut vis);
+            let r = env.robots()[0].clone();
+            let cyl = |skip: Option<usize>| -> Vec<Cylinder> {
+                (0..env.humans().len()).filter(|&i| Some(i) != skip).map(|i| Cylinder { center: env.human_position(i), radius: hc.radius, height: hc.height }).collect()
+            };
+            let mut full = vec![0.0; n * n];
+            env.assets().renderer.render(r.position, r.yaw, &cyl(None), &mut scratch, &mut full);
+            for i in 0..env.humans().len() {
+                let mut without = vec![0.0; n * n];
+                env.assets().renderer.render(r.position, r.yaw, &cyl(Some(i)), &mut scratch, &mut without);
+                let changed = full.iter().zip(&without).any(|(a, b)| (a - b).abs() > 1e-4);
+                total += 1;
+                agree += usize::from(changed == (vis[i] > 0.0));
+                if changed {
+                    seen += 1;
+                } else {
+                    unseen += 1;
+                }
+            }
+            env.step(&[[Action::Forward, Action::TurnLeft, Action::TurnLeft, Action::Forward][step % 4]], None, &mut out);
+            if env.done() {
+                break;
+            }
+        }
+        assert!(vis_slots_beyond_humans_are_zero(&env));
+    }
+    assert!(seen > 50 && unseen > 50, "both cases occur: {seen} seen, {unseen} unseen");
+    assert!(agree as f64 >= 0.99 * total as f64, "{agree} of {total} agree");
+}
+
+fn vis_slots_beyond_humans_are_zero(env: &Env) -> bool {
+    let n = env.config().depth.resolution;
+    let mut vis = vec![1.0; env.config().humans.max_count];
+    env.visible_humans(0, &vec![10.0; n * n], 0.1, &mut vis);
+    vis[env.humans().len()..].iter().all(|&v| v == 0.0)
+}

@@ -5,12 +5,12 @@
 
 use std::time::Instant;
 
-use burn::tensor::Device;
+use burn::tensor::{Bool, Device, Int, Tensor};
 use burn::tensor::activation::{sigmoid, softmax};
 use navthinker_model::{PatchEncoder, PolicyInput, WorldModel};
 
 use crate::actor_critic::ActorCritic;
-use crate::config::TrajRewardConfig;
+use crate::config::{TrajRewardConfig, TransitionKind};
 use crate::social::social_cost;
 use crate::tensors::{bool_tensor, goal_features, int_tensor, tensor, to_vec};
 
@@ -98,6 +98,8 @@ pub struct ActingNets {
     /// The transition model's `H` and `P · D` (for [`Context`]).
     pub history: usize,
     pub frame: usize,
+    /// `train.world_model.transition`: learned, or the current frame for every action.
+    pub transition: TransitionKind,
     pub device: Device,
 }
 
@@ -109,6 +111,41 @@ pub enum ActionChoice {
 }
 
 impl ActingNets {
+    /// `ẑ^{(a)}_{t+1}` for every action from a context window (see
+    /// [`navthinker_model::TransitionModel::imagine`]); with
+    /// `transition = "copy-last"`, the window's newest frame for every action.
+    ///
+    /// # Shapes
+    /// - `z`: `[n, K, P, D]`, `past_actions`: `[n, K − 1]`, `valid`: `[n, K]`
+    /// - output: `[n, |A|, P, D]`
+    pub fn imagine(&self, wm: &WorldModel, z: Tensor<4>, past_actions: Option<Tensor<2, Int>>, valid: Tensor<2, Bool>) -> Tensor<4> {
+        match self.transition {
+            TransitionKind::Learned => wm.transition.imagine(z, past_actions, Some(valid)),
+            TransitionKind::CopyLast => {
+                let [n, k, p, d] = z.dims();
+                let na = wm.transition.num_actions();
+                z.slice_dim(1, k - 1..k).expand([n, na, p, d])
+            }
+        }
+    }
+
+    /// The depth decoded from row `row`'s newest context frame `z_t`,
+    /// then from its imagination `ẑ^{(a)}_{t+1}` of every action:
+    /// `[1 + |A|, S·S]`, normalized depth (`None` without a world model).
+    pub fn imagine_depth(&self, ctx: &Context, row: usize) -> Option<Vec<f32>> {
+        let wm = self.world.as_ref()?;
+        let (h, f, dev) = (ctx.history, ctx.frame, &self.device);
+        let p = wm.transition.patches();
+        let d = f / p.max(1);
+        let zc = tensor(ctx.z[row * h * f..(row + 1) * h * f].to_vec(), [1, h, p, d], dev);
+        let pa = (h > 1).then(|| int_tensor(ctx.actions[row * (h - 1)..(row + 1) * (h - 1)].to_vec(), [1, h - 1], dev));
+        let valid = bool_tensor(ctx.valid[row * h..(row + 1) * h].to_vec(), [1, h], dev);
+        let imagined = self.imagine(wm, zc.clone(), pa, valid); // [1, A, P, D]
+        let na = imagined.dims()[1];
+        let now = zc.slice_dim(1, h - 1..h).reshape([1, p, d]);
+        Some(to_vec(wm.depth.forward(Tensor::cat(vec![now, imagined.reshape([na, p, d])], 0))))
+    }
+
     /// One step for all rows: encode, imagine every action, lookahead, policy, sample, social cost.
     pub fn act(
         &self,
@@ -140,7 +177,7 @@ impl ActingNets {
                 // reward; without either (navthinker-base) the frame is only
                 // encoded, for the world model's replay.
                 if self.ac.lookahead.is_some() || traj.is_some() {
-                    let im = wm.transition.imagine(zc, pa, Some(valid)); // [n, |A|, P, D]
+                    let im = self.imagine(wm, zc, pa, valid); // [n, |A|, P, D]
                     let na = im.dims()[1];
                     let pooled = im.clone().mean_dim(2).reshape([n, na, d]);
                     out.pooled = to_vec(pooled.clone());

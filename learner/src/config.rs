@@ -330,6 +330,56 @@ pub struct WorldModelConfig {
     pub eval_every: u64,
     /// Held-out windows per report.
     pub eval_windows: usize,
+    /// What the depth, trajectory and reward heads are trained on.
+    pub decoder_input: DecoderInput,
+    /// How `ẑ_{t+1}` is made: the learned transition model, or the
+    /// current frame for every action (the ablation that tells imagination
+    /// from features).
+    pub transition: TransitionKind,
+    /// Whose futures the trajectory head is trained to predict.
+    pub trajectory_targets: TrajectoryTargets,
+}
+
+/// Where the world model's decoders (depth, trajectory, reward) read from
+/// (`train.world_model.decoder_input`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum DecoderInput {
+    /// The paper's Eq. 7: the heads are trained on the real encoder
+    /// features `z_τ` against the targets at `τ`, independent of the
+    /// transition model (whose only loss is the latent one), and applied to
+    /// `ẑ_{t+1}` when imagining. NavThinker's release does the same.
+    #[default]
+    Encoder,
+    /// The heads are trained on the prediction `ẑ_τ`, so their losses
+    /// also reach the transition model (the reading under which the
+    /// paper's Table V, where a depth loss raises CosSim, can hold).
+    Predicted,
+}
+
+/// `train.world_model.transition`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum TransitionKind {
+    /// The causal transformer.
+    #[default]
+    Learned,
+    /// `ẑ^{(a)}_{t+1} = z_t` for every action: the same pipeline with an
+    /// "imagination" that is the current frame.
+    CopyLast,
+}
+
+/// `train.world_model.trajectory_targets`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum TrajectoryTargets {
+    /// The humans the camera sees in the frame (at least one pixel, not
+    /// occluded), nearest first in the first slots: what the robot can know.
+    #[default]
+    Visible,
+    /// Every human of the episode in its fixed slot, seen or not
+    /// (privileged; the earlier behaviour).
+    All,
 }
 
 impl Default for WorldModelConfig {
@@ -349,6 +399,9 @@ impl Default for WorldModelConfig {
             holdout_fraction: 0.1,
             eval_every: 10,
             eval_windows: 64,
+            decoder_input: DecoderInput::Encoder,
+            transition: TransitionKind::Learned,
+            trajectory_targets: TrajectoryTargets::Visible,
         }
     }
 }

@@ -152,7 +152,8 @@ pub fn load_acting(ck: &Checkpoint, path: &Path, cfg: &LearnerConfig, shape: Obs
     } else {
         (None, None)
     };
-    Ok((ActingNets { ac, encoder, world, history: net.transition.history, frame: net.transition.patches * net.transition.d_model, device }, method))
+    let transition = cfg.world_model.transition;
+    Ok((ActingNets { ac, encoder, world, history: net.transition.history, frame: net.transition.patches * net.transition.d_model, transition, device }, method))
 }
 
 impl Learner {
@@ -257,6 +258,7 @@ impl Learner {
             world: self.world.as_ref().map(|w| w.inference()),
             history: self.net.transition.history,
             frame: self.net.transition.patches * self.net.transition.d_model,
+            transition: self.cfg.world_model.transition,
             device: self.inner.clone(),
         }
     }
@@ -416,7 +418,7 @@ impl Learner {
             return None;
         }
         let wb = rp.windows(&picks);
-        let (ev, predicted) = evaluate_world(&w.inference(), &wb, &rp.shape, &self.net, &self.inner);
+        let (ev, predicted) = evaluate_world(&w.inference(), self.cfg.world_model.transition, &wb, &rp.shape, &self.net, &self.inner);
         let px = self.shape.side * self.shape.side;
         Some((ev, self.holdout.is_some(), wb.target_depth[..px].to_vec(), predicted))
     }

@@ -19,10 +19,12 @@ pub mod config;
 pub mod encoder;
 pub mod learner;
 pub mod ppo;
+pub mod probe;
 pub mod replay;
 pub mod rollout;
 pub mod social;
 pub mod step;
+pub mod targets;
 pub mod tensors;
 pub mod world_model;
 

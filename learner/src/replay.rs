@@ -54,6 +54,8 @@ pub struct WindowBatch {
     pub target_z: Vec<f32>,
     /// `[B, S·S]`: depth at `τ`.
     pub target_depth: Vec<f32>,
+    /// `[B, S·S]`: depth at `τ − 1` (the copy-last-frame guess of `target_depth`).
+    pub last_depth: Vec<f32>,
     /// `[B, humans, horizon, 2]`.
     pub target_future: Vec<f32>,
     /// `[B, humans]`.
@@ -212,6 +214,8 @@ impl Replay {
             let j = self.idx(s, r);
             b.target_z.extend_from_slice(&self.z[j * f..(j + 1) * f]);
             b.target_depth.extend_from_slice(&self.depth[j * sh.pixels..(j + 1) * sh.pixels]);
+            let jl = self.idx(s - 1, r);
+            b.last_depth.extend_from_slice(&self.depth[jl * sh.pixels..(jl + 1) * sh.pixels]);
             b.target_future.extend_from_slice(&self.future[j * fut..(j + 1) * fut]);
             b.target_mask.extend_from_slice(&self.mask[j * sh.humans..(j + 1) * sh.humans]);
             b.target_reward.push(self.rewards[self.idx(s - 1, r)]);
@@ -250,6 +254,7 @@ mod tests {
         assert_eq!(w.z, vec![0.0, 0.0, 5.0]);
         assert_eq!(w.actions[2], 5);
         assert_eq!(w.target_z, vec![6.0]);
+        assert_eq!((w.target_depth.clone(), w.last_depth.clone()), (vec![6.0], vec![5.0]));
         assert_eq!(w.target_reward, vec![2.5]);
         // Row 1 at time 7: frames 4, 5, 6 all valid.
         let w = r.windows(&[(5, 1)]);

@@ -3,14 +3,14 @@
 
 use burn::module::Module;
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
-use burn::tensor::{Bool, Device, Tensor};
+use burn::tensor::{Bool, Device, Int, Tensor};
 use navthinker_collective::Collective;
 use navthinker_model::losses::{ade_fde, cos_sim, depth_l1, depth_rmse, latent_consistency, presence_bce, reward_mse, scalar, trajectory_l2};
 use navthinker_model::{NetworksConfig, WorldModel};
 use serde::Serialize;
 
 use crate::LearnerError;
-use crate::config::WorldModelConfig;
+use crate::config::{DecoderInput, TransitionKind, WorldModelConfig};
 use crate::replay::{ReplayShape, WindowBatch};
 use crate::step::{reduce_clip_step, reduce_clip_step_empty};
 use crate::tensors::{bool_tensor, int_tensor, tensor, to_vec};
@@ -27,17 +27,28 @@ pub struct WorldStats {
     pub grad_norm: f32,
 }
 
-/// Held-out metrics (`/worldmodel/eval`).
+/// Held-out metrics (`/worldmodel/eval`), each beside the copy-last-frame
+/// guess `ẑ_{t+1} = z_t` that a model has to beat.
 #[derive(Debug, Clone, Copy, Default, Serialize)]
 pub struct WorldEval {
     pub windows: usize,
     /// Cosine similarity of `ẑ_{t+1}` to `z_{t+1}` over patches.
     pub cos_sim: f32,
-    /// The same for the copy-last-frame guess `ẑ_{t+1} = z_t` (the baseline to beat).
+    /// The same for the copy-last-frame guess.
     pub cos_sim_copy: f32,
+    /// Cosine of the predicted change `ẑ_{t+1} − z_t` to the true change
+    /// `z_{t+1} − z_t` (0 for the copy guess, 1 for a perfect model; not
+    /// saturated the way `cos_sim` is when consecutive frames are alike).
+    pub cos_sim_delta: f32,
+    /// Latent MSE `‖ẑ_{t+1} − z_{t+1}‖²` per patch.
     pub latent: f32,
+    pub latent_copy: f32,
     /// Depth decoded from `ẑ_{t+1}` against the true depth at `t+1` (normalized depth).
     pub depth_rmse: f32,
+    /// The true depth at `t` as the guess for `t+1`.
+    pub depth_rmse_copy: f32,
+    /// Depth decoded from the true `z_{t+1}`: the decoder's own floor.
+    pub depth_rmse_autoencode: f32,
     /// Trajectories decoded from `ẑ_{t+1}` (metres).
     pub ade: f32,
     pub fde: f32,
@@ -51,6 +62,7 @@ struct Windows {
     last: Tensor<3>,
     target_z: Tensor<3>,
     depth: Tensor<4>,
+    last_depth: Tensor<4>,
     future: Tensor<4>,
     future_mask: Tensor<3>,
     presence: Tensor<2>,
@@ -70,11 +82,53 @@ fn windows(b: &WindowBatch, sh: &ReplayShape, p: usize, d: usize, device: &Devic
         last,
         target_z: tensor(b.target_z.clone(), [n, p, d], device),
         depth: tensor(b.target_depth.clone(), [n, 1, side, side], device),
+        last_depth: tensor(b.last_depth.clone(), [n, 1, side, side], device),
         future: tensor(b.target_future.clone(), [n, sh.humans, sh.horizon, 2], device),
         future_mask: mask.clone().unsqueeze_dim::<3>(2).expand([n, sh.humans, sh.horizon]),
         presence: mask,
         reward: tensor(b.target_reward.clone(), [n], device),
     }
+}
+
+/// The world-model losses of one batch of windows (scalar tensors).
+#[derive(Debug, Clone)]
+pub struct WorldLosses {
+    /// `‖ẑ_τ − z_τ‖²` per patch: the transition model's loss.
+    pub latent: Tensor<1>,
+    pub depth: Tensor<1>,
+    pub trajectory: Tensor<1>,
+    pub presence: Tensor<1>,
+    pub reward: Tensor<1>,
+    /// The heads' weighted sum (`depth_weight · depth + …`).
+    pub heads: Tensor<1>,
+    /// `latent + heads`.
+    pub total: Tensor<1>,
+}
+
+/// The losses of `wm` on windows `b` under `cfg` (`decoder_input`,
+/// `transition` and the weights); `p` patches of width `d`.
+pub fn world_losses(wm: &WorldModel, b: &WindowBatch, sh: &ReplayShape, p: usize, d: usize, cfg: &WorldModelConfig, device: &Device) -> WorldLosses {
+    let w = windows(b, sh, p, d, device);
+    let pred = next_latent(wm, cfg.transition, w.z, w.actions, w.valid, w.last); // [B, P, D]
+    let latent = latent_consistency(pred.clone(), w.target_z.clone());
+    // Eq. 7: the heads read the real z_τ (their losses never reach the
+    // transition model), or the prediction ẑ_τ (they do).
+    let heads_in = match cfg.decoder_input {
+        DecoderInput::Encoder => w.target_z,
+        DecoderInput::Predicted => pred,
+    };
+    let ones = w.depth.ones_like();
+    let depth = depth_l1(wm.depth.forward(heads_in.clone()), w.depth, ones);
+    let traj = wm.trajectory.forward(heads_in.clone());
+    let trajectory = trajectory_l2(traj.positions, w.future, w.future_mask);
+    let presence = presence_bce(traj.presence, w.presence);
+    let reward = reward_mse(wm.reward.forward(heads_in), w.reward);
+    let heads = depth.clone().mul_scalar(cfg.depth_weight)
+        + trajectory.clone().mul_scalar(cfg.traj_weight)
+        + presence.clone().mul_scalar(cfg.presence_weight)
+        + reward.clone().mul_scalar(cfg.reward_weight);
+    let total = latent.clone() + heads.clone();
+    WorldLosses { latent, depth, trajectory, presence, reward, heads, total }
 }
 
 /// The world model being trained, with its optimizer.
@@ -136,21 +190,9 @@ impl WorldTrainer {
     /// One update on a batch of windows.
     pub fn step(&mut self, b: &WindowBatch, sh: &ReplayShape, collective: &mut dyn Collective) -> Result<WorldStats, LearnerError> {
         let wm = self.wm.take().expect("the world model is present between updates");
-        let w = windows(b, sh, self.patches, self.d_model, &self.device);
-        let pred = wm.transition.predict(w.z, w.actions, Some(w.valid)); // [B, P, D]
-        let latent = latent_consistency(pred.clone(), w.target_z);
-        let ones = w.depth.ones_like();
-        let depth = depth_l1(wm.depth.forward(pred.clone()), w.depth, ones);
-        let traj = wm.trajectory.forward(pred.clone());
-        let trajectory = trajectory_l2(traj.positions, w.future, w.future_mask);
-        let presence = presence_bce(traj.presence, w.presence);
-        let reward = reward_mse(wm.reward.forward(pred), w.reward);
+        let l = world_losses(&wm, b, sh, self.patches, self.d_model, &self.cfg, &self.device);
+        let (latent, depth, trajectory, presence, reward, total) = (l.latent, l.depth, l.trajectory, l.presence, l.reward, l.total);
         let c = &self.cfg;
-        let total = latent.clone()
-            + depth.clone().mul_scalar(c.depth_weight)
-            + trajectory.clone().mul_scalar(c.traj_weight)
-            + presence.clone().mul_scalar(c.presence_weight)
-            + reward.clone().mul_scalar(c.reward_weight);
         let mut s = WorldStats {
             latent: scalar(latent),
             depth: scalar(depth),
@@ -186,27 +228,40 @@ impl WorldTrainer {
     }
 }
 
+/// `ẑ_τ` from a window: the transition model's prediction, or the window's
+/// newest frame (`transition = "copy-last"`).
+fn next_latent(wm: &WorldModel, kind: TransitionKind, z: Tensor<4>, actions: Tensor<2, Int>, valid: Tensor<2, Bool>, last: Tensor<3>) -> Tensor<3> {
+    match kind {
+        TransitionKind::Learned => wm.transition.predict(z, actions, Some(valid)),
+        TransitionKind::CopyLast => last,
+    }
+}
+
 /// Held-out metrics of an inference world model on fixed windows; also
 /// returns the first window's predicted depth (for pictures).
-pub fn evaluate_world(wm: &WorldModel, b: &WindowBatch, sh: &ReplayShape, net: &NetworksConfig, device: &Device) -> (WorldEval, Vec<f32>) {
+pub fn evaluate_world(wm: &WorldModel, kind: TransitionKind, b: &WindowBatch, sh: &ReplayShape, net: &NetworksConfig, device: &Device) -> (WorldEval, Vec<f32>) {
     let (p, d) = (net.transition.patches, net.transition.d_model);
     let w = windows(b, sh, p, d, device);
     let n = b.size;
-    let pred = wm.transition.predict(w.z, w.actions, Some(w.valid));
+    let pred = next_latent(wm, kind, w.z, w.actions, w.valid, w.last.clone());
     let flat = |t: Tensor<3>| t.reshape([n * p, d]);
     let depth_pred = wm.depth.forward(pred.clone());
     let traj = wm.trajectory.forward(pred.clone());
     let (ade, fde) = ade_fde(traj.positions, w.future, w.future_mask);
     let first = to_vec(depth_pred.clone().slice_dim(0, 0..1));
+    let ones = w.depth.ones_like();
     let ev = WorldEval {
         windows: n,
         cos_sim: cos_sim(flat(pred.clone()), flat(w.target_z.clone())),
-        cos_sim_copy: cos_sim(flat(w.last), flat(w.target_z.clone())),
-        latent: scalar(latent_consistency(pred, w.target_z)),
-        depth_rmse: depth_rmse(depth_pred, w.depth.clone(), w.depth.ones_like()),
+        cos_sim_copy: cos_sim(flat(w.last.clone()), flat(w.target_z.clone())),
+        cos_sim_delta: cos_sim(flat(pred.clone() - w.last.clone()), flat(w.target_z.clone() - w.last.clone())),
+        latent: scalar(latent_consistency(pred, w.target_z.clone())),
+        latent_copy: scalar(latent_consistency(w.last, w.target_z.clone())),
+        depth_rmse: depth_rmse(depth_pred, w.depth.clone(), ones.clone()),
+        depth_rmse_copy: depth_rmse(w.last_depth, w.depth.clone(), ones.clone()),
+        depth_rmse_autoencode: depth_rmse(wm.depth.forward(w.target_z), w.depth, ones),
         ade,
         fde,
     };
     (ev, first)
 }
-

@@ -290,3 +290,115 @@ fn every_rank_samples_from_its_own_stream() {
     assert_eq!(other.rng.get_stream(), stream(0), "restored as rank 0");
     assert_eq!(other.rng.get_word_pos(), moved.rng.get_word_pos(), "the same position in the stream");
 }
+
+/// A random batch of `n` windows for `net` (depth side `side`, `humans × horizon` targets).
+fn random_windows(n: usize, side: usize, humans: usize, horizon: usize, h: usize, frame: usize, rng: &mut ChaCha8Rng) -> navthinker_learner::replay::WindowBatch {
+    let mut f = |k: usize| (0..k).map(|_| rng.random::<f32>() - 0.5).collect::<Vec<f32>>();
+    navthinker_learner::replay::WindowBatch {
+        size: n,
+        z: f(n * h * frame),
+        actions: (0..n * h).map(|i| (i % 4) as i64).collect(),
+        valid: vec![true; n * h],
+        target_z: f(n * frame),
+        target_depth: f(n * side * side).iter().map(|x| x + 0.5).collect(),
+        last_depth: f(n * side * side).iter().map(|x| x + 0.5).collect(),
+        target_future: f(n * humans * horizon * 2),
+        target_mask: vec![1.0; n * humans],
+        target_reward: f(n),
+    }
+}
+
+/// Eq. 7: with `decoder_input = "encoder"` no head loss reaches the
+/// transition model; with `"predicted"` they do; with `transition =
+/// "copy-last"` nothing reaches it at all.
+#[test]
+fn the_decoders_reach_the_transition_model_only_when_told() {
+    use navthinker_learner::config::{DecoderInput, TransitionKind, WorldModelConfig};
+    use navthinker_learner::replay::ReplayShape;
+    use navthinker_learner::world_model::world_losses;
+    let device = Device::flex().autodiff();
+    let (side, humans, horizon) = (16, 2, 3);
+    let net = small_model().networks(side, humans, horizon).unwrap();
+    let (p, d, h) = (net.transition.patches, net.transition.d_model, net.transition.history);
+    let sh = ReplayShape { rows: 1, history: h, frame: p * d, pixels: side * side, humans, horizon };
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let b = random_windows(3, side, humans, horizon, h, p * d, &mut rng);
+    // A non-zero head so the transition model's output depends on its weights.
+    let mut tcfg = net.transition.clone();
+    tcfg.zero_init_head = false;
+    let mut wm = net.init_world_model(&device);
+    wm.transition = tcfg.init(&device);
+    let transition_grad = |input: DecoderInput, kind: TransitionKind, heads_only: bool| {
+        let cfg = WorldModelConfig { decoder_input: input, transition: kind, ..Default::default() };
+        let l = world_losses(&wm, &b, &sh, p, d, &cfg, &device);
+        let loss = if heads_only { l.heads } else { l.total };
+        let g = GradientsParams::from_grads(loss.backward(), &wm);
+        let t = flatten_grads(&wm.transition, &g).iter().map(|x| x * x).sum::<f32>().sqrt();
+        let heads = flatten_grads(&wm.depth, &g).iter().map(|x| x * x).sum::<f32>().sqrt();
+        (t, heads)
+    };
+    let (t, heads) = transition_grad(DecoderInput::Encoder, TransitionKind::Learned, true);
+    assert!(t == 0.0 && heads > 0.0, "encoder input: transition {t}, depth head {heads}");
+    let (t, _) = transition_grad(DecoderInput::Predicted, TransitionKind::Learned, true);
+    assert!(t > 0.0, "predicted input: the head losses reach the transition model");
+    let (t, _) = transition_grad(DecoderInput::Encoder, TransitionKind::Learned, false);
+    assert!(t > 0.0, "the latent loss always trains a learned transition");
+    let (t, heads) = transition_grad(DecoderInput::Predicted, TransitionKind::CopyLast, false);
+    assert!(t == 0.0 && heads > 0.0, "copy-last: no gradient reaches the transition model ({t})");
+}
+
+/// The probe's baselines: an imagination that copies the current frame
+/// scores exactly as the copy guess; a human walking in a straight line is
+/// extrapolated exactly by constant velocity.
+#[test]
+fn the_probe_scores_a_copying_model_as_the_copy_baseline() {
+    use navthinker_learner::probe::{ProbeStep, WmProbe};
+    use navthinker_learner::targets::Targets;
+    let device = Device::flex();
+    let (side, humans, horizon) = (16, 1, 2);
+    let net = small_model().networks(side, humans, horizon).unwrap();
+    let (p, d) = (net.transition.patches, net.transition.d_model);
+    let (f, px, na) = (p * d, side * side, 4);
+    let wm = net.init_world_model(&device);
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    let mut probe = WmProbe::new(2, f, px, humans, horizon, na, device);
+    let mut last_cv_target = 0.0;
+    for t in 0..4 {
+        let z: Vec<f32> = (0..2 * f).map(|_| rng.random::<f32>()).collect();
+        let depth: Vec<f32> = (0..2 * px).map(|_| rng.random::<f32>()).collect();
+        // Copy-last imagination: every action's ẑ is z_t.
+        let imagined: Vec<f32> = (0..2).flat_map(|r| (0..na).flat_map(|_| z[r * f..(r + 1) * f].to_vec()).collect::<Vec<_>>()).collect();
+        // A human at (t, 0) world, walking +x at 1 m/step; robot at the origin facing +x.
+        let x = t as f32;
+        let targets = Targets { future: vec![x + 1.0, 0.0, x + 2.0, 0.0, x + 1.0, 0.0, x + 2.0, 0.0], mask: vec![1.0, 1.0], source: vec![0, 0] };
+        last_cv_target = x + 2.0;
+        let step = ProbeStep {
+            z: &z,
+            depth: &depth,
+            imagined: &imagined,
+            targets: &targets,
+            humans_world: &[x, 0.0, x, 0.0],
+            pose: &[0.0; 6],
+            keep: &[if t == 0 { 0.0 } else { 1.0 }, 1.0],
+            live: &[true, t != 2],
+            actions: &[1, 2],
+        };
+        probe.observe(&wm, &step, p);
+    }
+    assert!(last_cv_target > 0.0);
+    let r = probe.report();
+    // Row 0: 3 windows (t = 1, 2, 3); row 1: t = 1 only (not live at 2, so t = 3 has no previous frame).
+    assert_eq!(r.all.windows, 4);
+    assert_eq!(r.per_action["forward"].windows, 3);
+    assert_eq!(r.per_action["left"].windows, 1);
+    assert_eq!(r.per_action["stop"].windows, 0);
+    let m = r.all;
+    assert!((m.cos_sim - m.cos_sim_copy).abs() < 1e-6 && (m.latent - m.latent_copy).abs() < 1e-6, "{m:?}");
+    assert!(m.cos_sim_delta.abs() < 1e-6 && (m.latent_ratio - 1.0).abs() < 1e-6);
+    assert!((m.depth_rmse - m.depth_rmse_copy_decoded).abs() < 1e-6);
+    assert!(m.depth_rmse_copy > 0.2, "random frames differ: {}", m.depth_rmse_copy);
+    assert!(m.ade_const_vel.abs() < 1e-5 && m.fde_const_vel.abs() < 1e-5, "{m:?}");
+    assert_eq!(m.trajectory_points, 4 * 2);
+    // The untrained decoder predicts near the robot, metres from the target.
+    assert!(m.ade > 0.5);
+}

@@ -107,6 +107,11 @@ impl TransitionModel {
         self.history
     }
 
+    /// Patch tokens per frame `P`.
+    pub fn patches(&self) -> usize {
+        self.patches
+    }
+
     /// Number of actions `|A|`.
     pub fn num_actions(&self) -> usize {
         self.num_actions

@@ -7,12 +7,17 @@ use serde_json::{Value, json};
 /// row 0 = top, the bytes base64 as Foxglove's JSON encoding has them);
 /// the fields of `extra` (e.g. `update`, `env_step`) are added.
 pub fn raw_image(frame_id: &str, side: usize, depth: &[f32], extra: Value) -> Value {
+    raw_image_wh(frame_id, side, side, depth, extra)
+}
+
+/// [`raw_image`] of a `width × height` image (row-major).
+pub fn raw_image_wh(frame_id: &str, width: usize, height: usize, depth: &[f32], extra: Value) -> Value {
     let t = crate::now_ns();
     let bytes: Vec<u8> = depth.iter().flat_map(|x| x.to_le_bytes()).collect();
     let mut msg = json!({
         "timestamp": {"sec": t / 1_000_000_000, "nsec": t % 1_000_000_000},
         "frame_id": frame_id,
-        "width": side, "height": side, "encoding": "32FC1", "step": side * 4,
+        "width": width, "height": height, "encoding": "32FC1", "step": width * 4,
         "data": base64::engine::general_purpose::STANDARD.encode(&bytes),
     });
     if let (Value::Object(m), Value::Object(x)) = (&mut msg, extra) {

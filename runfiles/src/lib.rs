@@ -24,6 +24,6 @@ pub use atomic::write_atomic;
 pub use checkpoint::{Checkpoint, ResumeRecord, checkpoint_bytes, checkpoint_path, list_checkpoints, newest_checkpoint, parse_checkpoint, read_checkpoint, write_checkpoint};
 pub use error::RunsError;
 pub use hash::{config_hash, fnv1a};
-pub use image::raw_image;
+pub use image::{raw_image, raw_image_wh};
 pub use metrics::{BufferedSink, CHANNELS, MetricsSink, MetricsWriter, now_ns};
 pub use stats::{EvalMessage, Merge, TrainStats};

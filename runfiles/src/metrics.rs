@@ -10,7 +10,7 @@ use serde_json::Value;
 use crate::RunsError;
 
 /// Channels of `metrics.mcap`: topic, schema name, JSON schema.
-pub const CHANNELS: [(&str, &str, &str); 7] = [
+pub const CHANNELS: [(&str, &str, &str); 8] = [
     ("/train/stats", "navthinker.TrainStats", r#"{"type":"object","description":"One PPO update: losses/*, charts/* and worldmodel/* keyed by env_step","properties":{"update":{"type":"integer"},"env_step":{"type":"integer"}},"required":["update","env_step"]}"#),
     ("/train/episodes", "navthinker.Episode", r#"{"type":"object","description":"One finished training episode: its metrics per robot","properties":{"env_step":{"type":"integer"},"episode_id":{"type":"string"},"scene_id":{"type":"string"},"robots":{"type":"array"}},"required":["env_step","robots"]}"#),
     ("/worldmodel/eval", "navthinker.WorldModelEval", r#"{"type":"object","description":"Held-out world-model metrics","properties":{"env_step":{"type":"integer"},"cos_sim":{"type":"number"},"depth_rmse":{"type":"number"},"ade":{"type":"number"},"fde":{"type":"number"}},"required":["env_step"]}"#),
@@ -18,6 +18,9 @@ pub const CHANNELS: [(&str, &str, &str); 7] = [
     ("/cluster/generations", "navthinker.Generation", r#"{"type":"object","description":"A new generation of the cluster: its members, ranks and scene shards","properties":{"generation":{"type":"integer"},"update":{"type":"integer"},"world":{"type":"integer"},"members":{"type":"array"}},"required":["generation","world"]}"#),
     ("/images/depth", "foxglove.RawImage", RAW_IMAGE_SCHEMA),
     ("/images/predicted_depth", "foxglove.RawImage", RAW_IMAGE_SCHEMA),
+    // Top row: current depth, true next depth after STOP, FORWARD, LEFT, RIGHT;
+    // bottom row: depth decoded from the current features, then from each action's imagination.
+    ("/worldmodel/imagined", "foxglove.RawImage", RAW_IMAGE_SCHEMA),
 ];
 
 /// Foxglove's `RawImage` as a JSON schema (bytes are base64 in JSON).

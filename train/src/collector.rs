@@ -9,11 +9,13 @@ use std::time::Instant;
 use navthinker_env::{Action, AssetCache, Dataset, EpisodeRecord, VecEnv};
 use navthinker_learner::acting::{ActionChoice, Context, Observation};
 use navthinker_learner::config::TrajRewardConfig;
+use navthinker_learner::targets::select_targets;
 use navthinker_learner::tensors::goal_features;
 use navthinker_learner::{Learner, RolloutStorage, StepRows};
 use rand::Rng;
 
 use crate::TrainError;
+use crate::imagine::{Panel, imagine_panel};
 
 /// What the collection loop is told before each step.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -43,15 +45,6 @@ pub struct Collected {
     pub policy_seconds: f64,
     /// Sum of the trajectory-reward terms added (TrajR).
     pub social_sum: f64,
-}
-
-/// `[rows, N, T+1, 2]` (now and T future positions) → `[rows, N, T, 2]` (the future only).
-pub(crate) fn future_after_now(hf: &[f32], rows: usize, humans: usize, horizon: usize) -> Vec<f32> {
-    let mut out = Vec::with_capacity(rows * humans * horizon * 2);
-    for rh in hf.chunks_exact((horizon + 1) * 2).take(rows * humans) {
-        out.extend_from_slice(&rh[2..]);
-    }
-    out
 }
 
 /// The episode streams restart from a seed that depends on where the run is and on the rank.
@@ -144,6 +137,26 @@ impl Collector {
     /// The current depth frames `[rows, S·S]`.
     pub fn depth(&self) -> &[f32] {
         &self.venv.buffers.depth
+    }
+
+    /// The world model's imagination panel (see [`crate::imagine`]) for
+    /// robot 0 of environment 0 at its current observation (`None`
+    /// without a world model). The recurrent state and context are not advanced.
+    pub fn imagine_panel(&self, learner: &Learner) -> Result<Option<Panel>, TrainError> {
+        let Some(ctx) = self.ctx.as_ref() else { return Ok(None) };
+        let nets = learner.acting_nets();
+        if nets.world.is_none() {
+            return Ok(None);
+        }
+        let b = &self.venv.buffers;
+        let mut peek = Some(ctx.clone());
+        let obs = Observation { depth: &b.depth, gps: &b.gps_compass, prev_action: &self.prev, keep: &self.keep };
+        let acted = nets.act(&obs, &self.hidden, peek.as_mut(), ActionChoice::Greedy, None, &self.uniforms);
+        let c = peek.as_ref().expect("the peeked context");
+        let (h, f) = (c.history, c.frame);
+        let row0 = Context { rows: 1, history: h, frame: f, z: c.z[..h * f].to_vec(), actions: c.actions[..h.saturating_sub(1)].to_vec(), valid: c.valid[..h].to_vec() };
+        let px = learner.shape().side * learner.shape().side;
+        Ok(Some(imagine_panel(&nets, self.venv.env(0), 0, &row0, &b.depth[..px], acted.actions[0] as usize)?))
     }
 
     /// Success rate over the last 100 finished robot-episodes of this rank.
@@ -252,6 +265,7 @@ impl Collector {
             }
             rollout.human_future[at(t, humans * (horizon + 1) * 2)].copy_from_slice(&b.human_future);
             rollout.human_mask[at(t, humans)].copy_from_slice(&b.human_mask);
+            let seen = if learner.has_replay() { b.human_visible.clone() } else { Vec::new() };
             rollout.active[at(t, 1)].copy_from_slice(&b.active);
             rollout.actions[at(t, 1)].copy_from_slice(&a.actions);
             rollout.log_probs[at(t, 1)].copy_from_slice(&a.log_probs);
@@ -273,10 +287,12 @@ impl Collector {
             rollout.len += 1;
             if learner.has_replay() {
                 let j = at(t, 1);
+                let mode = learner.config().world_model.trajectory_targets;
+                let targets = select_targets(mode, &rollout.human_future[at(t, humans * (horizon + 1) * 2)], &rollout.human_mask[at(t, humans)], &seen, rows, humans, horizon);
                 let step = StepRows {
                     depth: rollout.depth[at(t, px)].to_vec(),
-                    future: future_after_now(&rollout.human_future[at(t, humans * (horizon + 1) * 2)], rows, humans, horizon),
-                    mask: rollout.human_mask[at(t, humans)].to_vec(),
+                    future: targets.future,
+                    mask: targets.mask,
                     keep: rollout.keep[j.clone()].to_vec(),
                     actions: rollout.actions[j.clone()].to_vec(),
                     rewards: rollout.rewards[j.clone()].to_vec(),

@@ -15,6 +15,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
+use navthinker_learner::acting::Acted;
 use navthinker_learner::{ActingNets, ActionChoice, Context, Observation};
 
 use crate::TrainError;
@@ -56,6 +57,45 @@ pub fn run_episodes_at(
     seed: u64,
     progress: &(dyn Fn() + Sync),
 ) -> Result<Vec<(usize, EpisodeRecord)>, TrainError> {
+    run_episodes_observed(nets, assets, data, indices, batch, choice, seed, progress, None)
+}
+
+/// One acting step of every row of [`run_episodes_observed`], with the
+/// privileged state the policy never sees.
+#[derive(Debug)]
+pub struct ObservedStep<'a> {
+    /// `[rows, S·S]` normalized depth at `t`.
+    pub depth: &'a [f32],
+    /// `[rows]`: 0 where `t` starts an episode.
+    pub keep: &'a [f32],
+    /// `[rows]`: the row's robot is in a running episode.
+    pub live: &'a [bool],
+    /// What the networks did at `t` (the encoded frame, the actions).
+    pub acted: &'a Acted,
+    /// The world-model context after `t` was pushed (world-model methods).
+    pub context: Option<&'a Context>,
+    /// `[rows, N, T + 1, 2]`, `[rows, N]`, `[rows, N]`: humans now and along
+    /// their plans (robot frame), real-human mask, seen by the camera.
+    pub future: &'a [f32],
+    pub mask: &'a [f32],
+    pub visible: &'a [f32],
+    /// `[rows, 3]`: robot pose `[x, y, yaw]`.
+    pub pose: &'a [f32],
+}
+
+/// [`run_episodes_at`], calling `observer` after every acting step.
+#[allow(clippy::too_many_arguments)]
+pub fn run_episodes_observed(
+    nets: &ActingNets,
+    assets: &AssetCache,
+    data: &Dataset,
+    indices: &[usize],
+    batch: usize,
+    choice: ActionChoice,
+    seed: u64,
+    progress: &(dyn Fn() + Sync),
+    mut observer: Option<&mut dyn FnMut(&ObservedStep<'_>)>,
+) -> Result<Vec<(usize, EpisodeRecord)>, TrainError> {
     if let Some(&bad) = indices.iter().find(|&&i| i >= data.episodes.len()) {
         return Err(TrainError::field("episodes", format!("episode index {bad} outside a file of {} episodes", data.episodes.len())));
     }
@@ -93,6 +133,10 @@ pub fn run_episodes_at(
     let mut gps = vec![0.0f32; rows * 2];
     let mut ctx = nets.encoder.as_ref().map(|_| Context::new(rows, nets.history, nets.frame));
     let mut u = vec![0.0f32; rows];
+    let (nh, fut) = (cfg.humans.max_count, cfg.humans.max_count * (cfg.humans.future_steps + 1) * 2);
+    let watching = observer.is_some();
+    let (mut future, mut mask, mut visible, mut pose, mut live) =
+        if watching { (vec![0.0f32; rows * fut], vec![0.0f32; rows * nh], vec![0.0f32; rows * nh], vec![0.0f32; rows * 3], vec![false; rows]) } else { Default::default() };
     while slots.iter().any(|s| s.env.is_some()) {
         slots.par_iter_mut().zip(depth.par_chunks_mut(k * px)).zip(gps.par_chunks_mut(k * 2)).for_each(|((s, d), g)| {
             if let Some(env) = s.env.as_mut() {
@@ -109,6 +153,24 @@ pub fn run_episodes_at(
         }
         let obs = Observation { depth: &depth, gps: &gps, prev_action: &prev, keep: &keep };
         let acted = nets.act(&obs, &hidden, ctx.as_mut(), choice, None, &u);
+        if let Some(f) = observer.as_mut() {
+            for (i, s) in slots.iter().enumerate() {
+                for j in 0..k {
+                    let row = i * k + j;
+                    match s.env.as_ref() {
+                        Some(env) => {
+                            env.privileged(j, &mut future[row * fut..(row + 1) * fut], &mut mask[row * nh..(row + 1) * nh]);
+                            env.visible_humans(j, &depth[row * px..(row + 1) * px], inv, &mut visible[row * nh..(row + 1) * nh]);
+                            let r = &env.robots()[j];
+                            pose[row * 3..row * 3 + 3].copy_from_slice(&[r.position.x, r.position.y, r.yaw]);
+                            live[row] = r.active;
+                        }
+                        None => live[row] = false,
+                    }
+                }
+            }
+            f(&ObservedStep { depth: &depth, keep: &keep, live: &live, acted: &acted, context: ctx.as_ref(), future: &future, mask: &mask, visible: &visible, pose: &pose });
+        }
         hidden.copy_from_slice(&acted.hidden);
         keep.iter_mut().for_each(|x| *x = 1.0);
         let mut restarted = Vec::new();
@@ -146,6 +208,7 @@ pub fn run_episodes_at(
     Ok(indices.iter().copied().zip(records).filter_map(|(i, r)| r.map(|r| (i, r))).collect())
 }
 
-fn episode_rng(seed: u64, episode: usize) -> ChaCha8Rng {
+/// The sampling stream of episode `episode` (its index in the set).
+pub(crate) fn episode_rng(seed: u64, episode: usize) -> ChaCha8Rng {
     ChaCha8Rng::seed_from_u64(seed ^ (episode as u64 + 1).wrapping_mul(0x9e37_79b9_7f4a_7c15))
 }

@@ -4,7 +4,7 @@
 
 use navthinker_env::{EpisodeRecord, Summary};
 use navthinker_learner::Learner;
-use navthinker_runfiles::{EvalMessage, MetricsSink, raw_image};
+use navthinker_runfiles::{EvalMessage, MetricsSink, raw_image, raw_image_wh};
 use serde_json::{Value, json};
 
 use crate::TrainError;
@@ -44,7 +44,10 @@ pub fn world_messages(learner: &Learner, collector: &Collector, schedule: &Sched
         sink.json("/worldmodel/eval", &m)?;
         if schedule.image_due(update) {
             sink.json("/images/depth", &raw_image("robot", side, &target, tag.clone()))?;
-            sink.json("/images/predicted_depth", &raw_image("robot", side, &predicted, tag))?;
+            sink.json("/images/predicted_depth", &raw_image("robot", side, &predicted, tag.clone()))?;
+            if let Some(p) = collector.imagine_panel(learner)? {
+                sink.json("/worldmodel/imagined", &raw_image_wh("robot", p.width, p.height, &p.pixels, tag))?;
+            }
         }
     } else if schedule.image_due(update) {
         sink.json("/images/depth", &raw_image("robot", side, &collector.depth()[..side * side], tag))?;

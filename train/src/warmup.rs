@@ -10,6 +10,8 @@ use std::time::Instant;
 use navthinker_collective::Collective;
 use navthinker_env::baselines::{Agent, Baseline};
 use navthinker_env::{Action, VecEnv};
+use navthinker_learner::config::TrajectoryTargets;
+use navthinker_learner::targets::select_targets;
 use navthinker_learner::{Learner, StepRows};
 use navthinker_runfiles::MetricsSink;
 use rand::Rng;
@@ -17,13 +19,22 @@ use rand_chacha::ChaCha8Rng;
 use serde_json::json;
 
 use crate::TrainError;
-use crate::collector::{Collector, future_after_now};
+use crate::collector::Collector;
 use crate::config::AppConfig;
 
 /// `robot_steps` of the warm-up behaviour over `venv`: random moves in odd
 /// environments, A* with a random move at probability `noise` in even ones
 /// (STOP is never drawn at random, so episodes end by success, contact or timeout).
-pub fn collect_warmup(venv: &mut VecEnv, robot_steps: usize, noise: f32, rng: &mut ChaCha8Rng, humans: usize, horizon: usize) -> Result<Vec<StepRows>, TrainError> {
+#[allow(clippy::too_many_arguments)]
+pub fn collect_warmup(
+    venv: &mut VecEnv,
+    robot_steps: usize,
+    noise: f32,
+    rng: &mut ChaCha8Rng,
+    humans: usize,
+    horizon: usize,
+    targets: TrajectoryTargets,
+) -> Result<Vec<StepRows>, TrainError> {
     let (envs, k) = (venv.num_envs(), venv.robots_per_env());
     let rows = envs * k;
     let mut agents: Vec<Box<dyn Agent>> = (0..envs).map(|_| Baseline::Astar.make()).collect();
@@ -45,10 +56,11 @@ pub fn collect_warmup(venv: &mut VecEnv, robot_steps: usize, noise: f32, rng: &m
             }
         }
         let b = &venv.buffers;
+        let t = select_targets(targets, &b.human_future, &b.human_mask, &b.human_visible, rows, humans, horizon);
         let mut step = StepRows {
             depth: b.depth.clone(),
-            future: future_after_now(&b.human_future, rows, humans, horizon),
-            mask: b.human_mask.clone(),
+            future: t.future,
+            mask: t.mask,
             keep: keep.clone(),
             actions: actions.iter().map(|&a| a as i64).collect(),
             rewards: Vec::new(),
@@ -93,7 +105,7 @@ pub fn warmup(
     let ranks = collective.world_size().max(1);
     on_stage("warm-up");
     let want = tc.world_model.warmup_steps.max(if tc.encoder.file.is_empty() { tc.encoder.frames } else { 0 });
-    let steps = collect_warmup(collector.venv_mut(), want.div_ceil(ranks), tc.encoder.astar_noise, &mut learner.rng, shape.humans, shape.horizon)?;
+    let steps = collect_warmup(collector.venv_mut(), want.div_ceil(ranks), tc.encoder.astar_noise, &mut learner.rng, shape.humans, shape.horizon, tc.world_model.trajectory_targets)?;
     if tc.encoder.file.is_empty() {
         on_stage("encoder");
         let px = shape.side * shape.side;

@@ -46,7 +46,7 @@ struct Agent {
 }
 
 /// Scratch buffers reused by every agent's computation.
-#[derive(Debug, Default)]
+#[derive(Debug, Clone, Default)]
 struct Scratch {
     agent_neighbors: Vec<(f32, u32)>,
     obstacle_neighbors: Vec<(f32, u32)>,
@@ -61,7 +61,7 @@ struct Scratch {
 /// All storage (agents, k-d tree, neighbour lists, ORCA lines) is kept
 /// between steps and between [`Crowd::clear`] calls, so stepping a crowd of
 /// stable size allocates nothing.
-#[derive(Debug)]
+#[derive(Debug, Clone)]
 pub struct Crowd {
     obstacles: Arc<Obstacles>,
     agents: Vec<Agent>,

@@ -115,7 +115,7 @@ impl Robot {
 }
 
 /// One environment.
-#[derive(Debug)]
+#[derive(Debug, Clone)]
 pub struct Env {
     cfg: Arc<EnvConfig>,
     assets: Arc<SceneAssets>,
@@ -479,6 +479,59 @@ impl Env {
         }
         let r = &self.robots[k];
         self.assets.renderer.render_scaled(r.position, r.yaw, &self.cylinders, scratch, out, scale);
+    }
+
+    /// Which humans robot `k`'s camera sees in `depth`, the frame just
+    /// rendered for it by [`Env::render_depth_scaled`] with `scale`:
+    /// `out[i] = 1` when at least one pixel shows human `i`'s cylinder, i.e.
+    /// the pixel's ray enters the cylinder (within its height and
+    /// `max_depth`) and the rendered depth there is not nearer than that
+    /// entry (nothing stands in front). The test follows the renderer's
+    /// geometry exactly, so it agrees with the picture the policy gets.
+    ///
+    /// # Panics
+    /// When `depth` is not the camera's resolution² values.
+    pub fn visible_humans(&self, k: usize, depth: &[f32], scale: f32, out: &mut [f32]) {
+        out.fill(0.0);
+        let cam = *self.assets.renderer.camera();
+        let n = cam.resolution;
+        assert_eq!(depth.len(), n * n, "visible_humans needs the robot's rendered frame");
+        let ceiling = self.assets.scene.ceiling_height;
+        let r = &self.robots[k];
+        let (sin, cos) = r.yaw.sin_cos();
+        let (fwd, right) = (Vec2::new(cos, sin), Vec2::new(sin, -cos));
+        let hc = &self.cfg.humans;
+        let (rad, height) = (hc.radius, hc.height.min(ceiling));
+        let tol = 1e-3 * cam.max_depth.max(1.0);
+        for (i, o) in out.iter_mut().enumerate().take(self.humans.len()) {
+            let q = self.crowd.position(i) - r.position;
+            let (z, x) = (q.dot(fwd), q.dot(right));
+            if z + rad <= 0.0 {
+                continue;
+            }
+            'columns: for u in 0..n {
+                let (sx, _) = cam.pixel_slopes(0, u);
+                // Entry of the 2-D ray s·(1, sx) into the circle |(z, x) − s·(1, sx)| = rad.
+                let a = 1.0 + sx * sx;
+                let b = z + x * sx;
+                let disc = b * b - a * (z * z + x * x - rad * rad);
+                if disc < 0.0 {
+                    continue;
+                }
+                let s_in = ((b - disc.sqrt()) / a).max(0.0);
+                if s_in > cam.max_depth {
+                    continue;
+                }
+                for v in 0..n {
+                    let (_, sy) = cam.pixel_slopes(v, u);
+                    let y = cam.height + s_in * sy;
+                    if (0.0..=height).contains(&y) && depth[v * n + u] / scale >= s_in - tol {
+                        *o = 1.0;
+                        break 'columns;
+                    }
+                }
+            }
+        }
     }
 
     /// The finished episode's record (valid once [`Env::done`]).

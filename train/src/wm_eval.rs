@@ -1,0 +1,83 @@
+//! The world model of a checkpoint judged on its own policy's rollouts
+//! (`navthinker wm-eval`, the paper's Table V protocol): the policy runs
+//! held-out episodes, and every step's imagination of the action taken is
+//! scored against the next observation, beside the copy-last-frame and
+//! constant-velocity baselines (see [`navthinker_learner::probe`]).
+
+use navthinker_env::{AssetCache, Dataset, EpisodeRecord};
+use navthinker_learner::probe::{ProbeStep, WmProbe, WmReport};
+use navthinker_learner::targets::select_targets;
+use navthinker_learner::tensors::{bool_tensor, int_tensor, tensor, to_vec};
+use navthinker_learner::{ActingNets, ActionChoice};
+
+use crate::evaluate::{ObservedStep, run_episodes_observed};
+use crate::{AppConfig, TrainError};
+
+/// What [`wm_eval`] measured.
+#[derive(Debug, Clone)]
+pub struct WmEvaluation {
+    pub report: WmReport,
+    pub records: Vec<EpisodeRecord>,
+}
+
+/// Run `data`'s episodes with `nets` (the checkpoint trained with `cfg`),
+/// `batch` at a time, and score its world model on every step.
+pub fn wm_eval(
+    nets: &ActingNets,
+    cfg: &AppConfig,
+    assets: &AssetCache,
+    data: &Dataset,
+    batch: usize,
+    choice: ActionChoice,
+    progress: &(dyn Fn() + Sync),
+) -> Result<WmEvaluation, TrainError> {
+    let Some(wm) = nets.world.as_ref() else {
+        return Err(TrainError::field("checkpoint", "its method has no world model (wm-eval needs navthinker, navthinker-lookahead or navthinker-base)"));
+    };
+    if nets.encoder.is_none() {
+        return Err(TrainError::field("checkpoint", "it has no frozen encoder"));
+    }
+    let shape = cfg.obs_shape();
+    let net = cfg.train.learner().model.networks(shape.side, shape.humans, shape.horizon)?;
+    let (p, d, h) = (net.transition.patches, net.transition.d_model, net.transition.history);
+    let (nh, t) = (shape.humans, shape.horizon);
+    let na = net.policy.num_actions;
+    let k = data.episodes.first().map_or(1, |e| e.robots.len());
+    let rows = batch.clamp(1, data.episodes.len().max(1)) * k;
+    let mode = cfg.train.world_model.trajectory_targets;
+    let mut probe = WmProbe::new(rows, p * d, shape.side * shape.side, nh, t, na, nets.device.clone());
+    let mut observe = |s: &ObservedStep<'_>| {
+        let Some(ctx) = s.context else { return };
+        let zc = tensor(ctx.z.clone(), [rows, h, p, d], &nets.device);
+        let pa = (h > 1).then(|| int_tensor(ctx.actions.clone(), [rows, h - 1], &nets.device));
+        let valid = bool_tensor(ctx.valid.clone(), [rows, h], &nets.device);
+        let imagined = to_vec(nets.imagine(wm, zc, pa, valid));
+        let targets = select_targets(mode, s.future, s.mask, s.visible, rows, nh, t);
+        let per = (t + 1) * 2;
+        let mut humans_world = vec![0.0f32; rows * nh * 2];
+        for r in 0..rows {
+            let (x, y, yaw) = (s.pose[r * 3], s.pose[r * 3 + 1], s.pose[r * 3 + 2]);
+            let (sn, cs) = yaw.sin_cos();
+            for i in 0..nh {
+                let q = &s.future[(r * nh + i) * per..(r * nh + i) * per + 2];
+                humans_world[(r * nh + i) * 2] = x + cs * q[0] - sn * q[1];
+                humans_world[(r * nh + i) * 2 + 1] = y + sn * q[0] + cs * q[1];
+            }
+        }
+        let step = ProbeStep {
+            z: &s.acted.z,
+            depth: s.depth,
+            imagined: &imagined,
+            targets: &targets,
+            humans_world: &humans_world,
+            pose: s.pose,
+            keep: s.keep,
+            live: s.live,
+            actions: &s.acted.actions,
+        };
+        probe.observe(wm, &step, p);
+    };
+    let all: Vec<usize> = (0..data.episodes.len()).collect();
+    let records = run_episodes_observed(nets, assets, data, &all, batch, choice, cfg.train.seed, progress, Some(&mut observe))?;
+    Ok(WmEvaluation { report: probe.report(), records: records.into_iter().map(|(_, r)| r).collect() })
+}
