@@ -47,6 +47,8 @@ enum Command {
     /// A checkpoint's world model on its own policy's held-out rollouts (the paper's Table V protocol),
     /// beside the copy-last-frame and constant-velocity baselines, overall and per action.
     WmEval(cmd::wm::WmEvalArgs),
+    /// Train a world model offline on a checkpoint's own rollouts and report how it learns (schedules, loss variants).
+    WmFit(cmd::wm::WmFitArgs),
     /// Draw what a checkpoint's world model imagines for each action at one step of an episode, beside what happens.
     Imagine(cmd::wm::ImagineArgs),
     /// Learning curves of runs as a PNG.
@@ -69,6 +71,7 @@ fn main() -> ExitCode {
         Command::Worker(a) => return finish(cmd::worker::worker(a)),
         Command::WmEval(a) => return finish(cmd::wm::wm_eval_cmd(a)),
         Command::Imagine(a) => return finish(cmd::wm::imagine_cmd(a)),
+        Command::WmFit(a) => return finish(cmd::wm::wm_fit_cmd(a)),
         other => other,
     };
     let result = navthinker_train::AppConfig::load(&cli.config).map_err(anyhow::Error::from).and_then(|cfg| match cmd {
@@ -78,7 +81,7 @@ fn main() -> ExitCode {
         Command::Scene(c) => cmd::scene::scene(&cfg, c),
         Command::Render(a) => cmd::render::render(&cfg, a),
         Command::Bench(c) => cmd::bench::bench(&cfg, c),
-        Command::Train(_) | Command::Plot(_) | Command::Coordinator(_) | Command::Worker(_) | Command::WmEval(_) | Command::Imagine(_) => Ok(()), // returned above
+        Command::Train(_) | Command::Plot(_) | Command::Coordinator(_) | Command::Worker(_) | Command::WmEval(_) | Command::Imagine(_) | Command::WmFit(_) => Ok(()), // returned above
     });
     finish(result)
 }

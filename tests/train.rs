@@ -106,6 +106,14 @@ fn navthinker_smoke_run_resume_and_eval() {
     assert_eq!(w["settings"]["trajectory_targets"], "visible");
     let o = bin().args(["wm-eval", "--checkpoint", ck.to_str().unwrap(), "--trajectory-targets", "some"]).output().unwrap();
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("--trajectory-targets"));
+    // A world model fitted offline on the checkpoint's rollouts: a report per eval point, then wm-eval's.
+    let f = json_out(&run(&["wm-fit", "--checkpoint", ck.to_str().unwrap(), "--train-episodes", "3", "--eval-episodes", "2", "--steps", "2", "--eval-every", "1", "--init", "fresh-transition", "--batch", "4", "--json"]));
+    let pts = f["points"].as_array().unwrap();
+    assert_eq!(pts.iter().map(|p| p["step"].as_u64().unwrap()).collect::<Vec<_>>(), vec![0, 1, 2]);
+    assert!(pts.iter().all(|p| p["eval"]["latent_copy"].as_f64().unwrap() > 0.0));
+    assert!(f["train_windows"].as_u64().unwrap() > 0 && f["report"]["windows"].as_u64().unwrap() > 0, "{f}");
+    let o = bin().args(["wm-fit", "--checkpoint", ck.to_str().unwrap(), "--init", "warm"]).output().unwrap();
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("--init"));
     let png = d.0.join("imagined.png");
     let im = json_out(&run(&["imagine", "--checkpoint", ck.to_str().unwrap(), "--episodes", ep.to_str().unwrap(), "--step", "3", "--scale", "1", "--png", png.to_str().unwrap(), "--json"]));
     assert_eq!(im["actions"].as_array().unwrap().len(), 4);

@@ -505,12 +505,12 @@ fn visible_humans_are_the_ones_whose_removal_changes_the_frame() {
             };
             let mut full = vec![0.0; n * n];
             env.assets().renderer.render(r.position, r.yaw, &cyl(None), &mut scratch, &mut full);
-            for i in 0..env.humans().len() {
+            for (i, &v) in vis.iter().enumerate().take(env.humans().len()) {
                 let mut without = vec![0.0; n * n];
                 env.assets().renderer.render(r.position, r.yaw, &cyl(Some(i)), &mut scratch, &mut without);
                 let changed = full.iter().zip(&without).any(|(a, b)| (a - b).abs() > 1e-4);
                 total += 1;
-                agree += usize::from(changed == (vis[i] > 0.0));
+                agree += usize::from(changed == (v > 0.0));
                 if changed {
                     seen += 1;
                 } else {

@@ -338,6 +338,12 @@ pub struct WorldModelConfig {
     pub transition: TransitionKind,
     /// Whose futures the trajectory head is trained to predict.
     pub trajectory_targets: TrajectoryTargets,
+    /// Coupling losses (the paper's Table V): the depth and trajectory
+    /// losses of the heads applied to the prediction `ẑ_τ`, with these
+    /// weights, so they reach the transition model (and the heads). 0 with
+    /// `decoder_input = "encoder"` is Eq. 7 as written.
+    pub coupling_depth_weight: f32,
+    pub coupling_traj_weight: f32,
 }
 
 /// Where the world model's decoders (depth, trajectory, reward) read from
@@ -402,6 +408,8 @@ impl Default for WorldModelConfig {
             decoder_input: DecoderInput::Encoder,
             transition: TransitionKind::Learned,
             trajectory_targets: TrajectoryTargets::Visible,
+            coupling_depth_weight: 0.0,
+            coupling_traj_weight: 0.0,
         }
     }
 }
@@ -495,7 +503,15 @@ impl LearnerConfig {
         check(w.replay_capacity >= 64, "train.world_model.replay_capacity", "must be >= 64")?;
         check(w.lr > 0.0 && w.lr < 1.0, "train.world_model.lr", "must be in (0, 1)")?;
         check(w.max_grad_norm > 0.0 && w.max_grad_norm <= 1000.0, "train.world_model.max_grad_norm", "must be in (0, 1000]")?;
-        for (f, v) in [("depth_weight", w.depth_weight), ("traj_weight", w.traj_weight), ("presence_weight", w.presence_weight), ("reward_weight", w.reward_weight)] {
+        let weights = [
+            ("depth_weight", w.depth_weight),
+            ("traj_weight", w.traj_weight),
+            ("presence_weight", w.presence_weight),
+            ("reward_weight", w.reward_weight),
+            ("coupling_depth_weight", w.coupling_depth_weight),
+            ("coupling_traj_weight", w.coupling_traj_weight),
+        ];
+        for (f, v) in weights {
             check((0.0..=1000.0).contains(&v), &format!("train.world_model.{f}"), "must be in [0, 1000]")?;
         }
         check((0.0..0.9).contains(&w.holdout_fraction), "train.world_model.holdout_fraction", "must be in [0, 0.9)")?;

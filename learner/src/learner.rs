@@ -16,7 +16,7 @@ use burn::store::ModuleRecord;
 use burn::tensor::{Bytes, Device};
 use navthinker_collective::Collective;
 use navthinker_model::grads::{flatten_params, param_hash};
-use navthinker_model::{NetworksConfig, PatchEncoder};
+use navthinker_model::{NetworksConfig, PatchEncoder, WorldModel};
 use navthinker_runfiles::{Checkpoint, ResumeRecord, config_hash};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -154,6 +154,18 @@ pub fn load_acting(ck: &Checkpoint, path: &Path, cfg: &LearnerConfig, shape: Obs
     };
     let transition = cfg.world_model.transition;
     Ok((ActingNets { ac, encoder, world, history: net.transition.history, frame: net.transition.patches * net.transition.d_model, transition, device }, method))
+}
+
+/// A checkpoint's world model on the training (autodiff) device, to train
+/// it further (`navthinker wm-fit`); `None` for a method without one.
+pub fn load_world_model(ck: &Checkpoint, path: &Path, cfg: &LearnerConfig, shape: ObsShape) -> Result<Option<WorldModel>, LearnerError> {
+    if !ck.records.contains_key("world-model.bpk") {
+        return Ok(None);
+    }
+    let net = cfg.model.networks(shape.side, shape.humans, shape.horizon)?;
+    let device = cfg.backend()?.train_device().map_err(|e| LearnerError::config("train.backend", e.to_string()))?;
+    let wm = net.init_world_model(&device).try_load_record(module_record(ck, "world-model.bpk", path)?);
+    Ok(Some(wm.map_err(|e| LearnerError::file(path, format!("`world-model.bpk` does not fit the configured networks: {e}")))?))
 }
 
 impl Learner {

@@ -101,6 +101,8 @@ pub struct WorldLosses {
     pub reward: Tensor<1>,
     /// The heads' weighted sum (`depth_weight · depth + …`).
     pub heads: Tensor<1>,
+    /// The weighted coupling losses on `ẑ_τ` (0 unless their weights are set).
+    pub coupling: Tensor<1>,
     /// `latent + heads`.
     pub total: Tensor<1>,
 }
@@ -115,20 +117,29 @@ pub fn world_losses(wm: &WorldModel, b: &WindowBatch, sh: &ReplayShape, p: usize
     // transition model), or the prediction ẑ_τ (they do).
     let heads_in = match cfg.decoder_input {
         DecoderInput::Encoder => w.target_z,
-        DecoderInput::Predicted => pred,
+        DecoderInput::Predicted => pred.clone(),
     };
     let ones = w.depth.ones_like();
-    let depth = depth_l1(wm.depth.forward(heads_in.clone()), w.depth, ones);
+    let depth = depth_l1(wm.depth.forward(heads_in.clone()), w.depth.clone(), ones);
     let traj = wm.trajectory.forward(heads_in.clone());
-    let trajectory = trajectory_l2(traj.positions, w.future, w.future_mask);
+    let trajectory = trajectory_l2(traj.positions, w.future.clone(), w.future_mask.clone());
     let presence = presence_bce(traj.presence, w.presence);
     let reward = reward_mse(wm.reward.forward(heads_in), w.reward);
     let heads = depth.clone().mul_scalar(cfg.depth_weight)
         + trajectory.clone().mul_scalar(cfg.traj_weight)
         + presence.clone().mul_scalar(cfg.presence_weight)
         + reward.clone().mul_scalar(cfg.reward_weight);
-    let total = latent.clone() + heads.clone();
-    WorldLosses { latent, depth, trajectory, presence, reward, heads, total }
+    // Table V's coupling: the heads' depth and trajectory losses on ẑ_τ.
+    let zero = || latent.zeros_like();
+    let coupling_depth = if cfg.coupling_depth_weight > 0.0 { depth_l1(wm.depth.forward(pred.clone()), w.depth.clone(), w.depth.ones_like()) } else { zero() };
+    let coupling_traj = if cfg.coupling_traj_weight > 0.0 {
+        trajectory_l2(wm.trajectory.forward(pred).positions, w.future.clone(), w.future_mask.clone())
+    } else {
+        zero()
+    };
+    let coupling = coupling_depth.clone().mul_scalar(cfg.coupling_depth_weight) + coupling_traj.clone().mul_scalar(cfg.coupling_traj_weight);
+    let total = latent.clone() + heads.clone() + coupling.clone();
+    WorldLosses { latent, depth, trajectory, presence, reward, heads, coupling, total }
 }
 
 /// The world model being trained, with its optimizer.

@@ -331,7 +331,7 @@ fn the_decoders_reach_the_transition_model_only_when_told() {
     let transition_grad = |input: DecoderInput, kind: TransitionKind, heads_only: bool| {
         let cfg = WorldModelConfig { decoder_input: input, transition: kind, ..Default::default() };
         let l = world_losses(&wm, &b, &sh, p, d, &cfg, &device);
-        let loss = if heads_only { l.heads } else { l.total };
+        let loss = if heads_only { l.heads + l.coupling } else { l.total };
         let g = GradientsParams::from_grads(loss.backward(), &wm);
         let t = flatten_grads(&wm.transition, &g).iter().map(|x| x * x).sum::<f32>().sqrt();
         let heads = flatten_grads(&wm.depth, &g).iter().map(|x| x * x).sum::<f32>().sqrt();
@@ -345,6 +345,14 @@ fn the_decoders_reach_the_transition_model_only_when_told() {
     assert!(t > 0.0, "the latent loss always trains a learned transition");
     let (t, heads) = transition_grad(DecoderInput::Predicted, TransitionKind::CopyLast, false);
     assert!(t == 0.0 && heads > 0.0, "copy-last: no gradient reaches the transition model ({t})");
+    // Table V's coupling: the heads' losses on ẑ reach the transition even with Eq. 7's heads.
+    let coupled = |depth: f32, traj: f32| {
+        let cfg = WorldModelConfig { coupling_depth_weight: depth, coupling_traj_weight: traj, ..Default::default() };
+        let l = world_losses(&wm, &b, &sh, p, d, &cfg, &device);
+        let g = GradientsParams::from_grads((l.heads + l.coupling).backward(), &wm);
+        flatten_grads(&wm.transition, &g).iter().map(|x| x * x).sum::<f32>().sqrt()
+    };
+    assert!(coupled(1.0, 0.0) > 0.0 && coupled(0.0, 0.5) > 0.0 && coupled(0.0, 0.0) == 0.0);
 }
 
 /// The probe's baselines: an imagination that copies the current frame

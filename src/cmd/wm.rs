@@ -1,5 +1,6 @@
 //! `navthinker wm-eval` (the paper's Table V protocol on a checkpoint) and
-//! `navthinker imagine` (what the world model imagines, as a picture).
+//! `navthinker imagine` (what the world model imagines, as a picture) and
+//! `navthinker wm-fit` (a world model trained offline on a checkpoint's rollouts).
 
 use std::fmt::Write as _;
 use std::path::PathBuf;
@@ -9,9 +10,10 @@ use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use navthinker_env::{AssetCache, Dataset, Summary, export};
 use navthinker_learner::ActionChoice;
-use navthinker_learner::config::TrajectoryTargets;
+use navthinker_learner::config::{DecoderInput, TrajectoryTargets, TransitionKind};
 use navthinker_learner::probe::{WmMetrics, WmReport};
 use navthinker_train::imagine::imagine_at;
+use navthinker_train::wm_fit::{FitInit, FitPoint, FitSettings, collect_fit_data, wm_fit};
 use navthinker_train::{AppConfig, load_checkpoint_agent, load_dataset, wm_eval};
 use serde_json::json;
 
@@ -65,6 +67,217 @@ pub struct ImagineArgs {
     /// Print the per-action figures as JSON.
     #[arg(long)]
     json: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct WmFitArgs {
+    /// A training checkpoint of a world-model method: its policy makes the data, its config the rest.
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// Training episodes the policy runs for the replay (the checkpoint's training set and filter).
+    #[arg(long, default_value_t = 200)]
+    train_episodes: usize,
+    /// Validation episodes for the held-out windows and the final wm-eval report.
+    #[arg(long, default_value_t = 50)]
+    eval_episodes: usize,
+    /// World-model steps.
+    #[arg(long, default_value_t = 2000)]
+    steps: usize,
+    /// Held-out metrics every this many steps.
+    #[arg(long, default_value_t = 250)]
+    eval_every: usize,
+    /// Start from the checkpoint's world model (`checkpoint`), its decoders and a fresh transition
+    /// (`fresh-transition`), or nothing (`fresh`).
+    #[arg(long, default_value = "checkpoint")]
+    init: String,
+    /// Windows per step (default: the checkpoint's train.world_model.batch).
+    #[arg(long)]
+    batch: Option<usize>,
+    /// Learning rate (default: the checkpoint's).
+    #[arg(long)]
+    lr: Option<f64>,
+    /// `encoder` (Eq. 7: heads on the real features) or `predicted` (heads on the prediction).
+    #[arg(long)]
+    decoder_input: Option<String>,
+    /// `learned` or `copy-last`.
+    #[arg(long)]
+    transition: Option<String>,
+    /// `visible` or `all`.
+    #[arg(long)]
+    trajectory_targets: Option<String>,
+    /// Loss weights (default: the checkpoint's).
+    #[arg(long)]
+    depth_weight: Option<f32>,
+    #[arg(long)]
+    traj_weight: Option<f32>,
+    /// The paper's Table V: three fits on the same rollouts, the transition trained by the latent loss
+    /// alone, then with the depth loss on its prediction, then with the depth and trajectory losses
+    /// (coupling weights from --depth-weight / --traj-weight), beside the paper's values.
+    #[arg(long)]
+    table5: bool,
+    /// Print one JSON object.
+    #[arg(long)]
+    json: bool,
+}
+
+/// The paper's Table V (CosSim, depth RMSE, ADE, FDE; NaN where it gives none).
+const PAPER_TABLE5: [(&str, [f32; 4]); 3] = [
+    ("latent only", [0.9278, 0.0406, f32::NAN, f32::NAN]),
+    ("+ depth loss", [0.9342, 0.0389, f32::NAN, f32::NAN]),
+    ("+ depth + trajectory loss", [0.9383, 0.0371, 1.74, 1.93]),
+];
+
+fn parse_targets(t: &str) -> Result<TrajectoryTargets> {
+    Ok(match t {
+        "visible" => TrajectoryTargets::Visible,
+        "all" => TrajectoryTargets::All,
+        other => bail!("--trajectory-targets: `{other}` is neither `visible` nor `all`"),
+    })
+}
+
+pub fn wm_fit_cmd(a: WmFitArgs) -> Result<()> {
+    let (nets, mut cfg) = load_checkpoint_agent(&a.checkpoint).with_context(|| format!("loading {}", a.checkpoint.display()))?;
+    let init = match a.init.as_str() {
+        "checkpoint" => FitInit::Checkpoint,
+        "fresh-transition" => FitInit::FreshTransition,
+        "fresh" => FitInit::Fresh,
+        other => bail!("--init: `{other}` is not checkpoint, fresh-transition or fresh"),
+    };
+    let w = &mut cfg.train.world_model;
+    if let Some(b) = a.batch {
+        if b == 0 {
+            bail!("--batch must be >= 1");
+        }
+        w.batch = b;
+    }
+    if let Some(lr) = a.lr {
+        if !(lr > 0.0 && lr < 1.0) {
+            bail!("--lr must be in (0, 1)");
+        }
+        w.lr = lr;
+    }
+    if let Some(d) = &a.decoder_input {
+        w.decoder_input = match d.as_str() {
+            "encoder" => DecoderInput::Encoder,
+            "predicted" => DecoderInput::Predicted,
+            other => bail!("--decoder-input: `{other}` is neither `encoder` nor `predicted`"),
+        };
+    }
+    if let Some(t) = &a.transition {
+        w.transition = match t.as_str() {
+            "learned" => TransitionKind::Learned,
+            "copy-last" => TransitionKind::CopyLast,
+            other => bail!("--transition: `{other}` is neither `learned` nor `copy-last`"),
+        };
+    }
+    if let Some(t) = &a.trajectory_targets {
+        w.trajectory_targets = parse_targets(t)?;
+    }
+    for (v, name) in [(a.depth_weight, "--depth-weight"), (a.traj_weight, "--traj-weight")] {
+        if v.is_some_and(|x| !(0.0..=1000.0).contains(&x)) {
+            bail!("{name} must be in [0, 1000]");
+        }
+    }
+    if let Some(x) = a.depth_weight {
+        w.depth_weight = x;
+    }
+    if let Some(x) = a.traj_weight {
+        w.traj_weight = x;
+    }
+    if a.eval_every == 0 {
+        bail!("--eval-every must be >= 1");
+    }
+    let assets = AssetCache::new(cfg.env.clone());
+    let e = &cfg.train.episodes;
+    let train = load_dataset(&assets, &cfg.episodes, &e.train, e.max_geodesic, a.train_episodes).with_context(|| format!("loading `{}`", e.train))?;
+    let (what, val) = episodes(&cfg, None, a.eval_episodes)?;
+    let settings = FitSettings { init, steps: a.steps, eval_every: a.eval_every, eval_windows: 4096, batch_episodes: cfg.train.num_envs.max(8) };
+    let bar = if a.json { ProgressBar::hidden() } else { ProgressBar::new((train.episodes.len() + 2 * val.episodes.len()) as u64) };
+    bar.set_style(ProgressStyle::with_template("rollouts [{bar:30}] {pos}/{len} episodes {elapsed_precise}").unwrap_or_else(|_| ProgressStyle::default_bar()));
+    let w = &cfg.train.world_model;
+    if !a.json {
+        println!(
+            "wm-fit of {}: {} training episodes, held-out {what}; init {}, batch {}, lr {}, transition {:?}, decoders on {:?}, targets {:?}, weights depth {} traj {}",
+            a.checkpoint.display(),
+            train.episodes.len(),
+            a.init,
+            w.batch,
+            w.lr,
+            w.transition,
+            w.decoder_input,
+            w.trajectory_targets,
+            w.depth_weight,
+            w.traj_weight
+        );
+    }
+    let quiet = a.json;
+    let mut on_point = |p: &FitPoint| {
+        if quiet {
+            return;
+        }
+        bar.suspend(|| {
+            if p.step == 0 {
+                println!("{:>6} {:>8} {:>15} {:>7} {:>15} {:>15} {:>7} {:>7}", "step", "seconds", "CosSim/copy", "dCos", "latent/copy", "RMSE/copy", "AE", "ADE");
+            }
+            let v = &p.eval;
+            println!(
+                "{:>6} {:>8.1} {:>7.4}/{:<7.4} {:>7.3} {:>7.3}/{:<7.3} {:>7.4}/{:<7.4} {:>7.4} {:>7.3}",
+                p.step, p.seconds, v.cos_sim, v.cos_sim_copy, v.cos_sim_delta, v.latent, v.latent_copy, v.depth_rmse, v.depth_rmse_copy, v.depth_rmse_autoencode, v.ade
+            );
+        });
+    };
+    let mut nets = nets;
+    let data = collect_fit_data(&nets, &cfg, &assets, &train, &val, &settings, &|| bar.inc(1))?;
+    if a.table5 {
+        let (dw, tw) = (cfg.train.world_model.depth_weight, cfg.train.world_model.traj_weight);
+        let mut rows = Vec::new();
+        for (i, (name, paper)) in PAPER_TABLE5.iter().enumerate() {
+            let mut c = cfg.clone();
+            c.train.world_model.coupling_depth_weight = if i >= 1 { dw } else { 0.0 };
+            c.train.world_model.coupling_traj_weight = if i >= 2 { tw } else { 0.0 };
+            if !quiet {
+                bar.suspend(|| println!("row {}: {name} (coupling weights depth {} traj {})", i + 1, c.train.world_model.coupling_depth_weight, c.train.world_model.coupling_traj_weight));
+            }
+            let r = wm_fit(&mut nets, &data, &a.checkpoint, &c, &assets, &val, &settings, &|| bar.inc(1), &mut on_point)?;
+            rows.push((name, paper, r));
+        }
+        bar.finish_and_clear();
+        if a.json {
+            let v: Vec<serde_json::Value> = rows.iter().map(|(n, p, r)| json!({"row": n, "paper": {"cos_sim": p[0], "depth_rmse": p[1], "ade": p[2], "fde": p[3]}, "fit": r})).collect();
+            println!("{}", serde_json::Value::Array(v));
+            return Ok(());
+        }
+        let f = |x: f32, d: usize| if x.is_finite() { format!("{x:.d$}") } else { "-".into() };
+        println!("Table V on {} training windows, judged on the validation rollouts ({what}); ours | paper", data.replay.all_targets(usize::MAX).len());
+        println!("{:<27} {:>17} {:>17} {:>15} {:>13} {:>13} {:>13}", "row", "CosSim", "depth RMSE", "RMSE copy/AE", "latent/copy", "ADE", "FDE");
+        for (n, p, r) in &rows {
+            let m = &r.report.all;
+            println!(
+                "{n:<27} {:>8}|{:<8} {:>8}|{:<8} {:>7}/{:<7} {:>6}/{:<6} {:>6}|{:<6} {:>6}|{:<6}",
+                f(m.cos_sim, 4), f(p[0], 4), f(m.depth_rmse, 4), f(p[1], 4), f(m.depth_rmse_copy, 4), f(m.depth_rmse_autoencode, 4), f(m.latent, 3), f(m.latent_copy, 3), f(m.ade, 2), f(p[2], 2), f(m.fde, 2), f(p[3], 2)
+            );
+        }
+        println!("copy: the current frame as the guess of the next; AE: depth decoded from the true next features; the paper's CosSim is on its own encoder's features");
+        return Ok(());
+    }
+    let r = wm_fit(&mut nets, &data, &a.checkpoint, &cfg, &assets, &val, &settings, &|| bar.inc(1), &mut on_point)?;
+    bar.finish_and_clear();
+    if a.json {
+        println!("{}", serde_json::to_string(&r)?);
+        return Ok(());
+    }
+    println!(
+        "{} training windows, {} held-out; rollouts {:.0} s, {} world-model steps {:.0} s ({:.3} s/step)",
+        r.train_windows,
+        r.eval_windows,
+        r.collect_seconds,
+        a.steps,
+        r.fit_seconds,
+        r.fit_seconds / a.steps.max(1) as f64
+    );
+    println!("after the fit, on the validation episodes' rollouts:");
+    print!("{}", table(&r.report));
+    Ok(())
 }
 
 fn episodes(cfg: &AppConfig, spec: Option<&str>, count: usize) -> Result<(String, Dataset)> {
@@ -124,11 +337,7 @@ pub fn table(r: &WmReport) -> String {
 pub fn wm_eval_cmd(a: WmEvalArgs) -> Result<()> {
     let (nets, mut cfg) = load_checkpoint_agent(&a.checkpoint).with_context(|| format!("loading {}", a.checkpoint.display()))?;
     if let Some(t) = &a.trajectory_targets {
-        cfg.train.world_model.trajectory_targets = match t.as_str() {
-            "visible" => TrajectoryTargets::Visible,
-            "all" => TrajectoryTargets::All,
-            other => bail!("--trajectory-targets: `{other}` is neither `visible` nor `all`"),
-        };
+        cfg.train.world_model.trajectory_targets = parse_targets(t)?;
     }
     let (what, data) = episodes(&cfg, a.episodes.as_deref(), a.episodes_count)?;
     let assets = AssetCache::new(cfg.env.clone());

@@ -81,9 +81,12 @@ pub struct ObservedStep<'a> {
     pub visible: &'a [f32],
     /// `[rows, 3]`: robot pose `[x, y, yaw]`.
     pub pose: &'a [f32],
+    /// `[rows]`: the reward of the action taken at `t` (0 for rows not live).
+    pub rewards: &'a [f32],
 }
 
-/// [`run_episodes_at`], calling `observer` after every acting step.
+/// [`run_episodes_at`], calling `observer` after every step (with what
+/// was observed and done at `t`, and the rewards the step gave).
 #[allow(clippy::too_many_arguments)]
 pub fn run_episodes_observed(
     nets: &ActingNets,
@@ -137,6 +140,7 @@ pub fn run_episodes_observed(
     let watching = observer.is_some();
     let (mut future, mut mask, mut visible, mut pose, mut live) =
         if watching { (vec![0.0f32; rows * fut], vec![0.0f32; rows * nh], vec![0.0f32; rows * nh], vec![0.0f32; rows * 3], vec![false; rows]) } else { Default::default() };
+    let (mut keep_t, mut rewards) = if watching { (vec![0.0f32; rows], vec![0.0f32; rows]) } else { Default::default() };
     while slots.iter().any(|s| s.env.is_some()) {
         slots.par_iter_mut().zip(depth.par_chunks_mut(k * px)).zip(gps.par_chunks_mut(k * 2)).for_each(|((s, d), g)| {
             if let Some(env) = s.env.as_mut() {
@@ -153,7 +157,7 @@ pub fn run_episodes_observed(
         }
         let obs = Observation { depth: &depth, gps: &gps, prev_action: &prev, keep: &keep };
         let acted = nets.act(&obs, &hidden, ctx.as_mut(), choice, None, &u);
-        if let Some(f) = observer.as_mut() {
+        if watching {
             for (i, s) in slots.iter().enumerate() {
                 for j in 0..k {
                     let row = i * k + j;
@@ -169,7 +173,8 @@ pub fn run_episodes_observed(
                     }
                 }
             }
-            f(&ObservedStep { depth: &depth, keep: &keep, live: &live, acted: &acted, context: ctx.as_ref(), future: &future, mask: &mask, visible: &visible, pose: &pose });
+            keep_t.copy_from_slice(&keep);
+            rewards.fill(0.0);
         }
         hidden.copy_from_slice(&acted.hidden);
         keep.iter_mut().for_each(|x| *x = 1.0);
@@ -182,6 +187,9 @@ pub fn run_episodes_observed(
             env.step(&acts, None, &mut s.out);
             for j in 0..k {
                 prev[i * k + j] = acted.actions[i * k + j];
+                if watching {
+                    rewards[i * k + j] = s.out[j].reward;
+                }
             }
             if env.done() {
                 records[s.episode] = Some(env.record());
@@ -196,6 +204,10 @@ pub fn run_episodes_observed(
                 }
                 restarted.push(i);
             }
+        }
+        if let Some(f) = observer.as_mut() {
+            let step = ObservedStep { depth: &depth, keep: &keep_t, live: &live, acted: &acted, context: ctx.as_ref(), future: &future, mask: &mask, visible: &visible, pose: &pose, rewards: &rewards };
+            f(&step);
         }
         for i in restarted {
             for j in i * k..(i + 1) * k {

@@ -30,6 +30,7 @@ pub mod trainer;
 pub mod update;
 pub mod warmup;
 pub mod wm_eval;
+pub mod wm_fit;
 
 pub use bench::{TrainBench, bench_train};
 pub use collector::{Collected, Collector, Control};
