@@ -12,7 +12,7 @@ use navthinker_env::{AssetCache, Dataset, Summary, export};
 use navthinker_learner::ActionChoice;
 use navthinker_learner::config::{DecoderInput, TrajectoryTargets, TransitionKind};
 use navthinker_learner::probe::{WmMetrics, WmReport};
-use navthinker_train::imagine::imagine_at;
+use navthinker_train::imagine::{GAP, imagine_at};
 use navthinker_train::wm_fit::{FitInit, FitPoint, FitSettings, collect_fit_data, wm_fit};
 use navthinker_train::{AppConfig, load_checkpoint_agent, load_dataset, wm_eval};
 use serde_json::json;
@@ -389,13 +389,19 @@ pub fn imagine_cmd(a: ImagineArgs) -> Result<()> {
     let assets = AssetCache::new(cfg.env.clone());
     let choice = if a.greedy { ActionChoice::Greedy } else { ActionChoice::Sample };
     let (panel, at) = imagine_at(&nets, &assets, &data, a.episode, a.step, choice, cfg.train.seed)?;
-    export::write_gray_png(&a.png, &panel.pixels, panel.width, panel.height, a.scale)?;
+    // Shown on the panel's own range (black 0 m, white its farthest depth); the gaps stay white.
+    let side = cfg.env.depth.resolution;
+    let tiles = |i: usize| (i % panel.width) % (side + GAP) < side && (i / panel.width) % (side + GAP) < side;
+    let top = panel.pixels.iter().enumerate().filter(|&(i, _)| tiles(i)).map(|(_, &v)| v).fold(0.0f32, f32::max).max(1e-6);
+    let shown: Vec<f32> = panel.pixels.iter().enumerate().map(|(i, &v)| if tiles(i) { v / top } else { 1.0 }).collect();
+    export::write_gray_png(&a.png, &shown, panel.width, panel.height, a.scale)?;
     if a.json {
         println!("{}", json!({"episode": a.episode, "step": at, "chosen": panel.chosen, "actions": panel.errors, "png": a.png}));
         return Ok(());
     }
     println!("episode {} of {what}, step {at} (the policy chose {}): wrote {}", a.episode, navthinker_learner::probe::ACTION_NAMES.get(panel.chosen).unwrap_or(&"?"), a.png.display());
     println!("top: current depth, true next depth after stop / forward / left / right; bottom: decoded current features, imagined next depth per action");
+    println!("shown from black (0 m) to white ({:.2} m, the farthest depth in the panel)", top * cfg.env.depth.max_depth);
     for e in &panel.errors {
         println!("  {:<8} RMSE imagined {:.4}   copy-last {:.4}", e.action, e.rmse_imagined, e.rmse_copy);
     }

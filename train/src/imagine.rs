@@ -43,7 +43,8 @@ pub struct ActionError {
     pub rmse_copy: f32,
 }
 
-const GAP: usize = 2;
+/// White pixels between the tiles of a panel.
+pub const GAP: usize = 2;
 
 fn rmse(a: &[f32], b: &[f32]) -> f32 {
     (a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum::<f32>() / a.len().max(1) as f32).sqrt()

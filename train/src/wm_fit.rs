@@ -81,7 +81,9 @@ fn collect(nets: &ActingNets, cfg: &AppConfig, assets: &AssetCache, data: &Datas
     let net = cfg.train.learner().model.networks(shape.side, shape.humans, shape.horizon)?;
     let k = data.episodes.first().map_or(1, |e| e.robots.len());
     let rows = batch.clamp(1, data.episodes.len().max(1)) * k;
-    let steps: usize = data.episodes.len().div_ceil(batch.max(1)) * (cfg.env.robot.max_steps as usize + 1);
+    // Room for `batch` slots each running its share of the episodes to the step budget; a ring that
+    // still overflows (very uneven slots) drops its oldest steps.
+    let steps: usize = (data.episodes.len().div_ceil(batch.max(1)) + 1) * (cfg.env.robot.max_steps as usize + 1);
     let rshape = ReplayShape { rows, history: net.transition.history, frame: net.transition.patches * net.transition.d_model, pixels: shape.side * shape.side, humans: shape.humans, horizon: shape.horizon };
     let mut replay = Replay::new(rshape, steps * rows);
     let mode = cfg.train.world_model.trajectory_targets;
