@@ -197,21 +197,12 @@ pub fn write_depth_npy(path: &Path, depth: &[f32], n: usize) -> Result<(), EnvEr
 /// value = round(depth / max_depth · 65535): **near is dark**, `max_depth`
 /// (and beyond) is white.
 pub fn write_depth_png(path: &Path, depth: &[f32], n: usize, max_depth: f32) -> Result<(), EnvError> {
-    use image::ImageEncoder;
     check_len(path, depth, n)?;
     if !(max_depth > 0.0 && max_depth.is_finite()) {
         return Err(EnvError::config("max_depth", format!("{max_depth} must be > 0")));
     }
-    let mut bytes = Vec::with_capacity(depth.len() * 2);
-    for &d in depth {
-        let v = (d / max_depth).clamp(0.0, 1.0) * 65535.0;
-        bytes.extend_from_slice(&(v.round() as u16).to_ne_bytes());
-    }
-    let mut png = Vec::new();
-    image::codecs::png::PngEncoder::new(&mut png)
-        .write_image(&bytes, n as u32, n as u32, image::ExtendedColorType::L16)
-        .map_err(|e| EnvError::io(path, io::Error::other(e)))?;
-    write_atomic(path, |w| w.write_all(&png))
+    let scaled: Vec<f32> = depth.iter().map(|&d| d / max_depth).collect();
+    write_gray_png(path, &scaled, n, n, 1)
 }
 
 /// Write `values` in [0, 1] (row-major, `width × height`) as a 16-bit

@@ -129,17 +129,21 @@ impl ActingNets {
         }
     }
 
+    /// `ẑ^{(a)}_{t+1}` for every row of `ctx` and every action:
+    /// `[rows, |A|, P·D]` (`None` without a world model).
+    pub fn imagine_context(&self, ctx: &Context) -> Option<Vec<f32>> {
+        let wm = self.world.as_ref()?;
+        let (zc, pa, valid) = context_tensors(ctx, 0..ctx.rows, wm.transition.patches(), &self.device);
+        Some(to_vec(self.imagine(wm, zc, pa, valid)))
+    }
+
     /// The depth decoded from row `row`'s newest context frame `z_t`,
     /// then from its imagination `ẑ^{(a)}_{t+1}` of every action:
     /// `[1 + |A|, S·S]`, normalized depth (`None` without a world model).
     pub fn imagine_depth(&self, ctx: &Context, row: usize) -> Option<Vec<f32>> {
         let wm = self.world.as_ref()?;
-        let (h, f, dev) = (ctx.history, ctx.frame, &self.device);
-        let p = wm.transition.patches();
-        let d = f / p.max(1);
-        let zc = tensor(ctx.z[row * h * f..(row + 1) * h * f].to_vec(), [1, h, p, d], dev);
-        let pa = (h > 1).then(|| int_tensor(ctx.actions[row * (h - 1)..(row + 1) * (h - 1)].to_vec(), [1, h - 1], dev));
-        let valid = bool_tensor(ctx.valid[row * h..(row + 1) * h].to_vec(), [1, h], dev);
+        let (zc, pa, valid) = context_tensors(ctx, row..row + 1, wm.transition.patches(), &self.device);
+        let [_, h, p, d] = zc.dims();
         let imagined = self.imagine(wm, zc.clone(), pa, valid); // [1, A, P, D]
         let na = imagined.dims()[1];
         let now = zc.slice_dim(1, h - 1..h).reshape([1, p, d]);
@@ -169,10 +173,7 @@ impl ActingNets {
                 let [_, p, d] = z.dims();
                 out.z = to_vec(z);
                 ctx.push(&out.z, obs.prev_action, obs.keep);
-                let h = ctx.history;
-                let zc = tensor(ctx.z.clone(), [n, h, p, d], dev);
-                let pa = (h > 1).then(|| int_tensor(ctx.actions.clone(), [n, h - 1], dev));
-                let valid = bool_tensor(ctx.valid.clone(), [n, h], dev);
+                let (zc, pa, valid) = context_tensors(ctx, 0..n, p, dev);
                 // Imagination feeds the lookahead input and the trajectory
                 // reward; without either (navthinker-base) the frame is only
                 // encoded, for the world model's replay.
@@ -227,6 +228,17 @@ impl ActingNets {
         out.world_seconds += t2.elapsed().as_secs_f64();
         out
     }
+}
+
+/// Rows `rows` of a context as the transition model takes them: features
+/// `[r, H, P, D]`, past actions `[r, H − 1]` (none for `H = 1`), validity `[r, H]`.
+fn context_tensors(ctx: &Context, rows: std::ops::Range<usize>, patches: usize, dev: &Device) -> (Tensor<4>, Option<Tensor<2, Int>>, Tensor<2, Bool>) {
+    let (h, f, r) = (ctx.history, ctx.frame, rows.len());
+    let d = f / patches.max(1);
+    let zc = tensor(ctx.z[rows.start * h * f..rows.end * h * f].to_vec(), [r, h, patches, d], dev);
+    let pa = (h > 1).then(|| int_tensor(ctx.actions[rows.start * (h - 1)..rows.end * (h - 1)].to_vec(), [r, h - 1], dev));
+    let valid = bool_tensor(ctx.valid[rows.start * h..rows.end * h].to_vec(), [r, h], dev);
+    (zc, pa, valid)
 }
 
 /// Inverse-CDF sampling of one categorical row with a uniform `u` in [0, 1).

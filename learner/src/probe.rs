@@ -74,6 +74,8 @@ struct Acc {
     pairs: f64,
     spread_latent: f64,
     spread_depth_sq: f64,
+    /// Pixels compared in `spread_depth_sq`.
+    spread_pixels: f64,
 }
 
 impl Acc {
@@ -100,6 +102,7 @@ impl Acc {
         f(&mut self.pairs, o.pairs);
         f(&mut self.spread_latent, o.spread_latent);
         f(&mut self.spread_depth_sq, o.spread_depth_sq);
+        f(&mut self.spread_pixels, o.spread_pixels);
     }
 
     fn metrics(&self) -> WmMetrics {
@@ -128,7 +131,7 @@ impl Acc {
             ade_const_vel: div(self.ade_cv, self.points),
             fde_const_vel: div(self.fde_cv, self.finals),
             action_spread_latent: div(self.spread_latent, self.pairs),
-            action_spread_depth: rms(self.spread_depth_sq, self.pairs * self.pixels / self.windows.max(1) as f64),
+            action_spread_depth: rms(self.spread_depth_sq, self.spread_pixels),
         }
     }
 }
@@ -211,7 +214,8 @@ fn sq(a: &[f32], b: &[f32]) -> f64 {
     a.iter().zip(b).map(|(&x, &y)| f64::from(x - y).powi(2)).sum()
 }
 
-fn to_world(pose: &[f32], p: [f32; 2]) -> [f32; 2] {
+/// A robot-frame point (x forward, y left) in the world frame of `pose = [x, y, yaw]`.
+pub fn to_world(pose: &[f32], p: [f32; 2]) -> [f32; 2] {
     let (s, c) = pose[2].sin_cos();
     [pose[0] + c * p[0] - s * p[1], pose[1] + s * p[0] + c * p[1]]
 }
@@ -276,6 +280,7 @@ impl WmProbe {
                         a.pairs += 1.0;
                         a.spread_latent += sq(&p.imagined[u * f..(u + 1) * f], &p.imagined[v * f..(v + 1) * f]) / patches as f64;
                         a.spread_depth_sq += sq(dec_of(2 + u), dec_of(2 + v));
+                        a.spread_pixels += px as f64;
                     }
                 }
                 // Trajectories: target slot j holds human `source[j]`; positions in the robot frame at t+1.

@@ -370,7 +370,6 @@ fn the_probe_scores_a_copying_model_as_the_copy_baseline() {
     let wm = net.init_world_model(&device);
     let mut rng = ChaCha8Rng::seed_from_u64(9);
     let mut probe = WmProbe::new(2, f, px, humans, horizon, na, device);
-    let mut last_cv_target = 0.0;
     for t in 0..4 {
         let z: Vec<f32> = (0..2 * f).map(|_| rng.random::<f32>()).collect();
         let depth: Vec<f32> = (0..2 * px).map(|_| rng.random::<f32>()).collect();
@@ -379,7 +378,6 @@ fn the_probe_scores_a_copying_model_as_the_copy_baseline() {
         // A human at (t, 0) world, walking +x at 1 m/step; robot at the origin facing +x.
         let x = t as f32;
         let targets = Targets { future: vec![x + 1.0, 0.0, x + 2.0, 0.0, x + 1.0, 0.0, x + 2.0, 0.0], mask: vec![1.0, 1.0], source: vec![0, 0] };
-        last_cv_target = x + 2.0;
         let step = ProbeStep {
             z: &z,
             depth: &depth,
@@ -393,7 +391,6 @@ fn the_probe_scores_a_copying_model_as_the_copy_baseline() {
         };
         probe.observe(&wm, &step, p);
     }
-    assert!(last_cv_target > 0.0);
     let r = probe.report();
     // Row 0: 3 windows (t = 1, 2, 3); row 1: t = 1 only (not live at 2, so t = 3 has no previous frame).
     assert_eq!(r.all.windows, 4);

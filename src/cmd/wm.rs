@@ -227,7 +227,7 @@ pub fn wm_fit_cmd(a: WmFitArgs) -> Result<()> {
         });
     };
     let mut nets = nets;
-    let data = collect_fit_data(&nets, &cfg, &assets, &train, &val, &settings, &|| bar.inc(1))?;
+    let data = collect_fit_data(&nets, &a.checkpoint, &cfg, &assets, &train, &val, &settings, &|| bar.inc(1))?;
     if a.table5 {
         let (dw, tw) = (cfg.train.world_model.depth_weight, cfg.train.world_model.traj_weight);
         let mut rows = Vec::new();

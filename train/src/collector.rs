@@ -153,10 +153,8 @@ impl Collector {
         let obs = Observation { depth: &b.depth, gps: &b.gps_compass, prev_action: &self.prev, keep: &self.keep };
         let acted = nets.act(&obs, &self.hidden, peek.as_mut(), ActionChoice::Greedy, None, &self.uniforms);
         let c = peek.as_ref().expect("the peeked context");
-        let (h, f) = (c.history, c.frame);
-        let row0 = Context { rows: 1, history: h, frame: f, z: c.z[..h * f].to_vec(), actions: c.actions[..h.saturating_sub(1)].to_vec(), valid: c.valid[..h].to_vec() };
         let px = learner.shape().side * learner.shape().side;
-        Ok(Some(imagine_panel(&nets, self.venv.env(0), 0, &row0, &b.depth[..px], acted.actions[0] as usize)?))
+        Ok(Some(imagine_panel(&nets, self.venv.env(0), 0, c, 0, &b.depth[..px], acted.actions[0] as usize)?))
     }
 
     /// Success rate over the last 100 finished robot-episodes of this rank.

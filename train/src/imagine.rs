@@ -50,14 +50,15 @@ fn rmse(a: &[f32], b: &[f32]) -> f32 {
     (a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum::<f32>() / a.len().max(1) as f32).sqrt()
 }
 
-/// The panel for robot `robot` of `env`, whose context `ctx` (one row) ends
-/// with the current frame and whose current normalized depth is `depth`.
-/// Robots other than `robot` STOP in the simulated next steps.
-pub fn imagine_panel(nets: &ActingNets, env: &Env, robot: usize, ctx: &Context, depth: &[f32], chosen: usize) -> Result<Panel, TrainError> {
+/// The panel for robot `robot` of `env`, whose context is row `row` of
+/// `ctx` (ending with the current frame) and whose current normalized depth
+/// is `depth`. Robots other than `robot` STOP in the simulated next steps.
+#[allow(clippy::too_many_arguments)]
+pub fn imagine_panel(nets: &ActingNets, env: &Env, robot: usize, ctx: &Context, row: usize, depth: &[f32], chosen: usize) -> Result<Panel, TrainError> {
     let side = env.config().depth.resolution;
     let px = side * side;
     let inv = 1.0 / env.config().depth.max_depth;
-    let decoded = nets.imagine_depth(ctx, 0).ok_or_else(|| TrainError::field("checkpoint", "its method has no world model"))?;
+    let decoded = nets.imagine_depth(ctx, row).ok_or_else(|| TrainError::field("checkpoint", "its method has no world model"))?;
     let na = decoded.len() / px - 1;
     let mut truth = Vec::with_capacity(na * px);
     let mut scratch = RenderScratch::new();
@@ -128,17 +129,13 @@ pub fn imagine_at(nets: &ActingNets, assets: &AssetCache, data: &Dataset, episod
         let acted = nets.act(&obs, &hidden, Some(&mut ctx), choice, None, &u);
         let acts: Vec<Action> =
             (0..k).map(|j| if env.robots()[j].active { Action::from_index(acted.actions[j] as usize).unwrap_or(Action::Stop) } else { Action::Stop }).collect();
-        let last = t == step || {
-            let mut probe = env.clone();
-            probe.step(&acts, None, &mut out);
-            probe.done()
-        };
-        if last {
-            let row0 = Context { rows: 1, history: ctx.history, frame: ctx.frame, z: ctx.z[..ctx.history * ctx.frame].to_vec(), actions: ctx.actions[..ctx.history.saturating_sub(1)].to_vec(), valid: ctx.valid[..ctx.history].to_vec() };
-            let panel = imagine_panel(nets, &env, 0, &row0, &depth[..px], acted.actions[0] as usize)?;
+        // The state before the step, to draw on if this step ends the episode.
+        let before = env.clone();
+        env.step(&acts, None, &mut out);
+        if t == step || env.done() {
+            let panel = imagine_panel(nets, &before, 0, &ctx, 0, &depth[..px], acted.actions[0] as usize)?;
             return Ok((panel, t));
         }
-        env.step(&acts, None, &mut out);
         hidden.copy_from_slice(&acted.hidden);
         prev.copy_from_slice(&acted.actions);
         keep.iter_mut().for_each(|x| *x = 1.0);

@@ -5,9 +5,8 @@
 //! constant-velocity baselines (see [`navthinker_learner::probe`]).
 
 use navthinker_env::{AssetCache, Dataset, EpisodeRecord};
-use navthinker_learner::probe::{ProbeStep, WmProbe, WmReport};
+use navthinker_learner::probe::{ProbeStep, WmProbe, WmReport, to_world};
 use navthinker_learner::targets::select_targets;
-use navthinker_learner::tensors::{bool_tensor, int_tensor, tensor, to_vec};
 use navthinker_learner::{ActingNets, ActionChoice};
 
 use crate::evaluate::{ObservedStep, run_episodes_observed};
@@ -39,7 +38,7 @@ pub fn wm_eval(
     }
     let shape = cfg.obs_shape();
     let net = cfg.train.learner().model.networks(shape.side, shape.humans, shape.horizon)?;
-    let (p, d, h) = (net.transition.patches, net.transition.d_model, net.transition.history);
+    let (p, d) = (net.transition.patches, net.transition.d_model);
     let (nh, t) = (shape.humans, shape.horizon);
     let na = net.policy.num_actions;
     let k = data.episodes.first().map_or(1, |e| e.robots.len());
@@ -47,21 +46,14 @@ pub fn wm_eval(
     let mode = cfg.train.world_model.trajectory_targets;
     let mut probe = WmProbe::new(rows, p * d, shape.side * shape.side, nh, t, na, nets.device.clone());
     let mut observe = |s: &ObservedStep<'_>| {
-        let Some(ctx) = s.context else { return };
-        let zc = tensor(ctx.z.clone(), [rows, h, p, d], &nets.device);
-        let pa = (h > 1).then(|| int_tensor(ctx.actions.clone(), [rows, h - 1], &nets.device));
-        let valid = bool_tensor(ctx.valid.clone(), [rows, h], &nets.device);
-        let imagined = to_vec(nets.imagine(wm, zc, pa, valid));
+        let Some(imagined) = s.context.and_then(|ctx| nets.imagine_context(ctx)) else { return };
         let targets = select_targets(mode, s.future, s.mask, s.visible, rows, nh, t);
         let per = (t + 1) * 2;
-        let mut humans_world = vec![0.0f32; rows * nh * 2];
+        let mut humans_world = Vec::with_capacity(rows * nh * 2);
         for r in 0..rows {
-            let (x, y, yaw) = (s.pose[r * 3], s.pose[r * 3 + 1], s.pose[r * 3 + 2]);
-            let (sn, cs) = yaw.sin_cos();
             for i in 0..nh {
                 let q = &s.future[(r * nh + i) * per..(r * nh + i) * per + 2];
-                humans_world[(r * nh + i) * 2] = x + cs * q[0] - sn * q[1];
-                humans_world[(r * nh + i) * 2 + 1] = y + sn * q[0] + cs * q[1];
+                humans_world.extend_from_slice(&to_world(&s.pose[r * 3..r * 3 + 3], [q[0], q[1]]));
             }
         }
         let step = ProbeStep {

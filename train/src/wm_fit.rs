@@ -12,6 +12,7 @@
 //! episodes' windows every `eval_every` steps, and at the end the full
 //! [`crate::wm_eval`] report on the validation episodes.
 
+use std::path::Path;
 use std::time::Instant;
 
 use navthinker_collective::Local;
@@ -20,6 +21,7 @@ use navthinker_learner::replay::{Replay, ReplayShape, ReplayStep, WindowBatch};
 use navthinker_learner::targets::select_targets;
 use navthinker_learner::world_model::{WorldEval, WorldStats, WorldTrainer, evaluate_world};
 use navthinker_learner::{ActingNets, ActionChoice};
+use navthinker_runfiles::Checkpoint;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
@@ -104,13 +106,17 @@ pub struct FitData {
     /// The held-out windows of the periodic reports.
     pub held_windows: WindowBatch,
     pub collect_seconds: f64,
+    /// The checkpoint whose world model each fit starts from (read once).
+    pub checkpoint: Checkpoint,
 }
 
-/// Roll `nets`' policy on `train` and on `val` into replays (at most
-/// `eval_windows` held-out windows for the periodic reports).
+/// Roll `nets`' policy (the checkpoint's at `path`) on `train` and on
+/// `val` into replays (at most `eval_windows` held-out windows for the
+/// periodic reports).
 #[allow(clippy::too_many_arguments)]
 pub fn collect_fit_data(
     nets: &ActingNets,
+    path: &Path,
     cfg: &AppConfig,
     assets: &AssetCache,
     train: &Dataset,
@@ -129,11 +135,12 @@ pub fn collect_fit_data(
         return Err(TrainError::field("--eval-episodes", "the validation rollouts gave no windows"));
     }
     let held_windows = held.windows(&picks);
-    Ok(FitData { replay, held, held_windows, collect_seconds: t0.elapsed().as_secs_f64() })
+    let checkpoint = navthinker_runfiles::read_checkpoint(path)?;
+    Ok(FitData { replay, held, held_windows, collect_seconds: t0.elapsed().as_secs_f64(), checkpoint })
 }
 
 /// Fit a world model on `data` and judge it on `val` (whose rollouts made
-/// `data.held`); `nets` and `cfg` are the checkpoint's at `path` (with any
+/// `data.held`); `nets` and `cfg` are the checkpoint's at `path` (`data.checkpoint`; with any
 /// overrides of `cfg.train.world_model`, which decides the batch, learning
 /// rate, losses, decoder input and targets). `nets.world` is left holding
 /// the fitted model.
@@ -141,7 +148,7 @@ pub fn collect_fit_data(
 pub fn wm_fit(
     nets: &mut ActingNets,
     data: &FitData,
-    path: &std::path::Path,
+    path: &Path,
     cfg: &AppConfig,
     assets: &AssetCache,
     val: &Dataset,
@@ -152,8 +159,7 @@ pub fn wm_fit(
     let lcfg = cfg.train.learner();
     let shape = cfg.obs_shape();
     let net = lcfg.model.networks(shape.side, shape.humans, shape.horizon)?;
-    let ck = navthinker_runfiles::read_checkpoint(path)?;
-    let checkpoint_wm = navthinker_learner::load_world_model(&ck, path, &lcfg, shape)?.ok_or_else(|| TrainError::field("checkpoint", "it has no `world-model.bpk`"))?;
+    let checkpoint_wm = navthinker_learner::load_world_model(&data.checkpoint, path, &lcfg, shape)?.ok_or_else(|| TrainError::field("checkpoint", "it has no `world-model.bpk`"))?;
     let device = lcfg.backend()?.train_device().map_err(|e| TrainError::field("train.backend", e.to_string()))?;
     device.seed(lcfg.seed);
     let wm = match s.init {
