@@ -4,6 +4,7 @@
 //! starts a coordinator and workers on loopback.
 
 mod cmd;
+mod experiment;
 mod launcher;
 mod run_dir;
 mod summary;
@@ -51,6 +52,9 @@ enum Command {
     WmFit(cmd::wm::WmFitArgs),
     /// Draw what a checkpoint's world model imagines for each action at one step of an episode, beside what happens.
     Imagine(cmd::wm::ImagineArgs),
+    /// A paper table end to end: train every learned row for one budget and seeds, evaluate every row
+    /// on the same sets, write Markdown, JSON and bar charts with 95 % intervals beside the paper's values.
+    Experiment(cmd::experiment::ExperimentArgs),
     /// Learning curves of runs as a PNG.
     Plot(cmd::plot::PlotArgs),
     /// Throughput benchmarks.
@@ -72,6 +76,7 @@ fn main() -> ExitCode {
         Command::WmEval(a) => return finish(cmd::wm::wm_eval_cmd(a)),
         Command::Imagine(a) => return finish(cmd::wm::imagine_cmd(a)),
         Command::WmFit(a) => return finish(cmd::wm::wm_fit_cmd(a)),
+        Command::Experiment(a) => return finish(cmd::experiment::experiment(&cli.config, a)),
         other => other,
     };
     let result = navthinker_train::AppConfig::load(&cli.config).map_err(anyhow::Error::from).and_then(|cfg| match cmd {
@@ -81,7 +86,7 @@ fn main() -> ExitCode {
         Command::Scene(c) => cmd::scene::scene(&cfg, c),
         Command::Render(a) => cmd::render::render(&cfg, a),
         Command::Bench(c) => cmd::bench::bench(&cfg, c),
-        Command::Train(_) | Command::Plot(_) | Command::Coordinator(_) | Command::Worker(_) | Command::WmEval(_) | Command::Imagine(_) | Command::WmFit(_) => Ok(()), // returned above
+        Command::Train(_) | Command::Plot(_) | Command::Coordinator(_) | Command::Worker(_) | Command::WmEval(_) | Command::Imagine(_) | Command::WmFit(_) | Command::Experiment(_) => Ok(()), // returned above
     });
     finish(result)
 }

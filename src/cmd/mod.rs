@@ -5,6 +5,7 @@ pub mod calibrate;
 pub mod coordinator;
 pub mod episodes;
 pub mod eval;
+pub mod experiment;
 pub mod plot;
 pub mod render;
 pub mod scene;

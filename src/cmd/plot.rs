@@ -74,6 +74,11 @@ fn label(run: &std::path::Path) -> String {
     }
 }
 
+/// Make the embedded font plotters' `sans-serif`.
+pub fn register_font() -> Result<()> {
+    plotters::style::register_font("sans-serif", FontStyle::Normal, FONT).map_err(|_| anyhow::anyhow!("the embedded font does not load"))
+}
+
 pub fn run(a: PlotArgs) -> Result<()> {
     let (topic, field) = a.metric.split_once(':').with_context(|| format!("--metric `{}`: expected TOPIC:FIELD", a.metric))?;
     let mut all = Vec::new();
@@ -84,7 +89,7 @@ pub fn run(a: PlotArgs) -> Result<()> {
         }
         all.push((label(r), pts));
     }
-    plotters::style::register_font("sans-serif", FontStyle::Normal, FONT).map_err(|_| anyhow::anyhow!("the embedded font does not load"))?;
+    register_font()?;
     let xmax = all.iter().flat_map(|(_, p)| p.iter().map(|q| q.0)).fold(1.0, f64::max);
     let (ylo, yhi) = all.iter().flat_map(|(_, p)| p.iter().map(|q| q.1)).fold((0.0f64, 1.0f64), |(lo, hi), y| (lo.min(y), hi.max(y)));
     let (w, h) = (960u32, 600u32);

@@ -30,6 +30,12 @@ pub struct AppConfig {
 impl AppConfig {
     /// Load the layers: the defaults, then `files` in order, then the environment.
     pub fn load(files: &[PathBuf]) -> Result<AppConfig, TrainError> {
+        Self::load_layers(files, &[])
+    }
+
+    /// [`AppConfig::load`] with TOML texts layered after the files, each
+    /// `(origin, text)` (an experiment row's overrides, its seed and budget).
+    pub fn load_layers(files: &[PathBuf], texts: &[(String, String)]) -> Result<AppConfig, TrainError> {
         let mut b = Config::builder().add_source(File::from_str(DEFAULT_TOML, FileFormat::Toml));
         for p in files {
             if !p.exists() {
@@ -37,7 +43,12 @@ impl AppConfig {
             }
             b = b.add_source(File::from(p.as_path()).format(FileFormat::Toml));
         }
-        let origin = if files.is_empty() { "the embedded defaults".to_string() } else { files.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(" + ") };
+        for (_, t) in texts {
+            b = b.add_source(File::from_str(t, FileFormat::Toml));
+        }
+        let mut names: Vec<String> = files.iter().map(|p| p.display().to_string()).collect();
+        names.extend(texts.iter().map(|(o, _)| o.clone()));
+        let origin = if names.is_empty() { "the embedded defaults".to_string() } else { names.join(" + ") };
         Self::finish(b, &origin)
     }
 

@@ -1,0 +1,492 @@
+//! `navthinker experiment`: a paper table as one resumable job. Every learned
+//! row trains for the same robot-step budget and seeds through the normal
+//! `train` path (a coordinator and workers on loopback); every final
+//! checkpoint and every rule-based row is evaluated on the same episode
+//! sets under the same step budget; the cells get bootstrap intervals and
+//! go to `DIR/<name>.md`, `.json` and one PNG per metric.
+//!
+//! Each learned (row, seed) is a run directory named by its method, seed and
+//! the hash of its resolved configuration, under `--runs`; an evaluation is
+//! a JSON file named by the hash of what it measured. A finished run or
+//! evaluation is never redone, so tables that share a row (the same
+//! configuration and seed) share its training, and a killed experiment goes
+//! on where it stopped (`--resume` continues a run from its last checkpoint).
+
+pub mod chart;
+pub mod report;
+pub mod spec;
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use navthinker_env::episode::DefaultSet;
+use navthinker_env::eval::evaluate;
+use navthinker_env::{AssetCache, Dataset, Summary};
+use navthinker_learner::ActionChoice;
+use navthinker_runfiles::{list_checkpoints, write_atomic};
+use navthinker_train::{AppConfig, load_checkpoint_agent, load_dataset, wm_eval};
+use serde_json::{Value, json};
+
+use report::{Cell, Outcome};
+use spec::{Experiment, SetKind, SetSpec, slug};
+
+/// What the command line may change in the file.
+#[derive(Debug, Clone, Default)]
+pub struct Options {
+    pub seeds: Option<u64>,
+    pub first_seed: Option<u64>,
+    pub budget_steps: Option<u64>,
+    pub workers: Option<usize>,
+    /// Tables go here.
+    pub out: PathBuf,
+    /// Run directories and evaluation records go here.
+    pub runs: PathBuf,
+    /// Continue runs that stopped at a checkpoint before their last update.
+    pub resume: bool,
+    /// Print the plan (rows, seeds, updates, what is done) and stop.
+    pub plan_only: bool,
+}
+
+/// One learned row at one seed.
+#[derive(Debug, Clone)]
+struct Planned {
+    row: usize,
+    seed: u64,
+    toml: String,
+    hash: String,
+    dir: PathBuf,
+    updates: u64,
+    steps_per_update: u64,
+}
+
+impl Planned {
+    fn final_checkpoint(&self) -> PathBuf {
+        self.dir.join("checkpoints").join(format!("ckpt-{}.mcap", self.updates))
+    }
+
+    /// Where the run stands. A run directory whose `config.toml` resolves to
+    /// another configuration is an error, so a run moved in from elsewhere
+    /// (`navthinker train` with the same configuration) is taken only if it is this row.
+    fn state(&self) -> Result<RunState> {
+        let saved = self.dir.join("config.toml");
+        if let Ok(text) = std::fs::read_to_string(&saved) {
+            let cfg = AppConfig::from_toml(&text, &saved.display().to_string())?;
+            let h = config_hash(&cfg)?;
+            if h != self.hash {
+                bail!("{}: this run directory holds another configuration (hash {h}, not {}); move it away or use another --runs", self.dir.display(), self.hash);
+            }
+        }
+        if self.final_checkpoint().exists() {
+            return Ok(RunState::Done);
+        }
+        let last = list_checkpoints(&self.dir.join("checkpoints"))?.last().map(|(u, _)| *u);
+        Ok(match last {
+            Some(u) => RunState::Stopped(u),
+            None => RunState::New,
+        })
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum RunState {
+    Done,
+    /// Checkpoints up to this update, not the last one.
+    Stopped(u64),
+    New,
+}
+
+/// The hash that names a run: its resolved configuration, less `train.run_name`
+/// (a default directory name, which changes nothing that is trained).
+fn config_hash(cfg: &AppConfig) -> Result<String> {
+    let mut c = cfg.clone();
+    c.train.run_name = String::new();
+    Ok(short_hash(&c.to_toml()?))
+}
+
+/// The first 12 hex digits of the BLAKE3 hash of `text`.
+fn short_hash(text: &str) -> String {
+    blake3::hash(text.as_bytes()).to_hex()[..12].to_string()
+}
+
+/// Robots per episode of a training set.
+fn robots_of(cfg: &AppConfig) -> Result<usize> {
+    let spec = &cfg.train.episodes.train;
+    if let Some(name) = spec.strip_prefix("default:") {
+        return Ok(DefaultSet::find(name)?.robots);
+    }
+    let d = Dataset::read_limited(Path::new(spec), cfg.episodes.max_file_mib << 20)?;
+    Ok(d.episodes.first().with_context(|| format!("{spec}: no episodes"))?.robots.len())
+}
+
+/// The training jobs: every learned row × seed, its configuration resolved and hashed.
+fn plan(e: &Experiment, runs: &Path, workers: Option<usize>) -> Result<Vec<Planned>> {
+    let mut out = Vec::new();
+    for (ri, row) in e.rows.iter().enumerate() {
+        if row.agent.is_some() {
+            continue;
+        }
+        let mut files = e.configs.clone();
+        files.extend(row.configs.iter().cloned());
+        let texts: Vec<(String, String)> = row.overrides.iter().map(|t| (format!("row `{}` override", row.name), t.clone())).collect();
+        for seed in e.seeds() {
+            let mut cfg = AppConfig::load_layers(&files, &texts).with_context(|| format!("row `{}`", row.name))?;
+            if let Some(w) = workers.or(e.header.workers) {
+                cfg.train.cluster.workers = w;
+            }
+            let tc = &cfg.train;
+            let steps_per_update = (tc.num_envs * robots_of(&cfg)? * tc.ppo.num_steps * tc.cluster.workers) as u64;
+            let updates = e.header.budget_steps.div_ceil(steps_per_update);
+            cfg.train.seed = seed;
+            cfg.train.updates = updates;
+            cfg.train.run_name = format!("{}-s{seed}", cfg.train.method.name());
+            cfg.validate().with_context(|| format!("row `{}`", row.name))?;
+            let toml = cfg.to_toml()?;
+            let hash = config_hash(&cfg)?;
+            let dir = runs.join(format!("{}-{hash}", cfg.train.run_name));
+            out.push(Planned { row: ri, seed, toml, hash, dir, updates, steps_per_update });
+        }
+    }
+    Ok(out)
+}
+
+/// An evaluation set as loaded for every row.
+struct LoadedSet {
+    data: Dataset,
+    /// `default:NAME (N episodes, geodesic <= G m)`.
+    what: String,
+    /// What the evaluation's hash covers.
+    key: Value,
+}
+
+fn load_set(base: &AppConfig, assets: &AssetCache, s: &SetSpec) -> Result<LoadedSet> {
+    let spec = s.episodes.clone().unwrap_or_else(|| base.train.episodes.val.clone());
+    let geo = s.max_geodesic.unwrap_or(if spec.starts_with("default:") { base.train.episodes.max_geodesic } else { 0.0 });
+    let data = load_dataset(assets, &base.episodes, &spec, geo, s.count).with_context(|| format!("set `{}`: loading episodes `{spec}`", s.name))?;
+    if data.episodes.is_empty() {
+        bail!("set `{}`: `{spec}` has no episodes", s.name);
+    }
+    let filter = if geo > 0.0 { format!(", geodesic <= {geo} m") } else { String::new() };
+    let what = format!("{spec} ({} episodes{filter})", data.episodes.len());
+    let ids: Vec<&str> = data.episodes.iter().map(|e| e.episode_id.as_str()).collect();
+    let key = json!({"kind": format!("{:?}", s.kind), "episodes": spec, "count": s.count, "max_geodesic": geo, "ids": short_hash(&ids.join("\n")), "max_steps": base.env.robot.max_steps});
+    Ok(LoadedSet { data, what, key })
+}
+
+/// Cached evaluation: `path` holds `{"key": .., "outcome": ..}`.
+fn cached(path: &Path, key: &Value) -> Option<Outcome> {
+    let text = std::fs::read_to_string(path).ok()?;
+    let v: Value = serde_json::from_str(&text).ok()?;
+    if &v["key"] != key {
+        return None;
+    }
+    serde_json::from_value(v["outcome"].clone()).ok()
+}
+
+fn store(path: &Path, key: &Value, o: &Outcome) -> Result<()> {
+    if let Some(d) = path.parent() {
+        std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
+    }
+    let text = serde_json::to_string(&json!({"key": key, "outcome": o}))?;
+    write_atomic(path, text.as_bytes())?;
+    Ok(())
+}
+
+fn hms(s: f64) -> String {
+    let s = s.max(0.0) as u64;
+    format!("{}:{:02}:{:02}", s / 3600, s / 60 % 60, s % 60)
+}
+
+/// Runs `navthinker experiment`.
+pub fn run(file: &Path, o: &Options) -> Result<()> {
+    let mut e = Experiment::read(file)?;
+    if let Some(s) = o.seeds {
+        if s == 0 {
+            bail!("--seeds must be >= 1");
+        }
+        e.header.seeds = s;
+    }
+    if let Some(s) = o.first_seed {
+        e.header.first_seed = s;
+    }
+    if let Some(b) = o.budget_steps {
+        if b == 0 {
+            bail!("--budget-steps must be > 0");
+        }
+        e.header.budget_steps = b;
+    }
+    if o.workers == Some(0) {
+        bail!("--workers must be >= 1");
+    }
+    let base = AppConfig::load(&e.configs).with_context(|| format!("{}: experiment.configs", e.file.display()))?;
+    let planned = plan(&e, &o.runs, o.workers)?;
+    // Like with like: every row is judged under the step budget the rule-based rows get.
+    for p in &planned {
+        let cfg = AppConfig::from_toml(&p.toml, "a planned run")?;
+        if cfg.env.robot.max_steps != base.env.robot.max_steps {
+            bail!(
+                "row `{}` sets env.robot.max_steps = {} but the experiment's configs give {}: every row of a table is evaluated under one step budget",
+                e.rows[p.row].name,
+                cfg.env.robot.max_steps,
+                base.env.robot.max_steps
+            );
+        }
+    }
+    let workers = o.workers.or(e.header.workers).unwrap_or(base.train.cluster.workers);
+    println!("experiment {} ({}): {}", e.header.name, e.file.display(), e.header.title);
+    println!("{} robot-steps per learned row and seed, seeds {:?}, {} worker(s) per job; runs in {}", e.header.budget_steps, e.seeds(), workers, o.runs.display());
+    for p in &planned {
+        let state = match p.state()? {
+            RunState::Done => "done".to_string(),
+            RunState::Stopped(u) => format!("stopped at update {u} (continue with --resume)"),
+            RunState::New => "to train".to_string(),
+        };
+        println!("  {:<28} seed {:<3} {:>5} updates x {:>6} robot-steps  config {}  {}  {}", e.rows[p.row].name, p.seed, p.updates, p.steps_per_update, p.hash, p.dir.display(), state);
+    }
+    if o.plan_only {
+        return Ok(());
+    }
+    for p in &planned {
+        if let RunState::Stopped(u) = p.state()?
+            && !o.resume
+        {
+            bail!("{}: row `{}` seed {} stopped at update {u} of {}: continue it with --resume", p.dir.display(), e.rows[p.row].name, p.seed, p.updates);
+        }
+    }
+    std::fs::create_dir_all(&o.out).with_context(|| format!("creating {}", o.out.display()))?;
+    let stop = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        // A second signal ends the process at once; the first stops after the running step.
+        signal_hook::flag::register_conditional_shutdown(sig, 130, stop.clone()).context("installing signal handlers")?;
+        signal_hook::flag::register(sig, stop.clone()).context("installing signal handlers")?;
+    }
+    let assets = AssetCache::new(base.env.clone());
+    let mut sets = Vec::new();
+    for s in &e.sets {
+        let l = load_set(&base, &assets, s)?;
+        println!("set {}: {}", s.name, l.what);
+        sets.push(l);
+    }
+    let greedy = e.header.greedy;
+    let choice = if greedy { ActionChoice::Greedy } else { ActionChoice::Sample };
+    // outcomes[row][set] = one per seed (one for a rule-based row).
+    let mut outcomes: Vec<Vec<Vec<(u64, Outcome)>>> = vec![vec![Vec::new(); e.sets.len()]; e.rows.len()];
+    let base_hash = short_hash(&format!("{}{}", toml::to_string(&base.env)?, toml::to_string(&base.episodes)?));
+    let interrupted = |stop: &AtomicBool| -> Result<()> {
+        if stop.load(Ordering::SeqCst) {
+            bail!("interrupted: run the same command again (with --resume) to go on from here");
+        }
+        Ok(())
+    };
+    let report = |outcomes: &Vec<Vec<Vec<(u64, Outcome)>>>| write_report(&e, &sets, &planned, outcomes, &o.out, workers);
+
+    // The rule-based rows.
+    for (ri, row) in e.rows.iter().enumerate() {
+        let Some(agent) = row.agent else { continue };
+        for (si, s) in e.sets.iter().enumerate() {
+            let key = json!({"agent": agent.name(), "config": base_hash, "set": sets[si].key});
+            let path = o.runs.join("evals").join(format!("{}-{}", agent.name(), base_hash)).join(format!("{}-{}.json", slug(&s.name), short_hash(&key.to_string())));
+            let outcome = match cached(&path, &key) {
+                Some(c) => c,
+                None => {
+                    let oc = if s.kind == SetKind::WorldModel {
+                        Outcome::NotApplicable { why: "a rule-based agent has no world model".into() }
+                    } else {
+                        println!("[{}] evaluating on {}", row.name, sets[si].what);
+                        let recs = evaluate(&assets, &sets[si].data, &|| agent.make(), None, &|| check_stop(&stop))?;
+                        Outcome::Navigation { records: recs }
+                    };
+                    store(&path, &key, &oc)?;
+                    oc
+                }
+            };
+            outcomes[ri][si].push((0, outcome));
+            interrupted(&stop)?;
+        }
+    }
+    report(&outcomes)?;
+
+    // The learned rows: train, then evaluate, one (row, seed) at a time.
+    let (mut trained_steps, mut trained_s) = (0u64, 0f64);
+    for (k, p) in planned.iter().enumerate() {
+        let row = &e.rows[p.row];
+        let remaining: u64 = planned[k..].iter().filter(|q| q.state().map(|s| s != RunState::Done).unwrap_or(true)).map(|q| q.updates * q.steps_per_update).sum();
+        let eta = if trained_steps > 0 { format!("ETA {} for the remaining training", hms(remaining as f64 * trained_s / trained_steps as f64)) } else { "ETA after the first row trains".into() };
+        let state = p.state()?;
+        if state == RunState::Done {
+            println!("[{}/{}] {} seed {}: trained ({})", k + 1, planned.len(), row.name, p.seed, p.dir.display());
+        } else {
+            println!("[{}/{}] {} seed {}: training {} updates ({} robot-steps) in {}; {eta}", k + 1, planned.len(), row.name, p.seed, p.updates, p.updates * p.steps_per_update, p.dir.display());
+            let t = Instant::now();
+            let done_before = if let RunState::Stopped(u) = state { u } else { 0 };
+            train(p, state, workers)?;
+            interrupted(&stop)?;
+            if !p.final_checkpoint().exists() {
+                bail!("{}: training stopped before update {} (interrupted?): run again with --resume", p.dir.display(), p.updates);
+            }
+            trained_steps += (p.updates - done_before) * p.steps_per_update;
+            trained_s += t.elapsed().as_secs_f64();
+        }
+        let ck = p.final_checkpoint();
+        // The checkpoint's bytes are in the key: a run trained again is evaluated again.
+        let ck_hash = blake3::hash(&std::fs::read(&ck).with_context(|| format!("reading {}", ck.display()))?).to_hex()[..12].to_string();
+        for (si, s) in e.sets.iter().enumerate() {
+            let key = json!({"run": p.hash, "checkpoint": ck_hash, "greedy": greedy, "set": sets[si].key});
+            let name = p.dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            let path = o.runs.join("evals").join(&name).join(format!("{}-{}.json", slug(&s.name), short_hash(&key.to_string())));
+            let outcome = match cached(&path, &key) {
+                Some(c) => c,
+                None => {
+                    println!("[{}] seed {}: evaluating on {}", row.name, p.seed, sets[si].what);
+                    let oc = evaluate_checkpoint(&ck, s.kind, &sets[si].data, choice, workers, &stop)?;
+                    store(&path, &key, &oc)?;
+                    oc
+                }
+            };
+            outcomes[p.row][si].push((p.seed, outcome));
+            interrupted(&stop)?;
+        }
+        report(&outcomes)?;
+    }
+    let md = std::fs::read_to_string(o.out.join(format!("{}.md", e.header.name)))?;
+    println!("\n{md}");
+    Ok(())
+}
+
+/// From a progress callback: a pending stop ends the process now (nothing of the running step is written).
+fn check_stop(stop: &AtomicBool) {
+    if stop.load(Ordering::SeqCst) {
+        eprintln!("interrupted: run the same command again (with --resume) to go on from here");
+        std::process::exit(130);
+    }
+}
+
+fn train(p: &Planned, state: RunState, workers: usize) -> Result<()> {
+    std::fs::create_dir_all(&p.dir).with_context(|| format!("creating {}", p.dir.display()))?;
+    let file = p.dir.join("experiment.toml");
+    write_atomic(&file, p.toml.as_bytes())?;
+    match state {
+        RunState::Stopped(_) => crate::launcher::train_local(&[], None, None, Some(&p.dir), Some(workers), false, None),
+        _ => crate::launcher::train_local(&[file], Some(&p.dir), None, None, Some(workers), false, None),
+    }
+    .with_context(|| format!("training {}", p.dir.display()))
+}
+
+fn evaluate_checkpoint(ck: &Path, kind: SetKind, data: &Dataset, choice: ActionChoice, workers: usize, stop: &AtomicBool) -> Result<Outcome> {
+    match kind {
+        SetKind::Navigation => {
+            let greedy = choice == ActionChoice::Greedy;
+            let records = if workers > 1 {
+                crate::launcher::eval_local(ck, data, greedy, workers)?
+            } else {
+                crate::cmd::eval::eval_checkpoint(ck, data, greedy, &|| check_stop(stop))?
+            };
+            Ok(Outcome::Navigation { records })
+        }
+        SetKind::WorldModel => {
+            let (nets, cfg) = load_checkpoint_agent(ck).with_context(|| format!("loading {}", ck.display()))?;
+            if nets.world.is_none() {
+                return Ok(Outcome::NotApplicable { why: format!("method {} has no world model", cfg.train.method.name()) });
+            }
+            let assets = AssetCache::new(cfg.env.clone());
+            let ev = wm_eval(&nets, &cfg, &assets, data, cfg.train.num_envs.max(8), choice, &|| check_stop(stop))?;
+            let s = Summary::of(&ev.records);
+            Ok(Outcome::WorldModel { all: serde_json::to_value(ev.report.all)?, sr: s.sr, episodes: s.episodes })
+        }
+    }
+}
+
+/// Rewrite the tables from what is measured so far.
+fn write_report(e: &Experiment, sets: &[LoadedSet], planned: &[Planned], outcomes: &[Vec<Vec<(u64, Outcome)>>], out: &Path, workers: usize) -> Result<()> {
+    let resamples = e.header.bootstrap;
+    let mut cells: Vec<Vec<Vec<Option<Cell>>>> = Vec::new();
+    for (ri, row) in e.rows.iter().enumerate() {
+        let mut per_set = Vec::new();
+        for (si, s) in e.sets.iter().enumerate() {
+            let got: Vec<&Outcome> = outcomes[ri][si].iter().map(|(_, o)| o).collect();
+            let cols = e.columns(s);
+            per_set.push(
+                cols.iter()
+                    .enumerate()
+                    .map(|(mi, m)| {
+                        let paper = row.paper.get(&s.name).and_then(|p| p.get(m.key)).copied();
+                        if got.is_empty() { None } else { report::cell(&got, *m, paper, resamples, (ri * 1000 + si * 100 + mi) as u64) }
+                    })
+                    .collect(),
+            );
+        }
+        cells.push(per_set);
+    }
+    let mut settings = vec![
+        format!("experiment file `{}`; training configuration `{}`", e.file.display(), e.configs.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join("` + `")),
+        format!(
+            "budget: {} robot-steps per learned row and seed; seeds {}; {} worker(s) per training job",
+            e.header.budget_steps,
+            e.seeds().iter().map(u64::to_string).collect::<Vec<_>>().join(", "),
+            workers
+        ),
+        format!("learned rows act {}; intervals: 95 % bootstrap ({resamples} resamples) over seeds and episodes (world-model cells: over seeds)", if e.header.greedy { "greedily" } else { "by sampling" }),
+    ];
+    for (s, l) in e.sets.iter().zip(sets) {
+        settings.push(format!("set {}: {}", s.name, l.what));
+    }
+    let md = report::markdown(e, &cells, &settings);
+    write_atomic(&out.join(format!("{}.md", e.header.name)), md.as_bytes())?;
+    let mut rows = Vec::new();
+    for (ri, row) in e.rows.iter().enumerate() {
+        let runs: Vec<Value> = planned
+            .iter()
+            .filter(|p| p.row == ri)
+            .map(|p| json!({"seed": p.seed, "run_dir": p.dir.display().to_string(), "config_hash": p.hash, "updates": p.updates, "robot_steps": p.updates * p.steps_per_update}))
+            .collect();
+        let mut by_set = serde_json::Map::new();
+        for (si, s) in e.sets.iter().enumerate() {
+            let mut cols = serde_json::Map::new();
+            for (mi, m) in e.columns(s).iter().enumerate() {
+                cols.insert(m.key.into(), serde_json::to_value(&cells[ri][si][mi])?);
+            }
+            let per_seed: Vec<Value> = outcomes[ri][si]
+                .iter()
+                .map(|(seed, o)| match o {
+                    Outcome::Navigation { records } => json!({"seed": seed, "summary": crate::summary::summary_json(&Summary::of(records))}),
+                    Outcome::WorldModel { all, sr, episodes } => json!({"seed": seed, "world_model": all, "sr": sr, "episodes": episodes}),
+                    Outcome::NotApplicable { why } => json!({"seed": seed, "not_applicable": why}),
+                })
+                .collect();
+            by_set.insert(s.name.clone(), json!({"cells": cols, "per_seed": per_seed}));
+        }
+        rows.push(json!({
+            "name": row.name,
+            "kind": if row.agent.is_some() { "rule-based" } else { "learned" },
+            "agent": row.agent.map(|a| a.name()),
+            "configs": row.configs.iter().map(|p| p.display().to_string()).collect::<Vec<_>>(),
+            "runs": runs,
+            "sets": by_set,
+        }));
+    }
+    let sets_json: Vec<Value> = e.sets.iter().zip(sets).map(|(s, l)| json!({"name": s.name, "kind": format!("{:?}", s.kind), "what": l.what, "key": l.key})).collect();
+    let j = json!({
+        "experiment": e.header.name,
+        "title": e.header.title,
+        "file": e.file.display().to_string(),
+        "budget_steps": e.header.budget_steps,
+        "seeds": e.seeds(),
+        "workers": workers,
+        "greedy": e.header.greedy,
+        "bootstrap": resamples,
+        "units": "rates as fractions in [0, 1]; paper values converted to the same unit",
+        "sets": sets_json,
+        "rows": rows,
+    });
+    write_atomic(&out.join(format!("{}.json", e.header.name)), serde_json::to_string_pretty(&j)?.as_bytes())?;
+    let mut drawn: BTreeMap<&str, ()> = BTreeMap::new();
+    for m in &e.metrics {
+        if drawn.insert(m.key, ()).is_none() {
+            chart::bar_chart(e, &cells, *m, &out.join(format!("{}-{}.png", e.header.name, m.key.replace('_', "-"))))?;
+        }
+    }
+    Ok(())
+}
