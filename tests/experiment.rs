@@ -84,6 +84,22 @@ fn a_tiny_experiment_writes_every_output_and_resumes_without_redoing() {
     let ck = Path::new(&run).join("checkpoints/ckpt-3.mcap");
     let stamp = std::fs::metadata(&ck).unwrap().modified().unwrap();
 
+    // `eval` compares like with like: the checkpoint's own step budget for every agent, and a loud
+    // warning when the evaluation's budget or distances differ from its training's.
+    let eps = d.join("ep.json.gz");
+    let o = output(&["episodes", "generate", "--family", "hm3d-like", "--split", "val", "--count", "3", "--seed", "4", "--out", p(&eps)]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let agent = format!("astar,checkpoint:{}", ck.display());
+    let o = output(&["eval", "--agent", &agent, "--episodes", p(&eps), "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v[0]["settings"]["max_steps"], 40, "{v}");
+    assert_eq!(v[1]["settings"]["max_steps"], 40, "{v}");
+    let o = output(&["eval", "--agent", &agent, "--episodes", p(&eps), "--max-steps", "60"]);
+    let e = stderr(&o);
+    assert!(o.status.success() && e.contains("WARNING") && e.contains("trained with 40 steps per episode, this evaluation gives 60"), "{e}");
+    assert!(String::from_utf8_lossy(&o.stdout).contains("60 steps max for every agent"));
+
     // Everything is done: nothing is trained or evaluated again.
     let o = output(&args);
     assert!(o.status.success(), "{}", stderr(&o));

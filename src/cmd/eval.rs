@@ -37,10 +37,33 @@ pub struct EvalArgs {
     /// (the same records as one process).
     #[arg(long)]
     workers: Option<usize>,
+    /// Step budget of every agent's episodes. Default: the checkpoints' own (`env.robot.max_steps`
+    /// of their training) when every checkpoint agrees, else the configuration's.
+    #[arg(long)]
+    max_steps: Option<u32>,
+    /// Longest start–goal geodesic of a `default:` set's episodes, metres (0: the set's own range).
+    /// Default: the checkpoints' training filter (`train.episodes.max_geodesic`) when every checkpoint agrees.
+    #[arg(long)]
+    max_geodesic: Option<f32>,
 }
 
-fn load_episodes(cfg: &AppConfig, assets: &AssetCache, spec: &str) -> Result<Dataset> {
-    Ok(load_dataset(assets, &cfg.episodes, spec, 0.0, 0)?)
+fn load_episodes(cfg: &AppConfig, assets: &AssetCache, spec: &str, max_geodesic: f32) -> Result<Dataset> {
+    Ok(load_dataset(assets, &cfg.episodes, spec, max_geodesic, 0)?)
+}
+
+/// What a checkpoint was trained for: its step budget and its episodes' geodesic filter (0: none).
+fn trained_for(path: &Path) -> Result<(u32, f32)> {
+    let ck = navthinker_runfiles::read_checkpoint(path)?;
+    let text = ck.resume.get("config").with_context(|| format!("{}: the `resume` record has no config", path.display()))?;
+    let cfg = AppConfig::from_toml(text, &format!("{} (stored config)", path.display()))?;
+    Ok((cfg.env.robot.max_steps, cfg.train.episodes.max_geodesic))
+}
+
+/// The one value every checkpoint agrees on, if they do.
+fn agreed<T: PartialEq + Copy>(xs: impl Iterator<Item = T>) -> Option<T> {
+    let mut it = xs;
+    let first = it.next()?;
+    it.all(|x| x == first).then_some(first)
 }
 
 fn bar(len: usize, quiet: bool, what: &str) -> ProgressBar {
@@ -81,10 +104,47 @@ pub fn eval(cfg: &AppConfig, a: EvalArgs) -> Result<()> {
     if agents.is_empty() {
         bail!("--agent: give at least one controller");
     }
-    let assets = AssetCache::new(cfg.env.clone());
-    let data = load_episodes(cfg, &assets, &a.episodes).with_context(|| format!("loading episodes `{}`", a.episodes))?;
+    // Like with like: every agent runs the same episodes under the same step budget, by default the
+    // ones the checkpoints were trained for.
+    let mut trained = Vec::new();
+    for ag in &agents {
+        if let AgentSpec::Checkpoint(p) = ag {
+            trained.push((p.clone(), trained_for(p).with_context(|| format!("reading {}", p.display()))?));
+        }
+    }
+    if a.max_steps == Some(0) {
+        bail!("--max-steps must be >= 1");
+    }
+    if a.max_geodesic.is_some_and(|g| !(g >= 0.0 && g.is_finite())) {
+        bail!("--max-geodesic must be a distance >= 0");
+    }
+    let max_steps = a.max_steps.or_else(|| agreed(trained.iter().map(|t| t.1.0))).unwrap_or(cfg.env.robot.max_steps);
+    let max_geodesic = a.max_geodesic.or_else(|| agreed(trained.iter().map(|t| t.1.1))).unwrap_or(0.0);
+    let mut env = cfg.env.clone();
+    env.robot.max_steps = max_steps;
+    let assets = AssetCache::new(env);
+    let data = load_episodes(cfg, &assets, &a.episodes, max_geodesic).with_context(|| format!("loading episodes `{}`", a.episodes))?;
     if data.episodes.is_empty() {
         bail!("{}: no episodes", a.episodes);
+    }
+    let longest = data.episodes.iter().flat_map(|e| e.robots.iter().map(|r| r.geodesic)).fold(0.0f32, f32::max);
+    let filter = if max_geodesic > 0.0 && a.episodes.starts_with("default:") { format!("geodesic <= {max_geodesic} m") } else { format!("geodesic up to {longest:.1} m") };
+    let actions = if a.greedy { "greedy" } else { "sampled" };
+    let settings = format!("episodes: {} ({} episodes, {} robot(s) each, {filter}); {max_steps} steps max for every agent; checkpoint actions {actions}", a.episodes, data.episodes.len(), data.episodes[0].robots.len());
+    for (p, (steps, geo)) in &trained {
+        let mut differs = Vec::new();
+        if *steps != max_steps {
+            differs.push(format!("it was trained with {steps} steps per episode, this evaluation gives {max_steps}"));
+        }
+        if *geo > 0.0 && longest > *geo + 1e-3 {
+            differs.push(format!("it was trained on episodes of at most {geo} m, this set has episodes up to {longest:.1} m"));
+        }
+        if !differs.is_empty() {
+            eprintln!("WARNING: checkpoint {}: {}; its figures here are not comparable with its training's held-out ones", p.display(), differs.join("; "));
+        }
+    }
+    if a.workers.is_some() && trained.iter().any(|t| t.1.0 != max_steps) {
+        bail!("--workers runs a checkpoint under its own training step budget; drop --workers to evaluate under {max_steps} steps");
     }
     let multi = data.episodes.iter().any(|e| e.robots.len() > 1);
     let mut rows = Vec::new();
@@ -100,7 +160,7 @@ pub fn eval(cfg: &AppConfig, a: EvalArgs) -> Result<()> {
             AgentSpec::Checkpoint(p) => match a.workers {
                 Some(n) if n >= 1 => crate::launcher::eval_local(p, &data, a.greedy, n)?,
                 Some(_) => bail!("--workers must be >= 1"),
-                None => eval_checkpoint(p, &data, a.greedy, &|| b.inc(1))?,
+                None => eval_checkpoint_with(p, &data, a.greedy, Some(max_steps), &|| b.inc(1))?,
             },
         };
         b.finish_and_clear();
@@ -112,12 +172,22 @@ pub fn eval(cfg: &AppConfig, a: EvalArgs) -> Result<()> {
         export::write_atomic(p, |w| std::io::Write::write_all(w, text.as_bytes()))?;
     }
     if a.json {
-        let objs: Vec<serde_json::Value> = rows.iter().map(|(ag, s)| summary::agent_json(ag, s)).collect();
+        let set = serde_json::json!({"episodes": a.episodes, "count": data.episodes.len(), "max_geodesic": max_geodesic, "longest_geodesic": longest, "max_steps": max_steps, "actions": actions});
+        let objs: Vec<serde_json::Value> = rows
+            .iter()
+            .map(|(ag, s)| {
+                let mut v = summary::agent_json(ag, s);
+                if let serde_json::Value::Object(o) = &mut v {
+                    o.insert("settings".into(), set.clone());
+                }
+                v
+            })
+            .collect();
         let v = if objs.len() == 1 { objs.into_iter().next().unwrap_or_default() } else { serde_json::Value::Array(objs) };
         println!("{v}");
         return Ok(());
     }
-    println!("episodes: {} ({} episodes, {} robot(s) each)", a.episodes, data.episodes.len(), data.episodes[0].robots.len());
+    println!("{settings}");
     print!("{}", summary::table(&rows, multi));
     Ok(())
 }
@@ -125,7 +195,15 @@ pub fn eval(cfg: &AppConfig, a: EvalArgs) -> Result<()> {
 
 /// Evaluate a checkpoint on `data`: the networks and environment settings come from the checkpoint's own configuration.
 pub fn eval_checkpoint(path: &Path, data: &Dataset, greedy: bool, progress: &(dyn Fn() + Sync)) -> Result<Vec<EpisodeRecord>> {
-    let (nets, cfg) = load_checkpoint_agent(path)?;
+    eval_checkpoint_with(path, data, greedy, None, progress)
+}
+
+/// [`eval_checkpoint`] with another step budget than the checkpoint's own.
+pub fn eval_checkpoint_with(path: &Path, data: &Dataset, greedy: bool, max_steps: Option<u32>, progress: &(dyn Fn() + Sync)) -> Result<Vec<EpisodeRecord>> {
+    let (nets, mut cfg) = load_checkpoint_agent(path)?;
+    if let Some(m) = max_steps {
+        cfg.env.robot.max_steps = m;
+    }
     let assets = AssetCache::new(cfg.env.clone());
     let choice = if greedy { ActionChoice::Greedy } else { ActionChoice::Sample };
     Ok(run_episodes(&nets, &assets, data, cfg.train.num_envs.max(8), choice, cfg.train.seed, progress)?)
