@@ -104,11 +104,13 @@ fn a_tiny_experiment_writes_every_output_and_resumes_without_redoing() {
     let o = output(&args);
     assert!(o.status.success(), "{}", stderr(&o));
     let text = String::from_utf8_lossy(&o.stdout).to_string();
-    assert!(text.contains("trained (") && !text.contains("evaluating") && !text.contains("training 3"), "{text}");
+    assert!(text.contains("seed 1: evaluated (records in") && !text.contains("evaluating") && !text.contains("training 3"), "{text}");
     assert_eq!(std::fs::metadata(&ck).unwrap().modified().unwrap(), stamp);
 
-    // A run stopped at update 2: refused without --resume, finished with it.
+    // A run stopped at update 2 (and not evaluated): refused without --resume, finished with it.
+    let name = Path::new(&run).file_name().unwrap().to_owned();
     std::fs::remove_file(&ck).unwrap();
+    std::fs::remove_dir_all(out.join("records").join(&name)).unwrap();
     let o = output(&args);
     assert!(!o.status.success());
     let e = stderr(&o);
@@ -117,14 +119,27 @@ fn a_tiny_experiment_writes_every_output_and_resumes_without_redoing() {
     resumed.push("--resume");
     let o = output(&resumed);
     assert!(o.status.success(), "{}", stderr(&o));
-    assert!(ck.is_file());
+    assert!(ck.is_file() && out.join("records").join(&name).is_dir());
 
     // A run directory that holds another configuration is not taken for this row.
     let cfg = Path::new(&run).join("config.toml");
-    let t = std::fs::read_to_string(&cfg).unwrap().replace("seed = 1", "seed = 7");
-    std::fs::write(&cfg, t).unwrap();
+    let saved = std::fs::read_to_string(&cfg).unwrap();
+    std::fs::write(&cfg, saved.replace("seed = 1", "seed = 7")).unwrap();
+    std::fs::remove_dir_all(out.join("records").join(&name)).unwrap();
     let e = stderr(&output(&args));
     assert!(e.contains("holds another configuration"), "{e}");
+
+    // The records alone finish a row: with the run directories gone (another machine, a later
+    // session), the tables are written again without training.
+    std::fs::write(&cfg, saved).unwrap();
+    let o = output(&resumed);
+    assert!(o.status.success(), "{}", stderr(&o));
+    std::fs::remove_dir_all(&runs).unwrap();
+    std::fs::remove_file(out.join("tiny.md")).unwrap();
+    let o = output(&args);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let text = String::from_utf8_lossy(&o.stdout).to_string();
+    assert!(text.contains("evaluated") && !text.contains("training 3 updates") && out.join("tiny.md").is_file(), "{text}");
 }
 
 #[test]

@@ -25,10 +25,11 @@ pub struct ExperimentArgs {
     /// Worker processes per training job (and checkpoint evaluation).
     #[arg(long)]
     workers: Option<usize>,
-    /// Where the tables go: `<name>.md`, `<name>.json`, `<name>-<metric>.png`.
+    /// Where the tables go (`<name>.md`, `<name>.json`, `<name>-<metric>.png`) and the evaluation
+    /// records (`records/`) that make a row done.
     #[arg(long, default_value = "results")]
     out: PathBuf,
-    /// Where run directories and evaluation records go (checkpoints: keep out of version control).
+    /// Where the run directories go (checkpoints: keep them out of version control).
     #[arg(long, default_value = "runs/experiments")]
     runs: PathBuf,
     /// Continue learned rows that stopped at a checkpoint before their last update.

@@ -6,11 +6,15 @@
 //! go to `DIR/<name>.md`, `.json` and one PNG per metric.
 //!
 //! Each learned (row, seed) is a run directory named by its method, seed and
-//! the hash of its resolved configuration, under `--runs`; an evaluation is
-//! a JSON file named by the hash of what it measured. A finished run or
-//! evaluation is never redone, so tables that share a row (the same
-//! configuration and seed) share its training, and a killed experiment goes
-//! on where it stopped (`--resume` continues a run from its last checkpoint).
+//! the hash of its resolved configuration, under `--runs`; each evaluation
+//! is a record file under `OUT/records/`, named by the hash of what it
+//! measured (the configuration, the set's definition, the step budget). A
+//! row whose records are all present is done, with or without its run
+//! directory, so the records (small, kept with the tables) carry an
+//! experiment across machines and sessions; tables that share a row (the
+//! same configuration and seed) share its training; a killed experiment
+//! goes on where it stopped (`--resume` continues a run from its last
+//! checkpoint).
 
 pub mod chart;
 pub mod report;
@@ -153,30 +157,56 @@ fn plan(e: &Experiment, runs: &Path, workers: Option<usize>) -> Result<Vec<Plann
     Ok(out)
 }
 
-/// An evaluation set as loaded for every row.
-struct LoadedSet {
-    data: Dataset,
-    /// `default:NAME (N episodes, geodesic <= G m)`.
-    what: String,
-    /// What the evaluation's hash covers.
+/// An evaluation set: what names it (without loading it) and, once needed, its episodes.
+struct EvalSet {
+    /// `default:NAME` or a file.
+    spec: String,
+    max_geodesic: f32,
+    /// What an evaluation's hash covers: the set's definition, the generator's settings (a default
+    /// set regenerates bit-identically from them) or the file's bytes, the step budget.
     key: Value,
+    loaded: Option<(Dataset, String)>,
 }
 
-fn load_set(base: &AppConfig, assets: &AssetCache, s: &SetSpec) -> Result<LoadedSet> {
+fn eval_set(base: &AppConfig, s: &SetSpec) -> Result<EvalSet> {
     let spec = s.episodes.clone().unwrap_or_else(|| base.train.episodes.val.clone());
     let geo = s.max_geodesic.unwrap_or(if spec.starts_with("default:") { base.train.episodes.max_geodesic } else { 0.0 });
-    let data = load_dataset(assets, &base.episodes, &spec, geo, s.count).with_context(|| format!("set `{}`: loading episodes `{spec}`", s.name))?;
-    if data.episodes.is_empty() {
-        bail!("set `{}`: `{spec}` has no episodes", s.name);
-    }
-    let filter = if geo > 0.0 { format!(", geodesic <= {geo} m") } else { String::new() };
-    let what = format!("{spec} ({} episodes{filter})", data.episodes.len());
-    let ids: Vec<&str> = data.episodes.iter().map(|e| e.episode_id.as_str()).collect();
-    let key = json!({"kind": format!("{:?}", s.kind), "episodes": spec, "count": s.count, "max_geodesic": geo, "ids": short_hash(&ids.join("\n")), "max_steps": base.env.robot.max_steps});
-    Ok(LoadedSet { data, what, key })
+    let source = if spec.starts_with("default:") {
+        short_hash(&toml::to_string(&base.episodes)?)
+    } else {
+        let bytes = std::fs::read(&spec).with_context(|| format!("set `{}`: reading {spec}", s.name))?;
+        blake3::hash(&bytes).to_hex()[..12].to_string()
+    };
+    let key = json!({"kind": format!("{:?}", s.kind), "episodes": spec, "count": s.count, "max_geodesic": geo, "source": source, "max_steps": base.env.robot.max_steps});
+    Ok(EvalSet { spec, max_geodesic: geo, key, loaded: None })
 }
 
-/// Cached evaluation: `path` holds `{"key": .., "outcome": ..}`.
+impl EvalSet {
+    fn load(&mut self, base: &AppConfig, assets: &AssetCache, s: &SetSpec) -> Result<&(Dataset, String)> {
+        if self.loaded.is_none() {
+            let data = load_dataset(assets, &base.episodes, &self.spec, self.max_geodesic, s.count).with_context(|| format!("set `{}`: loading episodes `{}`", s.name, self.spec))?;
+            if data.episodes.is_empty() {
+                bail!("set `{}`: `{}` has no episodes", s.name, self.spec);
+            }
+            let filter = if self.max_geodesic > 0.0 { format!(", geodesic <= {} m", self.max_geodesic) } else { String::new() };
+            let what = format!("{} ({} episodes{filter})", self.spec, data.episodes.len());
+            self.loaded = Some((data, what));
+        }
+        self.loaded.as_ref().context("the set is loaded")
+    }
+
+    fn describe(&self, s: &SetSpec) -> String {
+        match &self.loaded {
+            Some((_, what)) => what.clone(),
+            None => {
+                let filter = if self.max_geodesic > 0.0 { format!(", geodesic <= {} m", self.max_geodesic) } else { String::new() };
+                format!("{} ({} episodes{filter})", self.spec, s.count)
+            }
+        }
+    }
+}
+
+/// A cached evaluation: `path` holds `{"key": .., "outcome": ..}`.
 fn cached(path: &Path, key: &Value) -> Option<Outcome> {
     let text = std::fs::read_to_string(path).ok()?;
     let v: Value = serde_json::from_str(&text).ok()?;
@@ -186,11 +216,11 @@ fn cached(path: &Path, key: &Value) -> Option<Outcome> {
     serde_json::from_value(v["outcome"].clone()).ok()
 }
 
-fn store(path: &Path, key: &Value, o: &Outcome) -> Result<()> {
+fn store(path: &Path, key: &Value, provenance: &Value, o: &Outcome) -> Result<()> {
     if let Some(d) = path.parent() {
         std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
     }
-    let text = serde_json::to_string(&json!({"key": key, "outcome": o}))?;
+    let text = serde_json::to_string(&json!({"key": key, "provenance": provenance, "outcome": o}))?;
     write_atomic(path, text.as_bytes())?;
     Ok(())
 }
@@ -198,6 +228,11 @@ fn store(path: &Path, key: &Value, o: &Outcome) -> Result<()> {
 fn hms(s: f64) -> String {
     let s = s.max(0.0) as u64;
     format!("{}:{:02}:{:02}", s / 3600, s / 60 % 60, s % 60)
+}
+
+/// Where the evaluations of a (row, seed) or a rule-based row live: `OUT/records/<subject>/<set>-<hash>.json`.
+fn record_path(out: &Path, subject: &str, set: &SetSpec, key: &Value) -> PathBuf {
+    out.join("records").join(subject).join(format!("{}-{}.json", slug(&set.name), short_hash(&key.to_string())))
 }
 
 /// Runs `navthinker experiment`.
@@ -236,21 +271,53 @@ pub fn run(file: &Path, o: &Options) -> Result<()> {
         }
     }
     let workers = o.workers.or(e.header.workers).unwrap_or(base.train.cluster.workers);
+    let greedy = e.header.greedy;
+    let choice = if greedy { ActionChoice::Greedy } else { ActionChoice::Sample };
+    let mut sets = e.sets.iter().map(|s| eval_set(&base, s)).collect::<Result<Vec<_>>>()?;
+    let base_hash = short_hash(&format!("{}{}", toml::to_string(&base.env)?, toml::to_string(&base.episodes)?));
+    // Every evaluation's (record file, key): [row][set] for rule-based rows, [planned][set] for learned ones.
+    let agent_records: Vec<Vec<(PathBuf, Value)>> = e
+        .rows
+        .iter()
+        .map(|row| match row.agent {
+            Some(a) => e.sets.iter().zip(&sets).map(|(s, l)| {
+                let key = json!({"agent": a.name(), "config": base_hash, "set": l.key});
+                (record_path(&o.out, &format!("{}-{base_hash}", a.name()), s, &key), key)
+            }).collect(),
+            None => Vec::new(),
+        })
+        .collect();
+    let run_records: Vec<Vec<(PathBuf, Value)>> = planned
+        .iter()
+        .map(|p| {
+            let name = p.dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            e.sets.iter().zip(&sets).map(|(s, l)| {
+                let key = json!({"run": p.hash, "greedy": greedy, "set": l.key});
+                (record_path(&o.out, &name, s, &key), key)
+            }).collect()
+        })
+        .collect();
+    let evaluated = |k: usize| run_records[k].iter().all(|(path, key)| cached(path, key).is_some());
+
     println!("experiment {} ({}): {}", e.header.name, e.file.display(), e.header.title);
-    println!("{} robot-steps per learned row and seed, seeds {:?}, {} worker(s) per job; runs in {}", e.header.budget_steps, e.seeds(), workers, o.runs.display());
-    for p in &planned {
-        let state = match p.state()? {
-            RunState::Done => "done".to_string(),
-            RunState::Stopped(u) => format!("stopped at update {u} (continue with --resume)"),
-            RunState::New => "to train".to_string(),
+    println!("{} robot-steps per learned row and seed, seeds {:?}, {} worker(s) per job; runs in {}, records in {}", e.header.budget_steps, e.seeds(), workers, o.runs.display(), o.out.join("records").display());
+    let mut states = Vec::new();
+    for (k, p) in planned.iter().enumerate() {
+        let state = if evaluated(k) { None } else { Some(p.state()?) };
+        let what = match state {
+            None => "evaluated".to_string(),
+            Some(RunState::Done) => "trained, to evaluate".to_string(),
+            Some(RunState::Stopped(u)) => format!("stopped at update {u} (continue with --resume)"),
+            Some(RunState::New) => "to train".to_string(),
         };
-        println!("  {:<28} seed {:<3} {:>5} updates x {:>6} robot-steps  config {}  {}  {}", e.rows[p.row].name, p.seed, p.updates, p.steps_per_update, p.hash, p.dir.display(), state);
+        println!("  {:<28} seed {:<3} {:>5} updates x {:>6} robot-steps  config {}  {}  {}", e.rows[p.row].name, p.seed, p.updates, p.steps_per_update, p.hash, p.dir.display(), what);
+        states.push(state);
     }
     if o.plan_only {
         return Ok(());
     }
-    for p in &planned {
-        if let RunState::Stopped(u) = p.state()?
+    for (p, st) in planned.iter().zip(&states) {
+        if let Some(RunState::Stopped(u)) = st
             && !o.resume
         {
             bail!("{}: row `{}` seed {} stopped at update {u} of {}: continue it with --resume", p.dir.display(), e.rows[p.row].name, p.seed, p.updates);
@@ -264,42 +331,31 @@ pub fn run(file: &Path, o: &Options) -> Result<()> {
         signal_hook::flag::register(sig, stop.clone()).context("installing signal handlers")?;
     }
     let assets = AssetCache::new(base.env.clone());
-    let mut sets = Vec::new();
-    for s in &e.sets {
-        let l = load_set(&base, &assets, s)?;
-        println!("set {}: {}", s.name, l.what);
-        sets.push(l);
-    }
-    let greedy = e.header.greedy;
-    let choice = if greedy { ActionChoice::Greedy } else { ActionChoice::Sample };
     // outcomes[row][set] = one per seed (one for a rule-based row).
     let mut outcomes: Vec<Vec<Vec<(u64, Outcome)>>> = vec![vec![Vec::new(); e.sets.len()]; e.rows.len()];
-    let base_hash = short_hash(&format!("{}{}", toml::to_string(&base.env)?, toml::to_string(&base.episodes)?));
     let interrupted = |stop: &AtomicBool| -> Result<()> {
         if stop.load(Ordering::SeqCst) {
             bail!("interrupted: run the same command again (with --resume) to go on from here");
         }
         Ok(())
     };
-    let report = |outcomes: &Vec<Vec<Vec<(u64, Outcome)>>>| write_report(&e, &sets, &planned, outcomes, &o.out, workers);
 
     // The rule-based rows.
     for (ri, row) in e.rows.iter().enumerate() {
         let Some(agent) = row.agent else { continue };
         for (si, s) in e.sets.iter().enumerate() {
-            let key = json!({"agent": agent.name(), "config": base_hash, "set": sets[si].key});
-            let path = o.runs.join("evals").join(format!("{}-{}", agent.name(), base_hash)).join(format!("{}-{}.json", slug(&s.name), short_hash(&key.to_string())));
-            let outcome = match cached(&path, &key) {
+            let (path, key) = &agent_records[ri][si];
+            let outcome = match cached(path, key) {
                 Some(c) => c,
                 None => {
                     let oc = if s.kind == SetKind::WorldModel {
                         Outcome::NotApplicable { why: "a rule-based agent has no world model".into() }
                     } else {
-                        println!("[{}] evaluating on {}", row.name, sets[si].what);
-                        let recs = evaluate(&assets, &sets[si].data, &|| agent.make(), None, &|| check_stop(&stop))?;
-                        Outcome::Navigation { records: recs }
+                        let (data, what) = sets[si].load(&base, &assets, s)?;
+                        println!("[{}] evaluating on {what}", row.name);
+                        Outcome::Navigation { records: evaluate(&assets, data, &|| agent.make(), None, &|| check_stop(&stop))? }
                     };
-                    store(&path, &key, &oc)?;
+                    store(path, key, &json!({"agent": agent.name()}), &oc)?;
                     oc
                 }
             };
@@ -307,49 +363,51 @@ pub fn run(file: &Path, o: &Options) -> Result<()> {
             interrupted(&stop)?;
         }
     }
-    report(&outcomes)?;
+    write_report(&e, &sets, &planned, &outcomes, &o.out, workers)?;
 
     // The learned rows: train, then evaluate, one (row, seed) at a time.
     let (mut trained_steps, mut trained_s) = (0u64, 0f64);
     for (k, p) in planned.iter().enumerate() {
         let row = &e.rows[p.row];
-        let remaining: u64 = planned[k..].iter().filter(|q| q.state().map(|s| s != RunState::Done).unwrap_or(true)).map(|q| q.updates * q.steps_per_update).sum();
-        let eta = if trained_steps > 0 { format!("ETA {} for the remaining training", hms(remaining as f64 * trained_s / trained_steps as f64)) } else { "ETA after the first row trains".into() };
-        let state = p.state()?;
-        if state == RunState::Done {
-            println!("[{}/{}] {} seed {}: trained ({})", k + 1, planned.len(), row.name, p.seed, p.dir.display());
+        if evaluated(k) {
+            println!("[{}/{}] {} seed {}: evaluated (records in {})", k + 1, planned.len(), row.name, p.seed, run_records[k][0].0.parent().map(|d| d.display().to_string()).unwrap_or_default());
         } else {
-            println!("[{}/{}] {} seed {}: training {} updates ({} robot-steps) in {}; {eta}", k + 1, planned.len(), row.name, p.seed, p.updates, p.updates * p.steps_per_update, p.dir.display());
-            let t = Instant::now();
-            let done_before = if let RunState::Stopped(u) = state { u } else { 0 };
-            train(p, state, workers)?;
-            interrupted(&stop)?;
-            if !p.final_checkpoint().exists() {
-                bail!("{}: training stopped before update {} (interrupted?): run again with --resume", p.dir.display(), p.updates);
+            let state = p.state()?;
+            if state == RunState::Done {
+                println!("[{}/{}] {} seed {}: trained ({})", k + 1, planned.len(), row.name, p.seed, p.dir.display());
+            } else {
+                let remaining: u64 = (k..planned.len()).filter(|&q| !evaluated(q) && planned[q].state().map(|s| s != RunState::Done).unwrap_or(true)).map(|q| planned[q].updates * planned[q].steps_per_update).sum();
+                let eta = if trained_steps > 0 { format!("ETA {} for the remaining training", hms(remaining as f64 * trained_s / trained_steps as f64)) } else { "ETA after the first row trains".into() };
+                println!("[{}/{}] {} seed {}: training {} updates ({} robot-steps) in {}; {eta}", k + 1, planned.len(), row.name, p.seed, p.updates, p.updates * p.steps_per_update, p.dir.display());
+                let t = Instant::now();
+                let done_before = if let RunState::Stopped(u) = state { u } else { 0 };
+                train(p, state, workers)?;
+                interrupted(&stop)?;
+                if !p.final_checkpoint().exists() {
+                    bail!("{}: training stopped before update {} (interrupted?): run again with --resume", p.dir.display(), p.updates);
+                }
+                trained_steps += (p.updates - done_before) * p.steps_per_update;
+                trained_s += t.elapsed().as_secs_f64();
             }
-            trained_steps += (p.updates - done_before) * p.steps_per_update;
-            trained_s += t.elapsed().as_secs_f64();
         }
-        let ck = p.final_checkpoint();
-        // The checkpoint's bytes are in the key: a run trained again is evaluated again.
-        let ck_hash = blake3::hash(&std::fs::read(&ck).with_context(|| format!("reading {}", ck.display()))?).to_hex()[..12].to_string();
         for (si, s) in e.sets.iter().enumerate() {
-            let key = json!({"run": p.hash, "checkpoint": ck_hash, "greedy": greedy, "set": sets[si].key});
-            let name = p.dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-            let path = o.runs.join("evals").join(&name).join(format!("{}-{}.json", slug(&s.name), short_hash(&key.to_string())));
-            let outcome = match cached(&path, &key) {
+            let (path, key) = &run_records[k][si];
+            let outcome = match cached(path, key) {
                 Some(c) => c,
                 None => {
-                    println!("[{}] seed {}: evaluating on {}", row.name, p.seed, sets[si].what);
-                    let oc = evaluate_checkpoint(&ck, s.kind, &sets[si].data, choice, workers, &stop)?;
-                    store(&path, &key, &oc)?;
+                    let ck = p.final_checkpoint();
+                    let ck_hash = blake3::hash(&std::fs::read(&ck).with_context(|| format!("reading {}", ck.display()))?).to_hex()[..12].to_string();
+                    let (data, what) = sets[si].load(&base, &assets, s)?;
+                    println!("[{}] seed {}: evaluating on {what}", row.name, p.seed);
+                    let oc = evaluate_checkpoint(&ck, s.kind, data, choice, workers, &stop)?;
+                    store(path, key, &json!({"run_dir": p.dir.display().to_string(), "checkpoint": ck.display().to_string(), "checkpoint_blake3": ck_hash}), &oc)?;
                     oc
                 }
             };
             outcomes[p.row][si].push((p.seed, outcome));
             interrupted(&stop)?;
         }
-        report(&outcomes)?;
+        write_report(&e, &sets, &planned, &outcomes, &o.out, workers)?;
     }
     let md = std::fs::read_to_string(o.out.join(format!("{}.md", e.header.name)))?;
     println!("\n{md}");
@@ -400,7 +458,7 @@ fn evaluate_checkpoint(ck: &Path, kind: SetKind, data: &Dataset, choice: ActionC
 }
 
 /// Rewrite the tables from what is measured so far.
-fn write_report(e: &Experiment, sets: &[LoadedSet], planned: &[Planned], outcomes: &[Vec<Vec<(u64, Outcome)>>], out: &Path, workers: usize) -> Result<()> {
+fn write_report(e: &Experiment, sets: &[EvalSet], planned: &[Planned], outcomes: &[Vec<Vec<(u64, Outcome)>>], out: &Path, workers: usize) -> Result<()> {
     let resamples = e.header.bootstrap;
     let mut cells: Vec<Vec<Vec<Option<Cell>>>> = Vec::new();
     for (ri, row) in e.rows.iter().enumerate() {
@@ -431,7 +489,7 @@ fn write_report(e: &Experiment, sets: &[LoadedSet], planned: &[Planned], outcome
         format!("learned rows act {}; intervals: 95 % bootstrap ({resamples} resamples) over seeds and episodes (world-model cells: over seeds)", if e.header.greedy { "greedily" } else { "by sampling" }),
     ];
     for (s, l) in e.sets.iter().zip(sets) {
-        settings.push(format!("set {}: {}", s.name, l.what));
+        settings.push(format!("set {}: {}", s.name, l.describe(s)));
     }
     let md = report::markdown(e, &cells, &settings);
     write_atomic(&out.join(format!("{}.md", e.header.name)), md.as_bytes())?;
@@ -467,7 +525,7 @@ fn write_report(e: &Experiment, sets: &[LoadedSet], planned: &[Planned], outcome
             "sets": by_set,
         }));
     }
-    let sets_json: Vec<Value> = e.sets.iter().zip(sets).map(|(s, l)| json!({"name": s.name, "kind": format!("{:?}", s.kind), "what": l.what, "key": l.key})).collect();
+    let sets_json: Vec<Value> = e.sets.iter().zip(sets).map(|(s, l)| json!({"name": s.name, "kind": format!("{:?}", s.kind), "what": l.describe(s), "key": l.key})).collect();
     let j = json!({
         "experiment": e.header.name,
         "title": e.header.title,
