@@ -159,6 +159,22 @@ pub fn slug(name: &str) -> String {
     s.trim_end_matches('-').to_string()
 }
 
+/// `a/b/../c` as `a/c` (lexically, so printed paths read as the user would write them).
+fn tidy(p: &Path) -> PathBuf {
+    use std::path::Component;
+    let mut out = PathBuf::new();
+    for c in p.components() {
+        match c {
+            Component::ParentDir if matches!(out.components().next_back(), Some(Component::Normal(_))) => {
+                out.pop();
+            }
+            Component::CurDir => {}
+            c => out.push(c),
+        }
+    }
+    out
+}
+
 /// A checked experiment: the file's contents with paths resolved against its directory.
 #[derive(Debug, Clone)]
 pub struct Experiment {
@@ -188,7 +204,7 @@ impl Experiment {
 
     fn check(path: &Path, f: ExperimentFile) -> Result<Experiment> {
         let base = path.parent().unwrap_or(Path::new("."));
-        let resolve = |p: &String| -> PathBuf { if Path::new(p).is_absolute() { PathBuf::from(p) } else { base.join(p) } };
+        let resolve = |p: &String| -> PathBuf { if Path::new(p).is_absolute() { PathBuf::from(p) } else { tidy(&base.join(p)) } };
         let h = f.experiment;
         if slug(&h.name) != h.name || h.name.is_empty() {
             bail!("experiment.name `{}`: use lowercase letters, digits and `-` (it names the output files)", h.name);
@@ -319,8 +335,9 @@ override.train.ppo.lr = 1e-4
     #[test]
     fn a_good_file_resolves_paths_against_itself() {
         let e = check(OK).unwrap();
-        assert_eq!(e.configs, vec![PathBuf::from("configs/experiments/../test-2core.toml")]);
-        assert_eq!(e.rows[1].configs, vec![PathBuf::from("configs/experiments/../methods/ppo.toml")]);
+        assert_eq!(e.configs, vec![PathBuf::from("configs/test-2core.toml")]);
+        assert_eq!(e.rows[1].configs, vec![PathBuf::from("configs/methods/ppo.toml")]);
+        assert_eq!(tidy(Path::new("../a/./b/../c")), PathBuf::from("../a/c"));
         assert!(e.rows[1].overrides.as_deref().unwrap().contains("lr = 0.0001"));
         assert_eq!(e.rows[0].agent, Some(Baseline::Astar));
         assert_eq!(e.seeds(), vec![1, 2]);
