@@ -365,20 +365,24 @@ pub fn run(file: &Path, o: &Options) -> Result<()> {
     }
     write_report(&e, &sets, &planned, &outcomes, &o.out, workers)?;
 
-    // The learned rows: train, then evaluate, one (row, seed) at a time.
+    // The learned rows: train, then evaluate, one (row, seed) at a time; the ones already trained
+    // first, so their evaluations do not wait behind the training of others.
+    let mut order: Vec<usize> = (0..planned.len()).collect();
+    order.sort_by_key(|&k| !matches!(states[k], None | Some(RunState::Done)));
     let (mut trained_steps, mut trained_s) = (0u64, 0f64);
-    for (k, p) in planned.iter().enumerate() {
+    for (n, &k) in order.iter().enumerate() {
+        let p = &planned[k];
         let row = &e.rows[p.row];
         if evaluated(k) {
-            println!("[{}/{}] {} seed {}: evaluated (records in {})", k + 1, planned.len(), row.name, p.seed, run_records[k][0].0.parent().map(|d| d.display().to_string()).unwrap_or_default());
+            println!("[{}/{}] {} seed {}: evaluated (records in {})", n + 1, planned.len(), row.name, p.seed, run_records[k][0].0.parent().map(|d| d.display().to_string()).unwrap_or_default());
         } else {
             let state = p.state()?;
             if state == RunState::Done {
-                println!("[{}/{}] {} seed {}: trained ({})", k + 1, planned.len(), row.name, p.seed, p.dir.display());
+                println!("[{}/{}] {} seed {}: trained ({})", n + 1, planned.len(), row.name, p.seed, p.dir.display());
             } else {
-                let remaining: u64 = (k..planned.len()).filter(|&q| !evaluated(q) && planned[q].state().map(|s| s != RunState::Done).unwrap_or(true)).map(|q| planned[q].updates * planned[q].steps_per_update).sum();
+                let remaining: u64 = order[n..].iter().filter(|&&q| !evaluated(q) && planned[q].state().map(|s| s != RunState::Done).unwrap_or(true)).map(|&q| planned[q].updates * planned[q].steps_per_update).sum();
                 let eta = if trained_steps > 0 { format!("ETA {} for the remaining training", hms(remaining as f64 * trained_s / trained_steps as f64)) } else { "ETA after the first row trains".into() };
-                println!("[{}/{}] {} seed {}: training {} updates ({} robot-steps) in {}; {eta}", k + 1, planned.len(), row.name, p.seed, p.updates, p.updates * p.steps_per_update, p.dir.display());
+                println!("[{}/{}] {} seed {}: training {} updates ({} robot-steps) in {}; {eta}", n + 1, planned.len(), row.name, p.seed, p.updates, p.updates * p.steps_per_update, p.dir.display());
                 let t = Instant::now();
                 let done_before = if let RunState::Stopped(u) = state { u } else { 0 };
                 train(p, state, workers)?;
