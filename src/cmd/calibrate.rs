@@ -108,8 +108,9 @@ pub fn calibrate(cfg: &AppConfig, a: CalibrateArgs) -> Result<()> {
         }
     }
     if a.json {
-        println!("{}", json!({"rows": Value::Array(rows), "within": inside, "rows_with_paper": with_target, "tolerance": {"sr": TOL_SR_HCOLL, "h_coll": TOL_SR_HCOLL, "psc": TOL_PSC}}));
+        println!("{}", json!({"rows": Value::Array(rows), "max_steps": cfg.env.robot.max_steps, "within": inside, "rows_with_paper": with_target, "tolerance": {"sr": TOL_SR_HCOLL, "h_coll": TOL_SR_HCOLL, "psc": TOL_PSC}}));
     } else {
+        println!("{} steps max per episode (env.robot.max_steps); each set keeps its own geodesic range", cfg.env.robot.max_steps);
         print!("{text}");
         println!("{inside} of {with_target} rows within tolerance (SR and H-Coll ±{:.0}, PSC ±{:.0} points; percent)", 100.0 * TOL_SR_HCOLL, 100.0 * TOL_PSC);
     }
