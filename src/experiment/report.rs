@@ -156,7 +156,13 @@ pub fn markdown(e: &Experiment, cells: &[Vec<Vec<Option<Cell>>>], settings: &[St
         }
         let _ = writeln!(out, "{head}\n{rule}");
         for (ri, row) in e.rows.iter().enumerate() {
-            let mut line = format!("| {} |", row.name);
+            // A learned row measured on fewer seeds than planned says so (a table filling in over sessions).
+            let seeds = cells[ri][si].iter().flatten().map(|c| c.seeds).max();
+            let name = match seeds {
+                Some(n) if row.agent.is_none() && (n as u64) < e.header.seeds => format!("{} ({n} of {} seeds)", row.name, e.header.seeds),
+                _ => row.name.clone(),
+            };
+            let mut line = format!("| {name} |");
             for (mi, m) in cols.iter().enumerate() {
                 let c = cells[ri][si][mi].as_ref();
                 let ours = match c {
