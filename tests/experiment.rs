@@ -100,6 +100,14 @@ fn a_tiny_experiment_writes_every_output_and_resumes_without_redoing() {
     assert!(o.status.success() && e.contains("WARNING") && e.contains("trained with 40 steps per episode, this evaluation gives 60"), "{e}");
     assert!(String::from_utf8_lossy(&o.stdout).contains("60 steps max for every agent"));
 
+    // --report writes the tables from the records alone.
+    std::fs::remove_file(out.join("tiny.md")).unwrap();
+    let mut report = args.to_vec();
+    report.push("--report");
+    let o = output(&report);
+    assert!(o.status.success() && out.join("tiny.md").is_file(), "{}", stderr(&o));
+    assert!(!String::from_utf8_lossy(&o.stdout).contains("evaluating"));
+
     // Everything is done: nothing is trained or evaluated again.
     let o = output(&args);
     assert!(o.status.success(), "{}", stderr(&o));

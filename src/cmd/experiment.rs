@@ -38,6 +38,9 @@ pub struct ExperimentArgs {
     /// Print the plan (rows, seeds, updates, run directories, what is done) and stop.
     #[arg(long)]
     plan: bool,
+    /// Write the tables from the evaluation records present (missing cells stay empty), training and evaluating nothing.
+    #[arg(long, conflicts_with = "plan")]
+    report: bool,
 }
 
 pub fn experiment(files: &[PathBuf], a: ExperimentArgs) -> Result<()> {
@@ -54,6 +57,6 @@ pub fn experiment(files: &[PathBuf], a: ExperimentArgs) -> Result<()> {
         (None, []) => bail!("give --table N (1-5) or --config FILE (an experiment file)"),
         (None, _) => bail!("experiment takes one experiment file (--config FILE), not {}", files.len()),
     };
-    let o = Options { seeds: a.seeds, first_seed: a.first_seed, budget_steps: a.budget_steps, workers: a.workers, out: a.out, runs: a.runs, resume: a.resume, plan_only: a.plan };
+    let o = Options { seeds: a.seeds, first_seed: a.first_seed, budget_steps: a.budget_steps, workers: a.workers, out: a.out, runs: a.runs, resume: a.resume, plan_only: a.plan, report_only: a.report };
     run(&file, &o)
 }

@@ -53,6 +53,8 @@ pub struct Options {
     pub resume: bool,
     /// Print the plan (rows, seeds, updates, what is done) and stop.
     pub plan_only: bool,
+    /// Write the tables from the records present, training and evaluating nothing.
+    pub report_only: bool,
 }
 
 /// One learned row at one seed.
@@ -314,6 +316,29 @@ pub fn run(file: &Path, o: &Options) -> Result<()> {
         states.push(state);
     }
     if o.plan_only {
+        return Ok(());
+    }
+    if o.report_only {
+        // The tables from the records present: nothing trained or evaluated.
+        let mut outcomes: Vec<Vec<Vec<(u64, Outcome)>>> = vec![vec![Vec::new(); e.sets.len()]; e.rows.len()];
+        for (ri, recs) in agent_records.iter().enumerate() {
+            for (si, (path, key)) in recs.iter().enumerate() {
+                if let Some(c) = cached(path, key) {
+                    outcomes[ri][si].push((0, c));
+                }
+            }
+        }
+        for (k, p) in planned.iter().enumerate() {
+            for (si, (path, key)) in run_records[k].iter().enumerate() {
+                if let Some(c) = cached(path, key) {
+                    outcomes[p.row][si].push((p.seed, c));
+                }
+            }
+        }
+        std::fs::create_dir_all(&o.out).with_context(|| format!("creating {}", o.out.display()))?;
+        write_report(&e, &sets, &planned, &outcomes, &o.out, workers)?;
+        let md = std::fs::read_to_string(o.out.join(format!("{}.md", e.header.name)))?;
+        println!("\n{md}");
         return Ok(());
     }
     for (p, st) in planned.iter().zip(&states) {
