@@ -138,7 +138,7 @@ fn a_tiny_experiment_writes_every_output_and_resumes_without_redoing() {
     assert!(e.contains("holds another configuration"), "{e}");
 
     // The records alone finish a row: with the run directories gone (another machine, a later
-    // session), the tables are written again without training.
+    // checkout), the tables are written again without training.
     std::fs::write(&cfg, saved).unwrap();
     let o = output(&resumed);
     assert!(o.status.success(), "{}", stderr(&o));

@@ -11,7 +11,7 @@
 //! measured (the configuration, the set's definition, the step budget). A
 //! row whose records are all present is done, with or without its run
 //! directory, so the records (small, kept with the tables) carry an
-//! experiment across machines and sessions; tables that share a row (the
+//! experiment across machines and interruptions; tables that share a row (the
 //! same configuration and seed) share its training; a killed experiment
 //! goes on where it stopped (`--resume` continues a run from its last
 //! checkpoint).

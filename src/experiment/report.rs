@@ -156,7 +156,7 @@ pub fn markdown(e: &Experiment, cells: &[Vec<Vec<Option<Cell>>>], settings: &[St
         }
         let _ = writeln!(out, "{head}\n{rule}");
         for (ri, row) in e.rows.iter().enumerate() {
-            // A learned row measured on fewer seeds than planned says so (a table filling in over sessions).
+            // A learned row measured on fewer seeds than planned says so (a table filling in over several runs).
             let seeds = cells[ri][si].iter().flatten().map(|c| c.seeds).max();
             let name = match seeds {
                 Some(n) if row.agent.is_none() && (n as u64) < e.header.seeds => format!("{} ({n} of {} seeds)", row.name, e.header.seeds),
