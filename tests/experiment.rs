@@ -171,15 +171,15 @@ fn bad_experiment_files_are_named() {
 #[test]
 fn the_shipped_tables_plan() {
     for t in ["1", "2", "3", "4", "5"] {
-        let o = output(&["experiment", "--table", t, "--plan", "--runs", "/nonexistent-runs"]);
+        let o = output(&["experiment", "--table", t, "--plan", "--runs", "/nonexistent-runs", "--out", "/nonexistent-out"]);
         assert!(o.status.success(), "table {t}: {}", stderr(&o));
         let text = String::from_utf8_lossy(&o.stdout).to_string();
         assert!(text.contains(&format!("experiment table{t}")) && text.contains("seed 2") && text.contains("to train"), "{text}");
     }
-    let o = output(&["experiment", "--config", "configs/experiments/imagination.toml", "--plan", "--runs", "/nonexistent-runs"]);
+    let o = output(&["experiment", "--config", "configs/experiments/imagination.toml", "--plan", "--runs", "/nonexistent-runs", "--out", "/nonexistent-out"]);
     assert!(o.status.success(), "{}", stderr(&o));
     // Table I's NavThinker row and the imagination experiment's learned row are one run.
-    let t1 = String::from_utf8_lossy(&output(&["experiment", "--table", "1", "--plan", "--runs", "/nonexistent-runs"]).stdout).to_string();
+    let t1 = String::from_utf8_lossy(&output(&["experiment", "--table", "1", "--plan", "--runs", "/nonexistent-runs", "--out", "/nonexistent-out"]).stdout).to_string();
     let im = String::from_utf8_lossy(&o.stdout).to_string();
     let dir = |text: &str, row: &str| text.lines().find(|l| l.contains(row) && l.contains("seed 1")).and_then(|l| l.split_whitespace().find(|w| w.contains("navthinker-s1-"))).map(str::to_string);
     assert_eq!(dir(&t1, "NavThinker").map(|d| d.rsplit('-').next().unwrap().to_string()), dir(&im, "learned transition").map(|d| d.rsplit('-').next().unwrap().to_string()));
