@@ -167,7 +167,7 @@ struct EvalSet {
     /// What an evaluation's hash covers: the set's definition, the generator's settings (a default
     /// set regenerates bit-identically from them) or the file's bytes, the step budget.
     key: Value,
-    loaded: Option<(Dataset, String)>,
+    loaded: Option<Dataset>,
 }
 
 fn eval_set(base: &AppConfig, s: &SetSpec) -> Result<EvalSet> {
@@ -184,27 +184,23 @@ fn eval_set(base: &AppConfig, s: &SetSpec) -> Result<EvalSet> {
 }
 
 impl EvalSet {
-    fn load(&mut self, base: &AppConfig, assets: &AssetCache, s: &SetSpec) -> Result<&(Dataset, String)> {
+    /// The episodes, generated or read the first time they are needed.
+    fn load(&mut self, base: &AppConfig, assets: &AssetCache, s: &SetSpec) -> Result<&Dataset> {
         if self.loaded.is_none() {
             let data = load_dataset(assets, &base.episodes, &self.spec, self.max_geodesic, s.count).with_context(|| format!("set `{}`: loading episodes `{}`", s.name, self.spec))?;
             if data.episodes.is_empty() {
                 bail!("set `{}`: `{}` has no episodes", s.name, self.spec);
             }
-            let filter = if self.max_geodesic > 0.0 { format!(", geodesic <= {} m", self.max_geodesic) } else { String::new() };
-            let what = format!("{} ({} episodes{filter})", self.spec, data.episodes.len());
-            self.loaded = Some((data, what));
+            self.loaded = Some(data);
         }
         self.loaded.as_ref().context("the set is loaded")
     }
 
+    /// `default:NAME (N episodes, geodesic <= G m)`: the count loaded, or the one asked for.
     fn describe(&self, s: &SetSpec) -> String {
-        match &self.loaded {
-            Some((_, what)) => what.clone(),
-            None => {
-                let filter = if self.max_geodesic > 0.0 { format!(", geodesic <= {} m", self.max_geodesic) } else { String::new() };
-                format!("{} ({} episodes{filter})", self.spec, s.count)
-            }
-        }
+        let n = self.loaded.as_ref().map_or(s.count, |d| d.episodes.len());
+        let filter = if self.max_geodesic > 0.0 { format!(", geodesic <= {} m", self.max_geodesic) } else { String::new() };
+        format!("{} ({n} episodes{filter})", self.spec)
     }
 }
 
@@ -318,32 +314,10 @@ pub fn run(file: &Path, o: &Options) -> Result<()> {
     if o.plan_only {
         return Ok(());
     }
-    if o.report_only {
-        // The tables from the records present: nothing trained or evaluated.
-        let mut outcomes: Vec<Vec<Vec<(u64, Outcome)>>> = vec![vec![Vec::new(); e.sets.len()]; e.rows.len()];
-        for (ri, recs) in agent_records.iter().enumerate() {
-            for (si, (path, key)) in recs.iter().enumerate() {
-                if let Some(c) = cached(path, key) {
-                    outcomes[ri][si].push((0, c));
-                }
-            }
-        }
-        for (k, p) in planned.iter().enumerate() {
-            for (si, (path, key)) in run_records[k].iter().enumerate() {
-                if let Some(c) = cached(path, key) {
-                    outcomes[p.row][si].push((p.seed, c));
-                }
-            }
-        }
-        std::fs::create_dir_all(&o.out).with_context(|| format!("creating {}", o.out.display()))?;
-        write_report(&e, &sets, &planned, &outcomes, &o.out, workers)?;
-        let md = std::fs::read_to_string(o.out.join(format!("{}.md", e.header.name)))?;
-        println!("\n{md}");
-        return Ok(());
-    }
     for (p, st) in planned.iter().zip(&states) {
         if let Some(RunState::Stopped(u)) = st
             && !o.resume
+            && !o.report_only
         {
             bail!("{}: row `{}` seed {} stopped at update {u} of {}: continue it with --resume", p.dir.display(), e.rows[p.row].name, p.seed, p.updates);
         }
@@ -372,12 +346,14 @@ pub fn run(file: &Path, o: &Options) -> Result<()> {
             let (path, key) = &agent_records[ri][si];
             let outcome = match cached(path, key) {
                 Some(c) => c,
+                None if o.report_only => continue,
                 None => {
                     let oc = if s.kind == SetKind::WorldModel {
                         Outcome::NotApplicable { why: "a rule-based agent has no world model".into() }
                     } else {
-                        let (data, what) = sets[si].load(&base, &assets, s)?;
-                        println!("[{}] evaluating on {what}", row.name);
+                        sets[si].load(&base, &assets, s)?;
+                        println!("[{}] evaluating on {}", row.name, sets[si].describe(s));
+                        let data = sets[si].load(&base, &assets, s)?;
                         Outcome::Navigation { records: evaluate(&assets, data, &|| agent.make(), None, &|| check_stop(&stop))? }
                     };
                     store(path, key, &json!({"agent": agent.name()}), &oc)?;
@@ -398,14 +374,23 @@ pub fn run(file: &Path, o: &Options) -> Result<()> {
     for (n, &k) in order.iter().enumerate() {
         let p = &planned[k];
         let row = &e.rows[p.row];
-        if evaluated(k) {
+        if o.report_only {
+            // The tables from the records present: nothing trained or evaluated.
+            for (si, (path, key)) in run_records[k].iter().enumerate() {
+                if let Some(c) = cached(path, key) {
+                    outcomes[p.row][si].push((p.seed, c));
+                }
+            }
+            continue;
+        }
+        if states[k].is_none() {
             println!("[{}/{}] {} seed {}: evaluated (records in {})", n + 1, planned.len(), row.name, p.seed, run_records[k][0].0.parent().map(|d| d.display().to_string()).unwrap_or_default());
         } else {
-            let state = p.state()?;
+            let state = states[k].unwrap_or(RunState::Done);
             if state == RunState::Done {
                 println!("[{}/{}] {} seed {}: trained ({})", n + 1, planned.len(), row.name, p.seed, p.dir.display());
             } else {
-                let remaining: u64 = order[n..].iter().filter(|&&q| !evaluated(q) && planned[q].state().map(|s| s != RunState::Done).unwrap_or(true)).map(|&q| planned[q].updates * planned[q].steps_per_update).sum();
+                let remaining: u64 = order[n..].iter().filter(|&&q| matches!(states[q], Some(RunState::Stopped(_) | RunState::New))).map(|&q| planned[q].updates * planned[q].steps_per_update).sum();
                 let eta = if trained_steps > 0 { format!("ETA {} for the remaining training", hms(remaining as f64 * trained_s / trained_steps as f64)) } else { "ETA after the first row trains".into() };
                 println!("[{}/{}] {} seed {}: training {} updates ({} robot-steps) in {}; {eta}", n + 1, planned.len(), row.name, p.seed, p.updates, p.updates * p.steps_per_update, p.dir.display());
                 let t = Instant::now();
@@ -426,8 +411,9 @@ pub fn run(file: &Path, o: &Options) -> Result<()> {
                 None => {
                     let ck = p.final_checkpoint();
                     let ck_hash = blake3::hash(&std::fs::read(&ck).with_context(|| format!("reading {}", ck.display()))?).to_hex()[..12].to_string();
-                    let (data, what) = sets[si].load(&base, &assets, s)?;
-                    println!("[{}] seed {}: evaluating on {what}", row.name, p.seed);
+                    sets[si].load(&base, &assets, s)?;
+                    println!("[{}] seed {}: evaluating on {}", row.name, p.seed, sets[si].describe(s));
+                    let data = sets[si].load(&base, &assets, s)?;
                     let oc = evaluate_checkpoint(&ck, s.kind, data, choice, workers, &stop)?;
                     store(path, key, &json!({"run_dir": p.dir.display().to_string(), "checkpoint": ck.display().to_string(), "checkpoint_blake3": ck_hash}), &oc)?;
                     oc
@@ -438,6 +424,7 @@ pub fn run(file: &Path, o: &Options) -> Result<()> {
         }
         write_report(&e, &sets, &planned, &outcomes, &o.out, workers)?;
     }
+    write_report(&e, &sets, &planned, &outcomes, &o.out, workers)?;
     let md = std::fs::read_to_string(o.out.join(format!("{}.md", e.header.name)))?;
     println!("\n{md}");
     Ok(())
