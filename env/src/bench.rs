@@ -97,3 +97,65 @@ pub fn bench_env(cfg: &EnvConfig, threads: usize, envs: usize, humans: usize, st
         })
     })
 }
+
+/// One resolution of [`bench_render_mesh`].
+#[derive(Debug, Clone, Serialize)]
+pub struct RenderBenchRow {
+    pub resolution: usize,
+    /// Median over repeats of frames/s on one thread.
+    pub frames_per_s: f64,
+    /// Median rays/s on one thread.
+    pub rays_per_s: f64,
+}
+
+/// Result of [`bench_render_mesh`].
+#[derive(Debug, Clone, Serialize)]
+pub struct RenderBench {
+    pub triangles: usize,
+    pub bvh_build_ms: f64,
+    pub poses: usize,
+    pub repeats: usize,
+    pub rows: Vec<RenderBenchRow>,
+    /// Fraction of pixels that hit geometry within `max_depth` (at the first resolution).
+    pub hit_fraction: f64,
+}
+
+/// Frames/s of the mesh ray caster on one thread: `poses` camera poses
+/// inside the mesh (over a floor, under a ceiling where the mesh has one)
+/// at eye height `eye_height` above the lowest surface below, hfov 90°,
+/// 10 m range, for each resolution; medians of `repeats` passes over the poses.
+pub fn bench_render_mesh(mesh: &crate::mesh::TriMesh, resolutions: &[usize], poses: usize, repeats: usize, eye_height: f32) -> Result<RenderBench, EnvError> {
+    use crate::raycast::{Bvh, View, render};
+    let t0 = Instant::now();
+    let bvh = Bvh::new(mesh);
+    let bvh_build_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let chosen = crate::raycast::interior_poses(&bvh, poses, eye_height, 7);
+    if chosen.is_empty() {
+        return Err(EnvError::config("scene", "the mesh has no floor with room to stand on (no camera pose found)"));
+    }
+    let mut rows = Vec::new();
+    let mut hit_fraction = 0.0;
+    for (ri, &n) in resolutions.iter().enumerate() {
+        let mut out = vec![0.0f32; n * n];
+        let mut rates = Vec::new();
+        for _ in 0..repeats {
+            let t = Instant::now();
+            let mut hits = 0usize;
+            for &(eye, yaw) in &chosen {
+                let view = View::with_hfov(n, n, std::f32::consts::FRAC_PI_2, eye, yaw, 10.0);
+                render(&bvh, &view, 0.0, &[], &mut out, 1.0);
+                if ri == 0 {
+                    hits += out.iter().filter(|&&d| d < 10.0).count();
+                }
+            }
+            rates.push(chosen.len() as f64 / t.elapsed().as_secs_f64());
+            if ri == 0 {
+                hit_fraction = hits as f64 / (chosen.len() * n * n) as f64;
+            }
+        }
+        rates.sort_by(f64::total_cmp);
+        let fps = rates[rates.len() / 2];
+        rows.push(RenderBenchRow { resolution: n, frames_per_s: fps, rays_per_s: fps * (n * n) as f64 });
+    }
+    Ok(RenderBench { triangles: bvh.len(), bvh_build_ms, poses: chosen.len(), repeats, rows, hit_fraction })
+}

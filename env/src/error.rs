@@ -21,6 +21,9 @@ pub enum EnvError {
     /// A pose or point that is outside the map or not navigable.
     #[error("{what} ({x:.3}, {y:.3}) is {problem}")]
     BadPose { what: String, x: f32, y: f32, problem: String },
+    /// A mesh, map or scene file that cannot be used; says what is wrong with it.
+    #[error("{}: {message}", path.display())]
+    Mesh { path: PathBuf, message: String },
     /// An I/O error on a named file.
     #[error("{}: {source}", path.display())]
     Io { path: PathBuf, #[source] source: std::io::Error },
@@ -29,6 +32,9 @@ pub enum EnvError {
 impl EnvError {
     pub fn config(field: impl Into<String>, message: impl Into<String>) -> EnvError {
         EnvError::Config { field: field.into(), message: message.into() }
+    }
+    pub fn mesh(path: impl Into<PathBuf>, message: impl Into<String>) -> EnvError {
+        EnvError::Mesh { path: path.into(), message: message.into() }
     }
     pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> EnvError {
         EnvError::Io { path: path.into(), source }

@@ -100,6 +100,28 @@ pub enum BenchCmd {
         #[arg(long)]
         macs: bool,
     },
+    /// Frames/s of the mesh ray caster on one thread, for a mesh file (glTF/GLB, PLY, OBJ).
+    Render {
+        /// The mesh.
+        #[arg(long)]
+        scene: std::path::PathBuf,
+        /// The file's up axis, y or z (default: detected).
+        #[arg(long)]
+        up: Option<String>,
+        /// The file's unit, m, cm or mm (default: detected).
+        #[arg(long)]
+        unit: Option<String>,
+        /// Square resolutions to time.
+        #[arg(long, value_delimiter = ',', default_value = "128,256")]
+        resolutions: Vec<usize>,
+        /// Camera poses per pass.
+        #[arg(long, default_value_t = 200)]
+        poses: usize,
+        #[arg(long, default_value_t = 5)]
+        repeats: usize,
+        #[arg(long)]
+        json: bool,
+    },
     /// RVO2's Circle example through our ORCA.
     OrcaCircle {
         #[arg(long, default_value_t = 250)]
@@ -161,6 +183,24 @@ pub fn bench(cfg: &AppConfig, c: BenchCmd) -> Result<()> {
                 println!("{}", json!({"robot_steps_per_s": r.robot_steps_per_s, "threads": r.threads, "humans": r.humans, "resolution": r.resolution, "envs": r.envs, "cold_reset_ms": r.cold_reset_ms}));
             } else {
                 println!("{:.0} robot-steps/s ({} thread(s), {} envs, {} humans, {}² depth; median of {}); a reset into a new episode costs {:.1} ms", r.robot_steps_per_s, r.threads, r.envs, r.humans, r.resolution, r.repeats, r.cold_reset_ms);
+            }
+            Ok(())
+        }
+        BenchCmd::Render { scene, up, unit, resolutions, poses, repeats, json } => {
+            if resolutions.is_empty() || resolutions.iter().any(|&n| n == 0 || n > 4096) || poses == 0 || repeats == 0 {
+                bail!("--resolutions must be in 1..=4096, --poses and --repeats >= 1");
+            }
+            let opts = navthinker_env::mesh::MeshOptions { up: up.map(|s| s.parse()).transpose()?, unit: unit.map(|s| s.parse()).transpose()? };
+            let m = navthinker_env::mesh::load(&scene, &opts)?;
+            let r = navthinker_env::bench::bench_render_mesh(&m.mesh, &resolutions, poses, repeats, cfg.env.depth.height)?;
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                println!("{}", m.describe());
+                println!("BVH built in {:.0} ms; {} poses, {:.0} % of pixels hit within 10 m; one thread, medians of {}:", r.bvh_build_ms, r.poses, 100.0 * r.hit_fraction, r.repeats);
+                for row in &r.rows {
+                    println!("  {:>4}²: {:>8.0} frames/s  {:>6.2} M rays/s", row.resolution, row.frames_per_s, row.rays_per_s / 1e6);
+                }
             }
             Ok(())
         }

@@ -1,0 +1,419 @@
+//! Triangle meshes of real scenes: glTF 2.0 / GLB, PLY and OBJ in, one
+//! world-frame triangle soup out (z up, metres; DESIGN §3 "Frames").
+//!
+//! Readers: the `gltf` crate (the reference Rust glTF reader; its JSON
+//! validation names unsupported required extensions), `ply-rs-bw` (the
+//! maintained fork of `ply-rs`: ASCII and binary PLY, any property layout),
+//! `tobj` (tinyobjloader's port: negative indices, polygons, comments). Each
+//! gives positions and index lists; everything after that (axis and unit
+//! conversion, degenerate triangles, checks) is ours and the same for all
+//! three.
+//!
+//! Up axis and unit come from [`MeshOptions`] or are detected, and
+//! [`LoadedMesh`] says which was used and why:
+//!
+//! * **up**: a Habitat stage config beside the file (`<stem>.stage_config.json`,
+//!   its `up` vector) or else the format's convention: glTF is y up by
+//!   specification, OBJ by custom, PLY scans z up. (Extent and surface
+//!   statistics cannot tell a room from the same room on its side: Habitat's
+//!   van-gogh room is deeper than it is tall.)
+//! * **unit**: metres unless the largest extent exceeds 300 units, then
+//!   millimetres (CAD and Sketchfab exports); centimetres only when given.
+//!
+//! A y-up file maps to the world as Habitat maps its y-up frame (DESIGN §3):
+//! file (x, y, z) → world (x, −z, y). A z-up file is already in the world frame.
+
+mod read;
+
+use std::fmt;
+use std::path::{Path, PathBuf};
+use std::str::FromStr;
+
+use glam::Vec3;
+
+use crate::EnvError;
+
+/// The file's up axis.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum UpAxis {
+    /// y up (glTF's convention, Habitat's world): file (x, y, z) → world (x, −z, y).
+    Y,
+    /// z up (the world frame; most PLY scans): unchanged.
+    Z,
+}
+
+impl FromStr for UpAxis {
+    type Err = EnvError;
+    fn from_str(s: &str) -> Result<Self, EnvError> {
+        match s {
+            "y" | "Y" | "+y" => Ok(UpAxis::Y),
+            "z" | "Z" | "+z" => Ok(UpAxis::Z),
+            _ => Err(EnvError::config("up", format!("`{s}` is not an up axis (expected `y` or `z`)"))),
+        }
+    }
+}
+
+impl fmt::Display for UpAxis {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            UpAxis::Y => "y",
+            UpAxis::Z => "z",
+        })
+    }
+}
+
+/// The file's length unit.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Unit {
+    M,
+    Cm,
+    Mm,
+}
+
+impl Unit {
+    /// Metres per file unit.
+    pub fn scale(self) -> f32 {
+        match self {
+            Unit::M => 1.0,
+            Unit::Cm => 0.01,
+            Unit::Mm => 0.001,
+        }
+    }
+}
+
+impl FromStr for Unit {
+    type Err = EnvError;
+    fn from_str(s: &str) -> Result<Self, EnvError> {
+        match s {
+            "m" => Ok(Unit::M),
+            "cm" => Ok(Unit::Cm),
+            "mm" => Ok(Unit::Mm),
+            _ => Err(EnvError::config("unit", format!("`{s}` is not a unit (expected `m`, `cm` or `mm`)"))),
+        }
+    }
+}
+
+impl fmt::Display for Unit {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            Unit::M => "m",
+            Unit::Cm => "cm",
+            Unit::Mm => "mm",
+        })
+    }
+}
+
+/// How to read a mesh file; `None` fields are detected.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct MeshOptions {
+    pub up: Option<UpAxis>,
+    pub unit: Option<Unit>,
+}
+
+/// The file formats read.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MeshFormat {
+    Gltf,
+    Ply,
+    Obj,
+}
+
+impl MeshFormat {
+    /// From the file name's extension (`.glb`, `.gltf`, `.ply`, `.obj`, any case).
+    pub fn of(path: &Path) -> Result<MeshFormat, EnvError> {
+        let ext = path.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase);
+        match ext.as_deref() {
+            Some("glb" | "gltf") => Ok(MeshFormat::Gltf),
+            Some("ply") => Ok(MeshFormat::Ply),
+            Some("obj") => Ok(MeshFormat::Obj),
+            _ => Err(EnvError::mesh(path, "unknown mesh format: expected a .glb, .gltf, .ply or .obj file")),
+        }
+    }
+
+    fn conventional_up(self) -> UpAxis {
+        match self {
+            MeshFormat::Gltf | MeshFormat::Obj => UpAxis::Y,
+            MeshFormat::Ply => UpAxis::Z,
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            MeshFormat::Gltf => "glTF",
+            MeshFormat::Ply => "PLY",
+            MeshFormat::Obj => "OBJ",
+        }
+    }
+}
+
+/// An indexed triangle mesh in the world frame (z up, metres).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct TriMesh {
+    pub vertices: Vec<Vec3>,
+    pub triangles: Vec<[u32; 3]>,
+}
+
+impl TriMesh {
+    /// Axis-aligned bounds `(min, max)`; `None` when there are no vertices.
+    pub fn bounds(&self) -> Option<(Vec3, Vec3)> {
+        let mut it = self.triangles.iter().flatten().map(|&i| self.vertices[i as usize]);
+        let first = it.next()?;
+        Some(it.fold((first, first), |(lo, hi), v| (lo.min(v), hi.max(v))))
+    }
+
+    /// The corners of triangle `t`.
+    pub fn triangle(&self, t: usize) -> [Vec3; 3] {
+        let [a, b, c] = self.triangles[t];
+        [self.vertices[a as usize], self.vertices[b as usize], self.vertices[c as usize]]
+    }
+
+    /// Total surface area, m².
+    pub fn area(&self) -> f32 {
+        (0..self.triangles.len())
+            .map(|t| {
+                let [a, b, c] = self.triangle(t);
+                (b - a).cross(c - a).length() * 0.5
+            })
+            .sum()
+    }
+}
+
+/// Why an up axis or unit was chosen.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Choice<T> {
+    Given(T),
+    Detected(T, String),
+}
+
+impl<T: Copy> Choice<T> {
+    pub fn value(&self) -> T {
+        match self {
+            Choice::Given(v) | Choice::Detected(v, _) => *v,
+        }
+    }
+}
+
+impl<T: fmt::Display> fmt::Display for Choice<T> {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Choice::Given(v) => write!(f, "{v} (given)"),
+            Choice::Detected(v, why) => write!(f, "{v} (detected: {why})"),
+        }
+    }
+}
+
+/// A mesh read from a file and converted to the world frame.
+#[derive(Debug, Clone)]
+pub struct LoadedMesh {
+    pub path: PathBuf,
+    pub format: MeshFormat,
+    pub mesh: TriMesh,
+    pub up: Choice<UpAxis>,
+    pub unit: Choice<Unit>,
+    /// Triangles in the file (after triangulating polygons).
+    pub file_triangles: usize,
+    /// Zero-area triangles dropped.
+    pub degenerate: usize,
+}
+
+impl LoadedMesh {
+    /// One line: format, triangles, up axis, unit and world extent.
+    pub fn describe(&self) -> String {
+        let (lo, hi) = self.mesh.bounds().unwrap_or_default();
+        let e = hi - lo;
+        format!(
+            "{} mesh {}: {} triangles ({} degenerate dropped), up {}, unit {}, extent {:.2} × {:.2} × {:.2} m",
+            self.format.name(),
+            self.path.display(),
+            self.mesh.triangles.len(),
+            self.degenerate,
+            self.up,
+            self.unit,
+            e.x,
+            e.y,
+            e.z
+        )
+    }
+}
+
+/// Largest horizontal extent accepted, metres: beyond it the unit is wrong.
+pub const MAX_EXTENT_M: f32 = 1000.0;
+
+/// Reads the mesh at `path` and converts it to the world frame.
+///
+/// Errors name the file: unknown format, unreadable or malformed file, an
+/// unsupported glTF extension (e.g. `EXT_meshopt_compression`), indices out
+/// of range, no triangles, non-finite coordinates, an extent that says the
+/// unit is wrong.
+pub fn load(path: &Path, opts: &MeshOptions) -> Result<LoadedMesh, EnvError> {
+    let format = MeshFormat::of(path)?;
+    let raw = match format {
+        MeshFormat::Gltf => read::gltf(path)?,
+        MeshFormat::Ply => read::ply(path)?,
+        MeshFormat::Obj => read::obj(path)?,
+    };
+    from_raw(path, format, raw, opts)
+}
+
+/// Positions and triangles as the file has them.
+pub(crate) struct RawMesh {
+    pub positions: Vec<[f32; 3]>,
+    pub triangles: Vec<[u32; 3]>,
+}
+
+fn from_raw(path: &Path, format: MeshFormat, raw: RawMesh, opts: &MeshOptions) -> Result<LoadedMesh, EnvError> {
+    let n = raw.positions.len();
+    if let Some((t, tri)) = raw.triangles.iter().enumerate().find(|(_, t)| t.iter().any(|&i| i as usize >= n)) {
+        return Err(EnvError::mesh(path, format!("triangle {t} has vertex index {} but the file has {n} vertices", tri.iter().max().copied().unwrap_or(0))));
+    }
+    if raw.triangles.is_empty() {
+        return Err(EnvError::mesh(path, "the mesh has no triangles"));
+    }
+    if let Some(i) = raw.positions.iter().position(|p| p.iter().any(|c| !c.is_finite())) {
+        return Err(EnvError::mesh(path, format!("vertex {i} has a non-finite coordinate {:?}", raw.positions[i])));
+    }
+    // Extent over the vertices that triangles use.
+    let mut lo = [f32::INFINITY; 3];
+    let mut hi = [f32::NEG_INFINITY; 3];
+    for &i in raw.triangles.iter().flatten() {
+        let p = raw.positions[i as usize];
+        for k in 0..3 {
+            lo[k] = lo[k].min(p[k]);
+            hi[k] = hi[k].max(p[k]);
+        }
+    }
+    let ext = [hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]];
+    let up = match opts.up {
+        Some(u) => Choice::Given(u),
+        None => detect_up(path, format)?,
+    };
+    let largest = ext.iter().copied().fold(0.0f32, f32::max);
+    let unit = match opts.unit {
+        Some(u) => Choice::Given(u),
+        None if largest > 300.0 => Choice::Detected(Unit::Mm, format!("largest extent {largest:.0} units > 300")),
+        None => Choice::Detected(Unit::M, format!("largest extent {largest:.2} units ≤ 300")),
+    };
+    let s = unit.value().scale();
+    let horizontal = match up.value() {
+        UpAxis::Y => ext[0].max(ext[2]),
+        UpAxis::Z => ext[0].max(ext[1]),
+    } * s;
+    if horizontal > MAX_EXTENT_M {
+        return Err(EnvError::mesh(
+            path,
+            format!("the scene is {:.1} km across with unit {}: the unit is wrong (try --unit mm or cm)", horizontal / 1000.0, unit.value()),
+        ));
+    }
+    if largest * s < 0.05 {
+        return Err(EnvError::mesh(path, format!("the scene is {:.1} mm across with unit {}: the unit is wrong (try --unit m)", largest * s * 1000.0, unit.value())));
+    }
+    let vertices: Vec<Vec3> = raw
+        .positions
+        .iter()
+        .map(|p| {
+            let v = match up.value() {
+                UpAxis::Z => Vec3::new(p[0], p[1], p[2]),
+                UpAxis::Y => Vec3::new(p[0], -p[2], p[1]),
+            };
+            v * s
+        })
+        .collect();
+    let file_triangles = raw.triangles.len();
+    let triangles: Vec<[u32; 3]> = raw
+        .triangles
+        .into_iter()
+        .filter(|&[a, b, c]| {
+            let (a, b, c) = (vertices[a as usize], vertices[b as usize], vertices[c as usize]);
+            (b - a).cross(c - a).length_squared() > 0.0
+        })
+        .collect();
+    let degenerate = file_triangles - triangles.len();
+    if triangles.is_empty() {
+        return Err(EnvError::mesh(path, format!("all {file_triangles} triangles have zero area")));
+    }
+    Ok(LoadedMesh { path: path.to_path_buf(), format, mesh: TriMesh { vertices, triangles }, up, unit, file_triangles, degenerate })
+}
+
+/// The up axis of a file when none is given: a Habitat stage config beside
+/// it (`<stem>.stage_config.json` with `"up": [0, 0, 1]` or `[0, 1, 0]`),
+/// else the format's convention.
+fn detect_up(path: &Path, format: MeshFormat) -> Result<Choice<UpAxis>, EnvError> {
+    let stem = path.file_stem().and_then(|s| s.to_str()).unwrap_or_default();
+    let stage = path.with_file_name(format!("{stem}.stage_config.json"));
+    if let Ok(text) = std::fs::read_to_string(&stage) {
+        let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| EnvError::mesh(&stage, format!("not JSON: {e}")))?;
+        if let Some(up) = v.get("up") {
+            let up: Vec<f64> = serde_json::from_value(up.clone()).map_err(|_| EnvError::mesh(&stage, "`up` is not a list of 3 numbers"))?;
+            let axis = match up.as_slice() {
+                [x, y, z] if *x == 0.0 && *y == 0.0 && *z > 0.0 => UpAxis::Z,
+                [x, y, z] if *x == 0.0 && *y > 0.0 && *z == 0.0 => UpAxis::Y,
+                _ => return Err(EnvError::mesh(&stage, format!("`up` is {up:?}; only +y [0, 1, 0] and +z [0, 0, 1] are supported"))),
+            };
+            let name = stage.file_name().and_then(|n| n.to_str()).unwrap_or_default();
+            return Ok(Choice::Detected(axis, format!("{name} says up {up:?}")));
+        }
+    }
+    let why = match format {
+        MeshFormat::Gltf => "glTF 2.0 is y up by specification",
+        MeshFormat::Obj => "the OBJ convention",
+        MeshFormat::Ply => "the convention of PLY scans (Matterport, Replica, Habitat's test meshes)",
+    };
+    Ok(Choice::Detected(format.conventional_up(), why.to_string()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn raw(points: &[[f32; 3]], tris: &[[u32; 3]]) -> RawMesh {
+        RawMesh { positions: points.to_vec(), triangles: tris.to_vec() }
+    }
+
+    fn room(w: f32, d: f32, h: f32, y_up: bool) -> RawMesh {
+        // Two floor triangles and one tall "wall" triangle.
+        let p = |x: f32, y: f32, z: f32| if y_up { [x, z, -y] } else { [x, y, z] };
+        raw(&[p(0.0, 0.0, 0.0), p(w, 0.0, 0.0), p(w, d, 0.0), p(0.0, d, 0.0), p(0.0, 0.0, h)], &[[0, 1, 2], [0, 2, 3], [0, 1, 4]])
+    }
+
+    #[test]
+    fn up_axis_and_unit_are_detected_and_said() {
+        let m = from_raw(Path::new("a.glb"), MeshFormat::Gltf, room(12.0, 11.0, 2.7, true), &MeshOptions::default()).unwrap();
+        assert_eq!(m.up.value(), UpAxis::Y);
+        assert_eq!(m.unit.value(), Unit::M);
+        let (lo, hi) = m.mesh.bounds().unwrap();
+        assert!((hi - lo - Vec3::new(12.0, 11.0, 2.7)).abs().max_element() < 1e-5, "{lo} {hi}");
+        assert!(m.describe().contains("detected"));
+        // The same room written z up, in millimetres, as a PLY.
+        let mm = room(12000.0, 11000.0, 2700.0, false);
+        let m = from_raw(Path::new("a.ply"), MeshFormat::Ply, mm, &MeshOptions::default()).unwrap();
+        assert_eq!((m.up.value(), m.unit.value()), (UpAxis::Z, Unit::Mm));
+        let (lo, hi) = m.mesh.bounds().unwrap();
+        assert!((hi - lo - Vec3::new(12.0, 11.0, 2.7)).abs().max_element() < 1e-4);
+    }
+
+    #[test]
+    fn y_up_maps_as_habitat_does() {
+        // File (x, y, z) → world (x, −z, y).
+        let r = raw(&[[1.0, 2.0, 3.0], [1.0, 2.5, 3.0], [1.5, 2.0, 3.0]], &[[0, 1, 2]]);
+        let m = from_raw(Path::new("a.obj"), MeshFormat::Obj, r, &MeshOptions { up: Some(UpAxis::Y), unit: Some(Unit::M) }).unwrap();
+        assert_eq!(m.mesh.vertices[0], Vec3::new(1.0, -3.0, 2.0));
+    }
+
+    #[test]
+    fn bad_meshes_are_refused_with_reasons() {
+        let opts = MeshOptions::default();
+        let e = from_raw(Path::new("x.ply"), MeshFormat::Ply, raw(&[[0.0; 3]], &[[0, 1, 2]]), &opts).unwrap_err().to_string();
+        assert!(e.contains("x.ply") && e.contains("vertex index"), "{e}");
+        let e = from_raw(Path::new("x.ply"), MeshFormat::Ply, raw(&[[0.0; 3]], &[]), &opts).unwrap_err().to_string();
+        assert!(e.contains("no triangles"), "{e}");
+        let e = from_raw(Path::new("x.ply"), MeshFormat::Ply, raw(&[[0.0; 3], [1.0, 0.0, 0.0], [2.0, 0.0, 0.0]], &[[0, 1, 2]]), &opts).unwrap_err().to_string();
+        assert!(e.contains("zero area"), "{e}");
+        let e = from_raw(Path::new("x.ply"), MeshFormat::Ply, raw(&[[0.0; 3], [f32::NAN, 0.0, 0.0], [2.0, 1.0, 0.0]], &[[0, 1, 2]]), &opts).unwrap_err().to_string();
+        assert!(e.contains("non-finite"), "{e}");
+        // A 100 km room: metres given for a millimetre file.
+        let big = room(100_000.0, 90_000.0, 2_700.0, false);
+        let e = from_raw(Path::new("x.ply"), MeshFormat::Ply, big, &MeshOptions { up: None, unit: Some(Unit::M) }).unwrap_err().to_string();
+        assert!(e.contains("100.0 km") && e.contains("unit is wrong"), "{e}");
+        assert!(MeshFormat::of(Path::new("scene.fbx")).unwrap_err().to_string().contains("unknown mesh format"));
+    }
+}

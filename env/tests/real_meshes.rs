@@ -1,0 +1,149 @@
+//! Real meshes (the shared test assets beside the repository, `../shared/data/`):
+//! every format loads with the right frame and unit, the BVH ray caster is
+//! exact against brute force on them, and van-gogh-room's depth matches
+//! habitat-sim's frame. Skipped, with a message, where the assets are absent.
+
+use std::path::{Path, PathBuf};
+
+use glam::Vec3;
+use navthinker_env::mesh::{self, MeshOptions, UpAxis, Unit};
+use navthinker_env::raycast::{self, Bvh, View};
+
+fn shared(rel: &str) -> Option<PathBuf> {
+    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data").join(rel);
+    if p.exists() {
+        Some(p)
+    } else {
+        eprintln!("skipped: {} is not present (the shared test assets are not beside the repository)", p.display());
+        None
+    }
+}
+
+#[test]
+fn every_format_loads_in_the_world_frame() {
+    // (file, up, unit, world extent x, y, z in metres, triangles)
+    let cases: [(&str, UpAxis, Unit, [f32; 3], usize); 5] = [
+        ("scenes/dream-apartment.decoded.glb", UpAxis::Y, Unit::M, [12.36, 11.30, 2.78], 177_930),
+        ("scenes/hotel-room.decoded.glb", UpAxis::Y, Unit::Mm, [6.48, 9.99, 2.20], 99_029),
+        ("scenes/van-gogh-room.mesh.ply", UpAxis::Z, Unit::M, [6.77, 3.54, 3.86], 11_272),
+        ("scenes/simple_room.glb", UpAxis::Z, Unit::M, [10.53, 10.85, 2.21], 84),
+        ("scenes/cornell_box.obj", UpAxis::Y, Unit::Mm, [0.556, 0.559, 0.549], 36),
+    ];
+    for (file, up, unit, ext, tris) in cases {
+        let Some(p) = shared(file) else { return };
+        let m = mesh::load(&p, &MeshOptions::default()).unwrap_or_else(|e| panic!("{e}"));
+        println!("{}", m.describe());
+        assert_eq!((m.up.value(), m.unit.value()), (up, unit), "{file}");
+        let (lo, hi) = m.mesh.bounds().unwrap();
+        let e = hi - lo;
+        for k in 0..3 {
+            assert!((e[k] - ext[k]).abs() < 0.01 * ext[k].max(1.0), "{file}: extent {e} expected {ext:?}");
+        }
+        assert!(m.mesh.triangles.len().abs_diff(tris) <= 2, "{file}: {} triangles", m.mesh.triangles.len());
+    }
+    // Options override detection: the hotel read as metres is a 10 km room.
+    let Some(p) = shared("scenes/hotel-room.decoded.glb") else { return };
+    let e = mesh::load(&p, &MeshOptions { up: None, unit: Some(Unit::M) }).unwrap_err().to_string();
+    assert!(e.contains("hotel-room.decoded.glb") && e.contains("unit is wrong"), "{e}");
+}
+
+#[test]
+fn meshopt_compressed_gltf_is_refused_by_name() {
+    let Some(p) = shared("scenes/dream-apartment.glb") else { return };
+    let e = mesh::load(&p, &MeshOptions::default()).unwrap_err().to_string();
+    assert!(e.contains("dream-apartment.glb") && e.contains("EXT_meshopt_compression") && e.contains("not supported"), "{e}");
+}
+
+/// The BVH's depth equals a brute-force cast over every triangle to 1 mm, at
+/// poses inside each mesh (all pixels of a coarse frame and random ones of a fine frame).
+#[test]
+fn depth_of_real_meshes_is_exact_against_brute_force() {
+    for file in ["scenes/van-gogh-room.mesh.ply", "scenes/dream-apartment.decoded.glb", "scenes/hotel-room.decoded.glb"] {
+        let Some(p) = shared(file) else { return };
+        let m = mesh::load(&p, &MeshOptions::default()).unwrap();
+        let bvh = Bvh::new(&m.mesh);
+        let poses = raycast::interior_poses(&bvh, 12, 1.25, 3);
+        assert!(poses.len() >= 6, "{file}: only {} poses", poses.len());
+        let (mut checked, mut worst, mut hits) = (0usize, 0.0f32, 0usize);
+        for (i, &(eye, yaw)) in poses.iter().enumerate() {
+            let n = 128;
+            let view = View::with_hfov(n, n, std::f32::consts::FRAC_PI_2, eye, yaw, 10.0);
+            let mut out = vec![0.0; n * n];
+            raycast::render(&bvh, &view, 0.0, &[], &mut out, 1.0);
+            // 64 pixels per pose, spread over the frame (a different stride per pose).
+            for k in 0..64 {
+                let px = (k * 257 + i * 31) % (n * n);
+                let (v, u) = (px / n, px % n);
+                let t = Bvh::cast_brute_force(&m.mesh, eye, view.ray(v, u), 10.0).map_or(10.0, |h| h.0);
+                let err = (out[px] - t).abs();
+                assert!(err < 1e-3, "{file} pose {i} pixel ({v}, {u}): {} vs brute force {t}", out[px]);
+                worst = worst.max(err);
+                hits += usize::from(t < 10.0);
+                checked += 1;
+            }
+        }
+        println!("{file}: {checked} pixels at {} poses, {hits} hits, worst |Δ| {worst:.2e} m", poses.len());
+        assert!(hits * 2 > checked, "{file}: most pixels should see geometry");
+    }
+}
+
+fn read_npy(p: &Path) -> (Vec<u64>, Vec<f32>) {
+    let bytes = std::fs::read(p).unwrap();
+    let npy = npyz::NpyFile::new(&bytes[..]).unwrap();
+    let shape = npy.shape().to_vec();
+    (shape, npy.into_vec::<f32>().unwrap())
+}
+
+/// habitat-sim's depth frame of van-gogh-room against ours on Habitat's
+/// test mesh of that room, at the recorded agent state (hfov 90°, sensor
+/// 1.5 m above the agent, 480 × 640).
+#[test]
+fn van_gogh_depth_matches_habitat_sim() {
+    let (Some(mesh_p), Some(depth_p), Some(state_p)) =
+        (shared("scenes/van-gogh-room.mesh.ply"), shared("habitat/van-gogh-room-depth_sensor.npy"), shared("habitat/van-gogh-room-state.json"))
+    else {
+        return;
+    };
+    let m = mesh::load(&mesh_p, &MeshOptions::default()).unwrap();
+    let bvh = Bvh::new(&m.mesh);
+    let (shape, theirs) = read_npy(&depth_p);
+    assert_eq!(shape, vec![480, 640]);
+    let state: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(state_p).unwrap()).unwrap();
+    let pos: Vec<f32> = serde_json::from_value(state["pos"].clone()).unwrap();
+    let rot: Vec<f32> = serde_json::from_value(state["rot"].clone()).unwrap();
+    // Habitat (x, y, z) → world (x, −z, y); a rotation θ about Habitat's +y is world yaw θ + π/2.
+    let agent = Vec3::new(pos[0], -pos[2], pos[1]);
+    let theta = 2.0 * rot[1].atan2(rot[3]);
+    let yaw = theta + std::f32::consts::FRAC_PI_2;
+    // The frame was taken after one move_forward (0.25 m along the heading) from the recorded state.
+    let agent = agent + Vec3::new(yaw.cos(), yaw.sin(), 0.0) * 0.25;
+    let view = View::with_hfov(640, 480, std::f32::consts::FRAC_PI_2, agent + Vec3::Z * 1.5, yaw, 10.0);
+    let mut ours = vec![0.0; 640 * 480];
+    raycast::render(&bvh, &view, 0.0, &[], &mut ours, 1.0);
+    let mut errs: Vec<f32> = Vec::new();
+    let mut void = 0;
+    for (a, b) in ours.iter().zip(&theirs) {
+        if *b <= 0.0 || *a >= 10.0 {
+            void += 1;
+            continue;
+        }
+        errs.push((a - b).abs());
+    }
+    errs.sort_by(f32::total_cmp);
+    let n = errs.len() as f32;
+    let within = |tol: f32| errs.iter().filter(|&&e| e <= tol).count() as f32 / n;
+    let (w1, w5, median) = (within(0.01), within(0.05), errs[errs.len() / 2]);
+    println!(
+        "van-gogh-room vs habitat-sim: {} pixels compared ({void} without depth in either), {:.2} % within 1 cm, {:.2} % within 5 cm, median |Δ| {:.2e} m, 99th percentile {:.2e} m, max {:.2e} m",
+        errs.len(),
+        100.0 * w1,
+        100.0 * w5,
+        median,
+        errs[(errs.len() * 99) / 100],
+        errs[errs.len() - 1]
+    );
+    // The PLY is the geometry habitat-sim rendered: agreement is exact up to
+    // float error and the odd pixel where an edge falls on a pixel centre.
+    assert!(median < 1e-3, "median error {median} m");
+    assert!(w1 > 0.999 && w5 > 0.999, "{w1} within 1 cm, {w5} within 5 cm");
+}
