@@ -3,7 +3,7 @@
 
 use glam::Vec2;
 
-use crate::scene::Scene;
+use crate::scene::{Prism, Scene};
 
 /// Geometry of a regular grid: cell `(ix, iy)` covers
 /// `origin + [ix, ix+1) × [iy, iy+1) · resolution`; its centre is the sample.
@@ -102,20 +102,21 @@ pub struct FreeMask {
 impl FreeMask {
     /// Rasterises `scene` at `resolution` metres for a disc of `radius`.
     pub fn new(scene: &Scene, resolution: f32, radius: f32) -> FreeMask {
-        let grid = Grid::covering(scene.min, scene.max, resolution);
+        FreeMask::of_prisms(Grid::covering(scene.min, scene.max, resolution), (scene.min, scene.max), &scene.prisms, radius)
+    }
+
+    /// The free space on `grid` among `prisms` inside the bounds `[min, max]`.
+    pub fn of_prisms(grid: Grid, (min, max): (Vec2, Vec2), prisms: &[Prism], radius: f32) -> FreeMask {
+        let resolution = grid.resolution;
         let mut free = vec![true; grid.len()];
         // Cells closer than `radius` to the bounds are blocked too.
         for (i, f) in free.iter_mut().enumerate() {
             let c = grid.center_of(i);
-            if c.x - scene.min.x < radius
-                || scene.max.x - c.x < radius
-                || c.y - scene.min.y < radius
-                || scene.max.y - c.y < radius
-            {
+            if c.x - min.x < radius || max.x - c.x < radius || c.y - min.y < radius || max.y - c.y < radius {
                 *f = false;
             }
         }
-        for prism in &scene.prisms {
+        for prism in prisms {
             let (lo, hi) = prism.bbox();
             let lo = ((lo - radius - grid.origin) / resolution).floor().max(Vec2::ZERO);
             let hi = ((hi + radius - grid.origin) / resolution).ceil();

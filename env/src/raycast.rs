@@ -216,6 +216,33 @@ impl Bvh {
         }
     }
 
+    /// Every crossing of the ray `o + t·d`, `0 < t < t_max`, appended to
+    /// `out` as `(t, source triangle index)` in no particular order.
+    pub fn cast_all(&self, o: Vec3, d: Vec3, t_max: f32, out: &mut Vec<(f32, u32)>) {
+        let inv = d.recip();
+        let mut stack = [0u32; 64];
+        let mut sp = 1usize;
+        while sp > 0 {
+            sp -= 1;
+            let node = &self.nodes[stack[sp] as usize];
+            if slab(node, o, inv, t_max) == f32::INFINITY {
+                continue;
+            }
+            if node.count > 0 {
+                for k in node.first..node.first + node.count {
+                    let t = intersect(&self.tris[k as usize], o, d);
+                    if t < t_max {
+                        out.push((t, self.order[k as usize]));
+                    }
+                }
+            } else if sp + 2 <= stack.len() {
+                stack[sp] = node.first;
+                stack[sp + 1] = node.first + 1;
+                sp += 2;
+            }
+        }
+    }
+
     /// Nearest hits of four rays sharing an origin: `t[i]` stays at its
     /// initial value where ray `i` hits nothing nearer.
     fn cast4(&self, o: Vec3, d: &[Vec3; 4], t: &mut [f32; 4]) {

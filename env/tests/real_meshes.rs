@@ -147,3 +147,86 @@ fn van_gogh_depth_matches_habitat_sim() {
     assert!(median < 1e-3, "median error {median} m");
     assert!(w1 > 0.999 && w5 > 0.999, "{w1} within 1 cm, {w5} within 5 cm");
 }
+
+/// Habitat (x, y, z) → world (x, −z, y).
+fn habitat_point(p: &serde_json::Value) -> Vec3 {
+    let v: Vec<f32> = serde_json::from_value(p.clone()).unwrap();
+    Vec3::new(v[0], -v[2], v[1])
+}
+
+/// habitat-sim's geodesic distances on van-gogh-room (default agent: radius
+/// 0.1, height 1.5) against ours on the floor found in Habitat's test mesh:
+/// within 5 %, the unreachable pair unreachable. Pairs with an end on the
+/// bed top (an island of Habitat's navmesh, not on our floor level) are
+/// counted and named, not compared.
+#[test]
+fn van_gogh_geodesics_match_habitat_sim() {
+    use navthinker_env::geodesic::DistanceField;
+    use navthinker_env::grid::NavMask;
+    use navthinker_env::mesh::floor::{FloorMap, NavOptions};
+    let (Some(mesh_p), Some(gold_p)) = (shared("scenes/van-gogh-room.mesh.ply"), shared("habitat/habitat-lab_van-gogh-room_geodesic_golden.json")) else {
+        return;
+    };
+    let m = mesh::load(&mesh_p, &MeshOptions::default()).unwrap();
+    let bvh = Bvh::new(&m.mesh);
+    let floor = FloorMap::new(&mesh_p, &m.mesh, &bvh, &NavOptions::default()).unwrap();
+    println!("floor at {:.3} m, {} free cells; levels: {:?}", floor.floor, floor.free_cells(), floor.levels.iter().take(4).collect::<Vec<_>>());
+    let free = floor.free_mask(0.1);
+    let comps = free.components();
+    let nav = NavMask::from_cells(free.grid, &comps[0]);
+    // Python's json writes the unreachable distance as `Infinity`, which JSON does not have.
+    let gold: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(gold_p).unwrap().replace("Infinity", "null")).unwrap();
+    // Habitat's navmesh lies up to a voxel (0.2 m) above the surface it was built on.
+    let on_floor = |p: Vec3| p.z - floor.floor > -0.2 && p.z - floor.floor < 0.3;
+    let (mut compared, mut skipped, mut worst, mut failed) = (0, Vec::new(), 0.0f32, Vec::new());
+    let mut cases: Vec<(String, Vec3, Vec<Vec3>, f32)> = Vec::new();
+    for (k, c) in gold["single_end"].as_array().unwrap().iter().enumerate() {
+        cases.push((format!("single_end[{k}]"), habitat_point(&c["start"]), vec![habitat_point(&c["end"])], c["expected"].as_f64().map_or(f32::INFINITY, |v| v as f32)));
+    }
+    for (k, c) in gold["multi_end"].as_array().unwrap().iter().enumerate() {
+        let ends = c["ends"].as_array().unwrap().iter().map(habitat_point).collect();
+        cases.push((format!("multi_end[{k}]"), habitat_point(&c["start"]), ends, c["expected"].as_f64().map_or(f32::INFINITY, |v| v as f32)));
+    }
+    for (name, start, ends, expected) in cases {
+        // The level the start stands on: the floor, or (with Habitat's navmesh 0.1–0.2 m above the
+        // surface) the bed top's island, found at the start's height.
+        let island;
+        let (level, nav) = if on_floor(start) {
+            (&floor, &nav)
+        } else {
+            let Ok(f) = FloorMap::new(&mesh_p, &m.mesh, &bvh, &NavOptions { floor_height: Some(start.z - 0.1), ..NavOptions::default() }) else {
+                skipped.push(format!("{name} (no level at the start's height {:.2})", start.z));
+                continue;
+            };
+            let fm = f.free_mask(0.1);
+            let Some(n) = fm.component(glam::Vec2::new(start.x, start.y)) else {
+                skipped.push(format!("{name} (the start at z {:.2} is not free on the level at {:.2})", start.z, f.floor));
+                continue;
+            };
+            island = (f, n);
+            (&island.0, &island.1)
+        };
+        let on_level = |p: Vec3| p.z - level.floor > -0.2 && p.z - level.floor < 0.3;
+        // Ends on another level are unreachable from this one.
+        let ours = ends
+            .iter()
+            .filter(|&&e| on_level(e))
+            .map(|e| DistanceField::new(nav, glam::Vec2::new(e.x, e.y)).distance(glam::Vec2::new(start.x, start.y)))
+            .fold(f32::INFINITY, f32::min);
+        compared += 1;
+        if expected.is_infinite() {
+            assert!(ours.is_infinite(), "{name}: habitat says unreachable, ours {ours}");
+            println!("{name}: unreachable in both (start at z {:.2})", start.z);
+            continue;
+        }
+        let rel = (ours - expected).abs() / expected;
+        println!("{name}: ours {ours:.3} m, habitat {expected:.3} m ({:+.1} %), start at z {:.2} on the level at {:.2}", 100.0 * (ours - expected) / expected, start.z, level.floor);
+        worst = worst.max(rel);
+        if rel > 0.05 {
+            failed.push(format!("{name}: ours {ours:.3} against habitat's {expected:.3}"));
+        }
+    }
+    println!("{compared} pairs compared, worst {:.1} %; skipped {}: {}", 100.0 * worst, skipped.len(), skipped.join(", "));
+    assert!(failed.is_empty(), "{failed:?}");
+    assert!(compared >= 14, "only {compared} pairs compared");
+}

@@ -23,6 +23,7 @@
 //! A y-up file maps to the world as Habitat maps its y-up frame (DESIGN §3):
 //! file (x, y, z) → world (x, −z, y). A z-up file is already in the world frame.
 
+pub mod floor;
 mod read;
 
 use std::fmt;

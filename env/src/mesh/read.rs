@@ -80,8 +80,9 @@ pub(crate) fn gltf(path: &Path) -> Result<RawMesh, EnvError> {
                 if let Some(bad) = tris.iter().flatten().find(|&&i| i as usize >= pos.len()) {
                     return Err(EnvError::mesh(path, format!("{} has index {bad} but {} vertices", what(), pos.len())));
                 }
-                // A mirroring transform flips the winding; depth and floors do not care.
-                out.triangles.extend(tris.into_iter().map(|t| t.map(|i| i + base)));
+                // A mirroring transform flips the winding, which decides what faces up: undo it.
+                let mirror = m.determinant() < 0.0;
+                out.triangles.extend(tris.into_iter().map(|t| if mirror { [t[0] + base, t[2] + base, t[1] + base] } else { t.map(|i| i + base) }));
             }
         }
         stack.extend(node.children().map(|c| (c, m)));
