@@ -52,12 +52,24 @@ pub struct Episode {
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct Dataset {
     pub episodes: Vec<Episode>,
+    /// Episodes of the file that were left out, and why (e.g. a goal
+    /// Habitat marked unreachable); whoever reads the file reports them.
+    pub skipped: Vec<Skipped>,
+}
+
+/// An episode left out of a dataset.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Skipped {
+    pub episode_id: String,
+    pub reason: String,
 }
 
 // ---- the file layout -------------------------------------------------------
 
+/// Habitat's dataset object. Other top-level keys (Habitat's
+/// `category_to_task_category_id`, provenance notes) are ignored, as
+/// habitat-lab ignores them.
 #[derive(Debug, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
 struct RawDataset {
     episodes: Vec<RawEpisode>,
 }
@@ -69,9 +81,18 @@ struct RawGoal {
     radius: Option<f32>,
 }
 
-#[derive(Debug, Serialize, Deserialize)]
+/// An episode's `info`: the geodesic distance (`null`, `NaN`: unknown, then
+/// measured on the scene; `Infinity`: unreachable, the episode is skipped)
+/// and, in the files we write, our additions where habitat-lab's episode
+/// schema allows free-form data.
+#[derive(Debug, Default, Serialize, Deserialize)]
 struct RawInfo {
-    geodesic_distance: f32,
+    #[serde(default)]
+    geodesic_distance: Option<f32>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    humans: Vec<RawHuman>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    robots: Vec<RawRobot>,
 }
 
 #[derive(Debug, Serialize, Deserialize)]
@@ -98,10 +119,50 @@ struct RawEpisode {
     start_rotation: [f32; 4],
     goals: Vec<RawGoal>,
     info: RawInfo,
-    #[serde(default)]
+    /// Earlier versions wrote `humans` and `robots` here, which habitat-lab rejects; read, never written.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
     humans: Vec<RawHuman>,
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
     robots: Vec<RawRobot>,
+}
+
+/// Python's `json` writes `NaN`, `Infinity` and `-Infinity`, which JSON does
+/// not have: outside strings they become `null`, `1e308` and `-1e308` (read
+/// into `f32` as unknown, +∞ and −∞).
+fn python_json(text: &[u8]) -> std::borrow::Cow<'_, [u8]> {
+    if !text.windows(3).any(|w| w == b"NaN" || w == b"Inf") {
+        return std::borrow::Cow::Borrowed(text);
+    }
+    let mut out = Vec::with_capacity(text.len());
+    let (mut i, mut in_str) = (0, false);
+    while i < text.len() {
+        let c = text[i];
+        if in_str {
+            out.push(c);
+            if c == b'\\' && i + 1 < text.len() {
+                out.push(text[i + 1]);
+                i += 1;
+            } else if c == b'"' {
+                in_str = false;
+            }
+        } else if c == b'"' {
+            in_str = true;
+            out.push(c);
+        } else if text[i..].starts_with(b"NaN") {
+            out.extend_from_slice(b"null");
+            i += 2;
+        } else if text[i..].starts_with(b"-Infinity") {
+            out.extend_from_slice(b"-1e308");
+            i += 8;
+        } else if text[i..].starts_with(b"Infinity") {
+            out.extend_from_slice(b"1e308");
+            i += 7;
+        } else {
+            out.push(c);
+        }
+        i += 1;
+    }
+    std::borrow::Cow::Owned(out)
 }
 
 /// World floor point → Habitat position (y up, height 0).
@@ -158,13 +219,24 @@ fn finite3(p: [f32; 3], field: &str) -> Result<Vec2, String> {
 /// The longest geodesic an episode may store (metres): no indoor scene is wider.
 pub const MAX_GEODESIC: f32 = 1000.0;
 
-fn robot_from_raw(start: [f32; 3], rot: [f32; 4], goals: &[RawGoal], info: &RawInfo, at: &str) -> Result<RobotTask, (String, String)> {
-    let e = |f: &str, m: String| (format!("{at}.{f}"), m);
+/// Why an episode cannot be read: a malformed field (the file is refused),
+/// or an episode that is well-formed but cannot run (it is skipped).
+enum RawError {
+    Field(String, String),
+    Skip(String),
+}
+
+fn robot_from_raw(start: [f32; 3], rot: [f32; 4], goals: &[RawGoal], info: &RawInfo, at: &str) -> Result<RobotTask, RawError> {
+    let e = |f: &str, m: String| RawError::Field(format!("{at}.{f}"), m);
     let startv = finite3(start, "start_position").map_err(|m| e("start_position", m))?;
     let yaw = yaw_from_habitat(rot).map_err(|m| e("start_rotation", m))?;
     let goal = goals.first().ok_or_else(|| e("goals", "at least one goal is required".into()))?;
     let goalv = finite3(goal.position, "position").map_err(|m| e("goals[0].position", m))?;
-    let g = info.geodesic_distance;
+    // Unknown (absent, null, NaN) reads as 0: the simulator measures it on the scene at reset.
+    let g = info.geodesic_distance.filter(|g| !g.is_nan()).unwrap_or(0.0);
+    if g == f32::INFINITY {
+        return Err(RawError::Skip(format!("{at}: the goal is unreachable (info.geodesic_distance is Infinity)")));
+    }
     if !(g.is_finite() && (0.0..=MAX_GEODESIC).contains(&g)) {
         return Err(e("info.geodesic_distance", format!("{g} must be a distance in [0, {MAX_GEODESIC}] metres")));
     }
@@ -175,22 +247,38 @@ impl Dataset {
     /// Parses a dataset from JSON text; `path` is only used in errors.
     pub fn from_json(text: &[u8], path: &Path) -> Result<Dataset, EnvError> {
         let err = |field: String, message: String| EnvError::Episode { path: path.to_path_buf(), field, message };
-        let de = &mut serde_json::Deserializer::from_slice(text);
+        let text = python_json(text);
+        let de = &mut serde_json::Deserializer::from_slice(&text);
         let raw: RawDataset = serde_path_to_error::deserialize(de).map_err(|e| {
             let field = e.path().to_string();
             err(if field == "." { "(document)".into() } else { field }, e.inner().to_string())
         })?;
         let mut episodes = Vec::with_capacity(raw.episodes.len());
-        for (i, r) in raw.episodes.iter().enumerate() {
+        let mut skipped = Vec::new();
+        for (i, mut r) in raw.episodes.into_iter().enumerate() {
             let at = format!("episodes[{i}]");
             let scene: SceneId = r.scene_id.parse().map_err(|e: EnvError| err(format!("{at}.scene_id"), e.to_string()))?;
-            let mut robots = vec![robot_from_raw(r.start_position, r.start_rotation, &r.goals, &r.info, &at).map_err(|(f, m)| err(f, m))?];
-            for (k, rr) in r.robots.iter().enumerate() {
-                let at = format!("{at}.robots[{k}]");
-                robots.push(robot_from_raw(rr.start_position, rr.start_rotation, &rr.goals, &rr.info, &at).map_err(|(f, m)| err(f, m))?);
+            // Our additions: in `info` (the files we write), or beside it (files of earlier versions).
+            let (humans_raw, robots_raw) = if r.info.humans.is_empty() && r.info.robots.is_empty() {
+                (std::mem::take(&mut r.humans), std::mem::take(&mut r.robots))
+            } else {
+                (std::mem::take(&mut r.info.humans), std::mem::take(&mut r.info.robots))
+            };
+            let mut robots = Vec::with_capacity(1 + robots_raw.len());
+            let mut skip = None;
+            let tasks = std::iter::once((at.clone(), r.start_position, r.start_rotation, &r.goals, &r.info))
+                .chain(robots_raw.iter().enumerate().map(|(k, rr)| (format!("{at}.robots[{k}]"), rr.start_position, rr.start_rotation, &rr.goals, &rr.info)));
+            for (where_, start, rot, goals, info) in tasks {
+                match robot_from_raw(start, rot, goals, info, &where_) {
+                    Ok(t) => robots.push(t),
+                    Err(RawError::Field(f, m)) => return Err(err(f, m)),
+                    Err(RawError::Skip(why)) => {
+                        skip.get_or_insert(why);
+                    }
+                }
             }
-            let mut humans = Vec::with_capacity(r.humans.len());
-            for (k, h) in r.humans.iter().enumerate() {
+            let mut humans = Vec::with_capacity(humans_raw.len());
+            for (k, h) in humans_raw.iter().enumerate() {
                 let at = format!("{at}.humans[{k}]");
                 if h.route.is_empty() {
                     return Err(err(format!("{at}.route"), "a route needs at least one waypoint".into()));
@@ -206,9 +294,12 @@ impl Dataset {
                 }
                 humans.push(HumanTask { route, speed_scale: h.speed_scale });
             }
-            episodes.push(Episode { episode_id: r.episode_id.clone(), scene, robots, humans });
+            match skip {
+                Some(reason) => skipped.push(Skipped { episode_id: r.episode_id, reason }),
+                None => episodes.push(Episode { episode_id: r.episode_id, scene, robots, humans }),
+            }
         }
-        Ok(Dataset { episodes })
+        Ok(Dataset { episodes, skipped })
     }
 
     /// Reads a `.json.gz` (or plain `.json`) dataset.
@@ -217,8 +308,32 @@ impl Dataset {
     }
 
     /// [`Dataset::read`] with a limit on the file's size after decompression
-    /// (`max_bytes`); only regular files are read.
+    /// (`max_bytes`); only regular files are read. A file with no episodes
+    /// next to a `content/` directory is a Habitat split in the per-scene
+    /// layout (`val/val.json.gz` + `val/content/<scene>.json.gz`): the
+    /// episodes of every `content/*.json.gz` (and `.json`), in file-name order.
     pub fn read_limited(path: &Path, max_bytes: u64) -> Result<Dataset, EnvError> {
+        let d = Dataset::read_one(path, max_bytes)?;
+        let content = path.parent().unwrap_or(Path::new(".")).join("content");
+        if !d.episodes.is_empty() || !d.skipped.is_empty() || !content.is_dir() {
+            return Ok(d);
+        }
+        let mut files: Vec<_> = std::fs::read_dir(&content)
+            .map_err(|e| EnvError::io(&content, e))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.to_str().is_some_and(|s| s.ends_with(".json.gz") || s.ends_with(".json")))
+            .collect();
+        files.sort();
+        let mut all = Dataset::default();
+        for f in files {
+            let part = Dataset::read_one(&f, max_bytes)?;
+            all.episodes.extend(part.episodes);
+            all.skipped.extend(part.skipped);
+        }
+        Ok(all)
+    }
+
+    fn read_one(path: &Path, max_bytes: u64) -> Result<Dataset, EnvError> {
         let too_big = || EnvError::Episode { path: path.to_path_buf(), field: "(file)".into(), message: format!("larger than {} MiB after decompression (episodes.max_file_mib)", max_bytes >> 20) };
         let meta = std::fs::metadata(path).map_err(|e| EnvError::io(path, e))?;
         if !meta.is_file() {
@@ -259,21 +374,25 @@ impl Dataset {
                         start_position: to_habitat(main.start),
                         start_rotation: yaw_to_habitat(main.yaw),
                         goals: vec![RawGoal { position: to_habitat(main.goal), radius: None }],
-                        info: RawInfo { geodesic_distance: main.geodesic },
-                        humans: e
-                            .humans
-                            .iter()
-                            .map(|h| RawHuman { route: h.route.iter().map(|&p| to_habitat(p)).collect(), speed_scale: h.speed_scale })
-                            .collect(),
-                        robots: e.robots[1..]
-                            .iter()
-                            .map(|r| RawRobot {
-                                start_position: to_habitat(r.start),
-                                start_rotation: yaw_to_habitat(r.yaw),
-                                goals: vec![RawGoal { position: to_habitat(r.goal), radius: None }],
-                                info: RawInfo { geodesic_distance: r.geodesic },
-                            })
-                            .collect(),
+                        info: RawInfo {
+                            geodesic_distance: Some(main.geodesic),
+                            humans: e
+                                .humans
+                                .iter()
+                                .map(|h| RawHuman { route: h.route.iter().map(|&p| to_habitat(p)).collect(), speed_scale: h.speed_scale })
+                                .collect(),
+                            robots: e.robots[1..]
+                                .iter()
+                                .map(|r| RawRobot {
+                                    start_position: to_habitat(r.start),
+                                    start_rotation: yaw_to_habitat(r.yaw),
+                                    goals: vec![RawGoal { position: to_habitat(r.goal), radius: None }],
+                                    info: RawInfo { geodesic_distance: Some(r.geodesic), ..RawInfo::default() },
+                                })
+                                .collect(),
+                        },
+                        humans: Vec::new(),
+                        robots: Vec::new(),
                     }
                 })
                 .collect(),
@@ -324,5 +443,84 @@ mod tests {
         assert!(e.contains("episodes[0].humans[0].speed_scale"), "{e}");
         let e = Dataset::from_json(b"{\"episodes\": [", p).unwrap_err().to_string();
         assert!(e.contains("bad.json"), "{e}");
+        // A non-finite coordinate is refused even when Python wrote it.
+        let e = Dataset::from_json(br#"{"episodes": [{"episode_id": "0", "scene_id": "hm3d-like/val/1", "start_position": [0,NaN,0], "start_rotation": [0,0,0,1], "goals": [{"position": [1,0,1]}], "info": {}}]}"#, p).unwrap_err().to_string();
+        assert!(e.contains("episodes[0].start_position"), "{e}");
+    }
+
+    /// A file as habitat-lab writes it: other top-level keys, Python's
+    /// `Infinity` / `NaN`, `null` fields, and strings that contain those words.
+    #[test]
+    fn habitat_files_read_as_habitat_lab_reads_them() {
+        let text = br#"{"category_to_task_category_id": {}, "_note": "NaN and Infinity \" in a string",
+          "episodes": [
+            {"episode_id": "a", "scene_id": "hm3d-like/val/1", "start_position": [1, 0.2, -2], "start_rotation": [0, 0, 0, 1],
+             "goals": [{"position": [2, 0.2, -3], "radius": null}], "info": {"geodesic_distance": 1.5}, "shortest_paths": null, "start_room": null},
+            {"episode_id": "b", "scene_id": "hm3d-like/val/1", "start_position": [1, 0, -2], "start_rotation": [0, 0, 0, 1],
+             "goals": [{"position": [2, 0, -3]}], "info": {"geodesic_distance": Infinity}},
+            {"episode_id": "c", "scene_id": "hm3d-like/val/1", "start_position": [1, 0, -2], "start_rotation": [0, 0, 0, 1],
+             "goals": [{"position": [2, 0, -3]}], "info": {"geodesic_distance": NaN}},
+            {"episode_id": "d", "scene_id": "hm3d-like/val/1", "start_position": [1, 0, -2], "start_rotation": [0, 0, 0, 1],
+             "goals": [{"position": [2, 0, -3]}], "info": {"geodesic_distance": null}}
+          ]}"#;
+        let d = Dataset::from_json(text, Path::new("habitat.json")).unwrap();
+        let ids: Vec<&str> = d.episodes.iter().map(|e| e.episode_id.as_str()).collect();
+        assert_eq!(ids, ["a", "c", "d"]);
+        assert_eq!(d.episodes[0].robots[0].start, Vec2::new(1.0, 2.0));
+        assert_eq!(d.episodes[0].robots[0].geodesic, 1.5);
+        // Unknown distances are measured on the scene at reset.
+        assert_eq!((d.episodes[1].robots[0].geodesic, d.episodes[2].robots[0].geodesic), (0.0, 0.0));
+        assert_eq!(d.skipped.len(), 1);
+        assert_eq!(d.skipped[0].episode_id, "b");
+        assert!(d.skipped[0].reason.contains("unreachable"), "{:?}", d.skipped);
+    }
+
+    /// What we write keeps our additions inside `info`, where habitat-lab's
+    /// episode schema takes free-form data, and reads back the same; files
+    /// of earlier versions (humans and robots beside `info`) still read.
+    #[test]
+    fn our_additions_live_in_info_and_round_trip() {
+        let id: SceneId = "hm3d-like/val/2".parse().unwrap();
+        let r = |x: f32| RobotTask { start: Vec2::new(x, 1.0), yaw: 0.3, goal: Vec2::new(x + 2.0, -1.0), geodesic: 2.9 };
+        let d = Dataset {
+            episodes: vec![Episode { episode_id: "e".into(), scene: id, robots: vec![r(0.0), r(1.0)], humans: vec![HumanTask { route: vec![Vec2::ONE, Vec2::new(3.0, 1.0)], speed_scale: 1.1 }] }],
+            skipped: vec![],
+        };
+        let json = d.to_json();
+        let v: serde_json::Value = serde_json::from_str(&json).unwrap();
+        let ep = &v["episodes"][0];
+        let keys: Vec<&str> = ep.as_object().unwrap().keys().map(String::as_str).collect();
+        for k in &keys {
+            assert!(["episode_id", "scene_id", "start_position", "start_rotation", "goals", "info"].contains(k), "key `{k}` is not in habitat-lab's episode schema");
+        }
+        assert_eq!(ep["info"]["humans"].as_array().unwrap().len(), 1);
+        assert_eq!(ep["info"]["robots"].as_array().unwrap().len(), 1);
+        let back = Dataset::from_json(json.as_bytes(), Path::new("ours.json")).unwrap();
+        assert_eq!(back.episodes.len(), 1);
+        assert_eq!(back.episodes[0].robots.len(), 2);
+        assert_eq!(back.episodes[0].humans, d.episodes[0].humans);
+        // The earlier layout.
+        let mut old = v.clone();
+        let e0 = old["episodes"][0].as_object_mut().unwrap();
+        let info = e0["info"].as_object_mut().unwrap();
+        let (h, rb) = (info.remove("humans").unwrap(), info.remove("robots").unwrap());
+        e0.insert("humans".into(), h);
+        e0.insert("robots".into(), rb);
+        let back_old = Dataset::from_json(old.to_string().as_bytes(), Path::new("old.json")).unwrap();
+        assert_eq!(back_old, back);
+    }
+
+    #[test]
+    fn the_per_scene_content_layout_reads_every_scene_file() {
+        let dir = std::env::temp_dir().join(format!("navthinker-content-{}", std::process::id()));
+        std::fs::create_dir_all(dir.join("content")).unwrap();
+        std::fs::write(dir.join("val.json"), br#"{"episodes": []}"#).unwrap();
+        let ep = |id: &str, scene: &str| format!(r#"{{"episode_id": "{id}", "scene_id": "{scene}", "start_position": [1, 0, -2], "start_rotation": [0, 0, 0, 1], "goals": [{{"position": [2, 0, -3]}}], "info": {{"geodesic_distance": 1.5}}}}"#);
+        std::fs::write(dir.join("content/b.json"), format!(r#"{{"episodes": [{}]}}"#, ep("2", "hm3d-like/val/2"))).unwrap();
+        std::fs::write(dir.join("content/a.json"), format!(r#"{{"episodes": [{}, {}]}}"#, ep("0", "hm3d-like/val/1"), ep("1", "hm3d-like/val/1"))).unwrap();
+        let d = Dataset::read(&dir.join("val.json")).unwrap();
+        let ids: Vec<&str> = d.episodes.iter().map(|e| e.episode_id.as_str()).collect();
+        assert_eq!(ids, ["0", "1", "2"]);
+        std::fs::remove_dir_all(&dir).ok();
     }
 }

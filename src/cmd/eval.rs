@@ -125,12 +125,14 @@ pub fn eval(cfg: &AppConfig, a: EvalArgs) -> Result<()> {
     let assets = AssetCache::new(env);
     let data = load_episodes(cfg, &assets, &a.episodes, max_geodesic).with_context(|| format!("loading episodes `{}`", a.episodes))?;
     if data.episodes.is_empty() {
-        bail!("{}: no episodes", a.episodes);
+        let why: Vec<String> = data.skipped.iter().take(5).map(|s| format!("{}: {}", s.episode_id, s.reason)).collect();
+        bail!("{}: no episodes to run{}", a.episodes, if why.is_empty() { String::new() } else { format!(" ({} skipped: {})", data.skipped.len(), why.join("; ")) });
     }
     let longest = data.episodes.iter().flat_map(|e| e.robots.iter().map(|r| r.geodesic)).fold(0.0f32, f32::max);
     let filter = if max_geodesic > 0.0 && a.episodes.starts_with("default:") { format!("geodesic <= {max_geodesic} m") } else { format!("geodesic up to {longest:.1} m") };
     let actions = if a.greedy { "greedy" } else { "sampled" };
-    let settings = format!("episodes: {} ({} episodes, {} robot(s) each, {filter}); {max_steps} steps max for every agent; checkpoint actions {actions}", a.episodes, data.episodes.len(), data.episodes[0].robots.len());
+    let skipped = if data.skipped.is_empty() { String::new() } else { format!(", {} skipped", data.skipped.len()) };
+    let settings = format!("episodes: {} ({} episodes{skipped}, {} robot(s) each, {filter}); {max_steps} steps max for every agent; checkpoint actions {actions}", a.episodes, data.episodes.len(), data.episodes[0].robots.len());
     for (p, (steps, geo)) in &trained {
         let mut differs = Vec::new();
         if *steps != max_steps {

@@ -25,6 +25,10 @@ pub fn load_dataset(assets: &AssetCache, gcfg: &GenerateConfig, spec: &str, max_
         Ok(set.generate(assets, &g)?)
     } else {
         let mut d = Dataset::read_limited(Path::new(spec), gcfg.max_file_mib << 20)?;
+        if !d.skipped.is_empty() {
+            let names: Vec<String> = d.skipped.iter().take(10).map(|s| format!("{} ({})", s.episode_id, s.reason)).collect();
+            tracing::warn!("{spec}: {} episode(s) skipped: {}{}", d.skipped.len(), names.join("; "), if d.skipped.len() > 10 { "; ..." } else { "" });
+        }
         if count > 0 {
             d.episodes.truncate(count);
         }

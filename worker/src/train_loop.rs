@@ -72,7 +72,7 @@ impl Work<'_> {
             let rank = a.rank as usize;
             let world = a.world as usize;
             let scenes: BTreeSet<&str> = a.scenes.iter().map(String::as_str).collect();
-            let shard = Arc::new(Dataset { episodes: train_all.episodes.iter().filter(|e| scenes.contains(e.scene.to_string().as_str())).cloned().collect() });
+            let shard = Arc::new(Dataset { episodes: train_all.episodes.iter().filter(|e| scenes.contains(e.scene.to_string().as_str())).cloned().collect(), skipped: Vec::new() });
             if shard.episodes.is_empty() {
                 bail!("generation {}: the shard of {} scenes has no training episodes", a.generation, a.scenes.len());
             }

@@ -186,7 +186,7 @@ pub fn generate(
         }
         episodes.push(Episode { episode_id: k.to_string(), scene: id, robots: tasks, humans });
     }
-    Ok(Dataset { episodes })
+    Ok(Dataset { episodes, skipped: Vec::new() })
 }
 
 /// A fixed default episode set, regenerated bit-identically from its seed.
