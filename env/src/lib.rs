@@ -32,6 +32,7 @@ pub mod orca;
 pub mod plan;
 pub mod raycast;
 pub mod render;
+pub mod rosmap;
 pub mod scene;
 pub mod sim;
 pub mod vec_env;
