@@ -27,13 +27,18 @@ pub struct StaticGeometry {
 
 impl StaticGeometry {
     pub fn new(scene: &Scene) -> StaticGeometry {
-        let size = (scene.max - scene.min) / BUCKET;
+        StaticGeometry::of_prisms(scene.min, scene.max, &scene.prisms)
+    }
+
+    /// The geometry of `prisms` inside the bounds `[min, max]`.
+    pub fn of_prisms(min: Vec2, max: Vec2, prisms: &[crate::scene::Prism]) -> StaticGeometry {
+        let size = (max - min) / BUCKET;
         let (width, height) = (size.x.ceil().max(1.0) as usize, size.y.ceil().max(1.0) as usize);
         let mut buckets: Vec<Vec<u32>> = vec![Vec::new(); width * height];
-        for (k, p) in scene.prisms.iter().enumerate() {
+        for (k, p) in prisms.iter().enumerate() {
             let (lo, hi) = p.bbox();
-            let lo = ((lo - MAX_QUERY_RADIUS - scene.min) / BUCKET).floor().max(Vec2::ZERO);
-            let hi = ((hi + MAX_QUERY_RADIUS - scene.min) / BUCKET).floor();
+            let lo = ((lo - MAX_QUERY_RADIUS - min) / BUCKET).floor().max(Vec2::ZERO);
+            let hi = ((hi + MAX_QUERY_RADIUS - min) / BUCKET).floor();
             for y in lo.y as usize..=(hi.y.max(0.0) as usize).min(height - 1) {
                 for x in lo.x as usize..=(hi.x.max(0.0) as usize).min(width - 1) {
                     buckets[y * width + x].push(k as u32);
@@ -48,11 +53,11 @@ impl StaticGeometry {
         }
         starts.push(items.len() as u32);
         StaticGeometry {
-            min: scene.min,
-            max: scene.max,
+            min,
+            max,
             width,
             height,
-            polys: scene.prisms.iter().map(|p| p.footprint.clone()).collect(),
+            polys: prisms.iter().map(|p| p.footprint.clone()).collect(),
             starts,
             items,
         }
@@ -121,6 +126,34 @@ impl StaticGeometry {
         }
         best.and_then(|(_, v)| v.try_normalize())
     }
+}
+
+/// A disc's move by `delta` from `from`, sliding along whatever blocks it
+/// (the robots' motion, Habitat's sliding): the farthest free point along
+/// `delta` (10 bisections), then the rest of the move projected onto the
+/// blocking surface (its outward `normal` at the contact) and again as far
+/// as it is free. `free` says whether the disc fits at a point. Returns the
+/// new position and whether the motion was obstructed.
+pub fn slide(from: Vec2, delta: Vec2, free: impl Fn(Vec2) -> bool, normal: impl Fn(Vec2) -> Option<Vec2>) -> (Vec2, bool) {
+    if free(from + delta) {
+        return (from + delta, false);
+    }
+    let farthest = |start: Vec2, d: Vec2| {
+        let (mut lo, mut hi) = (0.0f32, 1.0f32);
+        for _ in 0..10 {
+            let mid = 0.5 * (lo + hi);
+            if free(start + d * mid) { lo = mid } else { hi = mid }
+        }
+        start + d * lo
+    };
+    let contact = farthest(from, delta);
+    let rest = from + delta - contact;
+    let Some(n) = normal(contact) else { return (contact, true) };
+    let along = rest - n * rest.dot(n).min(0.0);
+    if along.length_squared() < 1e-10 {
+        return (contact, true);
+    }
+    (farthest(contact, along), true)
 }
 
 #[cfg(test)]

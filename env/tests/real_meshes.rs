@@ -230,3 +230,74 @@ fn van_gogh_geodesics_match_habitat_sim() {
     assert!(failed.is_empty(), "{failed:?}");
     assert!(compared >= 14, "only {compared} pairs compared");
 }
+
+/// habitat-lab's recorded van-gogh-room trajectory (move_forward 0.25 m,
+/// turn_left 10°, sliding along the walls, fully blocked steps) replayed
+/// with our motion (`collide::slide`, the robots' own) on the floor found in
+/// the mesh, agent radius 0.1: the position error per step.
+#[test]
+fn van_gogh_trajectory_replays_habitat_motion() {
+    use navthinker_env::collide;
+    use navthinker_env::mesh::floor::{FloorMap, NavOptions};
+    let (Some(mesh_p), Some(traj_p)) = (shared("scenes/van-gogh-room.mesh.ply"), shared("habitat/habitat-lab_van-gogh-room_trajectory_data.json")) else {
+        return;
+    };
+    let m = mesh::load(&mesh_p, &MeshOptions::default()).unwrap();
+    let bvh = Bvh::new(&m.mesh);
+    let floor = FloorMap::new(&mesh_p, &m.mesh, &bvh, &NavOptions::default()).unwrap();
+    let geo = floor.geometry();
+    let traj: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(traj_p).unwrap()).unwrap();
+    let pos: Vec<glam::Vec2> = traj["positions"].as_array().unwrap().iter().map(|p| habitat_point(p).truncate()).collect();
+    let rot: Vec<f32> = traj["rotations"].as_array().unwrap().iter().map(|q| 2.0 * (q[1].as_f64().unwrap() as f32).atan2(q[3].as_f64().unwrap() as f32) + std::f32::consts::FRAC_PI_2).collect();
+    let actions: Vec<&str> = traj["actions"].as_array().unwrap().iter().map(|a| a.as_str().unwrap()).collect();
+    let r = 0.1;
+    let (mut p, mut yaw) = (pos[0], rot[0]);
+    let (mut errs, mut blocked_ours, mut blocked_theirs) = (Vec::new(), 0, 0);
+    for (k, a) in actions.iter().enumerate() {
+        if k + 1 >= pos.len() {
+            break;
+        }
+        match *a {
+            "move_forward" => {
+                let (np, hit) = collide::slide(p, glam::Vec2::new(yaw.cos(), yaw.sin()) * 0.25, |q| geo.disc_free(q, r), |q| geo.nearest_normal(q));
+                blocked_ours += usize::from(hit);
+                blocked_theirs += usize::from(((pos[k + 1] - pos[k]).length() - 0.25).abs() > 1e-3);
+                p = np;
+            }
+            "turn_left" => yaw += 10f32.to_radians(),
+            "turn_right" => yaw -= 10f32.to_radians(),
+            _ => {}
+        }
+        let e = (p - pos[k + 1]).length();
+        errs.push(e);
+        let dyaw = navthinker_env::episode::wrap_angle(yaw - rot[k + 1]).abs();
+        assert!(dyaw < 1e-3, "step {k}: heading off by {dyaw} rad");
+    }
+    let max = errs.iter().copied().fold(0.0f32, f32::max);
+    let mean = errs.iter().sum::<f32>() / errs.len() as f32;
+    println!(
+        "van-gogh-room trajectory: {} steps, position error mean {:.3} m, max {:.3} m, final {:.3} m; obstructed forward steps ours {blocked_ours}, habitat {blocked_theirs}",
+        errs.len(),
+        mean,
+        max,
+        errs.last().unwrap()
+    );
+    println!("per step (m): {}", errs.iter().map(|e| format!("{e:.3}")).collect::<Vec<_>>().join(" "));
+    let (near_wall_ours, near_wall_theirs) = (geo_clearance(&geo, p), geo_clearance(&geo, pos[errs.len()]));
+    println!("final position: ours {p} ({near_wall_ours:.3} m from the blocked cells), habitat {} ({near_wall_theirs:.3} m)", pos[errs.len()]);
+    // Habitat's navmesh (Recast: walls voxelised at 5 cm, eroded by the radius in whole cells, contours
+    // simplified) keeps the agent up to about one cell farther from walls than an exact disc against the
+    // blocked cells: the same steps are obstructed and positions agree to a cell.
+    assert_eq!(blocked_ours, blocked_theirs, "obstructed forward steps");
+    assert!(max <= 0.06, "position error up to {max} m, more than a 5 cm cell");
+}
+
+/// Distance from `p` to the nearest blocked geometry (by bisection on disc queries).
+fn geo_clearance(geo: &navthinker_env::collide::StaticGeometry, p: glam::Vec2) -> f32 {
+    let (mut lo, mut hi) = (0.0f32, 0.75f32);
+    for _ in 0..30 {
+        let mid = 0.5 * (lo + hi);
+        if geo.disc_free(p, mid) { lo = mid } else { hi = mid }
+    }
+    lo
+}

@@ -28,6 +28,7 @@ use glam::{Vec2, Vec3};
 
 use super::TriMesh;
 use crate::EnvError;
+use crate::collide::StaticGeometry;
 use crate::grid::{FreeMask, Grid};
 use crate::scene::{Prism, PrismKind};
 use crate::raycast::Bvh;
@@ -251,10 +252,26 @@ impl FloorMap {
     /// `radius` from every blocked cell (as squares; exact distances, as for
     /// the procedural scenes' prisms) and from the grid's bounds.
     pub fn free_mask(&self, radius: f32) -> FreeMask {
-        let prisms: Vec<Prism> = self.blocked_rectangles().into_iter().map(|(lo, hi)| Prism::aabb(lo, hi, self.options.agent_height, PrismKind::Furniture)).collect();
+        let (min, max) = self.bounds();
+        FreeMask::of_prisms(self.grid, (min, max), &self.prisms(), radius)
+    }
+
+    /// The grid's bounds.
+    pub fn bounds(&self) -> (Vec2, Vec2) {
         let g = &self.grid;
-        let max = g.origin + Vec2::new(g.width as f32, g.height as f32) * g.resolution;
-        FreeMask::of_prisms(*g, (g.origin, max), &prisms, radius)
+        (g.origin, g.origin + Vec2::new(g.width as f32, g.height as f32) * g.resolution)
+    }
+
+    /// The blocked rectangles as prisms of the agent's height: what the
+    /// procedural scenes' collision, inflation and ORCA code consume.
+    pub fn prisms(&self) -> Vec<Prism> {
+        self.blocked_rectangles().into_iter().map(|(lo, hi)| Prism::aabb(lo, hi, self.options.agent_height, PrismKind::Furniture)).collect()
+    }
+
+    /// Exact disc queries against the blocked cells (robot motion and sliding).
+    pub fn geometry(&self) -> StaticGeometry {
+        let (min, max) = self.bounds();
+        StaticGeometry::of_prisms(min, max, &self.prisms())
     }
 
     /// Free cells on the chosen level.

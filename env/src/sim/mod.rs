@@ -305,36 +305,19 @@ impl Env {
     /// Moves robot `k` by `delta`, sliding along whatever blocks it.
     /// Returns the new position and whether the motion was obstructed.
     fn slide(&self, k: usize, delta: Vec2) -> (Vec2, bool) {
-        let from = self.robots[k].position;
-        if self.robot_free(k, from + delta) {
-            return (from + delta, false);
-        }
-        let farthest = |start: Vec2, d: Vec2| {
-            let (mut lo, mut hi) = (0.0f32, 1.0f32);
-            for _ in 0..10 {
-                let mid = 0.5 * (lo + hi);
-                if self.robot_free(k, start + d * mid) { lo = mid } else { hi = mid }
-            }
-            start + d * lo
-        };
-        let contact = farthest(from, delta);
-        let rest = from + delta - contact;
-        // Normal of what blocked us: the nearest wall, or the other robot.
         let r = self.cfg.robot.radius;
-        let robot_normal = self
-            .robots
-            .iter()
-            .enumerate()
-            .filter(|&(j, o)| j != k && (o.position - contact).length() < 2.0 * r + 0.02)
-            .map(|(_, o)| (contact - o.position).normalize_or_zero())
-            .next();
-        let normal = robot_normal.or_else(|| self.assets.geometry.nearest_normal(contact));
-        let Some(n) = normal else { return (contact, true) };
-        let along = rest - n * rest.dot(n).min(0.0);
-        if along.length_squared() < 1e-10 {
-            return (contact, true);
-        }
-        (farthest(contact, along), true)
+        // Normal of what blocked us: the nearest wall, or the other robot.
+        let normal = |contact: Vec2| {
+            let robot_normal = self
+                .robots
+                .iter()
+                .enumerate()
+                .filter(|&(j, o)| j != k && (o.position - contact).length() < 2.0 * r + 0.02)
+                .map(|(_, o)| (contact - o.position).normalize_or_zero())
+                .next();
+            robot_normal.or_else(|| self.assets.geometry.nearest_normal(contact))
+        };
+        crate::collide::slide(self.robots[k].position, delta, |p| self.robot_free(k, p), normal)
     }
 
     /// Advances one step. `actions[k]` is robot k's action (ignored for
