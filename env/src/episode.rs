@@ -93,6 +93,10 @@ struct RawInfo {
     humans: Vec<RawHuman>,
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     robots: Vec<RawRobot>,
+    /// Everything else in `info`: Falcon's humans (`human_num`,
+    /// `human_{i}_waypoint_{j}_position`), Habitat's own notes.
+    #[serde(flatten)]
+    extra: serde_json::Map<String, serde_json::Value>,
 }
 
 #[derive(Debug, Serialize, Deserialize)]
@@ -124,6 +128,34 @@ struct RawEpisode {
     humans: Vec<RawHuman>,
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     robots: Vec<RawRobot>,
+}
+
+/// Falcon's Social-HM3D / Social-MP3D humans, kept in `info`:
+/// `human_num` and, per human `i`, `human_{i}_waypoint_{j}_position` for
+/// j = 0 (the start), 1, 2 (the goals it walks to in turn; Falcon's
+/// `socialnav_task.py` and `additional_action.py`). Waypoints are read for
+/// as long as they are present. `human_{i}_waypoint_0_rotation` (a yaw) is
+/// not needed: our humans face where they walk. `None` when the episode has
+/// no `human_num`.
+fn falcon_humans(info: &serde_json::Map<String, serde_json::Value>, at: &str) -> Result<Option<Vec<HumanTask>>, (String, String)> {
+    let Some(n) = info.get("human_num") else { return Ok(None) };
+    let field = |k: &str| format!("{at}.info.{k}");
+    let n = n.as_u64().filter(|&n| n <= 64).ok_or_else(|| (field("human_num"), format!("{n} is not a count of humans in 0..=64")))? as usize;
+    let mut humans = Vec::with_capacity(n);
+    for i in 0..n {
+        let mut route = Vec::new();
+        for j in 0.. {
+            let k = format!("human_{i}_waypoint_{j}_position");
+            let Some(v) = info.get(&k) else { break };
+            let p: [f32; 3] = serde_json::from_value(v.clone()).map_err(|_| (field(&k), format!("{v} is not [x, y, z]")))?;
+            route.push(finite3(p, &k).map_err(|m| (field(&k), m))?);
+        }
+        if route.is_empty() {
+            return Err((field(&format!("human_{i}_waypoint_0_position")), format!("human_num is {n} but human {i} has no start")));
+        }
+        humans.push(HumanTask { route, speed_scale: 1.0 });
+    }
+    Ok(Some(humans))
 }
 
 /// Python's `json` writes `NaN`, `Infinity` and `-Infinity`, which JSON does
@@ -277,7 +309,8 @@ impl Dataset {
                     }
                 }
             }
-            let mut humans = Vec::with_capacity(humans_raw.len());
+            let falcon = if humans_raw.is_empty() { falcon_humans(&r.info.extra, &at).map_err(|(f, m)| err(f, m))? } else { None };
+            let mut humans = falcon.unwrap_or_default();
             for (k, h) in humans_raw.iter().enumerate() {
                 let at = format!("{at}.humans[{k}]");
                 if h.route.is_empty() {
@@ -390,6 +423,7 @@ impl Dataset {
                                     info: RawInfo { geodesic_distance: Some(r.geodesic), ..RawInfo::default() },
                                 })
                                 .collect(),
+                            extra: Default::default(),
                         },
                         humans: Vec::new(),
                         robots: Vec::new(),
@@ -508,6 +542,26 @@ mod tests {
         e0.insert("robots".into(), rb);
         let back_old = Dataset::from_json(old.to_string().as_bytes(), Path::new("old.json")).unwrap();
         assert_eq!(back_old, back);
+    }
+
+    /// Falcon's Social-HM3D layout: the humans in `info` as `human_num` and
+    /// `human_{i}_waypoint_{j}_position` (start and two goals).
+    #[test]
+    fn falcon_humans_read_from_info() {
+        let text = br#"{"episodes": [{"episode_id": "f", "scene_id": "hm3d-like/val/1", "start_position": [1, 0, -2], "start_rotation": [0, 0, 0, 1],
+            "goals": [{"position": [2, 0, -3], "radius": 0.2}],
+            "info": {"geodesic_distance": 1.5, "human_num": 2,
+                     "human_0_waypoint_0_position": [3, 0, -1], "human_0_waypoint_0_rotation": 1.2,
+                     "human_0_waypoint_1_position": [4, 0, -1], "human_0_waypoint_2_position": [4, 0, -4],
+                     "human_1_waypoint_0_position": [0, 0, 0], "human_1_waypoint_1_position": [1, 0, 0]}}]}"#;
+        let d = Dataset::from_json(text, Path::new("falcon.json")).unwrap();
+        let h = &d.episodes[0].humans;
+        assert_eq!(h.len(), 2);
+        assert_eq!(h[0].route, vec![Vec2::new(3.0, 1.0), Vec2::new(4.0, 1.0), Vec2::new(4.0, 4.0)]);
+        assert_eq!(h[1].route.len(), 2);
+        let bad = std::str::from_utf8(text).unwrap().replace(r#""human_1_waypoint_0_position": [0, 0, 0], "#, "");
+        let e = Dataset::from_json(bad.as_bytes(), Path::new("falcon.json")).unwrap_err().to_string();
+        assert!(e.contains("episodes[0].info.human_1_waypoint_0_position") && e.contains("no start"), "{e}");
     }
 
     #[test]
