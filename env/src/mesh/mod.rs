@@ -256,6 +256,32 @@ pub fn load(path: &Path, opts: &MeshOptions) -> Result<LoadedMesh, EnvError> {
     from_raw(path, format, raw, opts)
 }
 
+/// The file an episode's `scene_id` names, found as habitat-lab finds it: a
+/// leading `data/scene_datasets/` is dropped and the rest joined to
+/// `scene_dir`; failing that, the file name alone in `scene_dir`. `aliases`
+/// (file name → file name in `scene_dir`) stand in for scenes stored under
+/// another name or format, e.g. `van-gogh-room.glb` → `van-gogh-room.mesh.ply`.
+/// The error lists every place tried.
+pub fn resolve_scene_file(scene_id: &str, scene_dir: &Path, aliases: &[(String, String)]) -> Result<PathBuf, EnvError> {
+    let rel = scene_id.strip_prefix("data/scene_datasets/").unwrap_or(scene_id);
+    let name = Path::new(rel).file_name().and_then(|n| n.to_str()).unwrap_or(rel);
+    let mut tried = Vec::new();
+    let mut candidates = vec![scene_dir.join(rel), scene_dir.join(name)];
+    if let Some((_, to)) = aliases.iter().find(|(from, _)| from == name || from == rel) {
+        candidates.insert(0, scene_dir.join(to));
+    }
+    if Path::new(rel).is_absolute() {
+        candidates.insert(0, PathBuf::from(rel));
+    }
+    for c in candidates {
+        if c.is_file() {
+            return Ok(c);
+        }
+        tried.push(c.display().to_string());
+    }
+    Err(EnvError::mesh(scene_id, format!("scene file not found (tried {}); set --scene-dir or episodes.scene_dir, or an alias", tried.join(", "))))
+}
+
 /// Positions and triangles as the file has them.
 pub(crate) struct RawMesh {
     pub positions: Vec<[f32; 3]>,
@@ -398,6 +424,22 @@ mod tests {
         let r = raw(&[[1.0, 2.0, 3.0], [1.0, 2.5, 3.0], [1.5, 2.0, 3.0]], &[[0, 1, 2]]);
         let m = from_raw(Path::new("a.obj"), MeshFormat::Obj, r, &MeshOptions { up: Some(UpAxis::Y), unit: Some(Unit::M) }).unwrap();
         assert_eq!(m.mesh.vertices[0], Vec3::new(1.0, -3.0, 2.0));
+    }
+
+    #[test]
+    fn scene_ids_resolve_as_habitat_lab_resolves_them() {
+        let dir = std::env::temp_dir().join(format!("navthinker-resolve-{}", std::process::id()));
+        std::fs::create_dir_all(dir.join("hm3d/val/00800")).unwrap();
+        std::fs::write(dir.join("hm3d/val/00800/a.glb"), b"").unwrap();
+        std::fs::write(dir.join("room.mesh.ply"), b"").unwrap();
+        let none: &[(String, String)] = &[];
+        assert_eq!(resolve_scene_file("data/scene_datasets/hm3d/val/00800/a.glb", &dir, none).unwrap(), dir.join("hm3d/val/00800/a.glb"));
+        assert_eq!(resolve_scene_file("hm3d/val/00800/a.glb", &dir, none).unwrap(), dir.join("hm3d/val/00800/a.glb"));
+        let alias = [("room.glb".to_string(), "room.mesh.ply".to_string())];
+        assert_eq!(resolve_scene_file("data/scene_datasets/habitat-test-scenes/room.glb", &dir, &alias).unwrap(), dir.join("room.mesh.ply"));
+        let e = resolve_scene_file("data/scene_datasets/x/missing.glb", &dir, none).unwrap_err().to_string();
+        assert!(e.contains("missing.glb") && e.contains("tried") && e.contains("--scene-dir"), "{e}");
+        std::fs::remove_dir_all(&dir).ok();
     }
 
     #[test]
