@@ -169,12 +169,13 @@ impl Bvh {
         (self.nodes[0].lo, self.nodes[0].hi)
     }
 
-    /// The nearest hit of the ray `o + t·d`, `0 < t < t_max`: `(t, source
-    /// triangle index)`.
-    pub fn cast(&self, o: Vec3, d: Vec3, t_max: f32) -> Option<(f32, u32)> {
-        let inv = d.recip();
-        let mut best = t_max;
-        let mut hit = None;
+    /// Front-to-back traversal for nearest hits: `enter(node, state)` is the
+    /// entry parameter of the query into a node's box (∞ to skip it), `leaf`
+    /// tests one triangle (its index in the reordered list) and updates the
+    /// state. The nearer child is visited first; a deferred child is skipped
+    /// when the hits found meanwhile are all nearer than its box.
+    #[inline(always)]
+    fn traverse<S>(&self, state: &mut S, enter: impl Fn(&Node, &S) -> f32, leaf: impl Fn(&Tri, u32, &mut S)) {
         let mut stack = [0u32; 64];
         let mut sp = 0usize;
         let mut ni = 0u32;
@@ -182,19 +183,15 @@ impl Bvh {
             let node = &self.nodes[ni as usize];
             if node.count > 0 {
                 for k in node.first..node.first + node.count {
-                    let t = intersect(&self.tris[k as usize], o, d);
-                    if t < best {
-                        best = t;
-                        hit = Some(k);
-                    }
+                    leaf(&self.tris[k as usize], k, state);
                 }
             } else {
                 let (a, b) = (node.first, node.first + 1);
-                let ta = slab(&self.nodes[a as usize], o, inv, best);
-                let tb = slab(&self.nodes[b as usize], o, inv, best);
+                let ta = enter(&self.nodes[a as usize], state);
+                let tb = enter(&self.nodes[b as usize], state);
                 let (near, far, tn, tf) = if ta <= tb { (a, b, ta, tb) } else { (b, a, tb, ta) };
-                if tn < best {
-                    if tf < best && sp < stack.len() {
+                if tn < f32::INFINITY {
+                    if tf < f32::INFINITY && sp < stack.len() {
                         stack[sp] = far;
                         sp += 1;
                     }
@@ -205,15 +202,29 @@ impl Bvh {
             // Pop the next node that may still hold a nearer hit.
             loop {
                 if sp == 0 {
-                    return hit.map(|k| (best, self.order[k as usize]));
+                    return;
                 }
                 sp -= 1;
                 ni = stack[sp];
-                if slab(&self.nodes[ni as usize], o, inv, best) < best {
+                if enter(&self.nodes[ni as usize], state) < f32::INFINITY {
                     break;
                 }
             }
         }
+    }
+
+    /// The nearest hit of the ray `o + t·d`, `0 < t < t_max`: `(t, source
+    /// triangle index)`.
+    pub fn cast(&self, o: Vec3, d: Vec3, t_max: f32) -> Option<(f32, u32)> {
+        let inv = d.recip();
+        let mut state = (t_max, None::<u32>);
+        self.traverse(&mut state, |node, s| slab(node, o, inv, s.0), |tri, k, s| {
+            let t = intersect(tri, o, d);
+            if t < s.0 {
+                *s = (t, Some(k));
+            }
+        });
+        state.1.map(|k| (state.0, self.order[k as usize]))
     }
 
     /// Every crossing of the ray `o + t·d`, `0 < t < t_max`, appended to
@@ -247,46 +258,14 @@ impl Bvh {
     /// initial value where ray `i` hits nothing nearer.
     fn cast4(&self, o: Vec3, d: &[Vec3; 4], t: &mut [f32; 4]) {
         let inv = d.map(Vec3::recip);
-        let mut stack = [0u32; 64];
-        let mut sp = 0usize;
-        let mut ni = 0u32;
-        loop {
-            let node = &self.nodes[ni as usize];
-            if node.count > 0 {
-                for k in node.first..node.first + node.count {
-                    let tri = &self.tris[k as usize];
-                    for i in 0..4 {
-                        let h = intersect(tri, o, d[i]);
-                        if h < t[i] {
-                            t[i] = h;
-                        }
-                    }
-                }
-            } else {
-                let (a, b) = (node.first, node.first + 1);
-                let ta = slab4(&self.nodes[a as usize], o, &inv, t);
-                let tb = slab4(&self.nodes[b as usize], o, &inv, t);
-                let (near, far, tn, tf) = if ta <= tb { (a, b, ta, tb) } else { (b, a, tb, ta) };
-                if tn < f32::INFINITY {
-                    if tf < f32::INFINITY && sp < stack.len() {
-                        stack[sp] = far;
-                        sp += 1;
-                    }
-                    ni = near;
-                    continue;
+        self.traverse(t, |node, t| slab4(node, o, &inv, t), |tri, _, t| {
+            for i in 0..4 {
+                let h = intersect(tri, o, d[i]);
+                if h < t[i] {
+                    t[i] = h;
                 }
             }
-            loop {
-                if sp == 0 {
-                    return;
-                }
-                sp -= 1;
-                ni = stack[sp];
-                if slab4(&self.nodes[ni as usize], o, &inv, t) < f32::INFINITY {
-                    break;
-                }
-            }
-        }
+        });
     }
 
     /// Every hit of the ray against every triangle, no hierarchy: the
