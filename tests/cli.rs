@@ -78,6 +78,46 @@ fn scene_export_writes_obj_and_ros_map() {
     assert!(!d.join("g.obj").exists());
 }
 
+/// The shared test assets beside the repository (`../shared/data/`), when present.
+fn shared(rel: &str) -> Option<std::path::PathBuf> {
+    let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data").join(rel);
+    if p.exists() {
+        Some(p)
+    } else {
+        eprintln!("skipped: {} is not present", p.display());
+        None
+    }
+}
+
+#[test]
+fn scene_import_writes_the_world_mesh_and_its_floor_and_bench_render_times_it() {
+    let (Some(ply), Some(meshopt)) = (shared("scenes/van-gogh-room.mesh.ply"), shared("scenes/dream-apartment.glb")) else { return };
+    let d = dir("import");
+    let out = d.join("van-gogh");
+    let o = output(&["scene", "import", "--mesh", p(&ply), "--out", p(&out)]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(text.contains("up z (detected") && text.contains("floor at") && text.contains("(chosen)"), "{text}");
+    for f in ["scene.json", "mesh.ply", "floor.yaml", "floor.pgm"] {
+        assert!(out.join(f).is_file(), "{f} missing");
+    }
+    let info: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("scene.json")).unwrap()).unwrap();
+    assert_eq!(info["triangles"], 11_272);
+    // Into the same directory again: refused, the first import untouched.
+    let o = output(&["scene", "import", "--mesh", p(&ply), "--out", p(&out)]);
+    assert!(!o.status.success() && stderr(&o).contains("not empty"), "{}", stderr(&o));
+    // A meshopt-compressed GLB: refused by name, nothing written.
+    let o = output(&["scene", "import", "--mesh", p(&meshopt), "--out", p(&d.join("apt"))]);
+    assert!(!o.status.success() && stderr(&o).contains("EXT_meshopt_compression"), "{}", stderr(&o));
+    assert!(!d.join("apt").exists());
+    // The imported mesh times in bench render.
+    let o = output(&["bench", "render", "--scene", p(&out.join("mesh.ply")), "--resolutions", "32", "--poses", "4", "--repeats", "1", "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let r: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(r["triangles"], 11_272);
+    assert!(r["rows"][0]["frames_per_s"].as_f64().unwrap() > 0.0);
+}
+
 #[test]
 fn render_writes_npy_and_png_and_rejects_poses_outside_the_map() {
     let d = dir("render");

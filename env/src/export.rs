@@ -158,21 +158,28 @@ pub fn write_ros_map(scene: &Scene, yaml_path: &Path, resolution: f32) -> Result
     if !(resolution > 0.0 && resolution.is_finite()) {
         return Err(EnvError::config("resolution", format!("{resolution} must be > 0")));
     }
+    let (grid, occ) = occupancy(scene, resolution);
+    write_ros_grid(&grid, &occ, yaml_path, &format!("NavThinker scene {}", scene.id))
+}
+
+/// Writes `occupied` on `grid` as a ROS `map_server` map: `yaml_path` and,
+/// next to it with the same stem, a binary 8-bit PGM (occupied 0, free 254,
+/// row 0 = largest y); `comment` heads both files.
+pub fn write_ros_grid(grid: &Grid, occupied: &[bool], yaml_path: &Path, comment: &str) -> Result<(), EnvError> {
     let pgm_path = yaml_path.with_extension("pgm");
     let pgm_name = pgm_path
         .file_name()
         .and_then(|n| n.to_str())
         .ok_or_else(|| EnvError::config("yaml_path", format!("{} has no usable file name", yaml_path.display())))?
         .to_string();
-    let (grid, occ) = occupancy(scene, resolution);
-    let mut pgm = format!("P5\n# {}\n{} {}\n255\n", scene.id, grid.width, grid.height).into_bytes();
+    let mut pgm = format!("P5\n# {comment}\n{} {}\n255\n", grid.width, grid.height).into_bytes();
     for iy in (0..grid.height).rev() {
-        pgm.extend((0..grid.width).map(|ix| if occ[grid.index(ix, iy)] { 0u8 } else { 254u8 }));
+        pgm.extend((0..grid.width).map(|ix| if occupied[grid.index(ix, iy)] { 0u8 } else { 254u8 }));
     }
     write_atomic(&pgm_path, |w| w.write_all(&pgm))?;
     let yaml = format!(
-        "# NavThinker scene {}\nimage: {pgm_name}\nresolution: {resolution}\norigin: [{}, {}, 0.0]\nnegate: 0\noccupied_thresh: 0.65\nfree_thresh: 0.196\nmode: trinary\n",
-        scene.id, grid.origin.x, grid.origin.y
+        "# {comment}\nimage: {pgm_name}\nresolution: {}\norigin: [{}, {}, 0.0]\nnegate: 0\noccupied_thresh: 0.65\nfree_thresh: 0.196\nmode: trinary\n",
+        grid.resolution, grid.origin.x, grid.origin.y
     );
     write_atomic(yaml_path, |w| w.write_all(yaml.as_bytes()))
 }

@@ -40,6 +40,40 @@ pub enum SceneCmd {
         #[arg(long, default_value_t = 0.05)]
         resolution: f32,
     },
+    /// Import a real mesh (glTF/GLB, PLY, OBJ): convert it to the world frame,
+    /// find its navigable floor, and write DIR/scene.json, mesh.ply and the
+    /// floor as a ROS map (floor.yaml + floor.pgm).
+    Import {
+        /// The mesh file.
+        #[arg(long)]
+        mesh: PathBuf,
+        /// The file's up axis, y or z (default: a Habitat stage config beside it, else the format's convention).
+        #[arg(long)]
+        up: Option<String>,
+        /// The file's unit, m, cm or mm (default: mm when it is over 300 units across, else m).
+        #[arg(long)]
+        unit: Option<String>,
+        /// The directory to create (must not exist or be empty).
+        #[arg(long)]
+        out: PathBuf,
+        /// Floor cells, metres.
+        #[arg(long, default_value_t = 0.05)]
+        resolution: f32,
+        /// Free height needed above the floor, metres.
+        #[arg(long, default_value_t = 1.5)]
+        agent_height: f32,
+        /// Largest step between neighbouring cells, metres.
+        #[arg(long, default_value_t = 0.2)]
+        max_climb: f32,
+        /// Steepest walkable surface, degrees.
+        #[arg(long, default_value_t = 45.0)]
+        max_slope: f32,
+        /// Take the level at this height (default: the lowest large level).
+        #[arg(long)]
+        floor_height: Option<f32>,
+        #[arg(long)]
+        json: bool,
+    },
     /// Measure a family's distributions over many scenes.
     Stats {
         #[arg(long)]
@@ -68,6 +102,32 @@ pub fn scene(cfg: &AppConfig, c: SceneCmd) -> Result<()> {
             }
             if let Some(p) = map {
                 export::write_ros_map(&s, &p, resolution)?;
+            }
+            Ok(())
+        }
+        SceneCmd::Import { mesh, up, unit, out, resolution, agent_height, max_climb, max_slope, floor_height, json } => {
+            use navthinker_env::mesh::{MeshOptions, floor::NavOptions, import::import};
+            let opts = MeshOptions { up: up.map(|s| s.parse()).transpose()?, unit: unit.map(|s| s.parse()).transpose()? };
+            let nav = NavOptions { resolution, agent_height, max_climb, max_slope_degrees: max_slope, floor_height };
+            let (info, loaded, floor) = import(&mesh, &opts, &nav, &out)?;
+            if json {
+                println!("{}", serde_json::to_string(&info)?);
+            } else {
+                println!("{}", loaded.describe());
+                println!(
+                    "floor at {:.3} m: {:.1} m² free of {:.1} m² on its level ({} × {} cells of {} m); {} level(s) found:",
+                    floor.floor,
+                    info.free_area_m2,
+                    floor.levels[floor.chosen].area_m2,
+                    floor.grid.width,
+                    floor.grid.height,
+                    resolution,
+                    floor.levels.len()
+                );
+                for (k, l) in floor.levels.iter().take(8).enumerate() {
+                    println!("  {:.2} m, {:.1} m²{}", l.height, l.area_m2, if k == floor.chosen { "  (chosen)" } else { "" });
+                }
+                println!("wrote {}/scene.json, mesh.ply, floor.yaml, floor.pgm", out.display());
             }
             Ok(())
         }

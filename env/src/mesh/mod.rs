@@ -24,6 +24,7 @@
 //! file (x, y, z) → world (x, −z, y). A z-up file is already in the world frame.
 
 pub mod floor;
+pub mod import;
 mod read;
 
 use std::fmt;
