@@ -110,6 +110,15 @@ fn scene_import_writes_the_world_mesh_and_its_floor_and_bench_render_times_it() 
     let o = output(&["scene", "import", "--mesh", p(&meshopt), "--out", p(&d.join("apt"))]);
     assert!(!o.status.success() && stderr(&o).contains("EXT_meshopt_compression"), "{}", stderr(&o));
     assert!(!d.join("apt").exists());
+    // A depth frame of the imported scene at a habitat-sim episode start (Habitat (4.04, 0.18, -0.24) is world (4.04, 0.24)).
+    let npy = d.join("vg.npy");
+    let o = output(&["render", "--imported", p(&out), "--pose", "4.04,0.24,3.0", "--resolution", "32", "--npy", p(&npy)]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(std::fs::read(&npy).unwrap().starts_with(b"\x93NUMPY"));
+    let o = output(&["render", "--imported", p(&out), "--pose", "100,100,0", "--npy", p(&d.join("x.npy"))]);
+    assert!(!o.status.success() && stderr(&o).contains("outside the floor map"), "{}", stderr(&o));
+    let o = output(&["render", "--imported", p(&out), "--family", "hm3d-like", "--pose", "1,1,0", "--npy", p(&d.join("x.npy"))]);
+    assert!(!o.status.success(), "--imported with --family must be refused");
     // The imported mesh times in bench render.
     let o = output(&["bench", "render", "--scene", p(&out.join("mesh.ply")), "--resolutions", "32", "--poses", "4", "--repeats", "1", "--json"]);
     assert!(o.status.success(), "{}", stderr(&o));

@@ -41,7 +41,7 @@ pub use assets::{AssetCache, SceneAssets};
 pub use config::EnvConfig;
 pub use episode::{Dataset, Episode};
 pub use error::EnvError;
-pub use glam::Vec2;
+pub use glam::{Vec2, Vec3};
 pub use metrics::{EpisodeRecord, Summary};
 pub use sim::{Action, Env, StepResult};
 pub use vec_env::VecEnv;

@@ -14,6 +14,9 @@ use crate::cmd::scene::SceneArgs;
 pub struct RenderArgs {
     #[command(flatten)]
     scene: SceneArgs,
+    /// An imported scene's directory (`scene import --out DIR`) instead of a procedural scene.
+    #[arg(long, conflicts_with_all = ["family", "split", "index"])]
+    imported: Option<PathBuf>,
     /// Camera pose X,Y,YAW (world metres, radians; yaw 0 looks along +x, counter-clockwise positive).
     #[arg(long, allow_hyphen_values = true)]
     pose: String,
@@ -40,6 +43,25 @@ pub fn render(cfg: &AppConfig, a: RenderArgs) -> Result<()> {
         env.depth.resolution = n;
     }
     env.validate().context("--resolution")?;
+    let n = env.depth.resolution;
+    let mut out = vec![0.0; n * n];
+    if let Some(dir) = &a.imported {
+        use navthinker_env::mesh::import::ImportedScene;
+        use navthinker_env::raycast::{self, Bvh, View};
+        use navthinker_env::rosmap::Cell;
+        let s = ImportedScene::read(dir)?;
+        let g = &s.floor.grid;
+        match g.cell_index(Vec2::new(x, y)).map(|i| s.floor.cells[i]) {
+            Some(Cell::Free) => {}
+            Some(_) => bail!("--pose: ({x}, {y}) is not on free floor of {} (blocked or unknown in floor.pgm)", dir.display()),
+            None => bail!("--pose: ({x}, {y}) is outside the floor map of {} (x from {}, y from {}, {} × {} cells of {} m)", dir.display(), g.origin.x, g.origin.y, g.width, g.height, g.resolution),
+        }
+        let bvh = Bvh::new(&s.mesh);
+        let eye = navthinker_env::Vec3::new(x, y, s.info.floor_height + env.depth.height);
+        let view = View::with_hfov(n, n, env.depth.hfov_degrees.to_radians(), eye, yaw, env.depth.max_depth);
+        raycast::render(&bvh, &view, s.info.floor_height, &[], &mut out, 1.0);
+        return write_frame(&a, &out, n, env.depth.max_depth);
+    }
     let id = a.scene.id()?;
     let assets = navthinker_env::SceneAssets::build(id, &env);
     let s = &assets.scene;
@@ -50,14 +72,16 @@ pub fn render(cfg: &AppConfig, a: RenderArgs) -> Result<()> {
     if s.prisms.iter().any(|q| q.contains(p)) {
         bail!("--pose: ({x}, {y}) is inside a wall or piece of furniture of {id}");
     }
-    let n = env.depth.resolution;
-    let mut out = vec![0.0; n * n];
     assets.renderer.render(p, yaw, &[], &mut RenderScratch::new(), &mut out);
+    write_frame(&a, &out, n, env.depth.max_depth)
+}
+
+fn write_frame(a: &RenderArgs, out: &[f32], n: usize, max_depth: f32) -> Result<()> {
     if let Some(f) = &a.npy {
-        export::write_depth_npy(f, &out, n)?;
+        export::write_depth_npy(f, out, n)?;
     }
     if let Some(f) = &a.png {
-        export::write_depth_png(f, &out, n, env.depth.max_depth)?;
+        export::write_depth_png(f, out, n, max_depth)?;
     }
     Ok(())
 }

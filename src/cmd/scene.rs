@@ -12,16 +12,19 @@ use serde_json::json;
 #[derive(Debug, Args)]
 pub struct SceneArgs {
     #[arg(long)]
-    pub family: String,
+    pub family: Option<String>,
     #[arg(long)]
-    pub split: String,
+    pub split: Option<String>,
     #[arg(long)]
-    pub index: u32,
+    pub index: Option<u32>,
 }
 
 impl SceneArgs {
     pub fn id(&self) -> Result<SceneId> {
-        Ok(SceneId { family: self.family.parse()?, split: self.split.parse()?, index: self.index })
+        let (Some(f), Some(s), Some(i)) = (&self.family, &self.split, self.index) else {
+            bail!("name the procedural scene with --family F --split S --index I");
+        };
+        Ok(SceneId { family: f.parse()?, split: s.parse()?, index: i })
     }
 }
 
