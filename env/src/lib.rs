@@ -21,6 +21,7 @@ pub mod bench;
 pub mod calibrate;
 pub mod collide;
 pub mod config;
+pub mod contour;
 pub mod episode;
 pub mod eval;
 pub mod export;

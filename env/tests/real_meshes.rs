@@ -301,3 +301,30 @@ fn geo_clearance(geo: &navthinker_env::collide::StaticGeometry, p: glam::Vec2) -
     }
     lo
 }
+
+/// The van-gogh floor's blocked cells as ORCA obstacle loops: far fewer
+/// edges than the cell rectangles, and the loops' signed areas add up to the
+/// blocked area inside the grid (islands counter-clockwise, the walls around
+/// the free floor clockwise).
+#[test]
+fn van_gogh_floor_contours_make_orca_obstacles() {
+    use navthinker_env::contour::obstacle_loops;
+    use navthinker_env::mesh::floor::{FloorMap, NavOptions};
+    use navthinker_env::orca::Obstacles;
+    let Some(mesh_p) = shared("scenes/van-gogh-room.mesh.ply") else { return };
+    let m = mesh::load(&mesh_p, &MeshOptions::default()).unwrap();
+    let floor = FloorMap::new(&mesh_p, &m.mesh, &Bvh::new(&m.mesh), &NavOptions::default()).unwrap();
+    let exact = obstacle_loops(&floor.grid, &floor.blocked, 0.0);
+    let area = |l: &Vec<glam::Vec2>| (0..l.len()).map(|i| l[i].perp_dot(l[(i + 1) % l.len()])).sum::<f32>() * 0.5;
+    let g = floor.grid;
+    let free_area = floor.free_cells() as f32 * g.resolution * g.resolution;
+    // Unsimplified loops enclose exactly the free cells (with the sign of holes in the blocked area).
+    let signed: f32 = exact.iter().map(area).sum();
+    assert!((signed + free_area).abs() < 1e-2, "loops' signed area {signed}, free area {free_area}");
+    let loops = obstacle_loops(&g, &floor.blocked, g.resolution);
+    let edges: usize = loops.iter().map(Vec::len).sum();
+    let rects = floor.blocked_rectangles().len();
+    let obstacles = Obstacles::new(&loops);
+    println!("{} loops, {edges} edges after simplification ({} before); {rects} rectangles ({} edges as boxes); ORCA edges {}", loops.len(), exact.iter().map(Vec::len).sum::<usize>(), 4 * rects, obstacles.edge_count());
+    assert!(edges * 2 < 4 * rects);
+}
