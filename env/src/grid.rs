@@ -89,6 +89,40 @@ impl Grid {
     }
 }
 
+/// The cells of `grid` where `mask` is true as axis-aligned rectangles
+/// `(min, max)` covering exactly those cells: runs along rows, merged with
+/// identical runs of the rows above.
+pub fn cell_rectangles(g: &Grid, mask: &[bool]) -> Vec<(Vec2, Vec2)> {
+    let mut out = Vec::new();
+    // Open rectangles: (x0, x1, y0).
+    let mut open: Vec<(usize, usize, usize)> = Vec::new();
+    let mut next = Vec::new();
+    let corner = |x: usize, y: usize| g.origin + Vec2::new(x as f32, y as f32) * g.resolution;
+    for y in 0..=g.height {
+        next.clear();
+        let mut x = 0;
+        while y < g.height && x < g.width {
+            if !mask[g.index(x, y)] {
+                x += 1;
+                continue;
+            }
+            let x0 = x;
+            while x < g.width && mask[g.index(x, y)] {
+                x += 1;
+            }
+            let y0 = open.iter().find(|r| r.0 == x0 && r.1 == x).map_or(y, |r| r.2);
+            next.push((x0, x, y0));
+        }
+        for &(x0, x1, y0) in &open {
+            if !next.iter().any(|n| n.0 == x0 && n.1 == x1) {
+                out.push((corner(x0, y0), corner(x1, y)));
+            }
+        }
+        std::mem::swap(&mut open, &mut next);
+    }
+    out
+}
+
 /// Free space for a disc of `radius`: a cell is free when its centre is at
 /// least `radius` from every prism footprint (exact distances, not a
 /// rasterised dilation) and inside the scene bounds.

@@ -17,6 +17,7 @@ use glam::Vec2;
 
 use crate::EnvError;
 use crate::grid::Grid;
+use crate::scene::{Prism, PrismKind};
 
 /// What a map cell holds.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -130,6 +131,17 @@ impl RosMap {
     }
 }
 
+impl RosMap {
+    /// The blocked cells as prisms of `wall_height` (walls extruded from the
+    /// map: a 2.5-D scene's static geometry), and the map's bounds.
+    pub fn prisms(&self, wall_height: f32) -> (Vec<Prism>, (Vec2, Vec2)) {
+        let g = &self.grid;
+        let rects = crate::grid::cell_rectangles(g, &self.blocked());
+        let prisms = rects.into_iter().map(|(lo, hi)| Prism::aabb(lo, hi, wall_height, PrismKind::Wall)).collect();
+        (prisms, (g.origin, g.origin + Vec2::new(g.width as f32, g.height as f32) * g.resolution))
+    }
+}
+
 /// Width, height, max value and row-major pixels (row 0 on top).
 fn read_image(path: &Path) -> Result<(usize, usize, f64, Vec<u16>), String> {
     let bytes = std::fs::read(path).map_err(|e| e.to_string())?;
@@ -223,6 +235,13 @@ mod tests {
         let blocked = m.blocked();
         assert_eq!(blocked, occ);
         assert!(m.cells.iter().all(|&c| c != Cell::Unknown));
+        // Extruded, the map's walls cover exactly its blocked cells.
+        let (prisms, _) = m.prisms(2.5);
+        for i in 0..m.grid.len() {
+            let c = m.grid.center_of(i);
+            assert_eq!(prisms.iter().any(|p| p.contains(c)), blocked[i], "cell {i}");
+        }
+        assert!(prisms.iter().all(|p| p.height == 2.5));
         std::fs::remove_dir_all(dir).ok();
     }
 

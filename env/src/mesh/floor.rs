@@ -279,41 +279,9 @@ impl FloorMap {
         self.blocked.iter().filter(|&&b| !b).count()
     }
 
-    /// The blocked cells as axis-aligned rectangles `(min, max)` covering
-    /// exactly those cells (runs along rows, merged with identical runs of
-    /// the rows above).
+    /// The blocked cells as axis-aligned rectangles (`grid::cell_rectangles`).
     pub fn blocked_rectangles(&self) -> Vec<(Vec2, Vec2)> {
-        let g = &self.grid;
-        let mut out = Vec::new();
-        // Open rectangles: (x0, x1, y0) keyed by their run.
-        let mut open: Vec<(usize, usize, usize)> = Vec::new();
-        let mut next = Vec::new();
-        let emit = |out: &mut Vec<(Vec2, Vec2)>, (x0, x1, y0): (usize, usize, usize), y1: usize| {
-            out.push((g.origin + Vec2::new(x0 as f32, y0 as f32) * g.resolution, g.origin + Vec2::new(x1 as f32, y1 as f32) * g.resolution));
-        };
-        for y in 0..=g.height {
-            next.clear();
-            let mut x = 0;
-            while y < g.height && x < g.width {
-                if !self.blocked[g.index(x, y)] {
-                    x += 1;
-                    continue;
-                }
-                let x0 = x;
-                while x < g.width && self.blocked[g.index(x, y)] {
-                    x += 1;
-                }
-                let y0 = open.iter().find(|r| r.0 == x0 && r.1 == x).map_or(y, |r| r.2);
-                next.push((x0, x, y0));
-            }
-            for r in &open {
-                if !next.iter().any(|n| n.0 == r.0 && n.1 == r.1) {
-                    emit(&mut out, *r, y);
-                }
-            }
-            std::mem::swap(&mut open, &mut next);
-        }
-        out
+        crate::grid::cell_rectangles(&self.grid, &self.blocked)
     }
 }
 
