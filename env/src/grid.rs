@@ -31,6 +31,11 @@ impl Grid {
         self.width * self.height
     }
 
+    /// The area the cells cover, `(min, max)`.
+    pub fn bounds(&self) -> (Vec2, Vec2) {
+        (self.origin, self.origin + Vec2::new(self.width as f32, self.height as f32) * self.resolution)
+    }
+
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }

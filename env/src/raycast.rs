@@ -360,9 +360,18 @@ impl View {
     /// The (unnormalised, unit forward component) ray of pixel (row `v`, column `u`).
     pub fn ray(&self, v: usize, u: usize) -> Vec3 {
         let (fwd, right) = self.axes();
-        let x = (u as f32 + 0.5 - self.width as f32 * 0.5) / self.focal;
-        let y = (self.height as f32 * 0.5 - v as f32 - 0.5) / self.focal;
+        let (x, y) = (self.slope_x(u), self.slope_y(v));
         fwd + right * x + Vec3::Z * y
+    }
+
+    /// Rightward slope of column `u`'s rays, per unit of forward distance.
+    fn slope_x(&self, u: usize) -> f32 {
+        (u as f32 + 0.5 - self.width as f32 * 0.5) / self.focal
+    }
+
+    /// Upward slope of row `v`'s rays (row 0 at the top).
+    fn slope_y(&self, v: usize) -> f32 {
+        (self.height as f32 * 0.5 - v as f32 - 0.5) / self.focal
     }
 
     fn axes(&self) -> (Vec3, Vec3) {
@@ -429,8 +438,8 @@ pub fn render(bvh: &Bvh, view: &View, floor: f32, dynamic: &[Cylinder], out: &mu
             ahead > -c.radius && ahead < md + c.radius
         })
         .collect();
-    let xs: Vec<f32> = (0..w).map(|u| (u as f32 + 0.5 - w as f32 * 0.5) / view.focal).collect();
-    let ys: Vec<f32> = (0..h).map(|v| (h as f32 * 0.5 - v as f32 - 0.5) / view.focal).collect();
+    let xs: Vec<f32> = (0..w).map(|u| view.slope_x(u)).collect();
+    let ys: Vec<f32> = (0..h).map(|v| view.slope_y(v)).collect();
     let o = view.eye;
     let mut v = 0;
     while v < h {

@@ -138,7 +138,7 @@ impl RosMap {
         let g = &self.grid;
         let rects = crate::grid::cell_rectangles(g, &self.blocked());
         let prisms = rects.into_iter().map(|(lo, hi)| Prism::aabb(lo, hi, wall_height, PrismKind::Wall)).collect();
-        (prisms, (g.origin, g.origin + Vec2::new(g.width as f32, g.height as f32) * g.resolution))
+        (prisms, g.bounds())
     }
 }
 

@@ -148,6 +148,15 @@ fn van_gogh_depth_matches_habitat_sim() {
     assert!(w1 > 0.999 && w5 > 0.999, "{w1} within 1 cm, {w5} within 5 cm");
 }
 
+/// van-gogh-room's mesh, its BVH and its floor with habitat-sim's default agent settings.
+fn van_gogh_floor(mesh_p: &Path) -> (mesh::LoadedMesh, Bvh, navthinker_env::mesh::floor::FloorMap) {
+    use navthinker_env::mesh::floor::{FloorMap, NavOptions};
+    let m = mesh::load(mesh_p, &MeshOptions::default()).unwrap();
+    let bvh = Bvh::new(&m.mesh);
+    let floor = FloorMap::new(mesh_p, &m.mesh, &bvh, &NavOptions::default()).unwrap();
+    (m, bvh, floor)
+}
+
 /// Habitat (x, y, z) → world (x, −z, y).
 fn habitat_point(p: &serde_json::Value) -> Vec3 {
     let v: Vec<f32> = serde_json::from_value(p.clone()).unwrap();
@@ -167,9 +176,7 @@ fn van_gogh_geodesics_match_habitat_sim() {
     let (Some(mesh_p), Some(gold_p)) = (shared("scenes/van-gogh-room.mesh.ply"), shared("habitat/habitat-lab_van-gogh-room_geodesic_golden.json")) else {
         return;
     };
-    let m = mesh::load(&mesh_p, &MeshOptions::default()).unwrap();
-    let bvh = Bvh::new(&m.mesh);
-    let floor = FloorMap::new(&mesh_p, &m.mesh, &bvh, &NavOptions::default()).unwrap();
+    let (m, bvh, floor) = van_gogh_floor(&mesh_p);
     println!("floor at {:.3} m, {} free cells; levels: {:?}", floor.floor, floor.free_cells(), floor.levels.iter().take(4).collect::<Vec<_>>());
     let free = floor.free_mask(0.1);
     let comps = free.components();
@@ -238,13 +245,10 @@ fn van_gogh_geodesics_match_habitat_sim() {
 #[test]
 fn van_gogh_trajectory_replays_habitat_motion() {
     use navthinker_env::collide;
-    use navthinker_env::mesh::floor::{FloorMap, NavOptions};
     let (Some(mesh_p), Some(traj_p)) = (shared("scenes/van-gogh-room.mesh.ply"), shared("habitat/habitat-lab_van-gogh-room_trajectory_data.json")) else {
         return;
     };
-    let m = mesh::load(&mesh_p, &MeshOptions::default()).unwrap();
-    let bvh = Bvh::new(&m.mesh);
-    let floor = FloorMap::new(&mesh_p, &m.mesh, &bvh, &NavOptions::default()).unwrap();
+    let (_, _, floor) = van_gogh_floor(&mesh_p);
     let geo = floor.geometry();
     let traj: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(traj_p).unwrap()).unwrap();
     let pos: Vec<glam::Vec2> = traj["positions"].as_array().unwrap().iter().map(|p| habitat_point(p).truncate()).collect();
@@ -309,11 +313,9 @@ fn geo_clearance(geo: &navthinker_env::collide::StaticGeometry, p: glam::Vec2) -
 #[test]
 fn van_gogh_floor_contours_make_orca_obstacles() {
     use navthinker_env::contour::obstacle_loops;
-    use navthinker_env::mesh::floor::{FloorMap, NavOptions};
     use navthinker_env::orca::Obstacles;
     let Some(mesh_p) = shared("scenes/van-gogh-room.mesh.ply") else { return };
-    let m = mesh::load(&mesh_p, &MeshOptions::default()).unwrap();
-    let floor = FloorMap::new(&mesh_p, &m.mesh, &Bvh::new(&m.mesh), &NavOptions::default()).unwrap();
+    let (_, _, floor) = van_gogh_floor(&mesh_p);
     let exact = obstacle_loops(&floor.grid, &floor.blocked, 0.0);
     let area = |l: &Vec<glam::Vec2>| (0..l.len()).map(|i| l[i].perp_dot(l[(i + 1) % l.len()])).sum::<f32>() * 0.5;
     let g = floor.grid;

@@ -252,14 +252,8 @@ impl FloorMap {
     /// `radius` from every blocked cell (as squares; exact distances, as for
     /// the procedural scenes' prisms) and from the grid's bounds.
     pub fn free_mask(&self, radius: f32) -> FreeMask {
-        let (min, max) = self.bounds();
+        let (min, max) = self.grid.bounds();
         FreeMask::of_prisms(self.grid, (min, max), &self.prisms(), radius)
-    }
-
-    /// The grid's bounds.
-    pub fn bounds(&self) -> (Vec2, Vec2) {
-        let g = &self.grid;
-        (g.origin, g.origin + Vec2::new(g.width as f32, g.height as f32) * g.resolution)
     }
 
     /// The blocked rectangles as prisms of the agent's height: what the
@@ -270,7 +264,7 @@ impl FloorMap {
 
     /// Exact disc queries against the blocked cells (robot motion and sliding).
     pub fn geometry(&self) -> StaticGeometry {
-        let (min, max) = self.bounds();
+        let (min, max) = self.grid.bounds();
         StaticGeometry::of_prisms(min, max, &self.prisms())
     }
 
