@@ -126,6 +126,9 @@ pub struct RenderBench {
 /// 10 m range, for each resolution; medians of `repeats` passes over the poses.
 pub fn bench_render_mesh(mesh: &crate::mesh::TriMesh, resolutions: &[usize], poses: usize, repeats: usize, eye_height: f32) -> Result<RenderBench, EnvError> {
     use crate::raycast::{Bvh, View, render};
+    if resolutions.is_empty() {
+        return Err(EnvError::config("resolutions", "give at least one resolution"));
+    }
     let t0 = Instant::now();
     let bvh = Bvh::new(mesh);
     let bvh_build_ms = t0.elapsed().as_secs_f64() * 1e3;
@@ -133,25 +136,25 @@ pub fn bench_render_mesh(mesh: &crate::mesh::TriMesh, resolutions: &[usize], pos
     if chosen.is_empty() {
         return Err(EnvError::config("scene", "the mesh has no floor with room to stand on (no camera pose found)"));
     }
+    // What the frames see, from an untimed pass at the first resolution.
+    let n0 = resolutions[0];
+    let mut out = vec![0.0f32; n0 * n0];
+    let mut hits = 0usize;
+    for &(eye, yaw) in &chosen {
+        render(&bvh, &View::with_hfov(n0, n0, std::f32::consts::FRAC_PI_2, eye, yaw, 10.0), 0.0, &[], &mut out, 1.0);
+        hits += out.iter().filter(|&&d| d < 10.0).count();
+    }
+    let hit_fraction = hits as f64 / (chosen.len() * n0 * n0) as f64;
     let mut rows = Vec::new();
-    let mut hit_fraction = 0.0;
-    for (ri, &n) in resolutions.iter().enumerate() {
+    for &n in resolutions {
         let mut out = vec![0.0f32; n * n];
         let mut rates = Vec::new();
         for _ in 0..repeats {
             let t = Instant::now();
-            let mut hits = 0usize;
             for &(eye, yaw) in &chosen {
-                let view = View::with_hfov(n, n, std::f32::consts::FRAC_PI_2, eye, yaw, 10.0);
-                render(&bvh, &view, 0.0, &[], &mut out, 1.0);
-                if ri == 0 {
-                    hits += out.iter().filter(|&&d| d < 10.0).count();
-                }
+                render(&bvh, &View::with_hfov(n, n, std::f32::consts::FRAC_PI_2, eye, yaw, 10.0), 0.0, &[], &mut out, 1.0);
             }
             rates.push(chosen.len() as f64 / t.elapsed().as_secs_f64());
-            if ri == 0 {
-                hit_fraction = hits as f64 / (chosen.len() * n * n) as f64;
-            }
         }
         rates.sort_by(f64::total_cmp);
         let fps = rates[rates.len() / 2];
