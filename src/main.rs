@@ -21,6 +21,11 @@ struct Cli {
     /// (e.g. a base then configs/methods/ppo.toml); then NAVTHINKER__SECTION__KEY variables.
     #[arg(long, global = true)]
     config: Vec<PathBuf>,
+    /// Where episode files' `scene_id` paths are found (habitat-lab's scene
+    /// directory; config `env.scenes.dir`, default `.`). It is part of the
+    /// job's configuration, so the workers of a training job get it.
+    #[arg(long, global = true)]
+    scene_dir: Option<PathBuf>,
     #[command(subcommand)]
     command: Command,
 }
@@ -68,6 +73,14 @@ fn main() -> ExitCode {
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
+    if let Some(dir) = &cli.scene_dir {
+        if !dir.is_dir() {
+            eprintln!("error: --scene-dir {}: not a directory", dir.display());
+            return ExitCode::FAILURE;
+        }
+        // Absolute, so that workers started elsewhere resolve the same files.
+        navthinker_train::config::override_scene_dir(std::fs::canonicalize(dir).unwrap_or_else(|_| dir.clone()));
+    }
     let cmd = match cli.command {
         Command::Train(a) => return finish(cmd::train::run(&cli.config, a)),
         Command::Plot(a) => return finish(cmd::plot::run(a)),

@@ -7,14 +7,26 @@ use std::sync::{Arc, Mutex};
 
 use glam::Vec2;
 
+use crate::EnvError;
 use crate::collide::StaticGeometry;
 use crate::config::EnvConfig;
+use crate::contour::obstacle_loops;
+use crate::episode::{Dataset, Episode, Skipped};
 use crate::geodesic::DistanceField;
-use crate::plan::plan_path;
-use crate::grid::{FreeMask, NavMask};
+use crate::grid::{FreeMask, Grid, NavMask};
+use crate::mesh::floor::FloorMap;
+use crate::mesh::{MeshOptions, Unit, UpAxis, resolve_scene_file};
 use crate::orca::Obstacles;
-use crate::render::{Camera, DepthRenderer};
-use crate::scene::{Scene, SceneId};
+use crate::plan::plan_path;
+use crate::raycast::{Bvh, MeshRenderer};
+use crate::render::{Camera, DepthRenderer, SceneRenderer};
+use crate::rosmap::RosMap;
+use crate::scene::{FileScene, Room, Scene, SceneId};
+
+fn camera_of(cfg: &EnvConfig) -> Camera {
+    let d = &cfg.depth;
+    Camera { resolution: d.resolution, hfov: d.hfov_degrees.to_radians(), height: d.height, max_depth: d.max_depth }
+}
 
 /// Everything static about one scene for one configuration.
 #[derive(Debug)]
@@ -29,7 +41,11 @@ pub struct SceneAssets {
     pub human_nav: NavMask,
     pub geometry: StaticGeometry,
     pub obstacles: Arc<Obstacles>,
-    pub renderer: DepthRenderer,
+    pub renderer: SceneRenderer,
+    /// World height of the floor the robots stand on (0 for procedural scenes).
+    pub floor_height: f32,
+    /// Where the scene came from and how it was read (for logs).
+    pub source: String,
     fields: Mutex<HashMap<(u32, u32), Arc<DistanceField>>>,
     paths: Mutex<HashMap<[u32; 4], Option<Path>>>,
 }
@@ -40,34 +56,97 @@ type Path = Arc<Vec<Vec2>>;
 /// Bounds of the per-scene caches (fields are up to ~1 MB each).
 const MAX_FIELDS: usize = 64;
 const MAX_PATHS: usize = 8192;
+/// ORCA's obstacle contours of grid scenes are simplified within this many cells.
+const CONTOUR_TOLERANCE_CELLS: f32 = 1.0;
 
 fn key(p: Vec2) -> (u32, u32) {
     (p.x.to_bits(), p.y.to_bits())
 }
 
+/// The static parts of a scene before the masks are drawn: how it is seen
+/// and what ORCA's humans avoid.
+struct Parts {
+    renderer: SceneRenderer,
+    obstacles: Vec<Vec<Vec2>>,
+    grid: Grid,
+    floor_height: f32,
+    source: String,
+}
+
 impl SceneAssets {
-    pub fn build(id: SceneId, cfg: &EnvConfig) -> SceneAssets {
-        let scene = Scene::generate(id);
-        let res = cfg.grid_resolution;
-        let robot_free = FreeMask::new(&scene, res, cfg.robot.radius);
-        let human_free = FreeMask::new(&scene, res, cfg.humans.radius);
+    /// Builds the assets of `id`: a procedural scene, or a scene file
+    /// resolved against `env.scenes.dir` (a mesh, an imported scene
+    /// directory, a ROS map). Errors name the file and what is wrong.
+    pub fn build(id: &SceneId, cfg: &EnvConfig) -> Result<SceneAssets, EnvError> {
+        let camera = camera_of(cfg);
+        match id {
+            SceneId::Procedural(p) => {
+                let scene = Scene::generate(*p);
+                // ORCA wants obstacles counter-clockwise: prism footprints already are.
+                let obstacles = scene.prisms.iter().map(|p| p.footprint.clone()).collect();
+                let renderer = SceneRenderer::Prisms(DepthRenderer::new(&scene, camera));
+                let grid = Grid::covering(scene.min, scene.max, cfg.grid_resolution);
+                Ok(Self::assemble(scene, cfg, Parts { renderer, obstacles, grid, floor_height: 0.0, source: format!("procedural scene {p}") }))
+            }
+            SceneId::File(f) => Self::of_file(id, f, cfg, camera),
+        }
+    }
+
+    fn of_file(id: &SceneId, f: &FileScene, cfg: &EnvConfig, camera: Camera) -> Result<SceneAssets, EnvError> {
+        let sc = &cfg.scenes;
+        let aliases: Vec<(String, String)> = sc.aliases.iter().map(|(a, b)| (a.clone(), b.clone())).collect();
+        let path = resolve_scene_file(&f.name, &sc.dir, &aliases)?;
+        let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
+        if ext == "yaml" || ext == "yml" {
+            let map = RosMap::read(&path)?;
+            let (prisms, (min, max)) = map.prisms(sc.wall_height);
+            let blocked = map.blocked();
+            let obstacles = obstacle_loops(&map.grid, &blocked, CONTOUR_TOLERANCE_CELLS * map.grid.resolution);
+            let scene = Scene { id: id.clone(), min, max, ceiling_height: sc.wall_height, prisms, rooms: vec![Room { min, max }], doors: vec![] };
+            let renderer = SceneRenderer::Prisms(DepthRenderer::new(&scene, camera));
+            let source = format!("ROS map {} ({} × {} cells of {} m), walls {} m high", path.display(), map.grid.width, map.grid.height, map.grid.resolution, sc.wall_height);
+            // The map's own cells: its resolution decides what is free.
+            let grid = map.grid;
+            return Ok(Self::assemble(scene, cfg, Parts { renderer, obstacles, grid, floor_height: 0.0, source }));
+        }
+        let (mesh, how) = if path.is_dir() {
+            let m = crate::mesh::load(&path.join("mesh.ply"), &MeshOptions { up: Some(UpAxis::Z), unit: Some(Unit::M) })?;
+            (m.mesh, format!("imported scene {}", path.display()))
+        } else {
+            let m = crate::mesh::load(&path, &sc.mesh_options()?)?;
+            let how = m.describe();
+            (m.mesh, how)
+        };
+        let bvh = Arc::new(Bvh::new(&mesh));
+        let floor = FloorMap::new(&path, &mesh, &bvh, &sc.nav_options(cfg.grid_resolution, f.floor()))?;
+        let (min, max) = floor.grid.bounds();
+        let top = bvh.bounds().1.z;
+        let obstacles = obstacle_loops(&floor.grid, &floor.blocked, CONTOUR_TOLERANCE_CELLS * floor.grid.resolution);
+        let scene = Scene { id: id.clone(), min, max, ceiling_height: (top - floor.floor).max(camera.height + 0.01), prisms: floor.prisms(), rooms: vec![Room { min, max }], doors: vec![] };
+        let level = &floor.levels[floor.chosen];
+        let source = format!(
+            "{how}; floor at {:.3} m ({:.1} m², level {} of {} by area)",
+            floor.floor,
+            level.area_m2,
+            floor.chosen + 1,
+            floor.levels.len(),
+        );
+        let renderer = SceneRenderer::Mesh(MeshRenderer::new(Arc::new(mesh), bvh, camera, floor.floor));
+        Ok(Self::assemble(scene, cfg, Parts { renderer, obstacles, grid: floor.grid, floor_height: floor.floor, source }))
+    }
+
+    /// The masks, components and collision geometry of `scene`'s prisms on `parts.grid`.
+    fn assemble(scene: Scene, cfg: &EnvConfig, parts: Parts) -> SceneAssets {
+        let bounds = (scene.min, scene.max);
+        let robot_free = FreeMask::of_prisms(parts.grid, bounds, &scene.prisms, cfg.robot.radius);
+        let human_free = FreeMask::of_prisms(parts.grid, bounds, &scene.prisms, cfg.humans.radius);
         let largest = |m: &FreeMask| {
             let comps = m.components();
             NavMask::from_cells(m.grid, comps.first().map(Vec::as_slice).unwrap_or(&[]))
         };
         let robot_nav = largest(&robot_free);
         let human_nav = largest(&human_free);
-        // ORCA wants obstacles counter-clockwise: prism footprints already are.
-        let polys: Vec<Vec<Vec2>> = scene.prisms.iter().map(|p| p.footprint.clone()).collect();
-        let obstacles = Arc::new(Obstacles::new(&polys));
-        let d = &cfg.depth;
-        let camera = Camera {
-            resolution: d.resolution,
-            hfov: d.hfov_degrees.to_radians(),
-            height: d.height,
-            max_depth: d.max_depth,
-        };
-        let renderer = DepthRenderer::new(&scene, camera);
+        let obstacles = Arc::new(Obstacles::new(&parts.obstacles));
         let geometry = StaticGeometry::new(&scene);
         SceneAssets {
             scene,
@@ -77,10 +156,34 @@ impl SceneAssets {
             human_nav,
             geometry,
             obstacles,
-            renderer,
+            renderer: parts.renderer,
+            floor_height: parts.floor_height,
+            source: parts.source,
             fields: Mutex::new(HashMap::new()),
             paths: Mutex::new(HashMap::new()),
         }
+    }
+
+    /// Why `episode` cannot run in this scene (a start, goal or waypoint off
+    /// the navigable floor), or `None` when it can: the test `Env::reset`
+    /// applies, as a reason to skip an episode of a file.
+    pub fn why_not_runnable(&self, episode: &Episode) -> Option<String> {
+        let at = |p: Vec2| format!("({:.2}, {:.2})", p.x, p.y);
+        // Rounded first, and + 0.0 turns a -0.0 into 0.0: a floor a hair below zero prints as 0.00.
+        let level = if self.floor_height != 0.0 { format!(" at height {:.2} m", (self.floor_height * 100.0).round() / 100.0 + 0.0) } else { String::new() };
+        for (k, r) in episode.robots.iter().enumerate() {
+            for (what, p) in [("start", r.start), ("goal", r.goal)] {
+                if !self.robot_nav.is_navigable(p) {
+                    return Some(format!("robot {k}'s {what} {} is not on the navigable floor{level} for a robot of radius {} m", at(p), self.robot_free.radius));
+                }
+            }
+        }
+        for (k, h) in episode.humans.iter().enumerate() {
+            if let Some(&w) = h.route.iter().find(|&&w| !self.human_free.is_free(w)) {
+                return Some(format!("human {k}'s waypoint {} is not on the free floor{level}", at(w)));
+            }
+        }
+        None
     }
 
     /// The robot's geodesic distance field to `goal` (cached; a pure
@@ -139,12 +242,36 @@ impl AssetCache {
 
     /// The assets of `id`, built on first use. Building happens outside the
     /// lock; two threads racing for the same scene build identical assets.
-    pub fn get(&self, id: SceneId) -> Arc<SceneAssets> {
-        if let Some(a) = self.map.lock().unwrap_or_else(|e| e.into_inner()).get(&id) {
-            return a.clone();
+    /// Fails for a scene file that cannot be found or read.
+    pub fn get(&self, id: &SceneId) -> Result<Arc<SceneAssets>, EnvError> {
+        if let Some(a) = self.map.lock().unwrap_or_else(|e| e.into_inner()).get(id) {
+            return Ok(a.clone());
         }
-        let built = Arc::new(SceneAssets::build(id, &self.cfg));
-        self.map.lock().unwrap_or_else(|e| e.into_inner()).entry(id).or_insert(built).clone()
+        let built = Arc::new(SceneAssets::build(id, &self.cfg)?);
+        Ok(self.map.lock().unwrap_or_else(|e| e.into_inner()).entry(id.clone()).or_insert(built).clone())
+    }
+
+    /// `data` with the episodes that cannot run here moved to `skipped`,
+    /// each with its reason: a start, goal or waypoint off the navigable
+    /// floor of its level (Habitat's agent is thinner than ours, and a
+    /// Habitat navmesh has islands, such as a bed top, that are not the
+    /// level's main floor), or a level the scene file does not have. A
+    /// scene file that cannot be found or read is an error.
+    pub fn admit(&self, data: Dataset) -> Result<Dataset, EnvError> {
+        let Dataset { episodes, mut skipped } = data;
+        let mut keep = Vec::with_capacity(episodes.len());
+        for e in episodes {
+            let why = match self.get(&e.scene) {
+                Ok(a) => a.why_not_runnable(&e),
+                Err(EnvError::NoLevel { path, height, levels }) => Some(format!("{} has no walkable level at its start height {height:.2} m (levels at {levels})", path.display())),
+                Err(err) => return Err(err),
+            };
+            match why {
+                Some(reason) => skipped.push(Skipped { episode_id: e.episode_id, reason }),
+                None => keep.push(e),
+            }
+        }
+        Ok(Dataset { episodes: keep, skipped })
     }
 
     /// Build every scene of `data` and fill its caches with what the
@@ -153,14 +280,14 @@ impl AssetCache {
     /// points, so this changes no result, only when the work is done (a long
     /// run reaches the same state after its first visit to every episode).
     /// Stops filling a scene's caches at their bounds.
-    pub fn warm(&self, data: &crate::Dataset) {
+    pub fn warm(&self, data: &crate::Dataset) -> Result<(), EnvError> {
         use rayon::prelude::*;
         let mut by_scene: HashMap<SceneId, Vec<&crate::Episode>> = HashMap::new();
         for e in &data.episodes {
-            by_scene.entry(e.scene).or_default().push(e);
+            by_scene.entry(e.scene.clone()).or_default().push(e);
         }
-        by_scene.into_par_iter().for_each(|(id, eps)| {
-            let a = self.get(id);
+        by_scene.into_par_iter().try_for_each(|(id, eps)| {
+            let a = self.get(&id)?;
             let (mut goals, mut legs) = (0, 0);
             for e in eps {
                 for r in &e.robots {
@@ -179,6 +306,7 @@ impl AssetCache {
                     }
                 }
             }
-        });
+            Ok(())
+        })
     }
 }

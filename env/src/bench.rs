@@ -47,7 +47,7 @@ pub fn bench_env(cfg: &EnvConfig, threads: usize, envs: usize, humans: usize, st
         let cold = Arc::new(AssetCache::new(cfg.clone()));
         let mut reset_ms: Vec<f64> = Vec::new();
         for ep in data.episodes.iter().take(16) {
-            let a = cold.get(ep.scene);
+            let a = cold.get(&ep.scene)?;
             let t = Instant::now();
             let _env = crate::sim::Env::new(Arc::new(cfg.clone()), a, ep.clone())?;
             reset_ms.push(t.elapsed().as_secs_f64() * 1e3);

@@ -159,11 +159,11 @@ pub fn slide(from: Vec2, delta: Vec2, free: impl Fn(Vec2) -> bool, normal: impl 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::scene::{Family, SceneId, Split};
+    use crate::scene::{Family, ProceduralId, Split};
 
     #[test]
     fn disc_queries_agree_with_prism_distances() {
-        let s = Scene::generate(SceneId { family: Family::Hm3dLike, split: Split::Val, index: 1 });
+        let s = Scene::generate(ProceduralId { family: Family::Hm3dLike, split: Split::Val, index: 1 });
         let g = StaticGeometry::new(&s);
         let mut k = 0u32;
         for iy in 0..80 {

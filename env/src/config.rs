@@ -29,6 +29,77 @@ pub struct EnvConfig {
     pub grid_resolution: f32,
     /// Simulated seconds per step (humans move `speed · step_seconds` per step).
     pub step_seconds: f32,
+    /// Scenes from files (`[env.scenes]`). Left out of the written config
+    /// while it holds its defaults, so that adding it changed no run's
+    /// configuration hash.
+    #[serde(skip_serializing_if = "ScenesConfig::is_default")]
+    pub scenes: ScenesConfig,
+}
+
+/// Scenes from files (`[env.scenes]`): where an episode file's `scene_id`
+/// is found, and how a mesh becomes a floor (docs/scenes.md).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ScenesConfig {
+    /// The directory `scene_id` paths are resolved against, as habitat-lab
+    /// resolves them (a leading `data/scene_datasets/` dropped; then the
+    /// file name alone). `--scene-dir` on the command line.
+    pub dir: std::path::PathBuf,
+    /// File name → file name in `dir`, for scenes stored under another name
+    /// or format (`"van-gogh-room.glb" = "van-gogh-room.mesh.ply"`).
+    pub aliases: std::collections::BTreeMap<String, String>,
+    /// A mesh's up axis: `auto` (its stage config, else the format's
+    /// convention), `z` or `y`.
+    pub up: String,
+    /// A mesh's unit: `auto` (millimetres when it spans more than 300 units), `m` or `mm`.
+    pub unit: String,
+    /// Free height the floor needs above it, metres (habitat-sim's default agent: 1.5).
+    pub agent_height: f32,
+    /// Largest step between neighbouring floor cells, and the clutter height stepped over, metres.
+    pub max_climb: f32,
+    /// Steepest walkable surface, degrees.
+    pub max_slope_degrees: f32,
+    /// A ROS map's occupied cells become walls of this height, metres.
+    pub wall_height: f32,
+}
+
+impl Default for ScenesConfig {
+    fn default() -> Self {
+        ScenesConfig {
+            dir: ".".into(),
+            aliases: Default::default(),
+            up: "auto".into(),
+            unit: "auto".into(),
+            agent_height: 1.5,
+            max_climb: 0.2,
+            max_slope_degrees: 45.0,
+            wall_height: 2.5,
+        }
+    }
+}
+
+impl ScenesConfig {
+    pub fn is_default(&self) -> bool {
+        *self == ScenesConfig::default()
+    }
+
+    /// The mesh options: `auto` fields left to detection.
+    pub fn mesh_options(&self) -> Result<crate::mesh::MeshOptions, EnvError> {
+        let up = match self.up.as_str() {
+            "auto" => None,
+            s => Some(s.parse().map_err(|e: EnvError| EnvError::config("env.scenes.up", e.to_string()))?),
+        };
+        let unit = match self.unit.as_str() {
+            "auto" => None,
+            s => Some(s.parse().map_err(|e: EnvError| EnvError::config("env.scenes.unit", e.to_string()))?),
+        };
+        Ok(crate::mesh::MeshOptions { up, unit })
+    }
+
+    /// The floor settings, with cells of `resolution` on the level at `floor_height`.
+    pub fn nav_options(&self, resolution: f32, floor_height: Option<f32>) -> crate::mesh::floor::NavOptions {
+        crate::mesh::floor::NavOptions { resolution, agent_height: self.agent_height, max_climb: self.max_climb, max_slope_degrees: self.max_slope_degrees, floor_height }
+    }
 }
 
 impl Default for EnvConfig {
@@ -41,6 +112,7 @@ impl Default for EnvConfig {
             metrics: MetricsConfig::default(),
             grid_resolution: 0.05,
             step_seconds: 0.25,
+            scenes: ScenesConfig::default(),
         }
     }
 }
@@ -298,6 +370,13 @@ impl EnvConfig {
         check(m.psc_distance > 0.0 && m.psc_distance <= 10.0, "env.metrics.psc_distance", format!("{} must be in (0, 10] m", m.psc_distance))?;
         check(self.grid_resolution >= 0.01 && self.grid_resolution <= 0.25, "env.grid_resolution", format!("{} must be in [0.01, 0.25] m", self.grid_resolution))?;
         check(self.step_seconds > 0.0 && self.step_seconds <= 10.0, "env.step_seconds", format!("{} must be in (0, 10] s", self.step_seconds))?;
+        let s = &self.scenes;
+        s.mesh_options()?;
+        s.nav_options(self.grid_resolution, None).validate().map_err(|e| match e {
+            EnvError::Config { field, message } => EnvError::config(field.replace("nav.", "env.scenes."), message),
+            e => e,
+        })?;
+        check(s.wall_height > 0.0 && s.wall_height <= 20.0, "env.scenes.wall_height", format!("{} must be in (0, 20] m", s.wall_height))?;
         Ok(())
     }
 

@@ -9,7 +9,7 @@
 
 mod generate;
 
-pub use generate::{DEFAULT_SETS, DefaultSet, GenerateConfig, generate};
+pub use generate::{DEFAULT_SETS, DefaultSet, GenerateConfig, generate, generate_on};
 
 use std::io::{Read, Write};
 use std::path::Path;
@@ -199,7 +199,39 @@ fn python_json(text: &[u8]) -> std::borrow::Cow<'_, [u8]> {
 
 /// World floor point → Habitat position (y up, height 0).
 pub fn to_habitat(p: Vec2) -> [f32; 3] {
-    [p.x, 0.0, -p.y]
+    to_habitat_at(p, 0.0)
+}
+
+/// World floor point at floor height `h` → Habitat position (y up).
+pub fn to_habitat_at(p: Vec2, h: f32) -> [f32; 3] {
+    [p.x, h, -p.y]
+}
+
+/// Starts of one scene file closer in height than this are on one level
+/// (steps, ramps, a navmesh's snapping); farther apart, on different ones
+/// (a bed top, another storey).
+pub const LEVEL_GAP: f32 = 0.25;
+
+/// The level keys of a scene file's episodes: start heights sorted and cut
+/// where consecutive ones differ by more than [`LEVEL_GAP`]; each group's
+/// median height names its level. Returns the key of each input height.
+fn level_keys(heights: &[f32]) -> Vec<f32> {
+    let mut order: Vec<usize> = (0..heights.len()).collect();
+    order.sort_by(|&a, &b| heights[a].total_cmp(&heights[b]));
+    let mut keys = vec![0.0; heights.len()];
+    let mut i = 0;
+    while i < order.len() {
+        let mut j = i + 1;
+        while j < order.len() && heights[order[j]] - heights[order[j - 1]] <= LEVEL_GAP {
+            j += 1;
+        }
+        let median = heights[order[(i + j) / 2]];
+        for &k in &order[i..j] {
+            keys[k] = median;
+        }
+        i = j;
+    }
+    keys
 }
 
 /// Habitat position → world floor point.
@@ -286,6 +318,7 @@ impl Dataset {
             err(if field == "." { "(document)".into() } else { field }, e.inner().to_string())
         })?;
         let mut episodes = Vec::with_capacity(raw.episodes.len());
+        let mut heights = Vec::with_capacity(raw.episodes.len());
         let mut skipped = Vec::new();
         for (i, mut r) in raw.episodes.into_iter().enumerate() {
             let at = format!("episodes[{i}]");
@@ -327,9 +360,28 @@ impl Dataset {
                 }
                 humans.push(HumanTask { route, speed_scale: h.speed_scale });
             }
+            if r.goals.len() > 1 {
+                skip.get_or_insert(format!("{at}: {} goals; PointNav episodes here have one (the file's geodesic is to the nearest of them)", r.goals.len()));
+            }
             match skip {
                 Some(reason) => skipped.push(Skipped { episode_id: r.episode_id, reason }),
-                None => episodes.push(Episode { episode_id: r.episode_id, scene, robots, humans }),
+                None => {
+                    heights.push(r.start_position[1]);
+                    episodes.push(Episode { episode_id: r.episode_id, scene, robots, humans });
+                }
+            }
+        }
+        // A scene file's episodes run on the level of their start height (Habitat's y).
+        let mut by_file: std::collections::HashMap<String, Vec<usize>> = Default::default();
+        for (k, e) in episodes.iter().enumerate() {
+            if let SceneId::File(f) = &e.scene {
+                by_file.entry(f.name.clone()).or_default().push(k);
+            }
+        }
+        for (name, idx) in by_file {
+            let keys = level_keys(&idx.iter().map(|&k| heights[k]).collect::<Vec<_>>());
+            for (&k, h) in idx.iter().zip(keys) {
+                episodes[k].scene = SceneId::file(name.clone(), Some(h));
             }
         }
         Ok(Dataset { episodes, skipped })
@@ -401,6 +453,9 @@ impl Dataset {
                 .iter()
                 .map(|e| {
                     let main = &e.robots[0];
+                    // Habitat's y is the floor height: the level a file scene's episode runs on.
+                    let h = e.scene.floor().unwrap_or(0.0);
+                    let to_habitat = |p: Vec2| to_habitat_at(p, h);
                     RawEpisode {
                         episode_id: e.episode_id.clone(),
                         scene_id: e.scene.to_string(),
@@ -467,8 +522,11 @@ mod tests {
         let p = Path::new("bad.json");
         let e = Dataset::from_json(br#"{"episodes": [{"episode_id": "0", "scene_id": "hm3d-like/val/1"}]}"#, p).unwrap_err().to_string();
         assert!(e.contains("bad.json") && e.contains("episodes[0]") && e.contains("start_position"), "{e}");
-        let e = Dataset::from_json(br#"{"episodes": [{"episode_id": "0", "scene_id": "gibson/val/1", "start_position": [0,0,0], "start_rotation": [0,0,0,1], "goals": [{"position": [1,0,1]}], "info": {"geodesic_distance": 1.4}}]}"#, p).unwrap_err().to_string();
-        assert!(e.contains("episodes[0].scene_id") && e.contains("gibson"), "{e}");
+        // A procedural family with a bad split is refused; any other name is a scene file (found, or not, when the episode is admitted).
+        let e = Dataset::from_json(br#"{"episodes": [{"episode_id": "0", "scene_id": "hm3d-like/dev/1", "start_position": [0,0,0], "start_rotation": [0,0,0,1], "goals": [{"position": [1,0,1]}], "info": {"geodesic_distance": 1.4}}]}"#, p).unwrap_err().to_string();
+        assert!(e.contains("episodes[0].scene_id") && e.contains("dev"), "{e}");
+        let d = Dataset::from_json(br#"{"episodes": [{"episode_id": "0", "scene_id": "gibson/val/1", "start_position": [0,0.5,0], "start_rotation": [0,0,0,1], "goals": [{"position": [1,0.5,1]}], "info": {"geodesic_distance": 1.4}}]}"#, p).unwrap();
+        assert_eq!(d.episodes[0].scene, SceneId::file("gibson/val/1", Some(0.5)));
         let e = Dataset::from_json(br#"{"episodes": [{"episode_id": "0", "scene_id": "hm3d-like/val/1", "start_position": [0,0,0], "start_rotation": [0,0,0,1], "goals": [{"position": [1,0,1]}], "info": {"geodesic_distance": 1e38}}]}"#, p).unwrap_err().to_string();
         assert!(e.contains("episodes[0].info.geodesic_distance") && e.contains("[0, 1000]"), "{e}");
         let e = Dataset::from_json(br#"{"episodes": [{"episode_id": "0", "scene_id": "hm3d-like/val/1", "start_position": [0,0,0], "start_rotation": [0,0,0,1], "goals": [], "info": {"geodesic_distance": 1.4}}]}"#, p).unwrap_err().to_string();

@@ -24,6 +24,9 @@ pub enum EnvError {
     /// A mesh, map or scene file that cannot be used; says what is wrong with it.
     #[error("{}: {message}", path.display())]
     Mesh { path: PathBuf, message: String },
+    /// A mesh without a walkable level at the height asked for (an episode's start).
+    #[error("{}: no walkable level at height {height:.2} m (levels at {levels})", path.display())]
+    NoLevel { path: PathBuf, height: f32, levels: String },
     /// An I/O error on a named file.
     #[error("{}: {source}", path.display())]
     Io { path: PathBuf, #[source] source: std::io::Error },

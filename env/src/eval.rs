@@ -72,7 +72,7 @@ pub fn evaluate(
     data.episodes
         .par_iter()
         .map(|ep| {
-            let a = assets.get(ep.scene);
+            let a = assets.get(&ep.scene)?;
             let mut env = Env::new(cfg.clone(), a, ep.clone())?;
             let mut agent = make();
             let (rec, tracks) = run_episode(&mut env, agent.as_mut(), viz.is_some());

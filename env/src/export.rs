@@ -125,6 +125,20 @@ pub fn write_obj(scene: &Scene, path: &Path) -> Result<(), EnvError> {
     write_atomic(path, |w| w.write_all(text.as_bytes()))
 }
 
+/// Writes `mesh` (world frame) as a Wavefront OBJ atomically, `title` in its header comment.
+pub fn write_mesh_obj(mesh: &crate::mesh::TriMesh, path: &Path, title: &str) -> Result<(), EnvError> {
+    let mut s = String::with_capacity(mesh.vertices.len() * 32 + mesh.triangles.len() * 24);
+    let _ = writeln!(s, "# NavThinker scene {}", title.replace('\n', " "));
+    let _ = writeln!(s, "# world frame: x, y on the floor, z up, metres; {} vertices, {} triangles", mesh.vertices.len(), mesh.triangles.len());
+    for v in &mesh.vertices {
+        let _ = writeln!(s, "v {} {} {}", v.x, v.y, v.z);
+    }
+    for [a, b, c] in &mesh.triangles {
+        let _ = writeln!(s, "f {} {} {}", a + 1, b + 1, c + 1);
+    }
+    write_atomic(path, |w| w.write_all(s.as_bytes()))
+}
+
 /// The occupancy of `scene` on a grid covering its bounds: `true` where the
 /// cell centre lies inside a prism footprint or outside the bounds.
 pub fn occupancy(scene: &Scene, resolution: f32) -> (Grid, Vec<bool>) {

@@ -322,7 +322,7 @@ mod tests {
     use crate::scene::{Family, Prism, PrismKind, Scene, SceneId, Split};
 
     fn scene(prisms: Vec<Prism>, size: Vec2) -> Scene {
-        Scene::custom(SceneId { family: Family::Hm3dLike, split: Split::Test, index: 0 }, size, 2.5, prisms)
+        Scene::custom(SceneId::new(Family::Hm3dLike, Split::Test, 0), size, 2.5, prisms)
     }
 
     #[test]

@@ -266,7 +266,7 @@ mod tests {
     use crate::scene::{Family, Prism, PrismKind, SceneId, Split};
 
     fn room_with_pillar() -> Scene {
-        let id = SceneId { family: Family::Hm3dLike, split: Split::Test, index: 0 };
+        let id = SceneId::new(Family::Hm3dLike, Split::Test, 0);
         let pillar = Prism::aabb(Vec2::new(1.5, 1.5), Vec2::new(2.5, 2.5), 1.0, PrismKind::Furniture);
         Scene::custom(id, Vec2::new(4.0, 4.0), 2.5, vec![pillar])
     }

@@ -133,6 +133,38 @@ impl RenderScratch {
     }
 }
 
+/// The depth renderer of a scene: exact prism rendering for procedural
+/// scenes and ROS maps, BVH ray casting for meshes. Both take the same
+/// camera, dynamic cylinders and conventions (z-depth, clipped to
+/// `max_depth`, row 0 on top).
+#[derive(Debug)]
+pub enum SceneRenderer {
+    Prisms(DepthRenderer),
+    Mesh(crate::raycast::MeshRenderer),
+}
+
+impl SceneRenderer {
+    pub fn camera(&self) -> &Camera {
+        match self {
+            SceneRenderer::Prisms(r) => r.camera(),
+            SceneRenderer::Mesh(r) => r.camera(),
+        }
+    }
+
+    /// See [`DepthRenderer::render`].
+    pub fn render(&self, position: Vec2, yaw: f32, dynamic: &[Cylinder], scratch: &mut RenderScratch, out: &mut [f32]) {
+        self.render_scaled(position, yaw, dynamic, scratch, out, 1.0);
+    }
+
+    /// See [`DepthRenderer::render_scaled`].
+    pub fn render_scaled(&self, position: Vec2, yaw: f32, dynamic: &[Cylinder], scratch: &mut RenderScratch, out: &mut [f32], scale: f32) {
+        match self {
+            SceneRenderer::Prisms(r) => r.render_scaled(position, yaw, dynamic, scratch, out, scale),
+            SceneRenderer::Mesh(r) => r.render_scaled(position, yaw, dynamic, out, scale),
+        }
+    }
+}
+
 /// Renders depth images of one scene with one camera. Immutable after
 /// construction: share it behind an `Arc` (it is `Send + Sync`).
 #[derive(Debug, Clone)]

@@ -214,7 +214,7 @@ fn read_pgm(bytes: &[u8]) -> Result<(usize, usize, f64, Vec<u16>), String> {
 mod tests {
     use super::*;
     use crate::export::{occupancy, write_ros_map};
-    use crate::scene::{Family, Scene, SceneId, Split};
+    use crate::scene::{Family, ProceduralId, Scene, Split};
 
     fn tmp(name: &str) -> PathBuf {
         let d = std::env::temp_dir().join(format!("navthinker-rosmap-{}-{name}", std::process::id()));
@@ -224,7 +224,7 @@ mod tests {
 
     #[test]
     fn our_exported_maps_read_back_cell_for_cell() {
-        let scene = Scene::generate(SceneId { family: Family::Hm3dLike, split: Split::Val, index: 3 });
+        let scene = Scene::generate(ProceduralId { family: Family::Hm3dLike, split: Split::Val, index: 3 });
         let dir = tmp("export");
         let yaml = dir.join("map.yaml");
         write_ros_map(&scene, &yaml, 0.05).unwrap();

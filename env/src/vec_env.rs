@@ -118,7 +118,7 @@ impl VecEnv {
         for i in 0..num_envs {
             let mut rng = ChaCha8Rng::seed_from_u64(seed.wrapping_add(0x9e37_79b9_7f4a_7c15u64.wrapping_mul(i as u64 + 1)));
             let ep = data.episodes[rng.random_range(0..data.episodes.len())].clone();
-            let env = Env::new(cfg.clone(), assets.get(ep.scene), ep)?;
+            let env = Env::new(cfg.clone(), assets.get(&ep.scene)?, ep)?;
             slots.push(Slot { env, rng, scratch: RenderScratch::new(), finished: Vec::new(), results: vec![StepResult::default(); robots] });
         }
         let n = num_envs * robots;
@@ -189,7 +189,7 @@ impl VecEnv {
                     let result = if ep.scene == s.env.episode().scene {
                         s.env.reset(ep)
                     } else {
-                        Env::new(cfg.clone(), assets.get(ep.scene), ep).map(|env| s.env = env)
+                        assets.get(&ep.scene).and_then(|a| Env::new(cfg.clone(), a, ep)).map(|env| s.env = env)
                     };
                     if let Err(err) = result {
                         return Some(err);

@@ -148,7 +148,7 @@ fn compare(scene: &Scene, cam: Camera, poses: usize, seed: u64) -> (usize, usize
 fn depth_matches_brute_force_mesh_ray_casts() {
     let mut cases: Vec<(Scene, Camera)> = ["hm3d-like/val/3", "hm3d-like/train/0", "mp3d-like/val/1", "mp3d-like/test/2"]
         .iter()
-        .map(|s| (Scene::generate(scene_id(s)), Camera::default()))
+        .map(|s| (Scene::generate(s.parse().expect("valid scene id")), Camera::default()))
         .collect();
     cases.push((clutter_scene(7), Camera::default()));
     let odd = Camera { resolution: 97, hfov: 70f32.to_radians(), height: 0.9, max_depth: 10.0 };
@@ -346,7 +346,7 @@ fn ros_map_round_trips_and_matches_free_space() {
 
 #[test]
 fn depth_files_round_trip_and_errors_name_the_path() {
-    let scene = Scene::generate(scene_id("hm3d-like/val/3"));
+    let scene = Scene::generate("hm3d-like/val/3".parse().expect("valid scene id"));
     let cam = Camera { resolution: 64, ..Camera::default() };
     let mut depth = vec![0.0; 64 * 64];
     let p = free_point(&FreeMask::new(&scene, 0.05, 0.25), &scene, &mut ChaCha8Rng::seed_from_u64(1));

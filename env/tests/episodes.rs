@@ -46,7 +46,7 @@ fn generation_is_bit_identical_and_round_trips() {
     // Positions and distances come back bit-exact; yaws through the quaternion to float rounding.
     assert_eq!(back.episodes.len(), a.episodes.len());
     for (x, y) in back.episodes.iter().zip(&a.episodes) {
-        assert_eq!((&x.episode_id, x.scene, &x.humans), (&y.episode_id, y.scene, &y.humans));
+        assert_eq!((&x.episode_id, &x.scene, &x.humans), (&y.episode_id, &y.scene, &y.humans));
         for (r, s) in x.robots.iter().zip(&y.robots) {
             assert_eq!((r.start, r.goal, r.geodesic), (s.start, s.goal, s.geodesic));
             assert!(navthinker_env::episode::wrap_angle(r.yaw - s.yaw).abs() < 1e-6, "{} vs {}", r.yaw, s.yaw);
@@ -62,7 +62,7 @@ fn episodes_respect_the_distance_range_and_geodesic_is_at_least_euclidean() {
     let d = generate(&assets, Family::Hm3dLike, Split::Train, 40, 2, 3, &cfg).unwrap();
     let mut trivial = 0;
     for e in &d.episodes {
-        let a = assets.get(e.scene);
+        let a = assets.get(&e.scene).unwrap();
         assert!(e.humans.len() <= 6);
         for r in &e.robots {
             assert!(r.geodesic >= 2.0 && r.geodesic <= 9.0, "{}", r.geodesic);
@@ -86,7 +86,7 @@ fn the_default_sets_exist_with_their_sizes() {
     assert_eq!((s.count, s.robots, s.family, s.split), (300, 1, Family::Mp3dLike, Split::Val));
     let m = DefaultSet { count: 5, ..DefaultSet::find("hm3d-like/val-multi").unwrap() };
     let d = m.generate(&assets, &GenerateConfig::default()).unwrap();
-    assert!(d.episodes.iter().all(|e| e.robots.len() == 3 && e.scene.split == Split::Val));
+    assert!(d.episodes.iter().all(|e| e.robots.len() == 3 && e.scene.procedural().is_some_and(|p| p.split == Split::Val)));
     assert!(DefaultSet::find("gibson/val").is_err());
 }
 

@@ -68,7 +68,7 @@ fn one_robot_episode(assets: &AssetCache, humans: Vec<HumanTask>) -> (Env, Episo
     let data = dataset(assets, 1, 1, [0, 0], 3);
     let mut ep = data.episodes[0].clone();
     ep.humans = humans;
-    let env = Env::new(Arc::new(assets.config().clone()), assets.get(ep.scene), ep.clone()).unwrap();
+    let env = Env::new(Arc::new(assets.config().clone()), assets.get(&ep.scene).unwrap(), ep.clone()).unwrap();
     (env, ep)
 }
 
@@ -141,7 +141,7 @@ fn humans_follow_their_routes_without_overlapping_or_entering_walls() {
     let assets = AssetCache::new(small_cfg());
     let data = dataset(&assets, 4, 1, [6, 6], 21);
     for ep in &data.episodes {
-        let mut env = Env::new(Arc::new(assets.config().clone()), assets.get(ep.scene), ep.clone()).unwrap();
+        let mut env = Env::new(Arc::new(assets.config().clone()), assets.get(&ep.scene).unwrap(), ep.clone()).unwrap();
         let start: Vec<Vec2> = (0..env.humans().len()).map(|i| env.human_position(i)).collect();
         let mut out = [StepResult::default()];
         let mut max_travel: f32 = 0.0;
@@ -172,7 +172,7 @@ fn react_to_robot_makes_humans_avoid_a_standing_robot() {
         let data = dataset(&assets, 12, 1, [6, 6], 77);
         let mut contacts = 0;
         for ep in &data.episodes {
-            let mut env = Env::new(Arc::new(assets.config().clone()), assets.get(ep.scene), ep.clone()).unwrap();
+            let mut env = Env::new(Arc::new(assets.config().clone()), assets.get(&ep.scene).unwrap(), ep.clone()).unwrap();
             let mut out = [StepResult::default()];
             for _ in 0..400 {
                 // Turning in place: the robot stands still.
@@ -197,7 +197,7 @@ fn multi_robot_robots_block_and_see_each_other() {
     let data = dataset(&assets, 1, 3, [0, 0], 5);
     let mut ep = data.episodes[0].clone();
     // Robot 1 directly ahead of robot 0, 0.6 m away.
-    let a = assets.get(ep.scene);
+    let a = assets.get(&ep.scene).unwrap();
     let r0 = ep.robots[0].clone();
     let yaw = (0..36).map(|k| k as f32 * 10f32.to_radians()).find(|&y| {
         let dir = Vec2::new(y.cos(), y.sin());
@@ -208,7 +208,7 @@ fn multi_robot_robots_block_and_see_each_other() {
     assert!(a.robot_nav.is_navigable(ahead));
     ep.robots[0].yaw = yaw;
     ep.robots[1] = RobotTask { start: ahead, ..ep.robots[1].clone() };
-    let mut env = Env::new(Arc::new(assets.config().clone()), assets.get(ep.scene), ep).unwrap();
+    let mut env = Env::new(Arc::new(assets.config().clone()), assets.get(&ep.scene).unwrap(), ep).unwrap();
     let n = 32;
     let mut depth = vec![0.0; n * n];
     let mut scratch = navthinker_env::render::RenderScratch::new();
@@ -234,7 +234,7 @@ fn privileged_future_positions_follow_the_route_in_the_robot_frame() {
     let assets = AssetCache::new(small_cfg());
     let data = dataset(&assets, 3, 1, [3, 3], 8);
     let ep = data.episodes[0].clone();
-    let mut env = Env::new(Arc::new(assets.config().clone()), assets.get(ep.scene), ep).unwrap();
+    let mut env = Env::new(Arc::new(assets.config().clone()), assets.get(&ep.scene).unwrap(), ep).unwrap();
     let mut out = [StepResult::default()];
     for _ in 0..5 {
         env.step(&[Action::TurnLeft], None, &mut out);
@@ -271,7 +271,7 @@ fn more_humans_than_max_count_is_an_error() {
     assert_eq!(ep.humans.len(), 3);
     let mut cfg = assets.config().clone();
     cfg.humans.max_count = 2;
-    let e = Env::new(Arc::new(cfg), assets.get(ep.scene), ep).map(|_| ()).expect_err("3 humans, max_count 2");
+    let e = Env::new(Arc::new(cfg), assets.get(&ep.scene).unwrap(), ep).map(|_| ()).expect_err("3 humans, max_count 2");
     let e = e.to_string();
     assert!(e.contains("env.humans.max_count") && e.contains("3 humans"), "{e}");
 }
@@ -294,7 +294,7 @@ fn episode_with_goal_beyond(assets: &AssetCache, min_geo: f32) -> Episode {
 fn falcon_proximity_is_summed_exponential_and_only_while_the_goal_is_far() {
     let assets = AssetCache::new(small_cfg());
     let ep = episode_with_goal_beyond(&assets, 4.0);
-    let a = assets.get(ep.scene);
+    let a = assets.get(&ep.scene).unwrap();
     let p = ep.robots[0].start;
     let y = free_direction(&a, p, 0.31, 1.6).expect("a free direction");
     let dir = Vec2::new(y.cos(), y.sin());
@@ -332,7 +332,7 @@ fn falcon_proximity_is_summed_exponential_and_only_while_the_goal_is_far() {
 fn trajectory_cover_costs_standing_on_a_humans_next_waypoint() {
     let assets = AssetCache::new(small_cfg());
     let ep = episode_with_goal_beyond(&assets, 4.0);
-    let a = assets.get(ep.scene);
+    let a = assets.get(&ep.scene).unwrap();
     let p = ep.robots[0].start;
     let y = free_direction(&a, p, 0.31, 3.0).expect("a free direction");
     let far = p + Vec2::new(y.cos(), y.sin()) * 2.8;
@@ -353,7 +353,7 @@ fn personal_space_is_geodesic_where_a_path_exists() {
     let assets = AssetCache::new(small_cfg());
     let data = dataset(&assets, 1, 1, [0, 0], 3);
     let ep = data.episodes[0].clone();
-    let a = assets.get(ep.scene);
+    let a = assets.get(&ep.scene).unwrap();
     let (free, nav) = (&a.robot_free, &a.robot_nav);
     // A robot cell and a human spot 0.8 m away on the other side of a wall.
     let mut pair = None;
@@ -401,7 +401,7 @@ fn humans_stop_at_their_last_waypoint_unless_routes_loop() {
         let data = dataset(&assets, 2, 1, [1, 1], 12);
         let ep = data.episodes[0].clone();
         let last = *ep.humans[0].route.last().unwrap();
-        let mut env = Env::new(Arc::new(assets.config().clone()), assets.get(ep.scene), ep).unwrap();
+        let mut env = Env::new(Arc::new(assets.config().clone()), assets.get(&ep.scene).unwrap(), ep).unwrap();
         let mut out = [StepResult::default()];
         let (mut arrived_at, mut back_to_start) = (None, false);
         for t in 0..1500 {
@@ -427,7 +427,7 @@ fn humans_turn_on_the_spot_at_a_corner_of_their_route() {
     // An L-shaped route in the open: 2 m one way, then 2 m at a right angle.
     let assets = AssetCache::new(small_cfg());
     let ep = episode_with_goal_beyond(&assets, 1.0);
-    let a = assets.get(ep.scene);
+    let a = assets.get(&ep.scene).unwrap();
     let nav = &a.human_nav;
     let mut route = None;
     'search: for i in (0..nav.nav.len()).step_by(11) {
@@ -489,7 +489,7 @@ fn visible_humans_are_the_ones_whose_removal_changes_the_frame() {
     let data = dataset(&assets, 16, 1, [4, 6], 21);
     let (mut agree, mut seen, mut unseen, mut total) = (0, 0, 0, 0);
     for ep in &data.episodes {
-        let mut env = Env::new(Arc::new(assets.config().clone()), assets.get(ep.scene), ep.clone()).unwrap();
+        let mut env = Env::new(Arc::new(assets.config().clone()), assets.get(&ep.scene).unwrap(), ep.clone()).unwrap();
         let mut out = [StepResult::default()];
         let n = env.config().depth.resolution;
         let (md, hc) = (env.config().depth.max_depth, env.config().humans.clone());

@@ -58,10 +58,11 @@ pub fn calibrate(cfg: &AppConfig, a: CalibrateArgs) -> Result<()> {
     for spec in specs {
         let data = load(cfg, &assets, spec, a.seed, a.count).with_context(|| format!("loading episodes `{spec}`"))?;
         let Some(first) = data.episodes.first() else { bail!("{spec}: no episodes") };
-        let (family, robots) = (first.scene.family, first.robots.len());
-        if data.episodes.iter().any(|e| e.scene.family != family || e.robots.len() != robots) {
+        let (family, robots) = (first.scene.family(), first.robots.len());
+        if data.episodes.iter().any(|e| e.scene.family() != family || e.robots.len() != robots) {
             bail!("{spec}: the episodes mix scene families or robot counts; calibrate one kind of set at a time");
         }
+        let Some(family) = family else { bail!("{spec}: calibration compares procedural families with the paper's tables; these episodes are on scene files") };
         for agent in [Baseline::Astar, Baseline::Orca] {
             let recs = evaluate(&assets, &data, &|| agent.make(), None, &|| {})?;
             let c = compare(Summary::of(&recs), targets(family, robots, agent));

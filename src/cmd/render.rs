@@ -5,7 +5,8 @@ use std::path::PathBuf;
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use navthinker_env::render::RenderScratch;
-use navthinker_env::{Vec2, export};
+use navthinker_env::scene::SceneId;
+use navthinker_env::{SceneAssets, Vec2, export};
 use navthinker_train::AppConfig;
 
 use crate::cmd::scene::SceneArgs;
@@ -14,8 +15,8 @@ use crate::cmd::scene::SceneArgs;
 pub struct RenderArgs {
     #[command(flatten)]
     scene: SceneArgs,
-    /// An imported scene's directory (`scene import --out DIR`) instead of a procedural scene.
-    #[arg(long, conflicts_with_all = ["family", "split", "index"])]
+    /// An imported scene's directory (`scene import --out DIR`); the same as `--scene DIR`.
+    #[arg(long, conflicts_with_all = ["family", "split", "index", "scene"])]
     imported: Option<PathBuf>,
     /// Camera pose X,Y,YAW (world metres, radians; yaw 0 looks along +x, counter-clockwise positive).
     #[arg(long, allow_hyphen_values = true)]
@@ -45,32 +46,18 @@ pub fn render(cfg: &AppConfig, a: RenderArgs) -> Result<()> {
     env.validate().context("--resolution")?;
     let n = env.depth.resolution;
     let mut out = vec![0.0; n * n];
-    if let Some(dir) = &a.imported {
-        use navthinker_env::mesh::import::ImportedScene;
-        use navthinker_env::raycast::{self, Bvh, View};
-        use navthinker_env::rosmap::Cell;
-        let s = ImportedScene::read(dir)?;
-        let g = &s.floor.grid;
-        match g.cell_index(Vec2::new(x, y)).map(|i| s.floor.cells[i]) {
-            Some(Cell::Free) => {}
-            Some(_) => bail!("--pose: ({x}, {y}) is not on free floor of {} (blocked or unknown in floor.pgm)", dir.display()),
-            None => bail!("--pose: ({x}, {y}) is outside the floor map of {} (x from {}, y from {}, {} × {} cells of {} m)", dir.display(), g.origin.x, g.origin.y, g.width, g.height, g.resolution),
-        }
-        let bvh = Bvh::new(&s.mesh);
-        let eye = navthinker_env::Vec3::new(x, y, s.info.floor_height + env.depth.height);
-        let view = View::with_hfov(n, n, env.depth.hfov_degrees.to_radians(), eye, yaw, env.depth.max_depth);
-        raycast::render(&bvh, &view, s.info.floor_height, &[], &mut out, 1.0);
-        return write_frame(&a, &out, n, env.depth.max_depth);
-    }
-    let id = a.scene.id()?;
-    let assets = navthinker_env::SceneAssets::build(id, &env);
+    let id = match &a.imported {
+        Some(dir) => SceneId::file(dir.display().to_string(), None),
+        None => a.scene.id()?,
+    };
+    let assets = SceneAssets::build(&id, &env)?;
     let s = &assets.scene;
     let p = Vec2::new(x, y);
     if p.x <= s.min.x || p.y <= s.min.y || p.x >= s.max.x || p.y >= s.max.y {
         bail!("--pose: ({x}, {y}) is outside the map of {id} (x in ({}, {}), y in ({}, {}))", s.min.x, s.max.x, s.min.y, s.max.y);
     }
     if s.prisms.iter().any(|q| q.contains(p)) {
-        bail!("--pose: ({x}, {y}) is inside a wall or piece of furniture of {id}");
+        bail!("--pose: ({x}, {y}) is inside an obstacle of {id} (a wall, furniture, or a cell off its floor)");
     }
     assets.renderer.render(p, yaw, &[], &mut RenderScratch::new(), &mut out);
     write_frame(&a, &out, n, env.depth.max_depth)

@@ -2,10 +2,11 @@
 
 use std::path::PathBuf;
 
-use anyhow::{Result, bail};
+use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
-use navthinker_env::scene::{Family, PrismKind, Scene, SceneId, Split};
-use navthinker_env::{Vec2, export};
+use navthinker_env::render::SceneRenderer;
+use navthinker_env::scene::{Family, PrismKind, ProceduralId, Scene, SceneId, Split};
+use navthinker_env::{SceneAssets, Vec2, export};
 use navthinker_train::AppConfig;
 use serde_json::json;
 
@@ -17,14 +18,30 @@ pub struct SceneArgs {
     pub split: Option<String>,
     #[arg(long)]
     pub index: Option<u32>,
+    /// A scene by name: a procedural id (`hm3d-like/val/7`), a mesh file
+    /// (glTF/GLB, PLY, OBJ), a directory written by `scene import`, or a ROS
+    /// map (`.yaml`); files are found as episode files' `scene_id`s are
+    /// (against `--scene-dir` / `env.scenes.dir`).
+    #[arg(long, conflicts_with_all = ["family", "split", "index"])]
+    pub scene: Option<String>,
+    /// The level of a scene file at this floor height, metres (default: the lowest large level).
+    #[arg(long, requires = "scene")]
+    pub floor_height: Option<f32>,
 }
 
 impl SceneArgs {
     pub fn id(&self) -> Result<SceneId> {
+        if let Some(name) = &self.scene {
+            let id: SceneId = name.parse()?;
+            return Ok(match (id, self.floor_height) {
+                (SceneId::File(f), Some(h)) => SceneId::file(f.name.clone(), Some(h)),
+                (id, _) => id,
+            });
+        }
         let (Some(f), Some(s), Some(i)) = (&self.family, &self.split, self.index) else {
-            bail!("name the procedural scene with --family F --split S --index I");
+            bail!("name the scene with --scene NAME, or a procedural one with --family F --split S --index I");
         };
-        Ok(SceneId { family: f.parse()?, split: s.parse()?, index: i })
+        Ok(SceneId::new(f.parse()?, s.parse()?, i))
     }
 }
 
@@ -77,10 +94,14 @@ pub enum SceneCmd {
         #[arg(long)]
         json: bool,
     },
-    /// Measure a family's distributions over many scenes.
+    /// Measure a family's distributions over many scenes (`--family`), or
+    /// describe one scene (`--scene NAME`: a mesh, imported directory or ROS map).
     Stats {
+        #[arg(long, required_unless_present = "scene", conflicts_with = "scene")]
+        family: Option<String>,
+        /// One scene by name (see `scene export --scene`).
         #[arg(long)]
-        family: String,
+        scene: Option<String>,
         #[arg(long, default_value = "train")]
         split: String,
         #[arg(long, default_value_t = 100)]
@@ -99,12 +120,18 @@ pub fn scene(cfg: &AppConfig, c: SceneCmd) -> Result<()> {
             if !(resolution > 0.0 && resolution <= 1.0) {
                 bail!("--resolution {resolution} must be in (0, 1] m");
             }
-            let s = Scene::generate(scene.id()?);
+            let id = scene.id()?;
+            let assets = SceneAssets::build(&id, &cfg.env)?;
+            let s = &assets.scene;
             if let Some(p) = obj {
-                export::write_obj(&s, &p)?;
+                match &assets.renderer {
+                    // A mesh scene's OBJ is its mesh, in the world frame.
+                    SceneRenderer::Mesh(m) => export::write_mesh_obj(m.mesh(), &p, &format!("{id}: {}", assets.source))?,
+                    SceneRenderer::Prisms(_) => export::write_obj(s, &p)?,
+                }
             }
             if let Some(p) = map {
-                export::write_ros_map(&s, &p, resolution)?;
+                export::write_ros_map(s, &p, resolution)?;
             }
             Ok(())
         }
@@ -134,14 +161,18 @@ pub fn scene(cfg: &AppConfig, c: SceneCmd) -> Result<()> {
             }
             Ok(())
         }
-        SceneCmd::Stats { family, split, count, json } => scene_stats(cfg, family.parse()?, split.parse()?, count, json),
+        SceneCmd::Stats { scene: Some(name), json, .. } => one_scene_stats(cfg, &name.parse()?, json),
+        SceneCmd::Stats { family, split, count, json, .. } => {
+            let family = family.context("--family F or --scene NAME")?;
+            scene_stats(cfg, family.parse()?, split.parse()?, count, json)
+        }
     }
 }
 
 fn scene_stats(cfg: &AppConfig, family: Family, split: Split, count: u32, as_json: bool) -> Result<()> {
     let mut cols: Vec<(&str, Vec<f64>)> = ["extent_x_m", "extent_y_m", "area_m2", "rooms", "door_width_m", "furniture_per_m2", "furniture_cover", "low_furniture_frac", "ceiling_m", "navigable_m2"].iter().map(|n| (*n, Vec::new())).collect();
     for i in 0..count {
-        let s = Scene::generate(SceneId { family, split, index: i });
+        let s = Scene::generate(ProceduralId { family, split, index: i });
         let e = s.extent();
         let area = (e.x * e.y) as f64;
         let furn: Vec<_> = s.prisms.iter().filter(|p| p.kind == PrismKind::Furniture).collect();
@@ -186,3 +217,43 @@ fn navigable_area(s: &Scene, cfg: &AppConfig) -> f64 {
     c.first().map_or(0, Vec::len) as f64 * (m.grid.resolution as f64).powi(2)
 }
 
+
+/// One scene's numbers: where it came from, its bounds, floor, navigable
+/// area and what ORCA and the renderer get.
+fn one_scene_stats(cfg: &AppConfig, id: &SceneId, as_json: bool) -> Result<()> {
+    let a = SceneAssets::build(id, &cfg.env)?;
+    let s = &a.scene;
+    let cell = (a.robot_nav.grid.resolution as f64).powi(2);
+    let robot_nav_m2 = a.robot_nav.count() as f64 * cell;
+    let human_nav_m2 = a.human_nav.count() as f64 * cell;
+    let comps = a.robot_free.components().len();
+    let (renderer, triangles) = match &a.renderer {
+        SceneRenderer::Mesh(m) => ("mesh ray caster", m.mesh().triangles.len()),
+        SceneRenderer::Prisms(_) => ("prisms", 0),
+    };
+    let e = s.extent();
+    if as_json {
+        println!(
+            "{}",
+            json!({
+                "scene": id.to_string(), "source": a.source, "min": [s.min.x, s.min.y], "max": [s.max.x, s.max.y],
+                "floor_height_m": a.floor_height, "ceiling_m": s.ceiling_height, "obstacle_boxes": s.prisms.len(),
+                "orca_obstacle_edges": a.obstacles.edge_count(), "robot_navigable_m2": robot_nav_m2, "human_navigable_m2": human_nav_m2,
+                "robot_free_components": comps, "renderer": renderer, "triangles": triangles,
+            })
+        );
+    } else {
+        println!("{id}: {}", a.source);
+        println!("| quantity | value |\n|---|---|");
+        println!("| bounds (m) | ({:.2}, {:.2}) – ({:.2}, {:.2}), {:.2} × {:.2} |", s.min.x, s.min.y, s.max.x, s.max.y, e.x, e.y);
+        println!("| floor height (m) | {:.3} |", a.floor_height);
+        println!("| height above the floor (m) | {:.2} |", s.ceiling_height);
+        println!("| robot navigable area, largest component (m²) | {robot_nav_m2:.2} |");
+        println!("| robot free components | {comps} |");
+        println!("| human navigable area (m²) | {human_nav_m2:.2} |");
+        println!("| obstacle boxes (collision, free space) | {} |", s.prisms.len());
+        println!("| ORCA obstacle edges | {} |", a.obstacles.edge_count());
+        println!("| renderer | {renderer}{} |", if triangles > 0 { format!(", {triangles} triangles") } else { String::new() });
+    }
+    Ok(())
+}

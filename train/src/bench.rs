@@ -96,7 +96,7 @@ pub fn bench_train(cfg: &AppConfig, updates: u64, warm_caches: bool) -> Result<T
     let (train_data, val) = load_splits(&cfg, &assets)?;
     let tc0 = Instant::now();
     if warm_caches {
-        assets.warm(&train_data);
+        assets.warm(&train_data)?;
     }
     let cache_warm_s = tc0.elapsed().as_secs_f64();
     let toml = cfg.to_toml()?;

@@ -16,6 +16,16 @@ use serde::{Deserialize, Serialize};
 use crate::TrainError;
 
 /// The embedded default configuration.
+/// The command line's `--scene-dir`, set once at start-up.
+static SCENE_DIR: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+
+/// `--scene-dir`: `env.scenes.dir` in every configuration this process loads
+/// from now on (files, stored checkpoints, a coordinator's), over every
+/// layer. The first call wins.
+pub fn override_scene_dir(dir: PathBuf) {
+    let _ = SCENE_DIR.set(dir);
+}
+
 pub const DEFAULT_TOML: &str = include_str!("../../configs/default.toml");
 
 /// The resolved configuration tree.
@@ -77,6 +87,9 @@ impl AppConfig {
         }
         if let Some(v) = ppo.min_fraction.take() {
             cfg.train.cluster.min_fraction = v;
+        }
+        if let Some(dir) = SCENE_DIR.get() {
+            cfg.env.scenes.dir = dir.clone();
         }
         cfg.validate().map_err(|e| bad(e.to_string()))?;
         Ok(cfg)
@@ -322,6 +335,18 @@ mod tests {
         // Guards against the TOML and the Rust defaults drifting apart.
         let cfg = AppConfig::load(&[]).unwrap();
         assert_eq!(cfg, AppConfig::default());
+    }
+
+    #[test]
+    fn default_scene_settings_stay_out_of_the_written_config() {
+        // Runs are named by the hash of their written configuration: the
+        // [env.scenes] section must not change the hash of a run that uses no scene files.
+        let mut cfg = AppConfig::load(&[]).unwrap();
+        assert!(!cfg.to_toml().unwrap().contains("env.scenes"));
+        cfg.env.scenes.dir = "data/scene_datasets".into();
+        let text = cfg.to_toml().unwrap();
+        assert!(text.contains("[env.scenes]") && text.contains("data/scene_datasets"), "{text}");
+        assert_eq!(AppConfig::from_toml(&text, "t").unwrap().env.scenes.dir, std::path::PathBuf::from("data/scene_datasets"));
     }
 
     #[test]

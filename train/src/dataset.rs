@@ -24,7 +24,9 @@ pub fn load_dataset(assets: &AssetCache, gcfg: &GenerateConfig, spec: &str, max_
         }
         Ok(set.generate(assets, &g)?)
     } else {
-        let mut d = Dataset::read_limited(Path::new(spec), gcfg.max_file_mib << 20)?;
+        let d = Dataset::read_limited(Path::new(spec), gcfg.max_file_mib << 20)?;
+        // Episodes on scene files run where their scene's floor allows; the rest are skipped, with reasons.
+        let mut d = assets.admit(d)?;
         if !d.skipped.is_empty() {
             let names: Vec<String> = d.skipped.iter().take(10).map(|s| format!("{} ({})", s.episode_id, s.reason)).collect();
             tracing::warn!("{spec}: {} episode(s) skipped: {}{}", d.skipped.len(), names.join("; "), if d.skipped.len() > 10 { "; ..." } else { "" });

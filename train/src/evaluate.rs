@@ -120,7 +120,7 @@ pub fn run_episodes_observed(
     let mut next = 0usize;
     let start = |i: usize| -> Result<Env, TrainError> {
         let ep = data.episodes[indices[i]].clone();
-        Ok(Env::new(cfg.clone(), assets.get(ep.scene), ep)?)
+        Ok(Env::new(cfg.clone(), assets.get(&ep.scene)?, ep)?)
     };
     let mut slots: Vec<Slot> = Vec::with_capacity(b);
     for _ in 0..b {

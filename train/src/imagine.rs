@@ -104,7 +104,7 @@ pub fn imagine_at(nets: &ActingNets, assets: &AssetCache, data: &Dataset, episod
         return Err(TrainError::field("checkpoint", "its method has no world model (imagine needs navthinker, navthinker-lookahead or navthinker-base)"));
     }
     let cfg = Arc::new(assets.config().clone());
-    let mut env = Env::new(cfg.clone(), assets.get(ep.scene), ep)?;
+    let mut env = Env::new(cfg.clone(), assets.get(&ep.scene)?, ep)?;
     let k = env.robots().len();
     let side = cfg.depth.resolution;
     let px = side * side;

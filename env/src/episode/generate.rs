@@ -100,6 +100,19 @@ pub fn generate(
     cfg: &GenerateConfig,
 ) -> Result<Dataset, EnvError> {
     cfg.validate()?;
+    let scenes: Vec<SceneId> = (0..cfg.scenes).map(|i| SceneId::new(family, split, i)).collect();
+    generate_on(assets, &scenes, count, robots, seed, cfg)
+}
+
+/// Generates `count` episodes with `robots` robots each, episode `k` in
+/// `scenes[k % len]` (procedural scenes or scene files; `cfg.scenes` is not
+/// used). A file scene's episodes name the level they were drawn on, so a
+/// file read back runs on the same floor.
+pub fn generate_on(assets: &AssetCache, scenes: &[SceneId], count: usize, robots: usize, seed: u64, cfg: &GenerateConfig) -> Result<Dataset, EnvError> {
+    cfg.validate()?;
+    if scenes.is_empty() {
+        return Err(EnvError::config("scenes", "at least one scene is needed"));
+    }
     if robots == 0 {
         return Err(EnvError::config("robots", "must be >= 1"));
     }
@@ -110,8 +123,8 @@ pub fn generate(
     let speed = assets.config().humans.speed_scale;
     let mut episodes = Vec::with_capacity(count);
     for k in 0..count {
-        let id = SceneId { family, split, index: k as u32 % cfg.scenes };
-        let a = assets.get(id);
+        let id = &scenes[k % scenes.len()];
+        let a = assets.get(id)?;
         // One stream per episode: episodes do not depend on each other.
         let mut rng = ChaCha8Rng::seed_from_u64(seed ^ (k as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15));
         let rcells: Vec<usize> = (0..a.robot_nav.nav.len()).filter(|&i| a.robot_nav.nav[i]).collect();
@@ -184,7 +197,11 @@ pub fn generate(
             }
             humans.push(HumanTask { route, speed_scale: rng.random_range(speed[0]..=speed[1]) });
         }
-        episodes.push(Episode { episode_id: k.to_string(), scene: id, robots: tasks, humans });
+        let scene = match id {
+            SceneId::File(f) if f.floor_mm.is_none() => SceneId::file(f.name.clone(), Some(a.floor_height)),
+            _ => id.clone(),
+        };
+        episodes.push(Episode { episode_id: k.to_string(), scene, robots: tasks, humans });
     }
     Ok(Dataset { episodes, skipped: Vec::new() })
 }

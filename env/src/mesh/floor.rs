@@ -33,6 +33,9 @@ use crate::grid::{FreeMask, Grid};
 use crate::scene::{Prism, PrismKind};
 use crate::raycast::Bvh;
 
+/// How far a requested floor height may be from the level it picks, metres.
+pub const LEVEL_MATCH: f32 = 0.4;
+
 /// What counts as navigable.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct NavOptions {
@@ -45,8 +48,8 @@ pub struct NavOptions {
     pub max_climb: f32,
     /// Steepest walkable surface, degrees.
     pub max_slope_degrees: f32,
-    /// Pick the level at this height (e.g. an episode's start); `None`: the
-    /// lowest large level.
+    /// Pick the level nearest this height, within [`LEVEL_MATCH`] (e.g. an
+    /// episode's start); `None`: the lowest large level.
     pub floor_height: Option<f32>,
 }
 
@@ -194,10 +197,15 @@ impl FloorMap {
             .collect();
         summary.sort_by(|a, b| b.0.cells.cmp(&a.0.cells).then(a.0.height.total_cmp(&b.0.height)));
         let chosen = match opts.floor_height {
+            // The nearest level, within LEVEL_MATCH: a navmesh's points sit above the surface
+            // they stand on (habitat-sim's by about 0.18 m on van-gogh-room).
             Some(f) => summary
                 .iter()
-                .position(|(l, _)| (l.height - f).abs() <= opts.max_climb)
-                .ok_or_else(|| EnvError::mesh(path, format!("no walkable level at height {f:.2} m (levels at {})", heights_list(&summary))))?,
+                .enumerate()
+                .filter(|(_, (l, _))| (l.height - f).abs() <= LEVEL_MATCH.max(opts.max_climb))
+                .min_by(|a, b| (a.1.0.height - f).abs().total_cmp(&(b.1.0.height - f).abs()))
+                .map(|(k, _)| k)
+                .ok_or_else(|| EnvError::NoLevel { path: path.to_path_buf(), height: f, levels: heights_list(&summary) })?,
             None => {
                 let big = summary[0].0.cells / 4;
                 summary

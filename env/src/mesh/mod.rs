@@ -262,6 +262,7 @@ pub fn load(path: &Path, opts: &MeshOptions) -> Result<LoadedMesh, EnvError> {
 /// `scene_dir`; failing that, the file name alone in `scene_dir`. `aliases`
 /// (file name → file name in `scene_dir`) stand in for scenes stored under
 /// another name or format, e.g. `van-gogh-room.glb` → `van-gogh-room.mesh.ply`.
+/// A directory with a `scene.json` (an imported scene) counts as found.
 /// The error lists every place tried.
 pub fn resolve_scene_file(scene_id: &str, scene_dir: &Path, aliases: &[(String, String)]) -> Result<PathBuf, EnvError> {
     let rel = scene_id.strip_prefix("data/scene_datasets/").unwrap_or(scene_id);
@@ -275,7 +276,8 @@ pub fn resolve_scene_file(scene_id: &str, scene_dir: &Path, aliases: &[(String, 
         candidates.insert(0, PathBuf::from(rel));
     }
     for c in candidates {
-        if c.is_file() {
+        // A file, or a directory written by `scene import`.
+        if c.is_file() || c.join("scene.json").is_file() {
             return Ok(c);
         }
         tried.push(c.display().to_string());

@@ -11,7 +11,7 @@ use glam::Vec2;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use super::{Family, Prism, PrismKind, Room, Scene, SceneId};
+use super::{Family, Prism, PrismKind, ProceduralId, Room, Scene, SceneId};
 
 /// Distributions of one family. Ranges are uniform `[lo, hi)`.
 #[derive(Debug, Clone, Copy)]
@@ -63,7 +63,7 @@ fn params(family: Family) -> FamilyParams {
 
 /// Seed of a scene: FNV-1a over its id string, so every `(family, split,
 /// index)` has its own stream and splits never share a scene.
-fn seed(id: SceneId) -> u64 {
+fn seed(id: ProceduralId) -> u64 {
     crate::fnv1a(id.to_string().as_bytes())
 }
 
@@ -332,7 +332,7 @@ fn corridor_item(rng: &mut ChaCha8Rng, ceiling: f32) -> Item {
 }
 
 /// Builds scene `id`; the same id gives the same scene on every machine.
-pub fn generate(id: SceneId) -> Scene {
+pub fn generate(id: ProceduralId) -> Scene {
     let p = params(id.family);
     let mut rng = ChaCha8Rng::seed_from_u64(seed(id));
     let size = Vec2::new(rng.random_range(p.extent_x.0..p.extent_x.1), rng.random_range(p.extent_y.0..p.extent_y.1));
@@ -407,7 +407,7 @@ pub fn generate(id: SceneId) -> Scene {
     let mut prisms = b.wall_prisms();
     prisms.append(&mut b.furniture);
     Scene {
-        id,
+        id: SceneId::Procedural(id),
         min: Vec2::ZERO,
         max: size,
         ceiling_height: ceiling,
@@ -423,8 +423,8 @@ mod tests {
     use crate::grid::FreeMask;
     use crate::scene::Split;
 
-    fn id(f: Family, s: Split, i: u32) -> SceneId {
-        SceneId { family: f, split: s, index: i }
+    fn id(f: Family, s: Split, i: u32) -> ProceduralId {
+        ProceduralId { family: f, split: s, index: i }
     }
 
     #[test]

@@ -10,6 +10,7 @@ use glam::Vec2;
 use serde::{Deserialize, Serialize};
 use std::fmt;
 use std::str::FromStr;
+use std::sync::Arc;
 
 use crate::EnvError;
 
@@ -89,19 +90,19 @@ impl FromStr for Split {
 
 /// Names one procedural scene: `family/split/index`, e.g. `hm3d-like/val/7`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub struct SceneId {
+pub struct ProceduralId {
     pub family: Family,
     pub split: Split,
     pub index: u32,
 }
 
-impl fmt::Display for SceneId {
+impl fmt::Display for ProceduralId {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         write!(f, "{}/{}/{}", self.family, self.split, self.index)
     }
 }
 
-impl FromStr for SceneId {
+impl FromStr for ProceduralId {
     type Err = EnvError;
     fn from_str(s: &str) -> Result<Self, EnvError> {
         let bad = || EnvError::BadSceneId(s.to_string());
@@ -109,11 +110,98 @@ impl FromStr for SceneId {
         let (Some(f), Some(sp), Some(i), None) = (it.next(), it.next(), it.next(), it.next()) else {
             return Err(bad());
         };
-        Ok(SceneId {
+        Ok(ProceduralId {
             family: f.parse()?,
             split: sp.parse()?,
             index: i.parse().map_err(|_| bad())?,
         })
+    }
+}
+
+/// A scene from a file: a mesh (glTF/GLB, PLY, OBJ), a directory written by
+/// `scene import`, or a ROS `map_server` map (`.yaml`), named as an episode
+/// file names it (Habitat's `scene_id`, a path resolved against the scene
+/// directory: [`crate::mesh::resolve_scene_file`]), on the level at `floor`.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct FileScene {
+    /// The name as given (written back unchanged).
+    pub name: String,
+    /// Which level of the scene: the floor height of its episodes' starts
+    /// in millimetres (a mesh may have several floors, a bed top, a roof);
+    /// `None`: the lowest large level.
+    pub floor_mm: Option<i32>,
+}
+
+impl FileScene {
+    /// The level's floor height in metres, if chosen.
+    pub fn floor(&self) -> Option<f32> {
+        self.floor_mm.map(|mm| mm as f32 / 1000.0)
+    }
+}
+
+/// Names a scene: procedural (`hm3d-like/val/7`) or from a file.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub enum SceneId {
+    Procedural(ProceduralId),
+    File(Arc<FileScene>),
+}
+
+impl SceneId {
+    /// Procedural scene `family/split/index`.
+    pub fn new(family: Family, split: Split, index: u32) -> SceneId {
+        SceneId::Procedural(ProceduralId { family, split, index })
+    }
+
+    /// A scene file or imported directory, on the level at `floor` metres (`None`: the lowest large one).
+    pub fn file(name: impl Into<String>, floor: Option<f32>) -> SceneId {
+        SceneId::File(Arc::new(FileScene { name: name.into(), floor_mm: floor.map(|f| (f * 1000.0).round() as i32) }))
+    }
+
+    pub fn procedural(&self) -> Option<ProceduralId> {
+        match self {
+            SceneId::Procedural(p) => Some(*p),
+            SceneId::File(_) => None,
+        }
+    }
+
+    /// The procedural family, if procedural.
+    pub fn family(&self) -> Option<Family> {
+        self.procedural().map(|p| p.family)
+    }
+
+    /// The level height this id names (0 for procedural scenes; `None` for a file scene's default level).
+    pub fn floor(&self) -> Option<f32> {
+        match self {
+            SceneId::Procedural(_) => Some(0.0),
+            SceneId::File(f) => f.floor(),
+        }
+    }
+}
+
+impl fmt::Display for SceneId {
+    /// The name as an episode file writes it (a file scene's level is not part of it).
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            SceneId::Procedural(p) => p.fmt(f),
+            SceneId::File(s) => f.write_str(&s.name),
+        }
+    }
+}
+
+impl FromStr for SceneId {
+    type Err = EnvError;
+    /// `family/split/index` with a known family is procedural (and must be
+    /// well-formed); any other non-empty name is a scene file, on its
+    /// default level.
+    fn from_str(s: &str) -> Result<Self, EnvError> {
+        let first = s.split('/').next().unwrap_or("");
+        if Family::ALL.iter().any(|f| f.name() == first) {
+            return s.parse().map(SceneId::Procedural);
+        }
+        if s.trim().is_empty() || s.contains('\0') {
+            return Err(EnvError::BadSceneId(s.to_string()));
+        }
+        Ok(SceneId::file(s, None))
     }
 }
 
@@ -224,7 +312,7 @@ pub struct Scene {
 
 impl Scene {
     /// Builds scene `id` (deterministic in `id`).
-    pub fn generate(id: SceneId) -> Scene {
+    pub fn generate(id: ProceduralId) -> Scene {
         generate(id)
     }
 
@@ -246,14 +334,18 @@ mod tests {
     #[test]
     fn scene_id_round_trips_and_rejects_garbage() {
         let id: SceneId = "mp3d-like/val/7".parse().unwrap();
-        assert_eq!(id.family, Family::Mp3dLike);
-        assert_eq!(id.split, Split::Val);
-        assert_eq!(id.index, 7);
+        assert_eq!(id, SceneId::new(Family::Mp3dLike, Split::Val, 7));
         assert_eq!(id.to_string(), "mp3d-like/val/7");
-        assert!(matches!("gibson/val/1".parse::<SceneId>(), Err(EnvError::UnknownFamily(_))));
+        assert!(matches!("gibson/val/1".parse::<ProceduralId>(), Err(EnvError::UnknownFamily(_))));
         assert!("hm3d-like/val".parse::<SceneId>().is_err());
         assert!("hm3d-like/val/x".parse::<SceneId>().is_err());
         assert!("hm3d-like/dev/1".parse::<SceneId>().is_err());
+        // Anything else names a scene file, written back as given.
+        let f: SceneId = "data/scene_datasets/habitat-test-scenes/van-gogh-room.glb".parse().unwrap();
+        assert!(matches!(&f, SceneId::File(s) if s.floor_mm.is_none()));
+        assert_eq!(f.to_string(), "data/scene_datasets/habitat-test-scenes/van-gogh-room.glb");
+        assert_eq!(SceneId::file("a.glb", Some(0.177)).floor(), Some(0.177));
+        assert!("".parse::<SceneId>().is_err());
     }
 
     #[test]
