@@ -116,7 +116,7 @@ fn scene_import_writes_the_world_mesh_and_its_floor_and_bench_render_times_it() 
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(std::fs::read(&npy).unwrap().starts_with(b"\x93NUMPY"));
     let o = output(&["render", "--imported", p(&out), "--pose", "100,100,0", "--npy", p(&d.join("x.npy"))]);
-    assert!(!o.status.success() && stderr(&o).contains("outside the floor map"), "{}", stderr(&o));
+    assert!(!o.status.success() && stderr(&o).contains("outside the map"), "{}", stderr(&o));
     let o = output(&["render", "--imported", p(&out), "--family", "hm3d-like", "--pose", "1,1,0", "--npy", p(&d.join("x.npy"))]);
     assert!(!o.status.success(), "--imported with --family must be refused");
     // The imported mesh times in bench render.
@@ -125,6 +125,55 @@ fn scene_import_writes_the_world_mesh_and_its_floor_and_bench_render_times_it() 
     let r: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(r["triangles"], 11_272);
     assert!(r["rows"][0]["frames_per_s"].as_f64().unwrap() > 0.0);
+}
+
+/// A Habitat PointNav file on its scene, found through `--scene-dir`; then a
+/// scene imported, episodes drawn on it, evaluated, described and trained on.
+#[test]
+fn episodes_on_scene_files_evaluate_and_train() {
+    let (Some(scenes), Some(habitat)) = (shared("scenes"), shared("habitat/van-gogh-room_pointnav_from_golden.json.gz")) else { return };
+    let o = output(&["--config", "configs/habitat-pointnav.toml", "eval", "--agent", "astar", "--episodes", p(&habitat), "--scene-dir", p(&scenes), "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    // 21 episodes: 10 with several goals (one of them unreachable), 2 between the floor and the bed
+    // top (unreachable in Habitat too), 8 on the floor and 1 on the bed.
+    assert_eq!((v["episodes"].as_u64(), v["settings"]["skipped"].as_array().map(Vec::len)), (Some(9), Some(12)), "{v}");
+    assert!(v["sr"].as_f64().unwrap() >= 0.85, "{v}");
+    assert!(stderr(&o).contains("van-gogh-room.mesh.ply"), "the scene file used is said: {}", stderr(&o));
+    // Without the scene directory the file is not found, and the error says where it looked.
+    let o = output(&["eval", "--agent", "astar", "--episodes", p(&habitat)]);
+    assert!(!o.status.success() && stderr(&o).contains("van-gogh-room.glb") && stderr(&o).contains("--scene-dir"), "{}", stderr(&o));
+
+    let d = dir("scene-files");
+    let out = d.join("van-gogh");
+    let o = output(&["scene", "import", "--mesh", p(&scenes.join("van-gogh-room.mesh.ply")), "--out", p(&out)]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = output(&["scene", "stats", "--scene", p(&out), "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let st: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert!(st["robot_navigable_m2"].as_f64().unwrap() > 1.0 && st["renderer"] == "mesh ray caster", "{st}");
+    let obj = d.join("vg.obj");
+    let o = output(&["scene", "export", "--scene", p(&out), "--obj", p(&obj)]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(std::fs::read_to_string(&obj).unwrap().lines().filter(|l| l.starts_with("f ")).count(), 11_272);
+    let (train, val) = (d.join("train.json.gz"), d.join("val.json.gz"));
+    for (f, n, seed) in [(&train, "12", "1"), (&val, "3", "2")] {
+        let o = output(&["--config", "configs/smoke.toml", "episodes", "generate", "--scene", p(&out), "--count", n, "--seed", seed, "--out", p(f)]);
+        assert!(o.status.success(), "{}", stderr(&o));
+    }
+    let o = output(&["--config", "configs/smoke.toml", "eval", "--agent", "orca", "--episodes", p(&train), "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!((v["episodes"].as_u64(), v["settings"]["skipped"].as_array().map(Vec::len)), (Some(12), Some(0)), "{v}");
+    let run = d.join("run");
+    let o = bin()
+        .args(["train", "--config", "configs/smoke.toml", "--run-dir", p(&run), "--updates", "1", "--workers", "1", "--json"])
+        .env("NAVTHINKER__TRAIN__EPISODES__TRAIN", p(&train))
+        .env("NAVTHINKER__TRAIN__EPISODES__VAL", p(&val))
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(run.join("checkpoints/ckpt-1.mcap").is_file());
 }
 
 #[test]

@@ -64,6 +64,8 @@ fn habitat_pointnav_file_runs_on_the_van_gogh_mesh() {
     for id in ["0", "3", "4", "5", "7", "8", "9", "20"] {
         assert!(ids.contains(&id), "floor episode {id} is runnable: {:?}", data.skipped);
     }
+    // Habitat's bed-top episode (0.10 m from start to goal) runs on the bed's level.
+    assert!(ids.contains(&"1"), "the bed-top episode is runnable: {:?}", data.skipped);
     // From the floor to a goal on the bed, and from the bed to the floor: never both on one level.
     for id in ["2", "6"] {
         let s = data.skipped.iter().find(|s| s.episode_id == id).unwrap_or_else(|| panic!("episode {id} skipped: {:?}", data.skipped));

@@ -128,6 +128,15 @@ pub fn eval(cfg: &AppConfig, a: EvalArgs) -> Result<()> {
         let why: Vec<String> = data.skipped.iter().take(5).map(|s| format!("{}: {}", s.episode_id, s.reason)).collect();
         bail!("{}: no episodes to run{}", a.episodes, if why.is_empty() { String::new() } else { format!(" ({} skipped: {})", data.skipped.len(), why.join("; ")) });
     }
+    // Say where each scene file came from and which level of it runs.
+    let mut files: Vec<&navthinker_env::scene::SceneId> = data.episodes.iter().map(|e| &e.scene).filter(|s| s.procedural().is_none()).collect();
+    files.dedup();
+    files.sort_by_key(|s| (s.to_string(), s.floor().map(|f| (f * 1000.0) as i64)));
+    files.dedup();
+    for id in files {
+        let n = data.episodes.iter().filter(|e| &e.scene == id).count();
+        eprintln!("scene {id}, {n} episode(s) from height {:.2} m: {}", id.floor().unwrap_or(0.0), assets.get(id)?.source);
+    }
     let longest = data.episodes.iter().flat_map(|e| e.robots.iter().map(|r| r.geodesic)).fold(0.0f32, f32::max);
     let filter = if max_geodesic > 0.0 && a.episodes.starts_with("default:") { format!("geodesic <= {max_geodesic} m") } else { format!("geodesic up to {longest:.1} m") };
     let actions = if a.greedy { "greedy" } else { "sampled" };
@@ -174,7 +183,8 @@ pub fn eval(cfg: &AppConfig, a: EvalArgs) -> Result<()> {
         export::write_atomic(p, |w| std::io::Write::write_all(w, text.as_bytes()))?;
     }
     if a.json {
-        let set = serde_json::json!({"episodes": a.episodes, "count": data.episodes.len(), "max_geodesic": max_geodesic, "longest_geodesic": longest, "max_steps": max_steps, "actions": actions});
+        let skipped: Vec<serde_json::Value> = data.skipped.iter().map(|s| serde_json::json!({"episode_id": s.episode_id, "reason": s.reason})).collect();
+        let set = serde_json::json!({"episodes": a.episodes, "count": data.episodes.len(), "skipped": skipped, "max_geodesic": max_geodesic, "longest_geodesic": longest, "max_steps": max_steps, "actions": actions});
         let objs: Vec<serde_json::Value> = rows
             .iter()
             .map(|(ag, s)| {

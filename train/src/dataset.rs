@@ -28,8 +28,8 @@ pub fn load_dataset(assets: &AssetCache, gcfg: &GenerateConfig, spec: &str, max_
         // Episodes on scene files run where their scene's floor allows; the rest are skipped, with reasons.
         let mut d = assets.admit(d)?;
         if !d.skipped.is_empty() {
-            let names: Vec<String> = d.skipped.iter().take(10).map(|s| format!("{} ({})", s.episode_id, s.reason)).collect();
-            tracing::warn!("{spec}: {} episode(s) skipped: {}{}", d.skipped.len(), names.join("; "), if d.skipped.len() > 10 { "; ..." } else { "" });
+            let names: Vec<String> = d.skipped.iter().take(3).map(|s| format!("{} ({})", s.episode_id, s.reason)).collect();
+            tracing::warn!("{spec}: {} episode(s) skipped: {}{}", d.skipped.len(), names.join("; "), if d.skipped.len() > 3 { "; ... (eval --json lists them all)" } else { "" });
         }
         if count > 0 {
             d.episodes.truncate(count);

@@ -48,8 +48,9 @@ pub struct NavOptions {
     pub max_climb: f32,
     /// Steepest walkable surface, degrees.
     pub max_slope_degrees: f32,
-    /// Pick the level nearest this height, within [`LEVEL_MATCH`] (e.g. an
-    /// episode's start); `None`: the lowest large level.
+    /// Pick the largest level within `max_climb` of this height, else the
+    /// nearest within [`LEVEL_MATCH`] (e.g. an episode's start); `None`: the
+    /// lowest large level.
     pub floor_height: Option<f32>,
 }
 
@@ -197,14 +198,20 @@ impl FloorMap {
             .collect();
         summary.sort_by(|a, b| b.0.cells.cmp(&a.0.cells).then(a.0.height.total_cmp(&b.0.height)));
         let chosen = match opts.floor_height {
-            // The nearest level, within LEVEL_MATCH: a navmesh's points sit above the surface
-            // they stand on (habitat-sim's by about 0.18 m on van-gogh-room).
+            // The largest level within a step of the height (rooms behind closed doors are levels
+            // of their own at the same height); else the nearest within LEVEL_MATCH: a navmesh's
+            // points sit above the surface they stand on (habitat-sim's by about 0.18 m on van-gogh-room).
             Some(f) => summary
                 .iter()
-                .enumerate()
-                .filter(|(_, (l, _))| (l.height - f).abs() <= LEVEL_MATCH.max(opts.max_climb))
-                .min_by(|a, b| (a.1.0.height - f).abs().total_cmp(&(b.1.0.height - f).abs()))
-                .map(|(k, _)| k)
+                .position(|(l, _)| (l.height - f).abs() <= opts.max_climb)
+                .or_else(|| {
+                    summary
+                        .iter()
+                        .enumerate()
+                        .filter(|(_, (l, _))| (l.height - f).abs() <= LEVEL_MATCH)
+                        .min_by(|a, b| (a.1.0.height - f).abs().total_cmp(&(b.1.0.height - f).abs()))
+                        .map(|(k, _)| k)
+                })
                 .ok_or_else(|| EnvError::NoLevel { path: path.to_path_buf(), height: f, levels: heights_list(&summary) })?,
             None => {
                 let big = summary[0].0.cells / 4;

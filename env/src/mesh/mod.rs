@@ -257,9 +257,14 @@ pub fn load(path: &Path, opts: &MeshOptions) -> Result<LoadedMesh, EnvError> {
     from_raw(path, format, raw, opts)
 }
 
+/// Scene file extensions tried, in order, for a `scene_id` whose file is not
+/// in the scene directory under its own name.
+pub const SCENE_EXTENSIONS: [&str; 5] = ["glb", "gltf", "mesh.ply", "ply", "obj"];
+
 /// The file an episode's `scene_id` names, found as habitat-lab finds it: a
 /// leading `data/scene_datasets/` is dropped and the rest joined to
-/// `scene_dir`; failing that, the file name alone in `scene_dir`. `aliases`
+/// `scene_dir`; failing that, the file name alone in `scene_dir`; failing
+/// that, the same stem with another extension of [`SCENE_EXTENSIONS`] there. `aliases`
 /// (file name → file name in `scene_dir`) stand in for scenes stored under
 /// another name or format, e.g. `van-gogh-room.glb` → `van-gogh-room.mesh.ply`.
 /// A directory with a `scene.json` (an imported scene) counts as found.
@@ -274,6 +279,12 @@ pub fn resolve_scene_file(scene_id: &str, scene_dir: &Path, aliases: &[(String, 
     }
     if Path::new(rel).is_absolute() {
         candidates.insert(0, PathBuf::from(rel));
+    }
+    // The same scene in another format beside it (habitat-sim ships
+    // `van-gogh-room.glb` also as `van-gogh-room.mesh.ply`).
+    let stem = name.split('.').next().unwrap_or(name);
+    if !stem.is_empty() {
+        candidates.extend(SCENE_EXTENSIONS.iter().map(|ext| scene_dir.join(format!("{stem}.{ext}"))).filter(|c| c.file_name() != Path::new(name).file_name()));
     }
     for c in candidates {
         // A file, or a directory written by `scene import`.
@@ -440,6 +451,8 @@ mod tests {
         assert_eq!(resolve_scene_file("hm3d/val/00800/a.glb", &dir, none).unwrap(), dir.join("hm3d/val/00800/a.glb"));
         let alias = [("room.glb".to_string(), "room.mesh.ply".to_string())];
         assert_eq!(resolve_scene_file("data/scene_datasets/habitat-test-scenes/room.glb", &dir, &alias).unwrap(), dir.join("room.mesh.ply"));
+        // Without the alias: the same stem in another format.
+        assert_eq!(resolve_scene_file("data/scene_datasets/habitat-test-scenes/room.glb", &dir, none).unwrap(), dir.join("room.mesh.ply"));
         let e = resolve_scene_file("data/scene_datasets/x/missing.glb", &dir, none).unwrap_err().to_string();
         assert!(e.contains("missing.glb") && e.contains("tried") && e.contains("--scene-dir"), "{e}");
         std::fs::remove_dir_all(&dir).ok();
