@@ -174,6 +174,13 @@ fn episodes_on_scene_files_evaluate_and_train() {
         .unwrap();
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(run.join("checkpoints/ckpt-1.mcap").is_file());
+    // A file none of whose episodes can be placed: an error naming it and why, for eval and train alike.
+    let off = d.join("off.json");
+    let ep = format!(r#"{{"episodes":[{{"episode_id":"far","scene_id":"{}","start_position":[50,0,-50],"start_rotation":[0,0,0,1],"goals":[{{"position":[51,0,-50]}}],"info":{{}}}}]}}"#, p(&out));
+    std::fs::write(&off, ep).unwrap();
+    let o = output(&["eval", "--agent", "astar", "--episodes", p(&off)]);
+    let e = stderr(&o);
+    assert!(!o.status.success() && e.contains("off.json") && e.contains("none of its 1 episodes") && e.contains("far"), "{e}");
 }
 
 #[test]

@@ -27,8 +27,12 @@ pub fn load_dataset(assets: &AssetCache, gcfg: &GenerateConfig, spec: &str, max_
         let d = Dataset::read_limited(Path::new(spec), gcfg.max_file_mib << 20)?;
         // Episodes on scene files run where their scene's floor allows; the rest are skipped, with reasons.
         let mut d = assets.admit(d)?;
+        if d.episodes.is_empty() && !d.skipped.is_empty() {
+            let why: Vec<String> = d.skipped.iter().take(3).map(|s| format!("episode {} ({})", s.episode_id, s.reason)).collect();
+            return Err(navthinker_env::EnvError::Episode { path: spec.into(), field: "(file)".into(), message: format!("none of its {} episodes can run here: {}{}", d.skipped.len(), why.join("; "), if d.skipped.len() > 3 { "; ..." } else { "" }) }.into());
+        }
         if !d.skipped.is_empty() {
-            let names: Vec<String> = d.skipped.iter().take(3).map(|s| format!("{} ({})", s.episode_id, s.reason)).collect();
+            let names: Vec<String> = d.skipped.iter().take(3).map(|s| format!("episode {} ({})", s.episode_id, s.reason)).collect();
             tracing::warn!("{spec}: {} episode(s) skipped: {}{}", d.skipped.len(), names.join("; "), if d.skipped.len() > 3 { "; ... (eval --json lists them all)" } else { "" });
         }
         if count > 0 {
