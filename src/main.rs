@@ -60,6 +60,10 @@ enum Command {
     /// A paper table end to end: train every learned row for one budget and seeds, evaluate every row
     /// on the same sets, write Markdown, JSON and bar charts with 95 % intervals beside the paper's values.
     Experiment(cmd::experiment::ExperimentArgs),
+    /// Serve a checkpoint to robots over gRPC (navthinker/policy/v1/policy.proto): sessions, batching, the camera rule.
+    Serve(cmd::serve::ServeArgs),
+    /// Our simulator as a robot of a policy server: episodes driven over the network, with eval's metrics.
+    Robot(cmd::serve::RobotArgs),
     /// Learning curves of runs as a PNG.
     Plot(cmd::plot::PlotArgs),
     /// Throughput benchmarks.
@@ -90,6 +94,7 @@ fn main() -> ExitCode {
         Command::Imagine(a) => return finish(cmd::wm::imagine_cmd(a)),
         Command::WmFit(a) => return finish(cmd::wm::wm_fit_cmd(a)),
         Command::Experiment(a) => return finish(cmd::experiment::experiment(&cli.config, a)),
+        Command::Serve(a) => return finish(cmd::serve::serve(a)),
         other => other,
     };
     let result = navthinker_train::AppConfig::load(&cli.config).map_err(anyhow::Error::from).and_then(|cfg| match cmd {
@@ -99,7 +104,8 @@ fn main() -> ExitCode {
         Command::Scene(c) => cmd::scene::scene(&cfg, c),
         Command::Render(a) => cmd::render::render(&cfg, a),
         Command::Bench(c) => cmd::bench::bench(&cfg, c),
-        Command::Train(_) | Command::Plot(_) | Command::Coordinator(_) | Command::Worker(_) | Command::WmEval(_) | Command::Imagine(_) | Command::WmFit(_) | Command::Experiment(_) => Ok(()), // returned above
+        Command::Robot(a) => cmd::serve::robot(&cfg, a),
+        Command::Train(_) | Command::Plot(_) | Command::Coordinator(_) | Command::Worker(_) | Command::WmEval(_) | Command::Imagine(_) | Command::WmFit(_) | Command::Experiment(_) | Command::Serve(_) => Ok(()), // returned above
     });
     finish(result)
 }

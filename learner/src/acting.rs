@@ -83,6 +83,15 @@ pub struct Acted {
     pub z: Vec<f32>,
     /// `−c_soc · max(0, m − min_i ‖p̂_i‖)` per row (TrajR only; else zeros).
     pub social: Vec<f32>,
+    /// The policy's probabilities `[rows, |A|]`.
+    pub probs: Vec<f32>,
+    /// With [`ActingNets::act_summarized`] on a lookahead method, per row and
+    /// candidate action `[rows, |A|]`: the nearest human the trajectory head
+    /// predicts (at its last step) after the imagined action, metres
+    /// (`f32::INFINITY` when none is predicted present), and the imagined
+    /// frame's mean squared feature change from the current one. Else empty.
+    pub nearest: Vec<f32>,
+    pub change: Vec<f32>,
     /// Seconds spent in the encoder, imagination and trajectory decoding.
     pub world_seconds: f64,
     /// Seconds spent in the policy (and sampling).
@@ -160,6 +169,38 @@ impl ActingNets {
         traj: Option<&TrajRewardConfig>,
         uniforms: &[f32],
     ) -> Acted {
+        self.act_inner(obs, hidden, ctx, choice, traj, uniforms).0
+    }
+
+    /// [`ActingNets::act`] with the per-action summary of the imagination
+    /// ([`Acted::nearest`], [`Acted::change`]) on lookahead methods.
+    pub fn act_summarized(&self, obs: &Observation<'_>, hidden: &[f32], ctx: Option<&mut Context>, choice: ActionChoice, uniforms: &[f32], presence_threshold: f32) -> Acted {
+        let (mut out, imagined) = self.act_inner(obs, hidden, ctx, choice, None, uniforms);
+        if let (Some(wm), Some(im)) = (&self.world, imagined) {
+            let [n, na, p, d] = im.dims();
+            let z = tensor(out.z.clone(), [n, 1, p, d], &self.device);
+            out.change = to_vec((im.clone() - z).powi_scalar(2).mean_dim(3).mean_dim(2).reshape([n * na]));
+            let pred = wm.trajectory.forward(im.reshape([n * na, p, d]));
+            let (pos, pres) = (to_vec(pred.positions), to_vec(sigmoid(pred.presence)));
+            let nh = pres.len() / (n * na).max(1);
+            let t = pos.len() / (n * na * nh * 2).max(1);
+            out.nearest = (0..n * na)
+                .map(|r| {
+                    (0..nh)
+                        .filter(|&h| pres[r * nh + h] >= presence_threshold)
+                        .map(|h| {
+                            let o = ((r * nh + h) * t + t - 1) * 2;
+                            pos[o].hypot(pos[o + 1])
+                        })
+                        .fold(f32::INFINITY, f32::min)
+                })
+                .collect();
+        }
+        out
+    }
+
+    /// The step, and the imagined frames `[rows, |A|, P, D]` of lookahead methods.
+    fn act_inner(&self, obs: &Observation<'_>, hidden: &[f32], ctx: Option<&mut Context>, choice: ActionChoice, traj: Option<&TrajRewardConfig>, uniforms: &[f32]) -> (Acted, Option<Tensor<4>>) {
         let t0 = Instant::now();
         let dev = &self.device;
         let n = obs.keep.len();
@@ -202,6 +243,7 @@ impl ActingNets {
         let o = self.ac.policy.step(&input, tensor(hidden.to_vec(), [n, hs], dev), tensor(obs.keep.to_vec(), [n], dev));
         let probs = to_vec(softmax(o.logits, 1));
         let na = probs.len() / n.max(1);
+        out.probs = probs.clone();
         out.values = to_vec(o.value);
         out.hidden = to_vec(o.state);
         out.actions = Vec::with_capacity(n);
@@ -217,7 +259,7 @@ impl ActingNets {
         out.policy_seconds = t1.elapsed().as_secs_f64();
         out.social = vec![0.0; n];
         let t2 = Instant::now();
-        if let (Some(cfg), Some(im), Some(wm)) = (traj, imagined, &self.world) {
+        if let (Some(cfg), Some(im), Some(wm)) = (traj, imagined.clone(), &self.world) {
             let [_, na, p, d] = im.dims();
             // ẑ^{(a_t)}_{t+1} of the executed action, per row.
             let idx: Vec<i64> = out.actions.iter().enumerate().map(|(i, &a)| (i * na) as i64 + a).collect();
@@ -226,7 +268,7 @@ impl ActingNets {
             out.social = social_cost(&to_vec(pred.positions), &to_vec(sigmoid(pred.presence)), n, cfg);
         }
         out.world_seconds += t2.elapsed().as_secs_f64();
-        out
+        (out, imagined)
     }
 }
 

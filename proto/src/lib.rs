@@ -18,6 +18,26 @@ pub mod pb {
     tonic::include_proto!("navthinker.coordinator.v1");
 }
 
+/// The policy server's protocol (`navthinker/policy/v1/policy.proto`): what
+/// robots are written against.
+#[allow(missing_debug_implementations, clippy::all)]
+pub mod policy {
+    tonic::include_proto!("navthinker.policy.v1");
+}
+
+/// Upper bound on a policy-server message, both directions.
+pub const POLICY_MAX_MESSAGE_BYTES: usize = 16 << 20;
+
+/// The policy server's client with the message limit and the token attached.
+pub type PolicyClient = policy::policy_client::PolicyClient<InterceptedService<Channel, Auth>>;
+
+/// Connect to a policy server at `addr` (`host:port` or a URI); `token` goes on every call.
+pub fn connect_policy(addr: &str, token: Option<String>) -> Result<PolicyClient, tonic::transport::Error> {
+    let bare = addr.strip_prefix("http://").unwrap_or(addr);
+    let ep = tonic::transport::Endpoint::from_shared(format!("http://{bare}"))?.connect_timeout(Duration::from_secs(5)).tcp_nodelay(true);
+    Ok(policy::policy_client::PolicyClient::with_interceptor(ep.connect_lazy(), Auth(token)).max_decoding_message_size(POLICY_MAX_MESSAGE_BYTES).max_encoding_message_size(POLICY_MAX_MESSAGE_BYTES))
+}
+
 pub use pb::{ErrorKind, JobKind, JobState};
 
 /// Version of the protocol in the `.proto`; a worker of another version is refused.

@@ -9,6 +9,7 @@ pub mod experiment;
 pub mod plot;
 pub mod render;
 pub mod scene;
+pub mod serve;
 pub mod train;
 pub mod worker;
 pub mod wm;
