@@ -92,7 +92,7 @@ fn served_actions_equal_evaluated_ones_and_bad_input_is_refused() {
         assert!(e.code() == Code::InvalidArgument && e.message().contains("sensor"), "{e:?}");
         let e = c.open(pb::OpenRequest { sensor: Some(pb::Sensor { unit: 9, ..sensor(32) }), ..Default::default() }).await.unwrap_err();
         assert!(e.code() == Code::InvalidArgument && e.message().contains("sensor.unit"), "{e:?}");
-        let id = c.open(pb::OpenRequest { sensor: Some(sensor(32)), greedy: true, ..Default::default() }).await.unwrap().into_inner().session_id;
+        let id = c.open(pb::OpenRequest { sensor: Some(sensor(32)), greedy: true, lookahead_summary: true, ..Default::default() }).await.unwrap().into_inner().session_id;
         // Act: every bad field named, the session unharmed.
         let mut short = act(&id, side, polar(2.0, 0.3));
         short.depth.truncate(100);

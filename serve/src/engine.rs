@@ -58,6 +58,7 @@ pub enum Job {
 
 struct Session {
     plan: CameraPlan,
+    summary: bool,
     choice: ActionChoice,
     rng: ChaCha8Rng,
     hidden: Vec<f32>,
@@ -167,6 +168,7 @@ impl Engine {
         tracing::info!("session {id} opened for `{}`: {rule}", req.robot);
         let s = Session {
             plan,
+            summary: req.lookahead_summary,
             choice: if req.greedy { ActionChoice::Greedy } else { ActionChoice::Sample },
             rng: ChaCha8Rng::seed_from_u64(req.seed),
             hidden: vec![0.0; hs],
@@ -238,6 +240,7 @@ impl Engine {
         let hs = self.nets.ac.policy.state_size();
         let (mut depth, mut gps, mut prev, mut keep, mut hidden, mut u) = (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
         let mut ctx = self.nets.encoder.as_ref().map(|_| Context::new(n, self.nets.history, self.nets.frame));
+        let mut summary = false;
         for (i, p) in batch.iter().enumerate() {
             let s = &mut self.sessions.get_mut(&p.id).expect("checked when admitted");
             depth.extend_from_slice(&p.depth);
@@ -246,6 +249,7 @@ impl Engine {
             keep.push(s.keep);
             hidden.extend_from_slice(&s.hidden);
             u.push(s.rng.random::<f32>());
+            summary |= s.summary;
             if let (Some(c), Some(sc)) = (ctx.as_mut(), s.ctx.as_ref()) {
                 copy_row(sc, 0, c, i);
             }
@@ -253,7 +257,11 @@ impl Engine {
         let obs = Observation { depth: &depth, gps: &gps, prev_action: &prev, keep: &keep };
         // The choice is per session: greedy and sampled sessions run in separate passes' worth of rows
         // only in how the action is picked, so pick here from the probabilities.
-        let acted = self.nets.act_summarized(&obs, &hidden, ctx.as_mut(), ActionChoice::Greedy, &u, self.desc.presence_threshold);
+        let acted = if summary {
+            self.nets.act_summarized(&obs, &hidden, ctx.as_mut(), ActionChoice::Greedy, &u, self.desc.presence_threshold)
+        } else {
+            self.nets.act(&obs, &hidden, ctx.as_mut(), ActionChoice::Greedy, None, &u)
+        };
         let compute_ms = t0.elapsed().as_secs_f32() * 1000.0;
         let na = acted.probs.len() / n;
         for (i, p) in batch.into_iter().enumerate() {
@@ -272,7 +280,7 @@ impl Engine {
             let step = s.step;
             s.step += 1;
             s.last = Instant::now();
-            let lookahead = if acted.nearest.len() == n * na {
+            let lookahead = if s.summary && acted.nearest.len() == n * na {
                 (0..na)
                     .map(|k| pb::Lookahead { action: k as i32, nearest_human_m: acted.nearest[i * na + k].min(1.0e6), change: acted.change[i * na + k] })
                     .collect()

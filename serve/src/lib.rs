@@ -173,8 +173,15 @@ impl Policy for PolicyService {
 pub async fn serve(svc: PolicyService, listener: tokio::net::TcpListener, token: Option<String>, shutdown: impl std::future::Future<Output = ()> + Send) -> Result<(), tonic::transport::Error> {
     let server = pb::policy_server::PolicyServer::new(svc).max_decoding_message_size(POLICY_MAX_MESSAGE_BYTES).max_encoding_message_size(POLICY_MAX_MESSAGE_BYTES);
     let svc = tonic::service::interceptor::InterceptedService::new(server, TokenCheck(token));
-    let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
-    tonic::transport::Server::builder().tcp_nodelay(true).add_service(svc).serve_with_incoming_shutdown(incoming, shutdown).await
+    // Nagle off on every accepted connection (the builder's setting covers only listeners it binds
+    // itself): a small reply must not wait for the client's delayed ACK.
+    let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener).map(|s| {
+        if let Ok(s) = &s {
+            let _ = s.set_nodelay(true);
+        }
+        s
+    });
+    tonic::transport::Server::builder().add_service(svc).serve_with_incoming_shutdown(incoming, shutdown).await
 }
 
 /// Whether `addr` is a loopback address (a server there may go without a token).

@@ -1,6 +1,7 @@
 //! `navthinker bench`: throughput of the simulator, the networks, the ring.
 
 use std::io::{BufRead, BufReader, Write};
+use std::path::PathBuf;
 use std::process::{Command, Stdio};
 use std::time::Instant;
 
@@ -12,6 +13,29 @@ use serde_json::json;
 
 #[derive(Debug, Subcommand)]
 pub enum BenchCmd {
+    /// Acts/s and client-measured latency of the policy server (in this process, on loopback)
+    /// with 1, 8, 32 concurrent sessions, each acting as soon as its last reply arrives.
+    Serve {
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// Concurrent sessions per measurement, comma separated.
+        #[arg(long, default_value = "1,8,32", value_delimiter = ',')]
+        sessions: Vec<usize>,
+        /// Seconds per measurement (after a one-second warm-up).
+        #[arg(long, default_value_t = 5.0)]
+        seconds: f32,
+        /// Use the bidirectional stream instead of unary calls.
+        #[arg(long)]
+        stream: bool,
+        /// The server's batching window, milliseconds.
+        #[arg(long, default_value_t = 2.0)]
+        batch_window_ms: f32,
+        /// Sessions ask for the per-action lookahead summary.
+        #[arg(long)]
+        lookahead_summary: bool,
+        #[arg(long)]
+        json: bool,
+    },
     /// Robot-steps/s of the vectorized environment (depth, humans, resets).
     Env {
         #[arg(long, default_value_t = 1)]
@@ -135,6 +159,7 @@ pub enum BenchCmd {
 
 pub fn bench(cfg: &AppConfig, c: BenchCmd) -> Result<()> {
     match c {
+        BenchCmd::Serve { checkpoint, sessions, seconds, stream, batch_window_ms, lookahead_summary, json } => crate::cmd::serve::bench_serve(&checkpoint, &sessions, seconds, stream, batch_window_ms, lookahead_summary, json),
         BenchCmd::Train { method, updates, backend, cold_caches, json } => {
             let mut cfg = cfg.clone();
             if let Some(m) = method {

@@ -106,6 +106,9 @@ pub struct RobotArgs {
     /// Act through the bidirectional stream instead of one call per act.
     #[arg(long)]
     stream: bool,
+    /// Ask for the per-action lookahead summary (world-model methods; costs server time).
+    #[arg(long)]
+    lookahead_summary: bool,
     #[arg(long)]
     token_file: Option<PathBuf>,
     #[arg(long)]
@@ -140,7 +143,7 @@ pub fn robot(cfg: &AppConfig, a: RobotArgs) -> Result<()> {
     let sensor = pb::Sensor { width: n, height: n, hfov_degrees: info.hfov_degrees, unit: if a.uint16 { pb::DepthUnit::MillimetresU16 } else { pb::DepthUnit::MetresF32 } as i32, ..Default::default() };
     let mut sessions = Vec::with_capacity(k);
     for j in 0..k {
-        let open = pb::OpenRequest { sensor: Some(sensor), greedy: a.greedy, seed: a.seed.wrapping_add(j as u64), control_period_s: 0.0, robot: format!("simulated robot {j}") };
+        let open = pb::OpenRequest { sensor: Some(sensor), greedy: a.greedy, seed: a.seed.wrapping_add(j as u64), control_period_s: 0.0, robot: format!("simulated robot {j}"), lookahead_summary: a.lookahead_summary };
         let r = rt.block_on(client.open(open)).context("opening a session")?.into_inner();
         for w in &r.warnings {
             eprintln!("server: {w}");
@@ -243,4 +246,100 @@ async fn act_all(client: &navthinker_proto::PolicyClient, reqs: Vec<pb::ActReque
         out.push(h.await.context("an act task")?.context("act")?);
     }
     Ok(out)
+}
+
+/// `navthinker bench serve`: the server in this process on loopback, `n`
+/// closed-loop sessions per measurement (each sends its next act when its
+/// last reply arrives), the policy's own camera, a fixed frame and goal.
+pub fn bench_serve(checkpoint: &std::path::Path, sessions: &[usize], seconds: f32, stream: bool, batch_window_ms: f32, summary: bool, as_json: bool) -> Result<()> {
+    if sessions.is_empty() || sessions.contains(&0) || !(seconds > 0.0) {
+        bail!("--sessions must list counts >= 1 and --seconds be > 0");
+    }
+    let (nets, desc) = navthinker_serve::load(checkpoint).with_context(|| format!("loading {}", checkpoint.display()))?;
+    let info = desc.info.clone();
+    let max = sessions.iter().copied().max().unwrap_or(1);
+    let opts = ServeOptions { max_sessions: max.max(1), batch_window: Duration::from_secs_f32(batch_window_ms / 1000.0), max_batch: max.max(1), ..ServeOptions::default() };
+    let svc = PolicyService::start(nets, desc, opts);
+    let rt = runtime()?;
+    let results = rt.block_on(async move {
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
+        let addr = listener.local_addr()?.to_string();
+        let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+        let server = tokio::spawn(navthinker_serve::serve(svc, listener, None, async move {
+            let _ = stop_rx.await;
+        }));
+        let client = navthinker_proto::connect_policy(&addr, None)?;
+        let side = info.side as usize;
+        let depth: Vec<u8> = (0..side * side).flat_map(|i| (0.5 + (i % 97) as f32 * 0.05).to_le_bytes()).collect();
+        let mut rows = Vec::new();
+        for &n in sessions {
+            let mut ids = Vec::new();
+            for _ in 0..n {
+                let mut c = client.clone();
+                let open = pb::OpenRequest { sensor: Some(pb::Sensor { width: side as u32, height: side as u32, hfov_degrees: info.hfov_degrees, unit: pb::DepthUnit::MetresF32 as i32, ..Default::default() }), greedy: true, lookahead_summary: summary, ..Default::default() };
+                ids.push(c.open(open).await?.into_inner().session_id);
+            }
+            let warm = Duration::from_secs(1);
+            let run = Duration::from_secs_f32(seconds);
+            let t0 = Instant::now();
+            let tasks: Vec<_> = ids
+                .iter()
+                .map(|id| {
+                    let (mut c, id, depth) = (client.clone(), id.clone(), depth.clone());
+                    tokio::spawn(async move {
+                        let mut lat = Vec::new();
+                        let req = |seq| pb::ActRequest { session_id: id.clone(), depth: depth.clone(), goal: Some(pb::act_request::Goal::Polar(pb::PolarGoal { rho: 3.0, phi: 0.4 })), seq };
+                        let mut seq = 0u64;
+                        if stream {
+                            let (tx, rx) = tokio::sync::mpsc::channel(4);
+                            let mut inbound = c.act_stream(tokio_stream::wrappers::ReceiverStream::new(rx)).await?.into_inner();
+                            while t0.elapsed() < warm + run {
+                                let t = Instant::now();
+                                tx.send(req(seq)).await.map_err(|_| anyhow::anyhow!("stream closed"))?;
+                                inbound.message().await?.context("stream ended")?;
+                                if t0.elapsed() > warm {
+                                    lat.push(t.elapsed().as_secs_f64() * 1000.0);
+                                }
+                                seq += 1;
+                            }
+                        } else {
+                            while t0.elapsed() < warm + run {
+                                let t = Instant::now();
+                                c.act(req(seq)).await?;
+                                if t0.elapsed() > warm {
+                                    lat.push(t.elapsed().as_secs_f64() * 1000.0);
+                                }
+                                seq += 1;
+                            }
+                        }
+                        anyhow::Ok(lat)
+                    })
+                })
+                .collect();
+            let mut lat = Vec::new();
+            for t in tasks {
+                lat.extend(t.await??);
+            }
+            for id in ids {
+                let mut c = client.clone();
+                let _ = c.close(pb::CloseRequest { session_id: id }).await;
+            }
+            lat.sort_by(f64::total_cmp);
+            let q = |x: f64| lat.get(((lat.len() as f64 - 1.0) * x).round() as usize).copied().unwrap_or(f64::NAN);
+            rows.push(serde_json::json!({"sessions": n, "acts_per_s": lat.len() as f64 / seconds as f64, "p50_ms": q(0.5), "p99_ms": q(0.99), "acts": lat.len()}));
+        }
+        let _ = stop_tx.send(());
+        let _ = server.await;
+        anyhow::Ok(rows)
+    })?;
+    if as_json {
+        println!("{}", serde_json::json!({"checkpoint": checkpoint.display().to_string(), "method": info.method, "side": info.side, "stream": stream, "lookahead_summary": summary, "batch_window_ms": batch_window_ms, "results": results}));
+    } else {
+        println!("{} ({}, {}×{} depth), {}, batch window {batch_window_ms} ms:", checkpoint.display(), info.method, info.side, info.side, if stream { "stream" } else { "unary calls" });
+        println!("| sessions | acts/s | p50 ms | p99 ms |\n|---|---|---|---|");
+        for r in &results {
+            println!("| {} | {:.1} | {:.2} | {:.2} |", r["sessions"], r["acts_per_s"].as_f64().unwrap_or(0.0), r["p50_ms"].as_f64().unwrap_or(0.0), r["p99_ms"].as_f64().unwrap_or(0.0));
+        }
+    }
+    Ok(())
 }
