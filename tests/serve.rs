@@ -66,7 +66,8 @@ fn served_actions_equal_evaluated_ones_and_bad_input_is_refused() {
     let ck = run_dir.join("checkpoints/ckpt-2.mcap");
     let eps = d.join("eps.json.gz");
     run(&["--config", "configs/smoke.toml", "episodes", "generate", "--family", "hm3d-like", "--split", "val", "--count", "4", "--seed", "6", "--out", p(&eps)]);
-    let server = start(p(&ck), &["--insecure-loopback", "--max-sessions", "3", "--idle-timeout-s", "1.5"]);
+    let logs = d.join("logs");
+    let server = start(p(&ck), &["--insecure-loopback", "--max-sessions", "3", "--idle-timeout-s", "1.5", "--log-dir", p(&logs)]);
 
     // The served policy is the evaluated policy: the same records, greedy, by calls and by the stream.
     let (r_eval, r_unary, r_stream) = (d.join("eval.json"), d.join("unary.json"), d.join("stream.json"));
@@ -80,6 +81,18 @@ fn served_actions_equal_evaluated_ones_and_bad_input_is_refused() {
     assert!(v["network"]["acts"].as_u64().unwrap() > 0 && v["network"]["stream"] == true, "{v}");
     // Millimetre frames round depth to 1 mm: the same episodes, and (nearly always) the same actions.
     assert_eq!(read(&r_stream).as_array().unwrap().len(), 4);
+    // Each robot run's session (closed at its end) left a finished MCAP: its description, every act and its input frame.
+    let files: Vec<_> = std::fs::read_dir(&logs).unwrap().map(|e| e.unwrap().path()).collect();
+    assert_eq!(files.len(), 2, "{files:?}");
+    let mut logged = 0;
+    for f in &files {
+        let m = common::metrics(f);
+        assert_eq!(m["/serve/session"].len(), 1);
+        assert_eq!(m["/serve/act"].len(), m["/images/depth"].len());
+        assert_eq!(m["/serve/act"][0]["step"], 0);
+        logged += m["/serve/act"].len();
+    }
+    assert!(logged as u64 > v["network"]["acts"].as_u64().unwrap(), "both runs' acts are logged");
 
     let rt = tokio::runtime::Runtime::new().unwrap();
     rt.block_on(async {
@@ -146,6 +159,22 @@ fn served_actions_equal_evaluated_ones_and_bad_input_is_refused() {
         assert_eq!(e.code(), Code::NotFound, "{e:?}");
         let _again = c.open(pb::OpenRequest { sensor: Some(sensor(32)), ..Default::default() }).await.unwrap();
     });
+    // The Python client (scripts/robot_client.py), where grpcio and grpcio-tools import.
+    let py = std::env::var("NAVTHINKER_PYTHON").unwrap_or_else(|_| "python3".into());
+    if std::process::Command::new(&py).args(["-c", "import grpc, grpc_tools"]).output().is_ok_and(|o| o.status.success()) {
+        // A D455-like frame: another size and field of view than the policy's.
+        let o = std::process::Command::new(&py)
+            .args(["scripts/robot_client.py", "--server", &server.addr, "--steps", "3", "--json", "--width", "80", "--height", "50", "--hfov", "87"])
+            .current_dir(env!("CARGO_MANIFEST_DIR"))
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let lines: Vec<serde_json::Value> = String::from_utf8_lossy(&o.stdout).lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+        assert_eq!(lines.len(), 3);
+        assert!(lines.iter().all(|l| l["probs"].as_array().unwrap().len() == 4 && l["action"].is_string()), "{lines:?}");
+    } else {
+        eprintln!("skipped: the Python client ({py} cannot import grpc and grpc_tools; pip install grpcio grpcio-tools, or point NAVTHINKER_PYTHON at a Python that can)");
+    }
     drop(server);
 
     // A token: required of every call.

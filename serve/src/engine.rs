@@ -15,9 +15,10 @@ use tokio::sync::oneshot;
 
 use crate::ServeError;
 use crate::camera::{CameraPlan, PolicyCamera};
+use crate::log::SessionLog;
 
-/// How the server batches and bounds its sessions.
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// How the server batches, bounds and logs its sessions.
+#[derive(Debug, Clone, PartialEq)]
 pub struct ServeOptions {
     pub max_sessions: usize,
     /// A session that sends nothing for this long is closed.
@@ -26,11 +27,13 @@ pub struct ServeOptions {
     pub batch_window: Duration,
     /// At most this many acts per forward pass.
     pub max_batch: usize,
+    /// One MCAP file per session here (`log`), if given.
+    pub log_dir: Option<std::path::PathBuf>,
 }
 
 impl Default for ServeOptions {
     fn default() -> Self {
-        ServeOptions { max_sessions: 64, idle_timeout: Duration::from_secs(30), batch_window: Duration::from_millis(2), max_batch: 64 }
+        ServeOptions { max_sessions: 64, idle_timeout: Duration::from_secs(30), batch_window: Duration::from_millis(2), max_batch: 64, log_dir: None }
     }
 }
 
@@ -54,9 +57,12 @@ pub enum Job {
     Close(String, Reply<pb::CloseReply>),
     /// Sessions open now (for tests and logs).
     Count(Reply<usize>),
+    /// Close every session (finishing its log) and stop.
+    Shutdown(Reply<()>),
 }
 
 struct Session {
+    log: Option<SessionLog>,
     plan: CameraPlan,
     summary: bool,
     choice: ActionChoice,
@@ -93,7 +99,12 @@ pub fn run(nets: ActingNets, desc: PolicyDesc, opts: ServeOptions, rx: Receiver<
                     e.sweep();
                     continue;
                 }
-                Err(RecvTimeoutError::Disconnected) => return,
+                Err(RecvTimeoutError::Disconnected) => {
+                    for (id, s) in e.sessions.drain() {
+                        finish_log(&id, s);
+                    }
+                    return;
+                }
             },
         };
         match job {
@@ -123,13 +134,29 @@ pub fn run(nets: ActingNets, desc: PolicyDesc, opts: ServeOptions, rx: Receiver<
                 let _ = reply.send(e.reset(&id));
             }
             Job::Close(id, reply) => {
-                let _ = reply.send(e.sessions.remove(&id).map(|_| pb::CloseReply {}).ok_or_else(|| unknown(&id)));
+                let _ = reply.send(e.sessions.remove(&id).map(|s| finish_log(&id, s)).map(|_| pb::CloseReply {}).ok_or_else(|| unknown(&id)));
             }
             Job::Count(reply) => {
                 let _ = reply.send(Ok(e.sessions.len()));
             }
+            Job::Shutdown(reply) => {
+                for (id, s) in e.sessions.drain() {
+                    finish_log(&id, s);
+                }
+                let _ = reply.send(Ok(()));
+                return;
+            }
         }
         e.sweep();
+    }
+}
+
+/// Closes a session's log, if it has one (a failure is a warning: the session is gone either way).
+fn finish_log(id: &str, s: Session) {
+    if let Some(log) = s.log
+        && let Err(e) = log.finish()
+    {
+        tracing::warn!("session {id}: its log could not be finished: {e}");
     }
 }
 
@@ -166,7 +193,15 @@ impl Engine {
         let hs = self.nets.ac.policy.state_size();
         let period = if req.control_period_s > 0.0 { req.control_period_s } else { self.desc.step_seconds };
         tracing::info!("session {id} opened for `{}`: {rule}", req.robot);
+        let log = match &self.opts.log_dir {
+            Some(dir) => {
+                let desc = serde_json::json!({"session_id": id, "robot": req.robot, "sensor": {"width": sensor.width, "height": sensor.height, "hfov_degrees": sensor.hfov_degrees, "unit": sensor.unit, "max_range_m": sensor.max_range_m, "min_range_m": sensor.min_range_m, "height_m": sensor.height_m}, "greedy": req.greedy, "camera_rule": rule, "warnings": warnings, "policy": {"method": self.desc.info.method, "checkpoint": self.desc.info.checkpoint, "update": self.desc.info.update}});
+                Some(SessionLog::create(dir, &id, self.desc.camera.side, desc).map_err(|e| ServeError::Invalid(format!("the server cannot log this session: {e}")))?)
+            }
+            None => None,
+        };
         let s = Session {
+            log,
             plan,
             summary: req.lookahead_summary,
             choice: if req.greedy { ActionChoice::Greedy } else { ActionChoice::Sample },
@@ -300,6 +335,12 @@ impl Engine {
                 queue_ms: t0.saturating_duration_since(p.received).as_secs_f32() * 1000.0,
                 batch: n as u32,
             };
+            if let Some(log) = s.log.as_mut()
+                && let Err(e) = log.act(&reply, &p.depth)
+            {
+                tracing::warn!("session {}: logging stopped: {e}", reply.session_id);
+                s.log = None;
+            }
             let _ = p.reply.send(Ok(reply));
         }
     }
@@ -311,13 +352,13 @@ impl Engine {
         }
         self.last_sweep = Instant::now();
         let limit = self.opts.idle_timeout;
-        self.sessions.retain(|id, s| {
-            let keep = s.last.elapsed() < limit;
-            if !keep {
+        let idle: Vec<String> = self.sessions.iter().filter(|(_, s)| s.last.elapsed() >= limit).map(|(id, _)| id.clone()).collect();
+        for id in idle {
+            if let Some(s) = self.sessions.remove(&id) {
                 tracing::info!("session {id} closed: idle for {:.0} s", limit.as_secs_f32());
+                finish_log(&id, s);
             }
-            keep
-        });
+        }
     }
 }
 

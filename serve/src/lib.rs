@@ -13,6 +13,7 @@
 
 pub mod camera;
 pub mod engine;
+pub mod log;
 
 use std::net::SocketAddr;
 use std::path::Path;
@@ -112,6 +113,11 @@ impl PolicyService {
     /// Sessions open now.
     pub async fn sessions(&self) -> Result<usize, Status> {
         self.ask(Job::Count).await
+    }
+
+    /// Closes every session (their logs finished) and stops the inference thread.
+    pub async fn shutdown(&self) -> Result<(), Status> {
+        self.ask(Job::Shutdown).await
     }
 }
 

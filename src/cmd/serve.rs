@@ -45,6 +45,9 @@ pub struct ServeArgs {
     /// Most acts in one forward pass.
     #[arg(long, default_value_t = 64)]
     max_batch: usize,
+    /// Log every session to DIR/session-<id>.mcap (depth in, action out, latency, the lookahead summary).
+    #[arg(long)]
+    log_dir: Option<PathBuf>,
 }
 
 pub(crate) fn runtime() -> Result<tokio::runtime::Runtime> {
@@ -64,18 +67,27 @@ pub fn serve(a: ServeArgs) -> Result<()> {
         idle_timeout: Duration::from_secs_f32(a.idle_timeout_s),
         batch_window: Duration::from_secs_f32(a.batch_window_ms / 1000.0),
         max_batch: a.max_batch,
+        log_dir: a.log_dir.clone(),
     };
     let info = desc.info.clone();
     let svc = PolicyService::start(nets, desc, opts);
+    let handle = svc.clone();
     runtime()?.block_on(async move {
         let listener = tokio::net::TcpListener::bind(addr).await.with_context(|| format!("binding {addr}"))?;
         let local = listener.local_addr()?;
         println!("policy server listening on {local}");
         eprintln!("serving {} (method {}, update {}): {}×{} depth, {}° fov, camera {} m, max {} m", info.checkpoint, info.method, info.update, info.side, info.side, info.hfov_degrees, info.camera_height_m, info.max_depth_m);
         let shutdown = async {
-            let _ = tokio::signal::ctrl_c().await;
+            let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).ok();
+            tokio::select! {
+                _ = tokio::signal::ctrl_c() => {}
+                _ = async { match term.as_mut() { Some(t) => { t.recv().await; } None => std::future::pending::<()>().await } } => {}
+            }
         };
         navthinker_serve::serve(svc, listener, token, shutdown).await.context("serving")?;
+        // Every session's log finished before the process ends.
+        let _ = handle.shutdown().await;
+        eprintln!("policy server stopped");
         Ok(())
     })
 }
