@@ -81,9 +81,13 @@ fn served_actions_equal_evaluated_ones_and_bad_input_is_refused() {
     assert!(v["network"]["acts"].as_u64().unwrap() > 0 && v["network"]["stream"] == true, "{v}");
     // Millimetre frames round depth to 1 mm: the same episodes, and (nearly always) the same actions.
     assert_eq!(read(&r_stream).as_array().unwrap().len(), 4);
+    // The realistic clock: the humans walk on during each round trip (30 ms injected).
+    let o = run(&["--config", "configs/smoke.toml", "robot", "--server", &server.addr, "--episodes", p(&eps), "--greedy", "--humans-walk", "--latency-ms", "30", "--json"]);
+    let w: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!((w["episodes"].as_u64(), w["network"]["clock"].as_str()), (Some(4), Some("humans walk during each round trip")), "{w}");
     // Each robot run's session (closed at its end) left a finished MCAP: its description, every act and its input frame.
     let files: Vec<_> = std::fs::read_dir(&logs).unwrap().map(|e| e.unwrap().path()).collect();
-    assert_eq!(files.len(), 2, "{files:?}");
+    assert_eq!(files.len(), 3, "{files:?}");
     let mut logged = 0;
     for f in &files {
         let m = common::metrics(f);

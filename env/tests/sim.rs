@@ -137,6 +137,28 @@ fn stop_at_the_goal_succeeds_and_human_contact_ends_the_episode() {
 }
 
 #[test]
+fn humans_walk_while_the_robot_waits_and_can_walk_into_it() {
+    let assets = AssetCache::new(small_cfg());
+    let (mut env, ep) = one_robot_episode(&assets, vec![]);
+    let a = env.assets().clone();
+    let p0 = ep.robots[0].start;
+    // A human 2 m away walking at the robot: a round trip of 0.5 s moves it, the robot stays.
+    let dir = (0..36).map(|k| Vec2::from_angle(k as f32 * 10f32.to_radians())).find(|d| (1..=25).all(|s| a.geometry.disc_free(p0 + *d * (0.1 * s as f32), 0.31))).expect("a free direction");
+    let far = p0 + dir * 2.0;
+    let mut ep2 = ep.clone();
+    ep2.humans = vec![HumanTask { route: vec![far, p0 - dir * 0.2], speed_scale: 1.0 }];
+    env.reset(ep2).unwrap();
+    env.humans_walk(0.5);
+    let moved = (env.crowd().position(0) - far).length();
+    assert!(moved > 0.1, "the human walked {moved} m");
+    assert_eq!((env.robots()[0].position, env.elapsed(), env.robots()[0].active), (p0, 0, true));
+    // Long enough a wait, and it walks into the robot: a human collision, without a step.
+    env.humans_walk(10.0);
+    assert_eq!(env.robots()[0].outcome, Some(Outcome::HumanCollision));
+    assert!(env.done() && env.record().robots[0].h_coll);
+}
+
+#[test]
 fn humans_follow_their_routes_without_overlapping_or_entering_walls() {
     let assets = AssetCache::new(small_cfg());
     let data = dataset(&assets, 4, 1, [6, 6], 21);

@@ -103,9 +103,13 @@ pub struct RobotArgs {
     /// Ask for the most likely action instead of a sample.
     #[arg(long)]
     greedy: bool,
-    /// Wait this many milliseconds before every act (a slower link); the episode's clock waits for the action.
+    /// Wait this many milliseconds before every act (a slower link).
     #[arg(long, default_value_t = 0.0)]
     latency_ms: f32,
+    /// The humans walk on during each round trip (its measured time, injected latency included)
+    /// while the robot stands waiting, as around a real robot; default: the episode's clock waits.
+    #[arg(long)]
+    humans_walk: bool,
     /// Send millimetres as uint16 (a RealSense's format) instead of float32 metres.
     #[arg(long)]
     uint16: bool,
@@ -202,6 +206,12 @@ pub fn robot(cfg: &AppConfig, a: RobotArgs) -> Result<()> {
                 None => rt.block_on(act_all(&client, reqs))?,
             };
             rtt.push(t.elapsed().as_secs_f64() * 1000.0);
+            if a.humans_walk {
+                env.humans_walk(t.elapsed().as_secs_f32() + a.latency_ms / 1000.0);
+                if env.done() {
+                    break;
+                }
+            }
             acts += k as u64;
             let actions: Vec<Action> = replies.iter().enumerate().map(|(j, r)| if env.robots()[j].active { Action::from_index(r.action as usize).unwrap_or(Action::Stop) } else { Action::Stop }).collect();
             env.step(&actions, None, &mut out);
@@ -219,7 +229,8 @@ pub fn robot(cfg: &AppConfig, a: RobotArgs) -> Result<()> {
         export::write_atomic(p, |w| std::io::Write::write_all(w, text.as_bytes()))?;
     }
     let s = Summary::of(&records);
-    let net = serde_json::json!({"server": a.server, "acts": acts, "round_trip_ms_p50": pct(0.5), "round_trip_ms_p99": pct(0.99), "latency_ms": a.latency_ms, "clock": "waits for the action", "stream": a.stream, "wall_s": wall});
+    let clock = if a.humans_walk { "humans walk during each round trip" } else { "waits for the action" };
+    let net = serde_json::json!({"server": a.server, "acts": acts, "round_trip_ms_p50": pct(0.5), "round_trip_ms_p99": pct(0.99), "latency_ms": a.latency_ms, "clock": clock, "stream": a.stream, "wall_s": wall});
     if a.json {
         let mut v = summary::agent_json("robot", &s);
         if let serde_json::Value::Object(o) = &mut v {
@@ -228,7 +239,7 @@ pub fn robot(cfg: &AppConfig, a: RobotArgs) -> Result<()> {
         }
         println!("{v}");
     } else {
-        println!("episodes: {} ({} episodes, {k} robot(s) each); policy {} (update {}) at {}; {} acts, round trip p50 {:.2} ms, p99 {:.2} ms{}; the episode clock waits for each action", a.episodes, records.len(), info.method, info.update, a.server, acts, pct(0.5), pct(0.99), if a.latency_ms > 0.0 { format!(" (+{} ms injected)", a.latency_ms) } else { String::new() });
+        println!("episodes: {} ({} episodes, {k} robot(s) each); policy {} (update {}) at {}; {} acts, round trip p50 {:.2} ms, p99 {:.2} ms{}; {}", a.episodes, records.len(), info.method, info.update, a.server, acts, pct(0.5), pct(0.99), if a.latency_ms > 0.0 { format!(" (+{} ms injected)", a.latency_ms) } else { String::new() }, if a.humans_walk { "the humans walk on during each round trip" } else { "the episode clock waits for each action" });
         print!("{}", summary::table(&[("robot".to_string(), s)], k > 1));
     }
     Ok(())

@@ -433,6 +433,44 @@ impl Env {
         self.bumped = bumped;
     }
 
+    /// The humans walk on for `seconds` while every robot stands still (a
+    /// real robot waiting for its action during a round trip to a policy
+    /// server), in steps of at most `env.step_seconds`. A human that comes
+    /// within contact of an active robot ends that robot's episode as a
+    /// human collision, as in [`Env::step`]; the step counter and the
+    /// robots' poses do not change.
+    pub fn humans_walk(&mut self, seconds: f32) {
+        if !(seconds > 0.0 && seconds.is_finite()) || self.done() {
+            return;
+        }
+        let contact = self.cfg.robot.radius + self.cfg.humans.radius;
+        let mut left = seconds;
+        while left > 1e-6 {
+            let dt = left.min(self.cfg.step_seconds);
+            for (k, &i) in self.robot_agents.iter().enumerate() {
+                self.robots[k].velocity = Vec2::ZERO;
+                self.crowd.set_position(i, self.robots[k].position);
+                self.crowd.set_velocity(i, Vec2::ZERO);
+            }
+            self.steer_humans();
+            self.crowd.step(dt);
+            for k in 0..self.robots.len() {
+                if !self.robots[k].active {
+                    continue;
+                }
+                let near = self.nearest_human(self.robots[k].position);
+                let r = &mut self.robots[k];
+                r.min_human_distance = r.min_human_distance.min(near);
+                if near < contact {
+                    r.human_contact = true;
+                    r.outcome = Some(Outcome::HumanCollision);
+                    r.active = false;
+                }
+            }
+            left -= dt;
+        }
+    }
+
     /// Goal in polar coordinates relative to robot `k`: `[ρ, φ]`, φ
     /// counter-clockwise from the heading (Habitat's `pointgoal_with_gps_compass`).
     pub fn gps_compass(&self, k: usize) -> [f32; 2] {
