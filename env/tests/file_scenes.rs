@@ -13,15 +13,9 @@ use navthinker_env::render::SceneRenderer;
 use navthinker_env::scene::SceneId;
 use navthinker_env::{AssetCache, Dataset, EnvConfig, EnvError, Summary};
 
-fn shared(rel: &str) -> Option<PathBuf> {
-    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data").join(rel);
-    if p.exists() {
-        Some(p)
-    } else {
-        eprintln!("skipped: {} is not present (the shared test assets are not beside the repository)", p.display());
-        None
-    }
-}
+mod common;
+
+use common::shared;
 
 fn temp(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("navthinker-{name}-{}", std::process::id()));

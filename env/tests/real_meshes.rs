@@ -3,21 +3,15 @@
 //! exact against brute force on them, and van-gogh-room's depth matches
 //! habitat-sim's frame. Skipped, with a message, where the assets are absent.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use glam::Vec3;
 use navthinker_env::mesh::{self, MeshOptions, UpAxis, Unit};
 use navthinker_env::raycast::{self, Bvh, View};
 
-fn shared(rel: &str) -> Option<PathBuf> {
-    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data").join(rel);
-    if p.exists() {
-        Some(p)
-    } else {
-        eprintln!("skipped: {} is not present (the shared test assets are not beside the repository)", p.display());
-        None
-    }
-}
+mod common;
+
+use common::shared;
 
 #[test]
 fn every_format_loads_in_the_world_frame() {

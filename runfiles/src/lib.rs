@@ -25,5 +25,5 @@ pub use checkpoint::{Checkpoint, ResumeRecord, checkpoint_bytes, checkpoint_path
 pub use error::RunsError;
 pub use hash::{config_hash, fnv1a};
 pub use image::{raw_image, raw_image_wh};
-pub use metrics::{BufferedSink, CHANNELS, MetricsSink, MetricsWriter, now_ns};
+pub use metrics::{BufferedSink, CHANNELS, MetricsSink, MetricsWriter, RAW_IMAGE_SCHEMA, now_ns};
 pub use stats::{EvalMessage, Merge, TrainStats};

@@ -13,6 +13,9 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use tokio::sync::oneshot;
 
+use navthinker_env::episode::wrap_angle;
+use navthinker_env::sim::Action;
+
 use crate::ServeError;
 use crate::camera::{CameraPlan, PolicyCamera};
 use crate::log::SessionLog;
@@ -55,8 +58,6 @@ pub enum Job {
     Act(pb::ActRequest, Instant, Reply<pb::ActReply>),
     Reset(String, Reply<pb::ResetReply>),
     Close(String, Reply<pb::CloseReply>),
-    /// Sessions open now (for tests and logs).
-    Count(Reply<usize>),
     /// Close every session (finishing its log) and stop.
     Shutdown(Reply<()>),
 }
@@ -136,9 +137,6 @@ pub fn run(nets: ActingNets, desc: PolicyDesc, opts: ServeOptions, rx: Receiver<
             Job::Close(id, reply) => {
                 let _ = reply.send(e.sessions.remove(&id).map(|s| finish_log(&id, s)).map(|_| pb::CloseReply {}).ok_or_else(|| unknown(&id)));
             }
-            Job::Count(reply) => {
-                let _ = reply.send(Ok(e.sessions.len()));
-            }
             Job::Shutdown(reply) => {
                 for (id, s) in e.sessions.drain() {
                     finish_log(&id, s);
@@ -207,7 +205,7 @@ impl Engine {
             choice: if req.greedy { ActionChoice::Greedy } else { ActionChoice::Sample },
             rng: ChaCha8Rng::seed_from_u64(req.seed),
             hidden: vec![0.0; hs],
-            prev: ACTIONS as i64,
+            prev: Action::COUNT as i64,
             keep: 0.0,
             ctx: self.fresh_context(),
             step: 0,
@@ -222,7 +220,7 @@ impl Engine {
         let ctx = self.fresh_context();
         let s = self.sessions.get_mut(id).ok_or_else(|| unknown(id))?;
         s.hidden.iter_mut().for_each(|x| *x = 0.0);
-        s.prev = ACTIONS as i64;
+        s.prev = Action::COUNT as i64;
         s.keep = 0.0;
         s.ctx = ctx;
         s.step = 0;
@@ -248,14 +246,14 @@ impl Engine {
                 if !(p.rho.is_finite() && p.rho >= 0.0 && p.phi.is_finite()) {
                     return Err(ServeError::Invalid(format!("goal.polar: rho {} must be a finite distance >= 0 and phi {} finite", p.rho, p.phi)));
                 }
-                [p.rho, wrap(p.phi)]
+                [p.rho, wrap_angle(p.phi)]
             }
             Some(Goal::Map(m)) => {
                 if ![m.x, m.y, m.yaw, m.goal_x, m.goal_y].iter().all(|v| v.is_finite()) {
                     return Err(ServeError::Invalid(format!("goal.map: non-finite value in pose ({}, {}, {}) or goal ({}, {})", m.x, m.y, m.yaw, m.goal_x, m.goal_y)));
                 }
                 let (dx, dy) = (m.goal_x - m.x, m.goal_y - m.y);
-                [dx.hypot(dy), wrap(dy.atan2(dx) - m.yaw)]
+                [dx.hypot(dy), wrap_angle(dy.atan2(dx) - m.yaw)]
             }
             None => return Err(ServeError::Invalid("goal: give polar or map".into())),
         };
@@ -290,8 +288,7 @@ impl Engine {
             }
         }
         let obs = Observation { depth: &depth, gps: &gps, prev_action: &prev, keep: &keep };
-        // The choice is per session: greedy and sampled sessions run in separate passes' worth of rows
-        // only in how the action is picked, so pick here from the probabilities.
+        // Greedy and sampled sessions share the pass: each session's action is picked below from its row's probabilities.
         let acted = if summary {
             self.nets.act_summarized(&obs, &hidden, ctx.as_mut(), ActionChoice::Greedy, &u, self.desc.presence_threshold)
         } else {
@@ -362,7 +359,6 @@ impl Engine {
     }
 }
 
-const ACTIONS: usize = 4;
 
 /// Row `from` of `a` into row `to` of `b` (same history and frame size).
 fn copy_row(a: &Context, from: usize, b: &mut Context, to: usize) {
@@ -383,10 +379,4 @@ pub fn command(action: usize, info: &pb::PolicyInfo, period: f32) -> pb::Command
         _ => (0.0, 0.0),
     };
     pb::Command { v_mps: v, omega_radps: omega, duration_s: period }
-}
-
-fn wrap(a: f32) -> f32 {
-    let t = std::f32::consts::TAU;
-    let a = a.rem_euclid(t);
-    if a > std::f32::consts::PI { a - t } else { a }
 }

@@ -15,7 +15,6 @@ pub mod camera;
 pub mod engine;
 pub mod log;
 
-use std::net::SocketAddr;
 use std::path::Path;
 use std::sync::mpsc;
 use std::time::Instant;
@@ -55,7 +54,7 @@ impl From<ServeError> for Status {
 /// The networks of `checkpoint` and what they were trained for.
 pub fn load(checkpoint: &Path) -> Result<(navthinker_learner::ActingNets, PolicyDesc), navthinker_train::TrainError> {
     let (nets, cfg) = navthinker_train::load_checkpoint_agent(checkpoint)?;
-    let update = navthinker_runfiles_update(checkpoint);
+    let update = update_of(checkpoint);
     let e = &cfg.env;
     let camera = camera::PolicyCamera { side: e.depth.resolution, hfov_degrees: e.depth.hfov_degrees, height_m: e.depth.height, max_depth_m: e.depth.max_depth };
     let info = pb::PolicyInfo {
@@ -79,7 +78,7 @@ pub fn load(checkpoint: &Path) -> Result<(navthinker_learner::ActingNets, Policy
 }
 
 /// The update a checkpoint file names (`ckpt-<update>.mcap`), 0 when it does not.
-fn navthinker_runfiles_update(p: &Path) -> u64 {
+fn update_of(p: &Path) -> u64 {
     p.file_stem().and_then(|s| s.to_str()).and_then(|s| s.strip_prefix("ckpt-")).and_then(|s| s.parse().ok()).unwrap_or(0)
 }
 
@@ -108,11 +107,6 @@ impl PolicyService {
         let (tx, rx) = oneshot::channel();
         self.jobs.send(make(tx)).map_err(|_| Status::from(ServeError::Gone))?;
         Ok(rx.await.map_err(|_| Status::from(ServeError::Gone))??)
-    }
-
-    /// Sessions open now.
-    pub async fn sessions(&self) -> Result<usize, Status> {
-        self.ask(Job::Count).await
     }
 
     /// Closes every session (their logs finished) and stops the inference thread.
@@ -188,9 +182,4 @@ pub async fn serve(svc: PolicyService, listener: tokio::net::TcpListener, token:
         s
     });
     tonic::transport::Server::builder().add_service(svc).serve_with_incoming_shutdown(incoming, shutdown).await
-}
-
-/// Whether `addr` is a loopback address (a server there may go without a token).
-pub fn is_loopback(addr: &SocketAddr) -> bool {
-    addr.ip().is_loopback()
 }

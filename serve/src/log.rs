@@ -19,7 +19,6 @@ use serde_json::{Value, json};
 
 const ACT_SCHEMA: &str = r#"{"type":"object","description":"One act of a served session","properties":{"step":{"type":"integer"},"seq":{"type":"integer"},"action":{"type":"string"},"probs":{"type":"array"},"value":{"type":"number"},"compute_ms":{"type":"number"},"queue_ms":{"type":"number"}},"required":["step","action"]}"#;
 const SESSION_SCHEMA: &str = r#"{"type":"object","description":"A served session: robot, sensor, camera rule, policy","properties":{"session_id":{"type":"string"},"robot":{"type":"string"},"camera_rule":{"type":"string"}},"required":["session_id"]}"#;
-const RAW_IMAGE_SCHEMA: &str = r#"{"title":"foxglove.RawImage","type":"object","properties":{"timestamp":{"type":"object","properties":{"sec":{"type":"integer"},"nsec":{"type":"integer"}}},"frame_id":{"type":"string"},"width":{"type":"integer"},"height":{"type":"integer"},"encoding":{"type":"string"},"step":{"type":"integer"},"data":{"type":"string","contentEncoding":"base64"}}}"#;
 
 const ACTIONS: [&str; 4] = ["STOP", "MOVE_FORWARD", "TURN_LEFT", "TURN_RIGHT"];
 
@@ -50,7 +49,7 @@ impl SessionLog {
         let file = File::create(&path).map_err(|e| err(&path, e))?;
         let mut w = mcap::WriteOptions::new().compression(None).profile("").library(concat!("navthinker-serve ", env!("CARGO_PKG_VERSION"))).create(BufWriter::new(file)).map_err(|e| err(&path, e))?;
         let mut channels = [0u16; 3];
-        for (k, (topic, schema, text)) in [("/serve/session", "navthinker.ServeSession", SESSION_SCHEMA), ("/serve/act", "navthinker.ServeAct", ACT_SCHEMA), ("/images/depth", "foxglove.RawImage", RAW_IMAGE_SCHEMA)].into_iter().enumerate() {
+        for (k, (topic, schema, text)) in [("/serve/session", "navthinker.ServeSession", SESSION_SCHEMA), ("/serve/act", "navthinker.ServeAct", ACT_SCHEMA), ("/images/depth", "foxglove.RawImage", navthinker_runfiles::RAW_IMAGE_SCHEMA)].into_iter().enumerate() {
             let s = w.add_schema(schema, "jsonschema", text.as_bytes()).map_err(|e| err(&path, e))?;
             channels[k] = w.add_channel(s, topic, "json", &BTreeMap::new()).map_err(|e| err(&path, e))?;
         }

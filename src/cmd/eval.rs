@@ -130,7 +130,6 @@ pub fn eval(cfg: &AppConfig, a: EvalArgs) -> Result<()> {
     }
     // Say where each scene file came from and which level of it runs.
     let mut files: Vec<&navthinker_env::scene::SceneId> = data.episodes.iter().map(|e| &e.scene).filter(|s| s.procedural().is_none()).collect();
-    files.dedup();
     files.sort_by_key(|s| (s.to_string(), s.floor().map(|f| (f * 1000.0) as i64)));
     files.dedup();
     for id in files {
