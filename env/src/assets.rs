@@ -18,8 +18,8 @@ use crate::mesh::floor::FloorMap;
 use crate::mesh::{MeshOptions, Unit, UpAxis, resolve_scene_file};
 use crate::orca::Obstacles;
 use crate::plan::plan_path;
-use crate::raycast::{Bvh, MeshRenderer};
-use crate::render::{Camera, DepthRenderer, SceneRenderer};
+use crate::raycast::Bvh;
+use crate::render::{Camera, DepthRenderer, MeshRenderer, SceneRenderer};
 use crate::rosmap::RosMap;
 use crate::scene::{FileScene, Room, Scene, SceneId};
 

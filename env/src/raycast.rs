@@ -14,7 +14,7 @@
 use glam::{Vec2, Vec3};
 
 use crate::mesh::TriMesh;
-use crate::render::{Camera, Cylinder};
+use crate::render::Cylinder;
 
 /// A BVH node: bounds, then either two children (`count == 0`, the left at
 /// `first`, the right at `first + 1`) or a leaf of `count` triangles from
@@ -464,52 +464,6 @@ pub fn render(bvh: &Bvh, view: &View, floor: f32, dynamic: &[Cylinder], out: &mu
             u += 2;
         }
         v += 2;
-    }
-}
-
-/// Renders a mesh scene's depth for the simulator: the robot's camera
-/// `camera.height` above the level's floor, the same sensor as the
-/// procedural scenes' [`crate::render::DepthRenderer`].
-#[derive(Debug)]
-pub struct MeshRenderer {
-    mesh: std::sync::Arc<TriMesh>,
-    bvh: std::sync::Arc<Bvh>,
-    camera: Camera,
-    floor: f32,
-}
-
-impl MeshRenderer {
-    /// # Panics
-    /// When `camera` fails [`Camera::validate`].
-    pub fn new(mesh: std::sync::Arc<TriMesh>, bvh: std::sync::Arc<Bvh>, camera: Camera, floor: f32) -> MeshRenderer {
-        if let Err(e) = camera.validate() {
-            panic!("MeshRenderer::new: {e}");
-        }
-        MeshRenderer { mesh, bvh, camera, floor }
-    }
-
-    /// The world-frame mesh.
-    pub fn mesh(&self) -> &TriMesh {
-        &self.mesh
-    }
-
-    pub fn camera(&self) -> &Camera {
-        &self.camera
-    }
-
-    pub fn bvh(&self) -> &Bvh {
-        &self.bvh
-    }
-
-    /// The frame from `position` on the floor looking along `yaw`, values times `scale`.
-    ///
-    /// # Panics
-    /// When `out.len() != N·N`.
-    pub fn render_scaled(&self, position: Vec2, yaw: f32, dynamic: &[Cylinder], out: &mut [f32], scale: f32) {
-        let c = &self.camera;
-        let eye = Vec3::new(position.x, position.y, self.floor + c.height);
-        let view = View::with_hfov(c.resolution, c.resolution, c.hfov, eye, yaw, c.max_depth);
-        render(&self.bvh, &view, self.floor, dynamic, out, scale);
     }
 }
 
