@@ -24,8 +24,29 @@ pub struct Tracks {
     pub humans: Vec<Vec<Vec2>>,
 }
 
+/// Something that follows an episode step by step (a replay writer): it
+/// sees the environment before every step with the actions about to be
+/// taken (mutably, to render the robots' depth; rendering changes no
+/// state), then the finished episode and its record.
+pub trait StepWatch: Send {
+    fn before_step(&mut self, env: &mut Env, actions: &[Action]) -> Result<(), EnvError>;
+    fn finished(&mut self, env: &Env, record: &EpisodeRecord) -> Result<(), EnvError>;
+}
+
+/// Makes the watch of one episode, if it has one (called once per episode, from any thread).
+pub type MakeWatch<'a> = dyn Fn(&crate::Episode) -> Result<Option<Box<dyn StepWatch>>, EnvError> + Sync + 'a;
+
 /// Runs one episode with `agent`; returns its record and tracks.
 pub fn run_episode(env: &mut Env, agent: &mut dyn Agent, keep_tracks: bool) -> (EpisodeRecord, Tracks) {
+    match run_episode_watched(env, agent, keep_tracks, None) {
+        Ok(r) => r,
+        // Without a watch nothing can fail.
+        Err(_) => (env.record(), Tracks::default()),
+    }
+}
+
+/// [`run_episode`] with a [`StepWatch`] following it; its errors end the episode.
+pub fn run_episode_watched(env: &mut Env, agent: &mut dyn Agent, keep_tracks: bool, mut watch: Option<&mut dyn StepWatch>) -> Result<(EpisodeRecord, Tracks), EnvError> {
     agent.reset(env);
     let k = env.robots().len();
     let mut tracks = Tracks::default();
@@ -48,12 +69,19 @@ pub fn run_episode(env: &mut Env, agent: &mut dyn Agent, keep_tracks: bool) -> (
         for (j, a) in actions.iter_mut().enumerate() {
             *a = if env.robots()[j].active { agent.act(env, j) } else { Action::Stop };
         }
+        if let Some(w) = watch.as_deref_mut() {
+            w.before_step(env, &actions)?;
+        }
         env.step(&actions, None, &mut out);
         if keep_tracks {
             snap(env, &mut tracks);
         }
     }
-    (env.record(), tracks)
+    let record = env.record();
+    if let Some(w) = watch {
+        w.finished(env, &record)?;
+    }
+    Ok((record, tracks))
 }
 
 /// Evaluates the controller made by `make` on every episode of `data`.
@@ -63,6 +91,18 @@ pub fn evaluate(
     data: &Dataset,
     make: &(dyn Fn() -> Box<dyn Agent> + Sync),
     viz: Option<&Path>,
+    progress: &(dyn Fn() + Sync),
+) -> Result<Vec<EpisodeRecord>, EnvError> {
+    evaluate_watched(assets, data, make, viz, None, progress)
+}
+
+/// [`evaluate`] with a [`StepWatch`] made for every episode by `watch`.
+pub fn evaluate_watched(
+    assets: &AssetCache,
+    data: &Dataset,
+    make: &(dyn Fn() -> Box<dyn Agent> + Sync),
+    viz: Option<&Path>,
+    watch: Option<&MakeWatch<'_>>,
     progress: &(dyn Fn() + Sync),
 ) -> Result<Vec<EpisodeRecord>, EnvError> {
     if let Some(dir) = viz {
@@ -75,7 +115,11 @@ pub fn evaluate(
             let a = assets.get(&ep.scene)?;
             let mut env = Env::new(cfg.clone(), a, ep.clone())?;
             let mut agent = make();
-            let (rec, tracks) = run_episode(&mut env, agent.as_mut(), viz.is_some());
+            let mut w = match watch {
+                Some(f) => f(ep)?,
+                None => None,
+            };
+            let (rec, tracks) = run_episode_watched(&mut env, agent.as_mut(), viz.is_some(), w.as_mut().map(|b| b.as_mut() as &mut dyn StepWatch))?;
             if let Some(dir) = viz {
                 let path = dir.join(format!("episode-{}.png", sanitize(&ep.episode_id)));
                 top_down(&env, &tracks).save(&path).map_err(|e| EnvError::io(&path, std::io::Error::other(e)))?;

@@ -98,6 +98,13 @@ pub fn scene_triangles(scene: &Scene) -> (Vec<[f32; 3]>, Vec<[u32; 3]>) {
     (vertices, triangles)
 }
 
+/// The scene's triangles part by part (`walls`, `furniture`, `floor`,
+/// `ceiling`), each an indexed mesh in the world frame: the triangles of
+/// [`scene_triangles`], in the same order.
+pub fn scene_parts(scene: &Scene) -> Vec<(&'static str, Vec<[f32; 3]>, Vec<[u32; 3]>)> {
+    groups(scene).into_iter().map(|g| (g.name, g.vertices, g.triangles)).collect()
+}
+
 /// The scene as Wavefront OBJ text (groups `walls`, `furniture`, `floor`,
 /// `ceiling`; a header comment names the scene).
 pub fn obj_string(scene: &Scene) -> String {

@@ -92,6 +92,12 @@ pub struct Acted {
     /// frame's mean squared feature change from the current one. Else empty.
     pub nearest: Vec<f32>,
     pub change: Vec<f32>,
+    /// With [`ActingNets::act_summarized`] on a lookahead method, what the
+    /// trajectory head predicts after each imagined action: positions
+    /// `[rows, |A|, N, T, 2]` (metres, in the robot frame after the action:
+    /// x forward, y left) and presence probabilities `[rows, |A|, N]`. Else empty.
+    pub predicted: Vec<f32>,
+    pub presence: Vec<f32>,
     /// Seconds spent in the encoder, imagination and trajectory decoding.
     pub world_seconds: f64,
     /// Seconds spent in the policy (and sampling).
@@ -195,6 +201,8 @@ impl ActingNets {
                         .fold(f32::INFINITY, f32::min)
                 })
                 .collect();
+            out.predicted = pos;
+            out.presence = pres;
         }
         out
     }

@@ -6,10 +6,11 @@ use anyhow::{Context, Result, bail};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use navthinker_env::baselines::Baseline;
-use navthinker_env::eval::evaluate;
+use navthinker_env::eval::{StepWatch, evaluate, evaluate_watched};
 use navthinker_env::{AssetCache, Dataset, EpisodeRecord, Summary, export};
 use navthinker_learner::ActionChoice;
-use navthinker_train::{AppConfig, load_checkpoint_agent, load_dataset, run_episodes};
+use navthinker_train::replay::{self, BaselineReplay, PolicyReplays};
+use navthinker_train::{AppConfig, load_checkpoint_agent, load_dataset, run_episodes, run_episodes_watched};
 
 use crate::summary;
 
@@ -30,6 +31,15 @@ pub struct EvalArgs {
     /// Write a top-down PNG per episode into this directory (one sub-directory per agent).
     #[arg(long)]
     viz: Option<PathBuf>,
+    /// Write Foxglove 3D replays into this directory: one MCAP per episode, one sub-directory
+    /// per agent (the scene, frames world → robot → camera, robots, humans and their tracks, the
+    /// goal, depth with its camera calibration; for lookahead methods the predicted humans and
+    /// the imagined lookahead). The records are those of an evaluation without it.
+    #[arg(long)]
+    mcap: Option<PathBuf>,
+    /// With --mcap: replay the first N episodes of the set (0: every episode).
+    #[arg(long, default_value_t = 10, requires = "mcap")]
+    mcap_episodes: usize,
     /// Also write the per-episode records as JSON to this file.
     #[arg(long)]
     records: Option<PathBuf>,
@@ -86,6 +96,22 @@ impl AgentSpec {
         match self {
             AgentSpec::Baseline(b) => b.name().to_string(),
             AgentSpec::Checkpoint(p) => format!("checkpoint:{}", p.display()),
+        }
+    }
+
+    /// The agent's replay directory: the baseline's name, or
+    /// `checkpoint-<run>-<file>` for `<run>/checkpoints/<file>.mcap`.
+    fn dir_name(&self) -> String {
+        match self {
+            AgentSpec::Baseline(b) => b.name().to_string(),
+            AgentSpec::Checkpoint(p) => {
+                let stem = p.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+                let run = p.parent().filter(|d| d.file_name().is_some_and(|n| n == "checkpoints")).and_then(|d| d.parent()).and_then(|r| r.file_name()).map(|n| n.to_string_lossy().into_owned());
+                match run {
+                    Some(r) => format!("checkpoint-{r}-{stem}"),
+                    None => format!("checkpoint-{stem}"),
+                }
+            }
         }
     }
 }
@@ -153,26 +179,55 @@ pub fn eval(cfg: &AppConfig, a: EvalArgs) -> Result<()> {
             eprintln!("WARNING: checkpoint {}: {}; its figures here are not comparable with its training's held-out ones", p.display(), differs.join("; "));
         }
     }
+    if a.workers.is_some() && a.mcap.is_some() && !trained.is_empty() {
+        bail!("--mcap replays a checkpoint's episodes from this process; drop --workers");
+    }
     if a.workers.is_some() && trained.iter().any(|t| t.1.0 != max_steps) {
         bail!("--workers runs a checkpoint under its own training step budget; drop --workers to evaluate under {max_steps} steps");
     }
     let multi = data.episodes.iter().any(|e| e.robots.len() > 1);
     let mut rows = Vec::new();
     let mut all_records = serde_json::Map::new();
+    let replayed = if a.mcap_episodes == 0 { data.episodes.len() } else { a.mcap_episodes.min(data.episodes.len()) };
+    let mut replay_dirs: Vec<PathBuf> = Vec::new();
     for agent in agents {
         let name = agent.name();
+        let replay_dir = a.mcap.as_ref().map(|d| {
+            let base = d.join(replay::file_stem(&agent.dir_name()));
+            let mut dir = base.clone();
+            let mut i = 2;
+            while replay_dirs.contains(&dir) {
+                dir = PathBuf::from(format!("{}-{i}", base.display()));
+                i += 1;
+            }
+            replay_dirs.push(dir.clone());
+            dir
+        });
         let b = bar(data.episodes.len(), a.json, if matches!(agent, AgentSpec::Checkpoint(_)) { "policy" } else { &name });
         let recs = match &agent {
             AgentSpec::Baseline(bl) => {
                 let viz = a.viz.as_ref().map(|d| d.join(bl.name()));
-                evaluate(&assets, &data, &|| bl.make(), viz.as_deref(), &|| b.inc(1))?
+                match &replay_dir {
+                    Some(dir) => {
+                        let ids: Vec<&str> = data.episodes.iter().take(replayed).map(|e| e.episode_id.as_str()).collect();
+                        let make = |ep: &navthinker_env::Episode| -> Result<Option<Box<dyn StepWatch>>, navthinker_env::EnvError> {
+                            Ok(ids.contains(&ep.episode_id.as_str()).then(|| Box::new(BaselineReplay::new(dir, bl.name(), &ep.episode_id)) as Box<dyn StepWatch>))
+                        };
+                        evaluate_watched(&assets, &data, &|| bl.make(), viz.as_deref(), Some(&make), &|| b.inc(1))?
+                    }
+                    None => evaluate(&assets, &data, &|| bl.make(), viz.as_deref(), &|| b.inc(1))?,
+                }
             }
-            AgentSpec::Checkpoint(p) => match a.workers {
-                Some(n) if n >= 1 => crate::launcher::eval_local(p, &data, a.greedy, n)?,
-                Some(_) => bail!("--workers must be >= 1"),
-                None => eval_checkpoint_with(p, &data, a.greedy, Some(max_steps), &|| b.inc(1))?,
+            AgentSpec::Checkpoint(p) => match (a.workers, &replay_dir) {
+                (Some(n), _) if n >= 1 => crate::launcher::eval_local(p, &data, a.greedy, n)?,
+                (Some(_), _) => bail!("--workers must be >= 1"),
+                (None, Some(dir)) => eval_checkpoint_replayed(p, &data, a.greedy, max_steps, dir, &name, replayed, &|| b.inc(1))?,
+                (None, None) => eval_checkpoint_with(p, &data, a.greedy, Some(max_steps), &|| b.inc(1))?,
             },
         };
+        if let Some(dir) = &replay_dir {
+            eprintln!("{name}: {} Foxglove replay(s) in {}", replayed, dir.display());
+        }
         b.finish_and_clear();
         all_records.insert(name.clone(), serde_json::to_value(&recs)?);
         rows.push((name, Summary::of(&recs)));
@@ -207,6 +262,22 @@ pub fn eval(cfg: &AppConfig, a: EvalArgs) -> Result<()> {
 /// Evaluate a checkpoint on `data`: the networks and environment settings come from the checkpoint's own configuration.
 pub fn eval_checkpoint(path: &Path, data: &Dataset, greedy: bool, progress: &(dyn Fn() + Sync)) -> Result<Vec<EpisodeRecord>> {
     eval_checkpoint_with(path, data, greedy, None, progress)
+}
+
+/// [`eval_checkpoint_with`], writing the Foxglove replays of the first
+/// `replayed` episodes into `dir` (the same records).
+#[allow(clippy::too_many_arguments)]
+fn eval_checkpoint_replayed(path: &Path, data: &Dataset, greedy: bool, max_steps: u32, dir: &Path, agent: &str, replayed: usize, progress: &(dyn Fn() + Sync)) -> Result<Vec<EpisodeRecord>> {
+    let (nets, mut cfg) = load_checkpoint_agent(path)?;
+    cfg.env.robot.max_steps = max_steps;
+    let assets = AssetCache::new(cfg.env.clone());
+    let choice = if greedy { ActionChoice::Greedy } else { ActionChoice::Sample };
+    let threshold = cfg.train.traj_reward.presence_threshold;
+    let ids = data.episodes.iter().take(replayed).map(|e| e.episode_id.clone()).collect();
+    let mut watch = PolicyReplays::new(dir, agent, ids, threshold);
+    let all: Vec<usize> = (0..data.episodes.len()).collect();
+    let recs = run_episodes_watched(&nets, &assets, data, &all, cfg.train.num_envs.max(8), choice, cfg.train.seed, progress, &mut watch, threshold)?;
+    Ok(recs.into_iter().map(|(_, r)| r).collect())
 }
 
 /// [`eval_checkpoint`] with another step budget than the checkpoint's own.

@@ -85,6 +85,38 @@ pub struct ObservedStep<'a> {
     pub rewards: &'a [f32],
 }
 
+/// Something that follows every episode of [`run_episodes_watched`] step
+/// by step (a replay writer). `episode` is the episode's index in the
+/// dataset.
+pub trait PolicyWatch {
+    /// Before the step at `t`: the environment, its robots' normalized depth
+    /// `[k, S·S]` (what the policy saw), and `acted`, whose rows `rows` are
+    /// this environment's robots (with the per-action summary and the
+    /// trajectory head's predictions on lookahead methods).
+    fn before_step(&mut self, episode: usize, env: &Env, depth: &[f32], acted: &Acted, rows: std::ops::Range<usize>) -> Result<(), TrainError>;
+    /// The episode ended: the environment at its end and its record.
+    fn finished(&mut self, episode: usize, env: &Env, record: &EpisodeRecord) -> Result<(), TrainError>;
+}
+
+/// [`run_episodes_at`] with a [`PolicyWatch`] following every episode;
+/// `presence_threshold` is the trajectory head's presence cut for the
+/// per-action summary. The records are those of [`run_episodes_at`].
+#[allow(clippy::too_many_arguments)]
+pub fn run_episodes_watched(
+    nets: &ActingNets,
+    assets: &AssetCache,
+    data: &Dataset,
+    indices: &[usize],
+    batch: usize,
+    choice: ActionChoice,
+    seed: u64,
+    progress: &(dyn Fn() + Sync),
+    watch: &mut dyn PolicyWatch,
+    presence_threshold: f32,
+) -> Result<Vec<(usize, EpisodeRecord)>, TrainError> {
+    run_core(nets, assets, data, indices, batch, choice, seed, progress, None, Some((watch, presence_threshold)))
+}
+
 /// [`run_episodes_at`], calling `observer` after every step (with what
 /// was observed and done at `t`, and the rewards the step gave).
 #[allow(clippy::too_many_arguments)]
@@ -97,7 +129,23 @@ pub fn run_episodes_observed(
     choice: ActionChoice,
     seed: u64,
     progress: &(dyn Fn() + Sync),
+    observer: Option<&mut dyn FnMut(&ObservedStep<'_>)>,
+) -> Result<Vec<(usize, EpisodeRecord)>, TrainError> {
+    run_core(nets, assets, data, indices, batch, choice, seed, progress, observer, None)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn run_core(
+    nets: &ActingNets,
+    assets: &AssetCache,
+    data: &Dataset,
+    indices: &[usize],
+    batch: usize,
+    choice: ActionChoice,
+    seed: u64,
+    progress: &(dyn Fn() + Sync),
     mut observer: Option<&mut dyn FnMut(&ObservedStep<'_>)>,
+    mut watch: Option<(&mut dyn PolicyWatch, f32)>,
 ) -> Result<Vec<(usize, EpisodeRecord)>, TrainError> {
     if let Some(&bad) = indices.iter().find(|&&i| i >= data.episodes.len()) {
         return Err(TrainError::field("episodes", format!("episode index {bad} outside a file of {} episodes", data.episodes.len())));
@@ -156,7 +204,18 @@ pub fn run_episodes_observed(
             }
         }
         let obs = Observation { depth: &depth, gps: &gps, prev_action: &prev, keep: &keep };
-        let acted = nets.act(&obs, &hidden, ctx.as_mut(), choice, None, &u);
+        let acted = match &watch {
+            // The same actions, with the imagination's summary for the watch.
+            Some((_, threshold)) => nets.act_summarized(&obs, &hidden, ctx.as_mut(), choice, &u, *threshold),
+            None => nets.act(&obs, &hidden, ctx.as_mut(), choice, None, &u),
+        };
+        if let Some((w, _)) = watch.as_mut() {
+            for (i, s) in slots.iter().enumerate() {
+                if let Some(env) = s.env.as_ref() {
+                    w.before_step(indices[s.episode], env, &depth[i * k * px..(i + 1) * k * px], &acted, i * k..(i + 1) * k)?;
+                }
+            }
+        }
         if watching {
             for (i, s) in slots.iter().enumerate() {
                 for j in 0..k {
@@ -192,7 +251,11 @@ pub fn run_episodes_observed(
                 }
             }
             if env.done() {
-                records[s.episode] = Some(env.record());
+                let record = env.record();
+                if let Some((w, _)) = watch.as_mut() {
+                    w.finished(indices[s.episode], env, &record)?;
+                }
+                records[s.episode] = Some(record);
                 progress();
                 if next < indices.len() {
                     s.env = Some(start(next)?);
