@@ -4,9 +4,10 @@ published protobuf schemas (the `foxglove-schemas-protobuf` package), not
 against the descriptors the files carry.
 
     pip install mcap foxglove-schemas-protobuf
-    python scripts/check_replay.py DIR [--expect-lookahead] [--json]
+    python scripts/check_replay.py DIR [--expect-lookahead] [--serve] [--json]
 
-For every `.mcap` under DIR:
+For every `.mcap` under DIR (`--serve`: the session logs of `navthinker
+serve --log-dir DIR`, which have no scene and no world frame):
 
 * every protobuf channel's schema is `foxglove.<Name>` and the descriptor the
   file carries for it declares the same fields (names, numbers, types,
@@ -14,7 +15,8 @@ For every `.mcap` under DIR:
 * every message parses with the published class and serializes back to the
   very same bytes (nothing in it the schema does not define);
 * the frames: every step has `world -> robotK` and `robotK -> robotK/camera`
-  with unit quaternions; every entity and image names a known frame;
+  (a session: `robot -> robot/camera`) with unit quaternions; every entity
+  and image names a known frame;
 * every depth image is `32FC1`, `step = 4 * width`, `len(data) = step *
   height`, finite values, and has a calibration on its robot's calibration
   topic with the same frame, time and size;
@@ -108,7 +110,7 @@ def unit(q):
     return abs(math.sqrt(q.x * q.x + q.y * q.y + q.z * q.z + q.w * q.w) - 1.0) < 1e-6
 
 
-def check_file(path, expect_lookahead):
+def check_file(path, expect_lookahead, serve=False):
     errors = []
     counts = {}
     frames = {"world"}
@@ -166,10 +168,14 @@ def check_file(path, expect_lookahead):
                 images.append((topic, message.log_time, msg))
             elif schema.name == "foxglove.CameraCalibration":
                 calibrations[(topic, message.log_time)] = msg
-    robots = sorted({c for (p, c) in set().union(*tf_at.values()) if p == "world"}) if tf_at else []
+    if serve:
+        frames.add("robot")
+        robots = ["robot"]
+    else:
+        robots = sorted({c for (p, c) in set().union(*tf_at.values()) if p == "world"}) if tf_at else []
     for t, pairs in tf_at.items():
         for r in robots:
-            for need in [("world", r), (r, f"{r}/camera")]:
+            for need in ([] if serve else [("world", r)]) + [(r, f"{r}/camera")]:
                 if need not in pairs:
                     errors.append(f"/tf at {t}: no {need[0]} -> {need[1]}")
     for fr in entities_frames:
@@ -189,17 +195,22 @@ def check_file(path, expect_lookahead):
             errors.append(f"{topic} at {t}: no calibration")
         elif (cal.frame_id, cal.width, cal.height) != (img.frame_id, img.width, img.height) or len(cal.K) != 9 or len(cal.P) != 12:
             errors.append(f"{topic} at {t}: calibration {cal.frame_id} {cal.width}x{cal.height} does not match")
-    need = ["/scene", "/scene/cutaway", "/tf", "/robots", "/humans", "/replay/step"] + (["/predicted/humans", "/lookahead"] if expect_lookahead else [])
+    if serve:
+        need = ["/tf", "/robot/depth", "/robot/calibration", "/robot/goal", "/serve/act", "/serve/session"]
+    else:
+        need = ["/scene", "/scene/cutaway", "/tf", "/robots", "/humans", "/replay/step"]
+    need += ["/predicted/humans", "/lookahead"] if expect_lookahead else []
     for topic in need:
         if not counts.get(topic):
             errors.append(f"no {topic} messages")
     if not any(k.endswith("/depth") for k in counts):
         errors.append("no depth images")
     ep = meta.get("episode", {})
-    try:
-        json.loads(ep.get("record", ""))
-    except ValueError:
-        errors.append("the `episode` metadata has no record")
+    if not serve:
+        try:
+            json.loads(ep.get("record", ""))
+        except ValueError:
+            errors.append("the `episode` metadata has no record")
     return {"file": str(path), "ok": not errors, "errors": errors[:20], "topics": counts, "frames": sorted(frames), "schemas": sorted(checked_schemas), "episode_id": ep.get("episode_id"), "agent": ep.get("agent")}
 
 
@@ -207,13 +218,14 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("dir", type=pathlib.Path)
     ap.add_argument("--expect-lookahead", action="store_true")
+    ap.add_argument("--serve", action="store_true", help="served sessions' logs")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args()
     files = sorted(a.dir.rglob("*.mcap")) if a.dir.is_dir() else [a.dir]
     if not files:
         print(f"{a.dir}: no .mcap files", file=sys.stderr)
         return 1
-    results = [check_file(f, a.expect_lookahead) for f in files]
+    results = [check_file(f, a.expect_lookahead, a.serve) for f in files]
     if a.json:
         print(json.dumps({"files": len(results), "ok": all(r["ok"] for r in results), "results": results}))
     else:

@@ -90,11 +90,26 @@ fn served_actions_equal_evaluated_ones_and_bad_input_is_refused() {
     assert_eq!(files.len(), 3, "{files:?}");
     let mut logged = 0;
     for f in &files {
-        let m = common::metrics(f);
+        let (m, foxglove) = common::messages(f);
         assert_eq!(m["/serve/session"].len(), 1);
-        assert_eq!(m["/serve/act"].len(), m["/images/depth"].len());
+        let acts = m["/serve/act"].len();
+        assert_eq!(acts, m["/images/depth"].len());
         assert_eq!(m["/serve/act"][0]["step"], 0);
-        logged += m["/serve/act"].len();
+        // The 3D topics: one depth frame, calibration, goal and imagination per act, the camera's frame.
+        for t in ["/robot/depth", "/robot/calibration", "/robot/goal", "/predicted/humans", "/lookahead"] {
+            assert_eq!(foxglove.get(t).copied(), Some(acts), "{t} in {}", f.display());
+        }
+        assert!(foxglove["/tf"] >= acts);
+        logged += acts;
+    }
+    // Foxglove's published schemas, where Python has them.
+    let py = std::env::var("NAVTHINKER_PYTHON").unwrap_or_else(|_| "python3".into());
+    if std::process::Command::new(&py).args(["-c", "import mcap, foxglove_schemas_protobuf"]).output().is_ok_and(|o| o.status.success()) {
+        let o = std::process::Command::new(&py).current_dir(env!("CARGO_MANIFEST_DIR")).args(["scripts/check_replay.py", p(&logs), "--serve", "--expect-lookahead", "--json"]).output().unwrap();
+        let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap_or_else(|_| panic!("{}", String::from_utf8_lossy(&o.stderr)));
+        assert!(o.status.success() && v["ok"] == true && v["files"] == 3, "{v}");
+    } else {
+        eprintln!("skipped the check of the session logs against Foxglove's published schemas: {py} cannot import mcap and foxglove_schemas_protobuf");
     }
     assert!(logged as u64 > v["network"]["acts"].as_u64().unwrap(), "both runs' acts are logged");
 
@@ -232,7 +247,7 @@ fn served_actions_equal_evaluated_ones_and_bad_input_is_refused() {
     let files: Vec<_> = std::fs::read_dir(&term_logs).unwrap().map(|e| e.unwrap().path()).collect();
     assert_eq!(files.len(), 1, "{files:?}");
     // metrics() asks for the summary a finished MCAP has; every served act is in it.
-    let m = common::metrics(&files[0]);
+    let (m, _) = common::messages(&files[0]);
     assert!(!m["/serve/act"].is_empty() && m["/serve/act"].len() == m["/images/depth"].len(), "{:?}", m["/serve/act"].len());
     drop(server);
 

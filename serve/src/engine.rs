@@ -18,7 +18,8 @@ use navthinker_env::sim::Action;
 
 use crate::ServeError;
 use crate::camera::{CameraPlan, PolicyCamera};
-use crate::log::SessionLog;
+use crate::log::{ActScene, SessionLog};
+use navthinker_train::replay::{Lookahead, Motion};
 
 /// How the server batches, bounds and logs its sessions.
 #[derive(Debug, Clone, PartialEq)]
@@ -83,6 +84,8 @@ struct Pending {
     seq: u64,
     depth: Vec<f32>,
     gps: [f32; 2],
+    /// The robot's map pose, when the act gave a map goal (for the log).
+    pose: Option<[f32; 3]>,
     received: Instant,
     reply: Reply<pb::ActReply>,
 }
@@ -149,6 +152,12 @@ pub fn run(nets: ActingNets, desc: PolicyDesc, opts: ServeOptions, rx: Receiver<
     }
 }
 
+/// Row `i` of `n` equal rows of `v` (`None` when `v` is not `n` rows).
+fn row_of(v: &[f32], i: usize, n: usize) -> Option<&[f32]> {
+    let w = v.len() / n.max(1);
+    (w > 0 && v.len() == w * n).then(|| &v[i * w..(i + 1) * w])
+}
+
 /// Closes a session's log, if it has one (a failure is a warning: the session is gone either way).
 fn finish_log(id: &str, s: Session) {
     if let Some(log) = s.log
@@ -194,7 +203,8 @@ impl Engine {
         let log = match &self.opts.log_dir {
             Some(dir) => {
                 let desc = serde_json::json!({"session_id": id, "robot": req.robot, "sensor": {"width": sensor.width, "height": sensor.height, "hfov_degrees": sensor.hfov_degrees, "unit": sensor.unit, "max_range_m": sensor.max_range_m, "min_range_m": sensor.min_range_m, "height_m": sensor.height_m}, "greedy": req.greedy, "camera_rule": rule, "warnings": warnings, "policy": {"method": self.desc.info.method, "checkpoint": self.desc.info.checkpoint, "update": self.desc.info.update}});
-                Some(SessionLog::create(dir, &id, self.desc.camera.side, desc).map_err(|e| ServeError::Invalid(format!("the server cannot log this session: {e}")))?)
+                let motion = Motion { forward: self.desc.info.forward_step_m, turn: self.desc.info.turn_degrees.to_radians() };
+                Some(SessionLog::create(dir, &id, self.desc.camera, motion, desc).map_err(|e| ServeError::Invalid(format!("the server cannot log this session: {e}")))?)
             }
             None => None,
         };
@@ -231,36 +241,36 @@ impl Engine {
     /// Checks one act; a bad one is answered at once and joins no batch.
     fn admit(&mut self, req: pb::ActRequest, received: Instant, reply: Reply<pb::ActReply>, batch: &mut Vec<Pending>) {
         match self.check(&req) {
-            Ok((depth, gps)) => batch.push(Pending { id: req.session_id, seq: req.seq, depth, gps, received, reply }),
+            Ok((depth, gps, pose)) => batch.push(Pending { id: req.session_id, seq: req.seq, depth, gps, pose, received, reply }),
             Err(e) => {
                 let _ = reply.send(Err(e));
             }
         }
     }
 
-    fn check(&mut self, req: &pb::ActRequest) -> Result<(Vec<f32>, [f32; 2]), ServeError> {
+    fn check(&mut self, req: &pb::ActRequest) -> Result<(Vec<f32>, [f32; 2], Option<[f32; 3]>), ServeError> {
         let side = self.desc.camera.side;
         let s = self.sessions.get_mut(&req.session_id).ok_or_else(|| unknown(&req.session_id))?;
-        let gps = match &req.goal {
+        let (gps, pose) = match &req.goal {
             Some(Goal::Polar(p)) => {
                 if !(p.rho.is_finite() && p.rho >= 0.0 && p.phi.is_finite()) {
                     return Err(ServeError::Invalid(format!("goal.polar: rho {} must be a finite distance >= 0 and phi {} finite", p.rho, p.phi)));
                 }
-                [p.rho, wrap_angle(p.phi)]
+                ([p.rho, wrap_angle(p.phi)], None)
             }
             Some(Goal::Map(m)) => {
                 if ![m.x, m.y, m.yaw, m.goal_x, m.goal_y].iter().all(|v| v.is_finite()) {
                     return Err(ServeError::Invalid(format!("goal.map: non-finite value in pose ({}, {}, {}) or goal ({}, {})", m.x, m.y, m.yaw, m.goal_x, m.goal_y)));
                 }
                 let (dx, dy) = (m.goal_x - m.x, m.goal_y - m.y);
-                [dx.hypot(dy), wrap_angle(dy.atan2(dx) - m.yaw)]
+                ([dx.hypot(dy), wrap_angle(dy.atan2(dx) - m.yaw)], Some([m.x, m.y, m.yaw]))
             }
             None => return Err(ServeError::Invalid("goal: give polar or map".into())),
         };
         let mut depth = vec![0.0; side * side];
         s.plan.convert(&req.depth, &mut depth)?;
         s.last = Instant::now();
-        Ok((depth, gps))
+        Ok((depth, gps, pose))
     }
 
     /// One forward pass for `batch` (sessions that all exist and appear once).
@@ -282,7 +292,8 @@ impl Engine {
             keep.push(s.keep);
             hidden.extend_from_slice(&s.hidden);
             u.push(s.rng.random::<f32>());
-            summary |= s.summary;
+            // A logged session's log draws the imagination.
+            summary |= s.summary || s.log.is_some();
             if let (Some(c), Some(sc)) = (ctx.as_mut(), s.ctx.as_ref()) {
                 copy_row(sc, 0, c, i);
             }
@@ -332,8 +343,13 @@ impl Engine {
                 queue_ms: t0.saturating_duration_since(p.received).as_secs_f32() * 1000.0,
                 batch: n as u32,
             };
+            let lookahead = match (row_of(&acted.predicted, i, n), row_of(&acted.presence, i, n), row_of(&acted.nearest, i, n)) {
+                (Some(predicted), Some(presence), Some(nearest)) => Some(Lookahead { predicted, presence, nearest, threshold: self.desc.presence_threshold }),
+                _ => None,
+            };
+            let scene = ActScene { pose: p.pose, goal: p.gps, lookahead };
             if let Some(log) = s.log.as_mut()
-                && let Err(e) = log.act(&reply, &p.depth)
+                && let Err(e) = log.act(&reply, &p.depth, &scene)
             {
                 tracing::warn!("session {}: logging stopped: {e}", reply.session_id);
                 s.log = None;

@@ -9,25 +9,36 @@
 //! * `/images/depth`: every act: the policy's input as a `foxglove.RawImage`
 //!   (`32FC1`, depth / max depth), the frame after the camera rule.
 
-use std::collections::BTreeMap;
-use std::fs::File;
-use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 
+use navthinker_env::Action;
 use navthinker_proto::policy as pb;
+use navthinker_train::replay::{self, Decision, Lookahead, McapOut, Motion};
 use serde_json::{Value, json};
+
+use crate::camera::PolicyCamera;
 
 const ACT_SCHEMA: &str = r#"{"type":"object","description":"One act of a served session","properties":{"step":{"type":"integer"},"seq":{"type":"integer"},"action":{"type":"string"},"probs":{"type":"array"},"value":{"type":"number"},"compute_ms":{"type":"number"},"queue_ms":{"type":"number"}},"required":["step","action"]}"#;
 const SESSION_SCHEMA: &str = r#"{"type":"object","description":"A served session: robot, sensor, camera rule, policy","properties":{"session_id":{"type":"string"},"robot":{"type":"string"},"camera_rule":{"type":"string"}},"required":["session_id"]}"#;
 
 const ACTIONS: [&str; 4] = ["STOP", "MOVE_FORWARD", "TURN_LEFT", "TURN_RIGHT"];
 
+/// What an act showed of the robot and what the policy imagined, for the 3D topics.
+#[derive(Debug, Clone, Copy)]
+pub struct ActScene<'a> {
+    /// The robot's map pose `(x, y, yaw)`, when the act gave a map goal.
+    pub pose: Option<[f32; 3]>,
+    /// The goal in the robot frame (`rho`, `phi`).
+    pub goal: [f32; 2],
+    /// The trajectory head's humans after each imagined action (lookahead methods).
+    pub lookahead: Option<Lookahead<'a>>,
+}
+
 /// One session's MCAP file, open for writing.
 pub struct SessionLog {
-    w: mcap::Writer<BufWriter<File>>,
-    channels: [u16; 3],
-    seq: u32,
-    side: usize,
+    out: McapOut,
+    camera: PolicyCamera,
+    motion: Motion,
     pub path: PathBuf,
 }
 
@@ -37,37 +48,25 @@ impl std::fmt::Debug for SessionLog {
     }
 }
 
-fn err(path: &Path, e: impl std::fmt::Display) -> String {
-    format!("{}: {e}", path.display())
-}
-
 impl SessionLog {
     /// `DIR/session-<id>.mcap`, starting with the session's description.
-    pub fn create(dir: &Path, id: &str, side: usize, session: Value) -> Result<SessionLog, String> {
-        std::fs::create_dir_all(dir).map_err(|e| err(dir, e))?;
+    pub fn create(dir: &Path, id: &str, camera: PolicyCamera, motion: Motion, session: Value) -> Result<SessionLog, String> {
         let path = dir.join(format!("session-{id}.mcap"));
-        let file = File::create(&path).map_err(|e| err(&path, e))?;
-        let mut w = mcap::WriteOptions::new().compression(None).profile("").library(concat!("navthinker-serve ", env!("CARGO_PKG_VERSION"))).create(BufWriter::new(file)).map_err(|e| err(&path, e))?;
-        let mut channels = [0u16; 3];
-        for (k, (topic, schema, text)) in [("/serve/session", "navthinker.ServeSession", SESSION_SCHEMA), ("/serve/act", "navthinker.ServeAct", ACT_SCHEMA), ("/images/depth", "foxglove.RawImage", navthinker_runfiles::RAW_IMAGE_SCHEMA)].into_iter().enumerate() {
-            let s = w.add_schema(schema, "jsonschema", text.as_bytes()).map_err(|e| err(&path, e))?;
-            channels[k] = w.add_channel(s, topic, "json", &BTreeMap::new()).map_err(|e| err(&path, e))?;
-        }
-        let mut log = SessionLog { w, channels, seq: 0, side, path };
-        log.write(0, &session)?;
+        let out = McapOut::create_in_place(&path, "navthinker-serve").map_err(|e| e.to_string())?;
+        let mut log = SessionLog { out, camera, motion, path };
+        let t = navthinker_runfiles::now_ns();
+        log.out.json("/serve/session", ("navthinker.ServeSession", SESSION_SCHEMA), t, &session).map_err(|e| e.to_string())?;
+        log.out.flush().map_err(|e| e.to_string())?;
         Ok(log)
     }
 
-    fn write(&mut self, k: usize, msg: &Value) -> Result<(), String> {
-        let data = serde_json::to_vec(msg).map_err(|e| err(&self.path, e))?;
-        self.seq += 1;
-        let t = navthinker_runfiles::now_ns();
-        let h = mcap::records::MessageHeader { channel_id: self.channels[k], sequence: self.seq, log_time: t, publish_time: t };
-        self.w.write_to_known_channel(&h, &data).map_err(|e| err(&self.path, e))
+    /// One act: the reply and the policy's input it was computed from (`depth / max depth`).
+    pub fn act(&mut self, r: &pb::ActReply, input: &[f32], scene: &ActScene<'_>) -> Result<(), String> {
+        self.write(r, input, scene).map_err(|e| e.to_string())
     }
 
-    /// One act: the reply and the policy's input it was computed from (`depth / max depth`).
-    pub fn act(&mut self, r: &pb::ActReply, input: &[f32]) -> Result<(), String> {
+    fn write(&mut self, r: &pb::ActReply, input: &[f32], scene: &ActScene<'_>) -> Result<(), navthinker_runfiles::RunsError> {
+        let t = navthinker_runfiles::now_ns();
         let look: Vec<Value> = r.lookahead.iter().map(|l| json!({"action": ACTIONS.get(l.action as usize).copied().unwrap_or("?"), "nearest_human_m": l.nearest_human_m, "change": l.change})).collect();
         let c = r.command.unwrap_or_default();
         let msg = json!({
@@ -75,13 +74,30 @@ impl SessionLog {
             "v_mps": c.v_mps, "omega_radps": c.omega_radps, "duration_s": c.duration_s,
             "compute_ms": r.compute_ms, "queue_ms": r.queue_ms, "batch": r.batch, "lookahead": look,
         });
-        self.write(1, &msg)?;
-        let img = navthinker_runfiles::raw_image("policy_input", self.side, input, json!({"step": r.step}));
-        self.write(2, &img)
+        self.out.json("/serve/act", ("navthinker.ServeAct", ACT_SCHEMA), t, &msg)?;
+        let side = self.camera.side;
+        let img = navthinker_runfiles::raw_image("policy_input", side, input, json!({"step": r.step}));
+        self.out.json("/images/depth", ("foxglove.RawImage", navthinker_runfiles::RAW_IMAGE_SCHEMA), t, &img)?;
+        // The 3D topics: the robot's frames, its camera, its goal and what it imagined.
+        if let Some([x, y, yaw]) = scene.pose {
+            self.out.proto("/tf", t, &replay::transform("map", "robot", (x, y, 0.0, yaw), t))?;
+        }
+        self.out.proto("/tf", t, &replay::camera_transform("robot", "robot/camera", self.camera.height_m, t))?;
+        let metres: Vec<f32> = input.iter().map(|v| v * self.camera.max_depth_m).collect();
+        self.out.proto("/robot/depth", t, &replay::depth_image("robot/camera", side, &metres, t))?;
+        self.out.proto("/robot/calibration", t, &replay::calibration("robot/camera", side, self.camera.hfov_degrees, t))?;
+        self.out.proto("/robot/goal", t, &replay::goal_update("robot", scene.goal, t))?;
+        let action = Action::from_index(r.action as usize).unwrap_or(Action::Stop);
+        let d = Decision { action, probs: Some(&r.probs), value: Some(r.value), lookahead: scene.lookahead };
+        if let Some((predicted, look)) = replay::imagination("robot", "robot", (0.0, 0.0, 0.0, 0.0), &d, self.motion, t) {
+            self.out.proto("/predicted/humans", t, &replay::update(predicted))?;
+            self.out.proto("/lookahead", t, &replay::update(look))?;
+        }
+        Ok(())
     }
 
     /// Writes the summary and closes the file.
-    pub fn finish(mut self) -> Result<(), String> {
-        self.w.finish().map(|_| ()).map_err(|e| err(&self.path, e))
+    pub fn finish(self) -> Result<(), String> {
+        self.out.finish(None).map(|_| ()).map_err(|e| e.to_string())
     }
 }

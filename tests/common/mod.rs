@@ -95,16 +95,27 @@ pub fn last_json_line(o: &Output) -> Value {
 
 /// Every message of a finished `metrics.mcap` per topic, decoded (JSON encoding checked).
 pub fn metrics(path: &Path) -> BTreeMap<String, Vec<Value>> {
+    let (json, other) = messages(path);
+    assert!(other.is_empty(), "only JSON messages: {:?}", other.keys());
+    json
+}
+
+/// A finished MCAP's JSON messages by topic, and how many messages of
+/// other encodings each of the other topics has.
+pub fn messages(path: &Path) -> (BTreeMap<String, Vec<Value>>, BTreeMap<String, usize>) {
     let bytes = std::fs::read(path).unwrap();
     let summary = mcap::Summary::read(&bytes).unwrap().expect("a finished file has a summary");
     assert!(summary.stats.is_some());
-    let mut out: BTreeMap<String, Vec<Value>> = BTreeMap::new();
+    let (mut out, mut other): (BTreeMap<String, Vec<Value>>, BTreeMap<String, usize>) = Default::default();
     for m in mcap::MessageStream::new(&bytes).unwrap() {
         let m = m.unwrap();
-        assert_eq!(m.channel.message_encoding, "json");
-        out.entry(m.channel.topic.clone()).or_default().push(serde_json::from_slice(&m.data).unwrap());
+        if m.channel.message_encoding == "json" {
+            out.entry(m.channel.topic.clone()).or_default().push(serde_json::from_slice(&m.data).unwrap());
+        } else {
+            *other.entry(m.channel.topic.clone()).or_default() += 1;
+        }
     }
-    out
+    (out, other)
 }
 
 /// The file names under `run/checkpoints`, sorted.

@@ -73,11 +73,15 @@ pub struct Lookahead<'a> {
     pub threshold: f32,
 }
 
-/// An MCAP file of protobuf and JSON channels, written under a temporary
-/// name until [`McapOut::finish`].
-struct McapOut {
+/// An MCAP file of protobuf (Foxglove's schemas) and JSON channels. Made
+/// with [`McapOut::create`] it is written under a temporary name until
+/// [`McapOut::finish`] (removed if never finished); with
+/// [`McapOut::create_in_place`], at its own name as it goes (a log that a
+/// crash leaves readable up to its last chunk).
+pub struct McapOut {
     w: Option<mcap::Writer<BufWriter<File>>>,
-    schemas: BTreeMap<String, u16>,
+    /// By name and encoding (`foxglove.RawImage` can be both a JSON and a protobuf schema).
+    schemas: BTreeMap<(String, String), u16>,
     channels: BTreeMap<String, u16>,
     seq: u32,
     tmp: PathBuf,
@@ -89,16 +93,25 @@ fn mcap_err(path: &Path, e: impl std::fmt::Display) -> RunsError {
 }
 
 impl McapOut {
-    fn create(path: &Path) -> Result<McapOut, RunsError> {
+    /// A file that appears at `path` when finished.
+    pub fn create(path: &Path) -> Result<McapOut, RunsError> {
+        Self::open(path, path.with_extension("mcap.tmp"), "navthinker")
+    }
+
+    /// A file written at `path` as it goes; `library` names the writer.
+    pub fn create_in_place(path: &Path, library: &str) -> Result<McapOut, RunsError> {
+        Self::open(path, path.to_path_buf(), library)
+    }
+
+    fn open(path: &Path, tmp: PathBuf, library: &str) -> Result<McapOut, RunsError> {
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir).map_err(|e| RunsError::io(dir, e))?;
         }
-        let tmp = path.with_extension("mcap.tmp");
         let file = File::create(&tmp).map_err(|e| RunsError::io(&tmp, e))?;
         let w = mcap::WriteOptions::new()
             .compression(None)
             .profile("")
-            .library(concat!("navthinker ", env!("CARGO_PKG_VERSION")))
+            .library(&format!("{library} {}", env!("CARGO_PKG_VERSION")))
             .create(BufWriter::new(file))
             .map_err(|e| mcap_err(&tmp, e))?;
         Ok(McapOut { w: Some(w), schemas: BTreeMap::new(), channels: BTreeMap::new(), seq: 0, tmp, path: path.to_path_buf() })
@@ -113,11 +126,12 @@ impl McapOut {
             return Ok(c);
         }
         let tmp = self.tmp.clone();
-        let s = match self.schemas.get(schema.0) {
+        let key = (schema.0.to_string(), schema.1.to_string());
+        let s = match self.schemas.get(&key) {
             Some(&s) => s,
             None => {
                 let s = self.writer()?.add_schema(schema.0, schema.1, schema.2).map_err(|e| mcap_err(&tmp, e))?;
-                self.schemas.insert(schema.0.to_string(), s);
+                self.schemas.insert(key, s);
                 s
             }
         };
@@ -134,7 +148,7 @@ impl McapOut {
     }
 
     /// A message of one of Foxglove's schemas on `topic`.
-    fn proto<M: Encode>(&mut self, topic: &str, t_ns: u64, msg: &M) -> Result<(), RunsError> {
+    pub fn proto<M: Encode>(&mut self, topic: &str, t_ns: u64, msg: &M) -> Result<(), RunsError> {
         let c = match self.channels.get(topic) {
             Some(&c) => c,
             None => {
@@ -147,28 +161,46 @@ impl McapOut {
         self.raw(c, t_ns, &buf)
     }
 
-    fn json(&mut self, topic: &str, schema: (&str, &str), t_ns: u64, msg: &Value) -> Result<(), RunsError> {
+    /// A JSON message on `topic`, its schema `(name, JSON schema)`.
+    pub fn json(&mut self, topic: &str, schema: (&str, &str), t_ns: u64, msg: &Value) -> Result<(), RunsError> {
         let c = self.channel(topic, (schema.0, "jsonschema", schema.1.as_bytes()), "json")?;
         let data = serde_json::to_vec(msg).map_err(|e| RunsError::file(&self.tmp, e.to_string()))?;
         self.raw(c, t_ns, &data)
     }
 
-    fn finish(mut self, metadata: BTreeMap<String, String>) -> Result<PathBuf, RunsError> {
+    /// Where the file is (or will be, once finished).
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// Push what is buffered to the file.
+    pub fn flush(&mut self) -> Result<(), RunsError> {
+        let tmp = self.tmp.clone();
+        self.writer()?.flush().map_err(|e| mcap_err(&tmp, e))
+    }
+
+    /// Writes the metadata record `name` (if any) and the summary, and
+    /// gives the file its name.
+    pub fn finish(mut self, metadata: Option<(&str, BTreeMap<String, String>)>) -> Result<PathBuf, RunsError> {
         let tmp = self.tmp.clone();
         let mut w = self.w.take().ok_or_else(|| RunsError::file(&tmp, "already finished"))?;
-        w.write_metadata(&mcap::records::Metadata { name: "episode".into(), metadata }).map_err(|e| mcap_err(&tmp, e))?;
+        if let Some((name, metadata)) = metadata {
+            w.write_metadata(&mcap::records::Metadata { name: name.into(), metadata }).map_err(|e| mcap_err(&tmp, e))?;
+        }
         w.finish().map_err(|e| mcap_err(&tmp, e))?;
         let file = w.into_inner().into_inner().map_err(|e| RunsError::io(&tmp, e.into_error()))?;
         file.sync_all().map_err(|e| RunsError::io(&tmp, e))?;
-        std::fs::rename(&tmp, &self.path).map_err(|e| RunsError::io(&self.path, e))?;
+        if tmp != self.path {
+            std::fs::rename(&tmp, &self.path).map_err(|e| RunsError::io(&self.path, e))?;
+        }
         Ok(self.path.clone())
     }
 }
 
 impl Drop for McapOut {
     fn drop(&mut self) {
-        // Not finished: no half-written replay is left behind.
-        if self.w.take().is_some() {
+        // A replay never finished is not left behind half-written (a log written in place stays).
+        if self.w.take().is_some() && self.tmp != self.path {
             let _ = std::fs::remove_file(&self.tmp);
         }
     }
@@ -327,6 +359,107 @@ pub fn after(action: Action, x: f32, y: f32, yaw: f32, forward: f32, turn: f32) 
     }
 }
 
+/// How far the discrete actions move a robot.
+#[derive(Debug, Clone, Copy)]
+pub struct Motion {
+    pub forward: f32,
+    /// Radians.
+    pub turn: f32,
+}
+
+/// What a decision's imagination looks like, as two entities `id` in
+/// `frame` for a robot at `(x, y, z, yaw)` there: the humans the trajectory
+/// head predicts after the executed action (`/predicted/humans`), and, for
+/// every candidate action, the robot's move, the humans predicted after it
+/// (faint) and a label with its probability and nearest predicted human
+/// (`/lookahead`). `None` without a lookahead.
+pub fn imagination(id: &str, frame: &str, (x0, y0, z, yaw0): (f32, f32, f32, f32), d: &Decision<'_>, m: Motion, t: u64) -> Option<(SceneEntity, SceneEntity)> {
+    let l = d.lookahead?;
+    let na = l.nearest.len();
+    if na == 0 || l.presence.len() % na != 0 {
+        return None;
+    }
+    let nh = l.presence.len() / na;
+    let tt = l.predicted.len() / (na * nh * 2).max(1);
+    if tt == 0 || l.predicted.len() != na * nh * tt * 2 {
+        return None;
+    }
+    // The humans the trajectory head predicts after action `a`, from the pose the action leads to.
+    let humans_after = |a: usize, thickness: f64, alpha: f64, c: [f64; 3]| -> Vec<LinePrimitive> {
+        let Some(act) = Action::from_index(a) else { return Vec::new() };
+        let (x, y, yaw) = after(act, x0, y0, yaw0, m.forward, m.turn);
+        (0..nh)
+            .filter(|&h| l.presence[a * nh + h] >= l.threshold)
+            .map(|h| {
+                let pts = (0..tt).map(|j| {
+                    let o = ((a * nh + h) * tt + j) * 2;
+                    let q = to_world(x, y, yaw, [l.predicted[o], l.predicted[o + 1]]);
+                    p3(q.x, q.y, z + 0.08)
+                });
+                line(pts.collect(), thickness, color(c, alpha * l.presence[a * nh + h] as f64), line_primitive::Type::LineStrip)
+            })
+            .collect()
+    };
+    let chosen = d.action as usize;
+    let mut predicted = entity(id, frame, t);
+    predicted.lines = humans_after(chosen, 0.06, 1.0, [0.75, 0.1, 0.75]);
+    let mut look = entity(id, frame, t);
+    for a in 0..na.min(Action::COUNT) {
+        let Some(act) = Action::from_index(a) else { continue };
+        let c = ACTION_COLORS[a];
+        let p = d.probs.and_then(|p| p.get(a)).copied().unwrap_or(0.0);
+        let (x, y, yaw) = after(act, x0, y0, yaw0, m.forward, m.turn);
+        // The move: a segment forward, an arc for a turn, a ring for STOP.
+        let h = z + 0.1;
+        let pts: Vec<Point3> = match act {
+            Action::Forward => vec![p3(x0, y0, h), p3(x, y, h)],
+            Action::TurnLeft | Action::TurnRight => (0..=8).map(|i| yaw0 + (yaw - yaw0) * i as f32 / 8.0).map(|th| p3(x0 + 0.45 * th.cos(), y0 + 0.45 * th.sin(), h)).collect(),
+            Action::Stop => (0..=12).map(|i| i as f32 / 12.0 * std::f32::consts::TAU).map(|th| p3(x0 + 0.12 * th.cos(), y0 + 0.12 * th.sin(), h)).collect(),
+        };
+        let width = 0.02 + 0.08 * p as f64;
+        look.lines.push(line(pts, width, color(c, if a == chosen { 1.0 } else { 0.6 }), line_primitive::Type::LineStrip));
+        look.lines.extend(humans_after(a, 0.02, 0.5, c));
+        let near = l.nearest[a];
+        let near = if near.is_finite() { format!("{near:.1} m") } else { "none".into() };
+        let tip = to_world(x, y, yaw, [0.55, 0.0]);
+        look.texts.push(text(tip.x, tip.y, h + 0.1, format!("{} p={p:.2} nearest {near}", ACTION_NAMES[a]), color(c, 1.0)));
+    }
+    Some((predicted, look))
+}
+
+/// A scene update of one entity.
+pub fn update(e: SceneEntity) -> SceneUpdate {
+    SceneUpdate { deletions: Vec::new(), entities: vec![e] }
+}
+
+/// A goal at polar `(rho, phi)` in `frame` (a robot's own), with the robot's
+/// heading there, as one entity `goal`.
+pub fn goal_update(frame: &str, [rho, phi]: [f32; 2], t: u64) -> SceneUpdate {
+    let (gx, gy) = (rho * phi.cos(), rho * phi.sin());
+    let mut e = entity("goal", frame, t);
+    e.arrows.push(arrow(0.0, 0.0, 0.3, 0.0, 0.5, color([0.2, 0.4, 0.95], 1.0)));
+    e.cylinders.push(cylinder(gx, gy, 0.0, 0.2, 0.02, color([0.1, 0.8, 0.3], 0.5)));
+    e.lines.push(line(vec![p3(0.0, 0.0, 0.05), p3(gx, gy, 0.05)], 0.02, color([0.1, 0.6, 0.2], 0.8), line_primitive::Type::LineStrip));
+    e.texts.push(text(gx, gy, 0.3, format!("goal {rho:.2} m"), color([0.1, 0.6, 0.2], 1.0)));
+    update(e)
+}
+
+/// A depth frame in metres as a `foxglove.RawImage` (`32FC1`, row 0 = top) in `frame`.
+pub fn depth_image(frame: &str, side: usize, metres: &[f32], t: u64) -> RawImage {
+    let data: Vec<u8> = metres.iter().flat_map(|x| x.to_le_bytes()).collect();
+    RawImage { timestamp: Some(stamp(t)), frame_id: frame.to_string(), width: side as u32, height: side as u32, encoding: "32FC1".into(), step: (side * 4) as u32, data: data.into() }
+}
+
+/// `parent → child` for a child at `(x, y, z, yaw)` in the parent.
+pub fn transform(parent: &str, child: &str, (x, y, z, yaw): (f32, f32, f32, f32), t: u64) -> FrameTransform {
+    FrameTransform { timestamp: Some(stamp(t)), parent_frame_id: parent.into(), child_frame_id: child.into(), translation: Some(Vector3 { x: x as f64, y: y as f64, z: z as f64 }), rotation: Some(yaw_quat(yaw)) }
+}
+
+/// `robot → camera`: the optical frame `height` above the robot's origin.
+pub fn camera_transform(robot: &str, camera: &str, height: f32, t: u64) -> FrameTransform {
+    FrameTransform { timestamp: Some(stamp(t)), parent_frame_id: robot.into(), child_frame_id: camera.into(), translation: Some(Vector3 { x: 0.0, y: 0.0, z: height as f64 }), rotation: Some(OPTICAL) }
+}
+
 /// One episode's replay, open for writing.
 #[derive(Debug)]
 pub struct EpisodeReplay {
@@ -373,9 +506,7 @@ impl EpisodeReplay {
         for k in 0..env.robots().len() {
             let cam = format!("robot{k}/camera");
             if let Some(d) = depth_m.and_then(|d| d.get(k * px..(k + 1) * px)) {
-                let data: Vec<u8> = d.iter().flat_map(|x| x.to_le_bytes()).collect();
-                let img = RawImage { timestamp: Some(stamp(t)), frame_id: cam.clone(), width: side as u32, height: side as u32, encoding: "32FC1".into(), step: (side * 4) as u32, data: data.into() };
-                self.out.proto(&format!("/robot{k}/depth"), t, &img)?;
+                self.out.proto(&format!("/robot{k}/depth"), t, &depth_image(&cam, side, d, t))?;
                 self.out.proto(&format!("/robot{k}/calibration"), t, &calibration(&cam, side, cfg.depth.hfov_degrees, t))?;
             }
         }
@@ -391,10 +522,8 @@ impl EpisodeReplay {
         let z = self.floor;
         for (k, r) in env.robots().iter().enumerate() {
             let base = format!("robot{k}");
-            let tf = FrameTransform { timestamp: Some(stamp(t)), parent_frame_id: "world".into(), child_frame_id: base.clone(), translation: Some(Vector3 { x: r.position.x as f64, y: r.position.y as f64, z: z as f64 }), rotation: Some(yaw_quat(r.yaw)) };
-            self.out.proto("/tf", t, &tf)?;
-            let cam = FrameTransform { timestamp: Some(stamp(t)), parent_frame_id: base.clone(), child_frame_id: format!("{base}/camera"), translation: Some(Vector3 { x: 0.0, y: 0.0, z: cfg.depth.height as f64 }), rotation: Some(OPTICAL) };
-            self.out.proto("/tf", t, &cam)?;
+            self.out.proto("/tf", t, &transform("world", &base, (r.position.x, r.position.y, z, r.yaw), t))?;
+            self.out.proto("/tf", t, &camera_transform(&base, &format!("{base}/camera"), cfg.depth.height, t))?;
         }
         // Robots: body, heading, goal, track.
         let mut robots = SceneUpdate::default();
@@ -450,7 +579,6 @@ impl EpisodeReplay {
 
     fn decisions(&mut self, env: &Env, t: u64, decisions: &[Decision<'_>]) -> Result<(), RunsError> {
         let cfg = env.config();
-        let z = self.floor;
         let turn = cfg.robot.turn_degrees.to_radians();
         let mut rows = Vec::new();
         let (mut predicted, mut lookahead) = (SceneUpdate::default(), SceneUpdate::default());
@@ -463,55 +591,11 @@ impl EpisodeReplay {
                 row["value"] = json!(v);
             }
             rows.push(row);
-            let Some(l) = d.lookahead else { continue };
-            let na = l.nearest.len();
-            if na == 0 || l.presence.len() % na != 0 {
-                continue;
+            let motion = Motion { forward: cfg.robot.forward_step, turn };
+            if let Some((p, l)) = imagination(&format!("robot{k}"), "world", (r.position.x, r.position.y, self.floor, r.yaw), d, motion, t) {
+                predicted.entities.push(p);
+                lookahead.entities.push(l);
             }
-            let nh = l.presence.len() / na;
-            let tt = l.predicted.len() / (na * nh * 2).max(1);
-            // The humans the trajectory head predicts after action `a`, in the world frame.
-            let humans_after = |a: usize, thickness: f64, alpha: f64, c: [f64; 3]| -> Vec<LinePrimitive> {
-                let Some(act) = Action::from_index(a) else { return Vec::new() };
-                let (x, y, yaw) = after(act, r.position.x, r.position.y, r.yaw, cfg.robot.forward_step, turn);
-                (0..nh)
-                    .filter(|&h| l.presence[a * nh + h] >= l.threshold)
-                    .map(|h| {
-                        let pts = (0..tt).map(|j| {
-                            let o = ((a * nh + h) * tt + j) * 2;
-                            let q = to_world(x, y, yaw, [l.predicted[o], l.predicted[o + 1]]);
-                            p3(q.x, q.y, z + 0.08)
-                        });
-                        line(pts.collect(), thickness, color(c, alpha * l.presence[a * nh + h] as f64), line_primitive::Type::LineStrip)
-                    })
-                    .collect()
-            };
-            let chosen = d.action as usize;
-            let mut e = entity(&format!("robot{k}"), "world", t);
-            e.lines = humans_after(chosen, 0.06, 1.0, [0.75, 0.1, 0.75]);
-            predicted.entities.push(e);
-            let mut e = entity(&format!("robot{k}"), "world", t);
-            for a in 0..na.min(Action::COUNT) {
-                let Some(act) = Action::from_index(a) else { continue };
-                let c = ACTION_COLORS[a];
-                let p = d.probs.and_then(|p| p.get(a)).copied().unwrap_or(0.0);
-                let (x, y, yaw) = after(act, r.position.x, r.position.y, r.yaw, cfg.robot.forward_step, turn);
-                // The move: a segment forward, an arc for a turn, a ring for STOP.
-                let h = z + 0.1;
-                let pts: Vec<Point3> = match act {
-                    Action::Forward => vec![p3(r.position.x, r.position.y, h), p3(x, y, h)],
-                    Action::TurnLeft | Action::TurnRight => (0..=8).map(|i| r.yaw + (yaw - r.yaw) * i as f32 / 8.0).map(|th| p3(r.position.x + 0.45 * th.cos(), r.position.y + 0.45 * th.sin(), h)).collect(),
-                    Action::Stop => (0..=12).map(|i| i as f32 / 12.0 * std::f32::consts::TAU).map(|th| p3(r.position.x + 0.12 * th.cos(), r.position.y + 0.12 * th.sin(), h)).collect(),
-                };
-                let width = 0.02 + 0.08 * p as f64;
-                e.lines.push(line(pts, width, color(c, if a == chosen { 1.0 } else { 0.6 }), line_primitive::Type::LineStrip));
-                e.lines.extend(humans_after(a, 0.02, 0.5, c));
-                let near = l.nearest[a];
-                let near = if near.is_finite() { format!("{near:.1} m") } else { "none".into() };
-                let tip = to_world(x, y, yaw, [0.55, 0.0]);
-                e.texts.push(text(tip.x, tip.y, h + 0.1, format!("{} p={p:.2} nearest {near}", ACTION_NAMES[a]), color(c, 1.0)));
-            }
-            lookahead.entities.push(e);
         }
         self.out.json("/replay/step", ("navthinker.ReplayStep", STEP_SCHEMA), t, &json!({"step": self.step, "time_s": t as f64 * 1e-9, "robots": rows}))?;
         if !predicted.entities.is_empty() {
@@ -533,7 +617,7 @@ impl EpisodeReplay {
         meta.insert("steps".to_string(), self.step.to_string());
         meta.insert("step_seconds".to_string(), env.config().step_seconds.to_string());
         meta.insert("record".to_string(), serde_json::to_string(record).map_err(|e| RunsError::file(&self.out.tmp, e.to_string()))?);
-        self.out.finish(meta)
+        self.out.finish(Some(("episode", meta)))
     }
 }
 
