@@ -11,16 +11,21 @@ the real file), and writes
     OUT.pth            the state dict, torch.save
     OUT.safetensors    the same tensors as safetensors
     OUT.json           fixed inputs and the encoder's features on them:
-                       norm(tokens) without the class token, [n, P, D]
+                       norm(tokens) without the class token, [n, P, D];
+                       under "resized", the same at other input sizes, the
+                       position embeddings resampled as DINOv2's
+                       interpolate_pos_encoding does (bicubic, scale
+                       (G + 0.1) / M, no antialias)
 
-    python scripts/dinov2_fixture.py tests/data/dinov2-tiny            # the small fixture tests/dav2.rs reads
-    python scripts/dinov2_fixture.py DIR/vits --full                   # ViT-S/14 at 518 x 518 (Depth-Anything-V2 vits)
+    python scripts/dinov2_fixture.py model/tests/data/dinov2-tiny      # the small fixture model/tests/dinov2.rs reads (also at 42, 56)
+    python scripts/dinov2_fixture.py DIR/vits --full                   # ViT-S/14 at 518 x 518 (Depth-Anything-V2 vits; also at 224)
 
 Needs torch and safetensors.
 """
 
 import argparse
 import json
+import math
 
 import torch
 from torch import nn
@@ -97,9 +102,25 @@ class DinoV2(nn.Module):
         self.blocks = nn.ModuleList(Block(d, heads, mlp_ratio) for _ in range(layers))
         self.norm = nn.LayerNorm(d, eps=1e-6)
 
+    def positions(self, h, w, patch):
+        """The position embeddings for an h x w input: DINOv2's grid resampled when it differs."""
+        n = self.pos_embed.shape[1] - 1
+        m = int(math.sqrt(n))
+        gh, gw = h // patch, w // patch
+        if gh == m and gw == m:
+            return self.pos_embed
+        d = self.pos_embed.shape[-1]
+        grid = self.pos_embed[:, 1:].reshape(1, m, m, d).permute(0, 3, 1, 2)
+        # DINOv2 (and Depth-Anything-V2's copy): offset 0.1 on the target grid, the scale factor given, no antialias.
+        grid = F.interpolate(grid, scale_factor=((gh + 0.1) / m, (gw + 0.1) / m), mode="bicubic", antialias=False)
+        assert grid.shape[-2:] == (gh, gw)
+        return torch.cat([self.pos_embed[:, :1], grid.permute(0, 2, 3, 1).reshape(1, gh * gw, d)], 1)
+
     def forward(self, x):
+        h, w = x.shape[-2:]
+        patch = self.patch_embed.proj.kernel_size[0]
         x = self.patch_embed(x)
-        x = torch.cat([self.cls_token.expand(x.shape[0], -1, -1), x], 1) + self.pos_embed
+        x = torch.cat([self.cls_token.expand(x.shape[0], -1, -1), x], 1) + self.positions(h, w, patch)
         for b in self.blocks:
             x = b(x)
         return self.norm(x)[:, 1:]
@@ -119,6 +140,7 @@ def main():
     ap.add_argument("out", help="path prefix: OUT.pth, OUT.safetensors, OUT.json")
     ap.add_argument("--full", action="store_true", help="ViT-S/14 at 518 (D 384, 12 blocks, 6 heads) instead of the tiny fixture")
     ap.add_argument("--inputs", type=int, default=2)
+    ap.add_argument("--sizes", default=None, help="other input sizes, comma separated (default: 42,56; with --full 224)")
     a = ap.parse_args()
     torch.manual_seed(0)
     cfg = dict(image=518, patch=14, d=384, layers=12, heads=6) if a.full else dict(image=28, patch=14, d=24, layers=2, heads=2)
@@ -139,9 +161,15 @@ def main():
     x = torch.rand(a.inputs, 3, cfg["image"], cfg["image"])
     with torch.no_grad():
         feats = vit(x)
+    resized = []
+    for s in [int(v) for v in (a.sizes or ("224" if a.full else "42,56")).split(",") if v]:
+        xs = torch.rand(a.inputs, 3, s, s)
+        with torch.no_grad():
+            fs = vit(xs)
+        resized.append({"image": s, "input_shape": list(xs.shape), "input": xs.flatten().tolist(), "features_shape": list(fs.shape), "features": fs.flatten().tolist()})
     with open(a.out + ".json", "w") as f:
         json.dump({"config": cfg, "input_shape": list(x.shape), "input": x.flatten().tolist(),
-                   "features_shape": list(feats.shape), "features": feats.flatten().tolist()}, f)
+                   "features_shape": list(feats.shape), "features": feats.flatten().tolist(), "resized": resized}, f)
     print(f"{a.out}.pth / .safetensors / .json: {sum(v.numel() for v in sd.values())} scalars, features {list(feats.shape)}")
 
 

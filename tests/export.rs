@@ -108,12 +108,13 @@ fn export_writes_pytorch_layouts_and_the_twin_reproduces_our_outputs() {
 fn depth_anything_encoder_is_selectable_for_training() {
     let d = scratch("export", "dav2");
     let fixture = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("model/tests/data/dinov2-tiny.pth");
-    let cfg = |weights: &str, vit: &str| {
-        let f = d.join(format!("dav2-{}.toml", vit.replace([',', ' '], "-")));
+    let sized = |weights: &str, vit: &str, size: usize| {
+        let f = d.join(format!("dav2-{}-{size}.toml", vit.replace([',', ' '], "-")));
         let w = if weights.is_empty() { String::new() } else { format!("weights = \"{weights}\"\n") };
-        std::fs::write(&f, format!("[train.encoder]\nkind = \"dav2-vits\"\n{w}input_size = 28\nvit = [{vit}]\n")).unwrap();
+        std::fs::write(&f, format!("[train.encoder]\nkind = \"dav2-vits\"\n{w}input_size = {size}\nvit = [{vit}]\n")).unwrap();
         f
     };
+    let cfg = |weights: &str, vit: &str| sized(weights, vit, 28);
     let good = cfg(p(&fixture), "24, 2, 2");
     let run_dir = d.join("run");
     run(&["train", "--in-process", "--config", "configs/smoke.toml", "--config", p(&good), "--run-dir", p(&run_dir), "--updates", "1", "--json"]);
@@ -125,6 +126,13 @@ fn depth_anything_encoder_is_selectable_for_training() {
     let src = fixture.with_extension("safetensors");
     assert_eq!(tensor_bytes(&out, "encoder.blocks.0.qkv.weight"), tensor_bytes(&src, "pretrained.blocks.0.attn.qkv.weight"));
     assert_eq!(tensor_bytes(&out, "encoder.pos_embed"), tensor_bytes(&src, "pretrained.pos_embed"));
+    // Another input size: the file's 2 x 2 position grid resampled to 3 x 3, P = 9 tokens into the world model.
+    let run42 = d.join("run42");
+    run(&["train", "--in-process", "--config", "configs/smoke.toml", "--config", p(&sized(p(&fixture), "24, 2, 2", 42)), "--run-dir", p(&run42), "--updates", "1", "--json"]);
+    let out42 = d.join("w42.safetensors");
+    run(&["export", "--checkpoint", p(&run42.join("checkpoints/ckpt-1.mcap")), "--out", p(&out42), "--world-model"]);
+    assert_eq!(shape(&header(&out42), "encoder.pos_embed"), [1, 1 + 9, 24]);
+    assert_eq!(tensor_bytes(&out42, "encoder.blocks.0.qkv.weight"), tensor_bytes(&src, "pretrained.blocks.0.attn.qkv.weight"));
     // No weights; weights of another size: refused, naming the field or the file.
     let o = common::output(&["train", "--in-process", "--config", "configs/smoke.toml", "--config", p(&cfg("", "24, 2, 2")), "--run-dir", p(&d.join("r2")), "--updates", "1"]);
     assert!(!o.status.success() && stderr(&o).contains("train.encoder.weights"), "{}", stderr(&o));

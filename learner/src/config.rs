@@ -213,7 +213,7 @@ impl ModelConfig {
             EncoderKind::Dav2Vits => {
                 let size = if encoder.input_size == 0 { 518 } else { encoder.input_size };
                 if !size.is_multiple_of(14) || size > 1036 {
-                    return Err(LearnerError::config("train.encoder.input_size", format!("{size} must be a multiple of 14 (the ViT's patch) up to 1036; Depth-Anything-V2's weights are for 518")));
+                    return Err(LearnerError::config("train.encoder.input_size", format!("{size} must be a multiple of 14 (the ViT's patch) up to 1036 (Depth-Anything-V2's weights are for 518; 224 is the paper's other size)")));
                 }
                 let mut pe = PatchEncoderConfig::depth_anything_v2_vits().with_image_size(size).with_depth_input(true);
                 match encoder.vit.as_slice() {
@@ -341,8 +341,9 @@ pub struct EncoderConfig {
     #[serde(skip_serializing_if = "String::is_empty")]
     pub weights: String,
     /// `dav2-vits`: the side the depth is resized to (a multiple of 14; 0:
-    /// 518, the weights' own 37 × 37 grid; another size needs a file whose
-    /// position embeddings have that grid).
+    /// 518, the weights' own 37 × 37 grid; at another size, e.g. the
+    /// paper's 224, the weights' position embeddings are resampled to its
+    /// grid as DINOv2 does).
     #[serde(skip_serializing_if = "is_zero")]
     pub input_size: usize,
     /// `dav2-vits` with a smaller DINOv2 of the same layout (tests,

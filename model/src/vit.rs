@@ -127,6 +127,9 @@ impl PatchEncoderConfig {
 pub struct LoadReport {
     /// Our tensors set from the file.
     pub applied: usize,
+    /// The file's position-embedding grid, when it was resampled to ours
+    /// (another input size than the weights were trained at).
+    pub resampled_from: Option<usize>,
     /// The file's tensors no part of the encoder (the DPT head, the mask token, ...).
     pub unused: Vec<String>,
 }
@@ -156,12 +159,65 @@ impl PatchEncoder {
     /// transposed, norms' weight/bias). Every tensor of ours must come from
     /// the file with its shape; the file's others (the DPT depth head, the
     /// mask token) are listed as unused. Nothing is downloaded.
+    ///
+    /// The one tensor that may differ is the position embedding: weights
+    /// trained on an `M × M` grid (518 px: 37 × 37) load into an encoder of
+    /// another input size by resampling their grid to ours as DINOv2 does
+    /// (bicubic, `a = −0.75`, half-pixel centres, the scale
+    /// `(G + 0.1) / M` of its `interpolate_offset`, no antialiasing; the
+    /// class token's position kept), once, at load time.
     pub fn load_dinov2(mut self, path: &std::path::Path) -> Result<(PatchEncoder, LoadReport), String> {
-        use burn::store::{ModuleSnapshot, PyTorchToBurnAdapter, PytorchStore, SafetensorsStore};
         let name = path.display();
         if !path.is_file() {
             return Err(format!("{name}: no such file"));
         }
+        let mut result = self.apply_dinov2(path)?;
+        let mut resampled_from = None;
+        // Weights of another grid: load their position embedding as it is, then resample it to ours.
+        if let [burn::store::ApplyError::ShapeMismatch { path: p, expected, found }] = result.errors.as_slice()
+            && p == "pos_embed"
+            && let (Some(m), Some(g), [1, t0, d0], [1, _, d]) = (self.file_grid(found.as_slice()), self.file_grid(expected.as_slice()), found.as_slice(), expected.as_slice())
+            && d0 == d
+        {
+            let (t0, d) = (*t0, *d);
+            let dev = self.pos_embed.val().device();
+            self.pos_embed = Param::from_tensor(Tensor::zeros([1, t0, d], &dev));
+            result = self.apply_dinov2(path)?;
+            let theirs: Vec<f32> = self.pos_embed.val().into_data().convert::<f32>().try_into_vec::<f32>().map_err(|e| format!("{name}: pos_embed: {e:?}"))?;
+            let cls = usize::from(self.class_token.is_some());
+            let mut ours = theirs[..cls * d].to_vec();
+            ours.extend(resample_positions(&theirs[cls * d..], m, g, d));
+            self.pos_embed = Param::from_tensor(Tensor::<1>::from_floats(ours.as_slice(), &dev).reshape([1, cls + g * g, d]));
+            resampled_from = Some(m);
+        }
+        if !result.errors.is_empty() {
+            let errs: Vec<String> = result.errors.iter().take(3).map(|e| e.to_string()).collect();
+            return Err(format!("{name}: {} tensors do not fit this encoder (is it the configured ViT size?): {}", result.errors.len(), errs.join("; ")));
+        }
+        if !result.missing.is_empty() {
+            let miss: Vec<&str> = result.missing.iter().take(8).map(|(p, _)| p.as_str()).collect();
+            return Err(format!(
+                "{name}: {} of the encoder's tensors are not in the file (first: {}); expected Depth-Anything-V2 / DINOv2 names such as `pretrained.blocks.0.attn.qkv.weight`",
+                result.missing.len(),
+                miss.join(", ")
+            ));
+        }
+        Ok((self, LoadReport { applied: result.applied.len(), unused: result.unused, resampled_from }))
+    }
+
+    /// The grid side `M` of a position embedding of shape `dims`
+    /// (`[1, class + M², D]`), if it is one.
+    fn file_grid(&self, dims: &[usize]) -> Option<usize> {
+        let cls = usize::from(self.class_token.is_some());
+        let t = dims.get(1)?.checked_sub(cls)?;
+        let m = (t as f64).sqrt().round() as usize;
+        (m > 0 && m * m == t).then_some(m)
+    }
+
+    /// One pass of the file's tensors into this encoder.
+    fn apply_dinov2(&mut self, path: &std::path::Path) -> Result<burn::store::ApplyResult, String> {
+        use burn::store::{ModuleSnapshot, PyTorchToBurnAdapter, PytorchStore, SafetensorsStore};
+        let name = path.display();
         let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("");
         let result = match ext {
             "safetensors" => {
@@ -180,20 +236,53 @@ impl PatchEncoder {
             }
             _ => return Err(format!("{name}: expected a PyTorch state dict (.pth, .pt) or a .safetensors file")),
         };
-        if !result.errors.is_empty() {
-            let errs: Vec<String> = result.errors.iter().take(3).map(|e| e.to_string()).collect();
-            return Err(format!("{name}: {} tensors do not fit this encoder (is it the configured ViT size?): {}", result.errors.len(), errs.join("; ")));
-        }
-        if !result.missing.is_empty() {
-            let miss: Vec<&str> = result.missing.iter().take(8).map(|(p, _)| p.as_str()).collect();
-            return Err(format!(
-                "{name}: {} of the encoder's tensors are not in the file (first: {}); expected Depth-Anything-V2 / DINOv2 names such as `pretrained.blocks.0.attn.qkv.weight`",
-                result.missing.len(),
-                miss.join(", ")
-            ));
-        }
-        Ok((self, LoadReport { applied: result.applied.len(), unused: result.unused }))
+        Ok(result)
     }
+}
+
+/// PyTorch's bicubic convolution weights (`a = −0.75`) of the four taps
+/// around a source coordinate with fractional part `t`.
+fn cubic_weights(t: f64) -> [f64; 4] {
+    const A: f64 = -0.75;
+    let near = |x: f64| ((A + 2.0) * x - (A + 3.0)) * x * x + 1.0;
+    let far = |x: f64| ((A * x - 5.0 * A) * x + 8.0 * A) * x - 4.0 * A;
+    [far(t + 1.0), near(t), near(1.0 - t), far(2.0 - t)]
+}
+
+/// Resamples a row-major `m × m` grid of `d`-vectors to `g × g` as
+/// DINOv2's `interpolate_pos_encoding` does: `F.interpolate` bicubic with
+/// `scale_factor = (g + 0.1) / m`, `align_corners = False`, no antialias
+/// (source `= (i + ½) · m / (g + 0.1) − ½`, taps clamped to the border).
+pub fn resample_positions(grid: &[f32], m: usize, g: usize, d: usize) -> Vec<f32> {
+    if m == g {
+        return grid.to_vec();
+    }
+    let inv = m as f64 / (g as f64 + 0.1);
+    let taps: Vec<([usize; 4], [f64; 4])> = (0..g)
+        .map(|i| {
+            let src = (i as f64 + 0.5) * inv - 0.5;
+            let f = src.floor();
+            let idx = [-1i64, 0, 1, 2].map(|k| (f as i64 + k).clamp(0, m as i64 - 1) as usize);
+            (idx, cubic_weights(src - f))
+        })
+        .collect();
+    let mut out = vec![0.0f32; g * g * d];
+    for (i, (ri, rw)) in taps.iter().enumerate() {
+        for (j, (ci, cw)) in taps.iter().enumerate() {
+            for c in 0..d {
+                let mut acc = 0.0f64;
+                for (a, &r) in ri.iter().enumerate() {
+                    let mut row = 0.0f64;
+                    for (b, &col) in ci.iter().enumerate() {
+                        row += cw[b] * grid[(r * m + col) * d + c] as f64;
+                    }
+                    acc += rw[a] * row;
+                }
+                out[(i * g + j) * d + c] = acc as f32;
+            }
+        }
+    }
+    out
 }
 
 /// ViT patch encoder; see [`PatchEncoderConfig`].

@@ -110,7 +110,11 @@ pub fn warmup(
     let steps = collect_warmup(collector.venv_mut(), want.div_ceil(ranks), tc.encoder.astar_noise, &mut learner.rng, shape.humans, shape.horizon, tc.world_model.trajectory_targets)?;
     if dav2 {
         let report = learner.load_dav2(Path::new(&tc.encoder.weights))?;
-        tracing::info!("encoder: Depth-Anything-V2 ViT-S from {} ({} tensors; {} of the file's unused: its depth head)", tc.encoder.weights, report.applied, report.unused.len());
+        let grid = match report.resampled_from {
+            Some(m) => format!("; its {m} x {m} position grid resampled to this input size, bicubic as DINOv2"),
+            None => String::new(),
+        };
+        tracing::info!("encoder: Depth-Anything-V2 ViT-S from {} ({} tensors; {} of the file's unused: its depth head{grid})", tc.encoder.weights, report.applied, report.unused.len());
     } else if pretrain {
         on_stage("encoder");
         let px = shape.side * shape.side;
