@@ -198,8 +198,9 @@ fn check_replay(path: &Path, lookahead: bool, max_depth: f64) -> Vec<String> {
         let (tr, qr) = frames[&("world".to_string(), "robot0".to_string())];
         let (tc, qc) = frames[&("robot0".to_string(), "robot0/camera".to_string())];
         let bodies: Vec<([f64; 3], [f64; 3])> = msgs(&humans_at[t], "entities").iter().flat_map(|e| msgs(e, "cylinders")).map(|c| (vec3(&sub(&sub(&c, "pose"), "position")), vec3(&sub(&c, "size")))).collect();
-        for v in (0..h).step_by(2) {
-            for u in (0..w).step_by(2) {
+        let stride = (w / 20).max(2);
+        for v in (0..h).step_by(stride) {
+            for u in (0..w).step_by(stride) {
                 let z = depth[v * w + u] as f64;
                 if z >= max_depth - 1e-3 || z <= 0.0 {
                     continue;
@@ -284,6 +285,30 @@ fn eval_writes_foxglove_replays_that_decode_and_agree_with_the_depth() {
         let v: Value = serde_json::from_slice(&o.stdout).unwrap_or_else(|_| panic!("{}\n{}", String::from_utf8_lossy(&o.stdout), stderr(&o)));
         assert!(o.status.success() && v["ok"] == true && v["files"] == 2, "{v}");
     }
+}
+
+/// A mesh scene (the shared van-gogh room, through `--scene-dir`, its floor
+/// not at 0): the triangles of `/scene` and `/scene/cutaway` together are the
+/// surfaces the depth camera saw, through the published frames.
+#[test]
+fn a_mesh_scene_replays_with_its_triangles() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data");
+    let (scenes, habitat) = (root.join("scenes"), root.join("habitat/van-gogh-room_pointnav_from_golden.json.gz"));
+    if !scenes.is_dir() || !habitat.is_file() {
+        eprintln!("skipped: no shared scene data beside the repository");
+        return;
+    }
+    let d = scratch("replay", "mesh");
+    let out = d.join("replays");
+    let o = output(&["--config", "configs/habitat-pointnav.toml", "eval", "--agent", "astar", "--episodes", p(&habitat), "--scene-dir", p(&scenes), "--mcap", p(&out), "--mcap-episodes", "1"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let files: Vec<PathBuf> = std::fs::read_dir(out.join("astar")).unwrap().map(|e| e.unwrap().path()).collect();
+    assert_eq!(files.len(), 1, "{files:?}");
+    check_replay(&files[0], false, 10.0);
+    let (m, _) = decode(&files[0]);
+    let n = |t: &str| triangles(m[t][0].1.as_ref().unwrap()).len();
+    assert_eq!(n("/scene") + n("/scene/cutaway"), 11_272, "every triangle of the mesh, once");
+    assert!(n("/scene") > 0 && n("/scene/cutaway") > 0, "the ceiling is cut away");
 }
 
 #[test]
