@@ -55,6 +55,9 @@ fn decode(path: &Path) -> (Decoded, BTreeMap<String, String>) {
     (out, meta)
 }
 
+/// One step's transforms: `(parent, child)` → (translation, rotation).
+type Frames = BTreeMap<(String, String), ([f64; 3], [f64; 4])>;
+
 fn field(m: &DynamicMessage, name: &str) -> Pv {
     m.get_field_by_name(name).unwrap_or_else(|| panic!("{}: no field {name}", m.descriptor().full_name())).into_owned()
 }
@@ -142,7 +145,7 @@ fn triangles(scene: &DynamicMessage) -> Vec<[[f64; 3]; 3]> {
         for t in msgs(&e, "triangles") {
             let pts: Vec<[f64; 3]> = msgs(&t, "points").iter().map(vec3).collect();
             let idx: Vec<usize> = list(&t, "indices").iter().map(|v| v.as_u32().unwrap() as usize).collect();
-            assert!(!idx.is_empty() && idx.len() % 3 == 0 && idx.iter().all(|&i| i < pts.len()), "{}: bad indices", text(&e, "id"));
+            assert!(!idx.is_empty() && idx.len().is_multiple_of(3) && idx.iter().all(|&i| i < pts.len()), "{}: bad indices", text(&e, "id"));
             tris.extend(idx.chunks(3).map(|c| [pts[c[0]], pts[c[1]], pts[c[2]]]));
         }
     }
@@ -164,7 +167,7 @@ fn check_replay(path: &Path, lookahead: bool, max_depth: f64) -> Vec<String> {
     assert_eq!(d["/robot0/depth"].len(), steps, "one depth frame per step");
     assert_eq!(d["/replay/step"].len(), steps);
     // Every step's frames: world → robot0 → robot0/camera.
-    let mut tf: BTreeMap<u64, BTreeMap<(String, String), ([f64; 3], [f64; 4])>> = BTreeMap::new();
+    let mut tf: BTreeMap<u64, Frames> = BTreeMap::new();
     for (t, m, _) in &d["/tf"] {
         let m = m.as_ref().unwrap();
         let q = quat(&sub(m, "rotation"));

@@ -98,10 +98,13 @@ pub fn scene_triangles(scene: &Scene) -> (Vec<[f32; 3]>, Vec<[u32; 3]>) {
     (vertices, triangles)
 }
 
+/// One part of a scene: its name, vertices and triangles.
+pub type ScenePart = (&'static str, Vec<[f32; 3]>, Vec<[u32; 3]>);
+
 /// The scene's triangles part by part (`walls`, `furniture`, `floor`,
 /// `ceiling`), each an indexed mesh in the world frame: the triangles of
 /// [`scene_triangles`], in the same order.
-pub fn scene_parts(scene: &Scene) -> Vec<(&'static str, Vec<[f32; 3]>, Vec<[u32; 3]>)> {
+pub fn scene_parts(scene: &Scene) -> Vec<ScenePart> {
     groups(scene).into_iter().map(|g| (g.name, g.vertices, g.triangles)).collect()
 }
 

@@ -152,6 +152,9 @@ pub fn run(nets: ActingNets, desc: PolicyDesc, opts: ServeOptions, rx: Receiver<
     }
 }
 
+/// A checked act: the policy's depth input, its goal features, the robot's map pose (if given).
+type Checked = (Vec<f32>, [f32; 2], Option<[f32; 3]>);
+
 /// Row `i` of `n` equal rows of `v` (`None` when `v` is not `n` rows).
 fn row_of(v: &[f32], i: usize, n: usize) -> Option<&[f32]> {
     let w = v.len() / n.max(1);
@@ -248,7 +251,7 @@ impl Engine {
         }
     }
 
-    fn check(&mut self, req: &pb::ActRequest) -> Result<(Vec<f32>, [f32; 2], Option<[f32; 3]>), ServeError> {
+    fn check(&mut self, req: &pb::ActRequest) -> Result<Checked, ServeError> {
         let side = self.desc.camera.side;
         let s = self.sessions.get_mut(&req.session_id).ok_or_else(|| unknown(&req.session_id))?;
         let (gps, pose) = match &req.goal {

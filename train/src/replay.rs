@@ -111,7 +111,7 @@ impl McapOut {
         let w = mcap::WriteOptions::new()
             .compression(None)
             .profile("")
-            .library(&format!("{library} {}", env!("CARGO_PKG_VERSION")))
+            .library(format!("{library} {}", env!("CARGO_PKG_VERSION")))
             .create(BufWriter::new(file))
             .map_err(|e| mcap_err(&tmp, e))?;
         Ok(McapOut { w: Some(w), schemas: BTreeMap::new(), channels: BTreeMap::new(), seq: 0, tmp, path: path.to_path_buf() })
@@ -567,7 +567,7 @@ impl EpisodeReplay {
             if i < nh && mask[i] > 0.0 {
                 // Dashes: every other segment of the plan.
                 let pts: Vec<Point3> = (0..tt).map(|j| to_world(r0.position.x, r0.position.y, r0.yaw, [future[(i * tt + j) * 2], future[(i * tt + j) * 2 + 1]])).map(|q| p3(q.x, q.y, z + 0.05)).collect();
-                let dashes: Vec<Point3> = pts.windows(2).step_by(2).flat_map(|w| [w[0].clone(), w[1].clone()]).collect();
+                let dashes: Vec<Point3> = pts.windows(2).step_by(2).flat_map(|w| [w[0], w[1]]).collect();
                 if !dashes.is_empty() {
                     e.lines.push(line(dashes, 0.03, color([0.6, 0.3, 0.05], 0.9), line_primitive::Type::LineList));
                 }
