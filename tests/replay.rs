@@ -152,8 +152,12 @@ fn triangles(scene: &DynamicMessage) -> Vec<[[f64; 3]; 3]> {
     tris
 }
 
-/// Checks one replay; returns its topics.
+/// Checks one replay of `robots` robots; returns its topics.
 fn check_replay(path: &Path, lookahead: bool, max_depth: f64) -> Vec<String> {
+    check_robots(path, lookahead, max_depth, 1)
+}
+
+fn check_robots(path: &Path, lookahead: bool, max_depth: f64, robots: usize) -> Vec<String> {
     let (d, meta) = decode(path);
     let topics: Vec<String> = d.keys().cloned().collect();
     for t in ["/scene", "/tf", "/robots", "/humans", "/robot0/depth", "/robot0/calibration", "/replay/step"] {
@@ -162,7 +166,10 @@ fn check_replay(path: &Path, lookahead: bool, max_depth: f64) -> Vec<String> {
     assert_eq!(d.contains_key("/lookahead") && d.contains_key("/predicted/humans"), lookahead, "{}: lookahead topics {topics:?}", path.display());
     let record: Value = serde_json::from_str(&meta["record"]).unwrap();
     assert_eq!(record["episode_id"].as_str(), Some(meta["episode_id"].as_str()), "the metadata's record is the episode's");
-    assert_eq!(record["robots"].as_array().map(Vec::len), Some(1));
+    assert_eq!(record["robots"].as_array().map(Vec::len), Some(robots));
+    for k in 1..robots {
+        assert_eq!(d[&format!("/robot{k}/depth")].len(), d["/robot0/depth"].len(), "robot {k}'s camera");
+    }
     let steps: usize = meta["steps"].parse().unwrap();
     assert_eq!(d["/robot0/depth"].len(), steps, "one depth frame per step");
     assert_eq!(d["/replay/step"].len(), steps);
@@ -175,6 +182,7 @@ fn check_replay(path: &Path, lookahead: bool, max_depth: f64) -> Vec<String> {
         tf.entry(*t).or_default().insert((text(m, "parent_frame_id"), text(m, "child_frame_id")), (vec3(&sub(m, "translation")), q));
     }
     assert_eq!(tf.len(), steps + 1, "the frames of every step and of the end");
+    assert!(tf.values().all(|f| f.len() == 2 * robots), "world -> robotK -> robotK/camera for every robot at every step");
     assert_eq!((d["/scene"].len(), d["/scene/cutaway"].len()), (1, 1));
     // Together the two are every surface the camera sees.
     let mut tris = triangles(d["/scene"][0].1.as_ref().unwrap());
@@ -182,50 +190,56 @@ fn check_replay(path: &Path, lookahead: bool, max_depth: f64) -> Vec<String> {
     // Back-project the depth of a few steps: every pixel that hit something lies on a scene
     // triangle or on a human's body, through the published frames and calibration.
     let humans_at: BTreeMap<u64, DynamicMessage> = d["/humans"].iter().map(|(t, m, _)| (*t, m.clone().unwrap())).collect();
-    let cals: BTreeMap<u64, DynamicMessage> = d["/robot0/calibration"].iter().map(|(t, m, _)| (*t, m.clone().unwrap())).collect();
+    let robots_at: BTreeMap<u64, DynamicMessage> = d["/robots"].iter().map(|(t, m, _)| (*t, m.clone().unwrap())).collect();
     let (mut hits, mut off) = (0usize, Vec::new());
-    for (t, img, _) in d["/robot0/depth"].iter().step_by((steps / 3).max(1)) {
-        let img = img.as_ref().unwrap();
-        assert_eq!(text(img, "encoding"), "32FC1");
-        assert_eq!(text(img, "frame_id"), "robot0/camera");
-        let (w, h) = (num(img, "width") as usize, num(img, "height") as usize);
-        assert_eq!(num(img, "step") as usize, 4 * w);
-        let data = field(img, "data").as_bytes().unwrap().to_vec();
-        assert_eq!(data.len(), 4 * w * h);
-        let depth: Vec<f32> = data.chunks(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
-        let cal = &cals[t];
-        assert_eq!((text(cal, "frame_id").as_str(), num(cal, "width") as usize, num(cal, "height") as usize), ("robot0/camera", w, h));
-        let k: Vec<f64> = list(cal, "K").iter().map(|v| v.as_f64().unwrap()).collect();
-        let (fx, cx, fy, cy) = (k[0], k[2], k[4], k[5]);
-        let frames = &tf[t];
-        let (tr, qr) = frames[&("world".to_string(), "robot0".to_string())];
-        let (tc, qc) = frames[&("robot0".to_string(), "robot0/camera".to_string())];
-        let bodies: Vec<([f64; 3], [f64; 3])> = msgs(&humans_at[t], "entities").iter().flat_map(|e| msgs(e, "cylinders")).map(|c| (vec3(&sub(&sub(&c, "pose"), "position")), vec3(&sub(&c, "size")))).collect();
-        let stride = (w / 20).max(2);
-        for v in (0..h).step_by(stride) {
-            for u in (0..w).step_by(stride) {
-                let z = depth[v * w + u] as f64;
-                if z >= max_depth - 1e-3 || z <= 0.0 {
-                    continue;
-                }
-                let pc = [(u as f64 - cx) / fx * z, (v as f64 - cy) / fy * z, z];
-                let pr = rotate(qc, pc).iter().zip(tc).map(|(a, b)| a + b).collect::<Vec<_>>();
-                let pw = rotate(qr, [pr[0], pr[1], pr[2]]);
-                let pw = [pw[0] + tr[0], pw[1] + tr[1], pw[2] + tr[2]];
-                let scene = tris.iter().map(|t| point_triangle(pw, t[0], t[1], t[2])).fold(f64::INFINITY, f64::min);
-                // A human: a cylinder centred at its pose, `size` = (diameter, diameter, height).
-                let body = bodies
-                    .iter()
-                    .map(|(c, s)| {
-                        let radial = ((pw[0] - c[0]).hypot(pw[1] - c[1]) - s[0] * 0.5).abs();
-                        let vertical = (pw[2] - c[2]).abs() - s[2] * 0.5;
-                        if vertical <= 0.0 { radial } else { radial.max(vertical) }
-                    })
-                    .fold(f64::INFINITY, f64::min);
-                if scene.min(body) <= 0.01 {
-                    hits += 1;
-                } else {
-                    off.push((u, v, z, scene.min(body)));
+    for r in 0..robots {
+        let (base, cam) = (format!("robot{r}"), format!("robot{r}/camera"));
+        let cals: BTreeMap<u64, DynamicMessage> = d[&format!("/{base}/calibration")].iter().map(|(t, m, _)| (*t, m.clone().unwrap())).collect();
+        for (t, img, _) in d[&format!("/{base}/depth")].iter().step_by((steps / 3).max(1)) {
+            let img = img.as_ref().unwrap();
+            assert_eq!(text(img, "encoding"), "32FC1");
+            assert_eq!(text(img, "frame_id"), cam);
+            let (w, h) = (num(img, "width") as usize, num(img, "height") as usize);
+            assert_eq!(num(img, "step") as usize, 4 * w);
+            let data = field(img, "data").as_bytes().unwrap().to_vec();
+            assert_eq!(data.len(), 4 * w * h);
+            let depth: Vec<f32> = data.chunks(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+            let cal = &cals[t];
+            assert_eq!((text(cal, "frame_id"), num(cal, "width") as usize, num(cal, "height") as usize), (cam.clone(), w, h));
+            let k: Vec<f64> = list(cal, "K").iter().map(|v| v.as_f64().unwrap()).collect();
+            let (fx, cx, fy, cy) = (k[0], k[2], k[4], k[5]);
+            let frames = &tf[t];
+            let (tr, qr) = frames[&("world".to_string(), base.clone())];
+            let (tc, qc) = frames[&(base.clone(), cam.clone())];
+            // Humans, and the other robots (whose `/robots` entities also hold the flat goal discs, which are harmless here).
+            let bodies: Vec<([f64; 3], [f64; 3])> =
+                [&humans_at[t], &robots_at[t]].into_iter().flat_map(|u| msgs(u, "entities")).flat_map(|e| msgs(&e, "cylinders")).map(|c| (vec3(&sub(&sub(&c, "pose"), "position")), vec3(&sub(&c, "size")))).collect();
+            let stride = (w / 20).max(2);
+            for v in (0..h).step_by(stride) {
+                for u in (0..w).step_by(stride) {
+                    let z = depth[v * w + u] as f64;
+                    if z >= max_depth - 1e-3 || z <= 0.0 {
+                        continue;
+                    }
+                    let pc = [(u as f64 - cx) / fx * z, (v as f64 - cy) / fy * z, z];
+                    let pr = rotate(qc, pc).iter().zip(tc).map(|(a, b)| a + b).collect::<Vec<_>>();
+                    let pw = rotate(qr, [pr[0], pr[1], pr[2]]);
+                    let pw = [pw[0] + tr[0], pw[1] + tr[1], pw[2] + tr[2]];
+                    let scene = tris.iter().map(|t| point_triangle(pw, t[0], t[1], t[2])).fold(f64::INFINITY, f64::min);
+                    // A human: a cylinder centred at its pose, `size` = (diameter, diameter, height).
+                    let body = bodies
+                        .iter()
+                        .map(|(c, s)| {
+                            let radial = ((pw[0] - c[0]).hypot(pw[1] - c[1]) - s[0] * 0.5).abs();
+                            let vertical = (pw[2] - c[2]).abs() - s[2] * 0.5;
+                            if vertical <= 0.0 { radial } else { radial.max(vertical) }
+                        })
+                        .fold(f64::INFINITY, f64::min);
+                    if scene.min(body) <= 0.01 {
+                        hits += 1;
+                    } else {
+                        off.push((u, v, z, scene.min(body)));
+                    }
                 }
             }
         }
@@ -312,6 +326,20 @@ fn a_mesh_scene_replays_with_its_triangles() {
     let n = |t: &str| triangles(m[t][0].1.as_ref().unwrap()).len();
     assert_eq!(n("/scene") + n("/scene/cutaway"), 11_272, "every triangle of the mesh, once");
     assert!(n("/scene") > 0 && n("/scene/cutaway") > 0, "the ceiling is cut away");
+}
+
+/// Three robots: every robot's frames and camera; each robot's depth lands on
+/// the scene, the humans or the other robots.
+#[test]
+fn a_multi_robot_episode_replays_every_robot() {
+    let d = scratch("replay", "multi");
+    let eps = d.join("eps.json.gz");
+    succeed(common::bin().args(["--config", "configs/smoke.toml", "episodes", "generate", "--family", "hm3d-like", "--split", "val", "--count", "1", "--robots", "3", "--seed", "2", "--out", p(&eps)]));
+    let out = d.join("replays");
+    run(&["--config", "configs/smoke.toml", "eval", "--agent", "orca", "--episodes", p(&eps), "--mcap", p(&out)]);
+    let files: Vec<PathBuf> = std::fs::read_dir(out.join("orca")).unwrap().map(|e| e.unwrap().path()).collect();
+    assert_eq!(files.len(), 1);
+    check_robots(&files[0], false, 10.0, 3);
 }
 
 #[test]
