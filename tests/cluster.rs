@@ -14,7 +14,7 @@ use std::io::{BufRead, BufReader};
 use std::process::Stdio;
 use std::time::{Duration, Instant};
 
-use common::{Coordinator, cluster_bin as bin, last_json_line, metrics, reap, scratch, signal, worker};
+use common::{Coordinator, appears, checkpoints, cluster_bin as bin, exit_within, last_json_line, metrics, reap, scratch, signal, worker};
 use nix::sys::signal::Signal;
 use serde_json::Value;
 
@@ -183,6 +183,31 @@ fn sigterm_to_the_launcher_checkpoints_and_stops_everything() {
     let out: Value = last_json_line(&o);
     assert_eq!(out["updates"].as_u64(), Some(u + 1));
     check_stats(&metrics(&rd.join("metrics.mcap")), u + 1, 16);
+}
+
+#[test]
+fn sigterm_in_the_warm_up_stops_at_once() {
+    let d = dir("sigterm-warmup");
+    let rd = d.0.join("run");
+    let rds = rd.to_str().unwrap();
+    // A world-model warm-up of a million updates: only a stop ends it.
+    let mut c = bin()
+        .args(["train", "--config", "configs/smoke.toml", "--run-dir", rds, "--updates", "5", "--workers", "2", "--json"])
+        .env("NAVTHINKER__TRAIN__WORLD_MODEL__WARMUP_UPDATES", "1000000")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    // Rank 0 writes the encoder when its pre-training is done: the world model's warm-up is next.
+    appears(&rd.join("encoder.bpk"), 120);
+    signal(c.id(), Signal::SIGTERM);
+    let status = exit_within(&mut c, 60, "the launcher");
+    let mut out = String::new();
+    std::io::Read::read_to_string(&mut c.stdout.take().unwrap(), &mut out).unwrap();
+    assert!(status.success(), "the launcher exits 0 after a SIGTERM in the warm-up: {status}");
+    let o: Value = serde_json::from_str(out.lines().last().unwrap_or_default()).unwrap_or_else(|e| panic!("{e}: {out}"));
+    assert_eq!((o["interrupted"].as_bool(), o["updates"].as_u64()), (Some(true), Some(0)), "{o}");
+    assert!(!rd.join("checkpoints").exists() || checkpoints(&rd).is_empty(), "nothing was trained, nothing is checkpointed");
 }
 
 #[test]

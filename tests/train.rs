@@ -10,7 +10,7 @@ mod common;
 use std::io::{BufRead, BufReader};
 use std::process::Stdio;
 
-use common::{bin, checkpoints, json_out, metrics, run, scratch, signal};
+use common::{bin, checkpoints, exit_within, json_out, metrics, run, scratch, signal};
 use nix::sys::signal::Signal;
 use serde_json::Value;
 
@@ -210,6 +210,34 @@ fn sigterm_writes_a_checkpoint_and_exits_zero() {
     // The run resumes from it.
     let o = json_out(&run(&["train", "--in-process", "--resume", rd.to_str().unwrap(), "--updates", "1", "--json"]));
     assert!(o["updates"].as_u64().unwrap() >= 1);
+}
+
+#[test]
+fn sigterm_in_the_warm_up_stops_at_once() {
+    let d = dir("sigterm-warmup");
+    let rd = d.0.join("run");
+    // A world-model warm-up of a million updates: only a stop ends it.
+    let mut child = bin()
+        .args(["train", "--in-process", "--config", "configs/smoke.toml", "--run-dir", rd.to_str().unwrap(), "--json"])
+        .env("NAVTHINKER__TRAIN__WORLD_MODEL__WARMUP_UPDATES", "1000000")
+        .env("RUST_LOG", "navthinker_train=info")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut lines = BufReader::new(child.stderr.take().unwrap()).lines().map_while(Result::ok);
+    assert!(lines.any(|l| l.contains("encoder pre-trained")), "the encoder's pre-training never ended");
+    let drain = std::thread::spawn(move || lines.collect::<Vec<_>>());
+    signal(child.id(), Signal::SIGTERM);
+    let status = exit_within(&mut child, 60, "the training");
+    let log = drain.join().unwrap();
+    assert!(status.success(), "{status}: {log:?}");
+    assert!(log.iter().any(|l| l.contains("stopped during the world model's warm-up")), "{log:?}");
+    let mut out = String::new();
+    std::io::Read::read_to_string(&mut child.stdout.take().unwrap(), &mut out).unwrap();
+    let o: Value = serde_json::from_str(out.lines().last().unwrap_or_default()).unwrap_or_else(|e| panic!("{e}: {out}"));
+    assert_eq!((o["interrupted"].as_bool(), o["updates"].as_u64()), (Some(true), Some(0)), "{o}");
+    assert!(checkpoints(&rd).is_empty(), "nothing was trained, nothing is checkpointed");
 }
 
 #[test]

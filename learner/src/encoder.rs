@@ -25,6 +25,9 @@ pub struct EncoderPretrainer {
 /// Pre-train the patch encoder on `frames` (`[n, S·S]`) by depth
 /// reconstruction through `pre.decoder`, with a quarter of the patches
 /// dropped at random; returns the trained pair and the last losses.
+/// `stop` is asked before each step: when it says so, the pre-training
+/// ends with [`LearnerError::Stopped`] (every rank asks the same question;
+/// one that goes on alone finds its collective closed).
 #[allow(clippy::too_many_arguments)]
 pub fn pretrain_encoder(
     mut pre: EncoderPretrainer,
@@ -35,7 +38,7 @@ pub fn pretrain_encoder(
     device: &Device,
     rng: &mut impl Rng,
     collective: &mut dyn Collective,
-    mut progress: impl FnMut(usize, f32),
+    stop: &dyn Fn() -> bool,
 ) -> Result<(EncoderPretrainer, f32), LearnerError> {
     let px = side * side;
     let n = frames.len() / px;
@@ -46,7 +49,10 @@ pub fn pretrain_encoder(
     let mut optim = AdamConfig::new().with_epsilon(1e-8).init();
     let p = patches;
     let mut last = f32::NAN;
-    for step in 0..cfg.steps {
+    for _ in 0..cfg.steps {
+        if stop() {
+            return Err(LearnerError::Stopped("the encoder's pre-training"));
+        }
         let b = cfg.batch.min(n);
         let mut x = Vec::with_capacity(b * px);
         for _ in 0..b {
@@ -62,7 +68,6 @@ pub fn pretrain_encoder(
         let grads = GradientsParams::from_grads(loss.backward(), &pre);
         let (next, _) = reduce_clip_step(pre, &grads, collective, b as f32, 1.0, &mut optim, cfg.lr, &inner)?;
         pre = next;
-        progress(step, last);
     }
     Ok((pre, last))
 }

@@ -286,14 +286,15 @@ impl Learner {
     /// Step 1: pre-train the patch encoder on `frames` (`[n, S·S]`) by
     /// masked reconstruction, each rank taking `1/ranks` of every batch,
     /// freeze it, and start the world model's depth decoder from the
-    /// pre-training decoder. Returns the last reconstruction loss.
-    pub fn pretrain_encoder(&mut self, frames: &[f32], collective: &mut dyn Collective) -> Result<f32, LearnerError> {
+    /// pre-training decoder. Returns the last reconstruction loss; `stop`
+    /// is asked before each step (see [`pretrain_encoder`]).
+    pub fn pretrain_encoder(&mut self, frames: &[f32], collective: &mut dyn Collective, stop: &dyn Fn() -> bool) -> Result<f32, LearnerError> {
         self.reseed_devices(0x5eed_0fe4_c0de);
         let ranks = collective.world_size().max(1);
         let pre = EncoderPretrainer { encoder: self.net.encoder.init(&self.device), decoder: self.net.depth.init(&self.device) };
         let mut ecfg = self.cfg.encoder.clone();
         ecfg.batch = ecfg.batch.div_ceil(ranks).max(1);
-        let (pre, loss) = pretrain_encoder(pre, frames, self.shape.side, self.net.encoder.num_patches(), &ecfg, &self.device, &mut self.rng, collective, |_, _| {})?;
+        let (pre, loss) = pretrain_encoder(pre, frames, self.shape.side, self.net.encoder.num_patches(), &ecfg, &self.device, &mut self.rng, collective, stop)?;
         self.encoder = Some(freeze(&pre.encoder));
         if let Some(w) = self.world.as_mut() {
             let mut wm = w.model().clone();
@@ -398,11 +399,20 @@ impl Learner {
     }
 
     /// Step 2's warm-up: the first world-model updates on the warm-up replay
-    /// (a fixed budget: every rank takes its share of each batch).
-    pub fn warmup_world_model(&mut self, collective: &mut dyn Collective) -> Result<Option<WorldStats>, LearnerError> {
+    /// (a fixed budget: every rank takes its share of each batch). `stop` is
+    /// asked before each update: when it says so, the warm-up ends with
+    /// [`LearnerError::Stopped`].
+    pub fn warmup_world_model(&mut self, collective: &mut dyn Collective, stop: &dyn Fn() -> bool) -> Result<Option<WorldStats>, LearnerError> {
         let ranks = collective.world_size().max(1);
         let batch = self.cfg.world_model.batch.div_ceil(ranks).max(1);
-        self.world_steps(self.cfg.world_model.warmup_updates, batch, collective)
+        let mut last = None;
+        for _ in 0..self.cfg.world_model.warmup_updates {
+            if stop() {
+                return Err(LearnerError::Stopped("the world model's warm-up"));
+            }
+            last = self.world_steps(1, batch, collective)?.or(last);
+        }
+        Ok(last)
     }
 
     /// Learn from the rollout just collected: GAE + PPO over `rollout`

@@ -227,6 +227,32 @@ pub fn worker(addr: &str, extra: &[&str]) -> Child {
     cluster_bin().args(["worker", "--coordinator", addr]).args(extra).stdout(Stdio::null()).spawn().unwrap()
 }
 
+/// Wait for `child` to exit: its status, or the test fails (the child
+/// killed) after `secs`.
+pub fn exit_within(child: &mut Child, secs: u64, what: &str) -> std::process::ExitStatus {
+    let deadline = Instant::now() + Duration::from_secs(secs);
+    loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            return s;
+        }
+        if Instant::now() > deadline {
+            let _ = child.kill();
+            panic!("{what} did not exit within {secs} s");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// Block until `path` exists (or fail after `secs`): for a file a process
+/// writes once, when nothing it prints says so.
+pub fn appears(path: &Path, secs: u64) {
+    let deadline = Instant::now() + Duration::from_secs(secs);
+    while !path.exists() {
+        assert!(Instant::now() < deadline, "{} did not appear within {secs} s", path.display());
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
 /// Wait (at most 30 s each) for every worker to exit.
 pub fn reap(mut ws: Vec<Child>) {
     for w in &mut ws {

@@ -104,7 +104,7 @@ pub fn bench_train(cfg: &AppConfig, updates: u64, warm_caches: bool) -> Result<T
     let mut t = Trainer::new(Arc::new(cfg.clone()), toml.as_str().into(), &dir, assets, Arc::new(train_data), Arc::new(val), 0)?;
     let mut collective = Local::single();
     let tw = Instant::now();
-    t.warmup(&mut collective, &mut BufferedSink::default(), false, &mut |_| {})?;
+    t.warmup(&mut collective, &mut BufferedSink::default(), false, &mut |_| {}, &|| false)?;
     let warmup_s = tw.elapsed().as_secs_f64();
     let mut rows: BTreeMap<&'static str, Vec<f64>> = BTreeMap::new();
     let (mut steps, t0) = (0.0f64, Instant::now());

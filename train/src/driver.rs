@@ -92,7 +92,17 @@ pub fn train(spec: &RunSpec, stop: &AtomicBool, on_progress: &mut dyn FnMut(&Pro
     }
     let updates = tc.updates;
     let mut collective = Local::single();
-    t.warmup(&mut collective, &mut metrics, true, &mut |stage| on_progress(&Progress { updates, stage, ..Default::default() }))?;
+    // A stop during the warm-up ends the run at once: nothing is trained
+    // yet, so there is no checkpoint to write.
+    match t.warmup(&mut collective, &mut metrics, true, &mut |stage| on_progress(&Progress { updates, stage, ..Default::default() }), &|| stop.load(Ordering::Relaxed)) {
+        Err(e) if e.is_stopped() => {
+            tracing::info!("{e}: no update was trained, so no checkpoint is written");
+            metrics.finish()?;
+            let last_checkpoint = resumed.as_ref().map(|(p, _)| p.clone());
+            return Ok(RunOutcome { updates: t.learner.update, env_steps: t.learner.env_steps, interrupted: true, last_checkpoint, last_eval: None, warnings });
+        }
+        r => r?,
+    }
 
     // The newest checkpoint known to be good: the one resumed from, then each written.
     let (mut last_ckpt, mut last_eval, mut interrupted) = (resumed.as_ref().map(|(p, _)| p.clone()), None, false);

@@ -58,10 +58,11 @@ impl Trainer {
     }
 
     /// The warm-up, if still to run (see [`crate::warmup::warmup`]); with
-    /// `write_files` the frozen encoder goes to the run's `encoder.bpk`.
-    pub fn warmup(&mut self, collective: &mut dyn Collective, sink: &mut dyn MetricsSink, write_files: bool, on_stage: &mut dyn FnMut(&'static str)) -> Result<(), TrainError> {
+    /// `write_files` the frozen encoder goes to the run's `encoder.bpk`;
+    /// `stop` ends it early when the job is stopping.
+    pub fn warmup(&mut self, collective: &mut dyn Collective, sink: &mut dyn MetricsSink, write_files: bool, on_stage: &mut dyn FnMut(&'static str), stop: &dyn Fn() -> bool) -> Result<(), TrainError> {
         let file = write_files.then(|| self.run_dir.join("encoder.bpk"));
-        warmup(&self.cfg, &mut self.learner, &mut self.collector, collective, sink, file.as_deref(), on_stage)
+        warmup(&self.cfg, &mut self.learner, &mut self.collector, collective, sink, file.as_deref(), on_stage, stop)
     }
 
     /// One training step ([`crate::update::update`]).

@@ -25,6 +25,8 @@ use crate::config::AppConfig;
 /// `robot_steps` of the warm-up behaviour over `venv`: random moves in odd
 /// environments, A* with a random move at probability `noise` in even ones
 /// (STOP is never drawn at random, so episodes end by success, contact or timeout).
+/// `stop` is asked before each step: when it says so, the collection ends
+/// with [`TrainError::Stopped`].
 #[allow(clippy::too_many_arguments)]
 pub fn collect_warmup(
     venv: &mut VecEnv,
@@ -34,6 +36,7 @@ pub fn collect_warmup(
     humans: usize,
     horizon: usize,
     targets: TrajectoryTargets,
+    stop: &dyn Fn() -> bool,
 ) -> Result<Vec<StepRows>, TrainError> {
     let (envs, k) = (venv.num_envs(), venv.robots_per_env());
     let rows = envs * k;
@@ -44,6 +47,9 @@ pub fn collect_warmup(
     let mut keep = vec![0.0f32; rows];
     let mut steps = Vec::new();
     for _ in 0..robot_steps.div_ceil(rows.max(1)) {
+        if stop() {
+            return Err(TrainError::Stopped("the warm-up's data collection"));
+        }
         let mut actions = vec![Action::Stop; rows];
         for e in 0..envs {
             for j in 0..k {
@@ -86,7 +92,11 @@ pub fn collect_warmup(
 /// The warm-up, when the learner still needs it (world-model methods
 /// before their first update). `encoder_file`: where to save the frozen
 /// encoder (rank 0 of a run: the run's `encoder.bpk`). The environments
-/// restart afterwards and the SPS clock starts.
+/// restart afterwards and the SPS clock starts. `stop` is asked at every
+/// step of every stage: when the job is stopping, the warm-up ends with
+/// [`TrainError::Stopped`], the learner left part-way (drop it: there is
+/// nothing to checkpoint before the first update).
+#[allow(clippy::too_many_arguments)]
 pub fn warmup(
     cfg: &AppConfig,
     learner: &mut Learner,
@@ -95,6 +105,7 @@ pub fn warmup(
     sink: &mut dyn MetricsSink,
     encoder_file: Option<&Path>,
     on_stage: &mut dyn FnMut(&'static str),
+    stop: &dyn Fn() -> bool,
 ) -> Result<(), TrainError> {
     if !learner.needs_warmup() {
         return Ok(());
@@ -107,7 +118,7 @@ pub fn warmup(
     let dav2 = tc.encoder.kind == navthinker_learner::config::EncoderKind::Dav2Vits;
     let pretrain = tc.encoder.file.is_empty() && !dav2;
     let want = tc.world_model.warmup_steps.max(if pretrain { tc.encoder.frames } else { 0 });
-    let steps = collect_warmup(collector.venv_mut(), want.div_ceil(ranks), tc.encoder.astar_noise, &mut learner.rng, shape.humans, shape.horizon, tc.world_model.trajectory_targets)?;
+    let steps = collect_warmup(collector.venv_mut(), want.div_ceil(ranks), tc.encoder.astar_noise, &mut learner.rng, shape.humans, shape.horizon, tc.world_model.trajectory_targets, stop)?;
     if dav2 {
         let report = learner.load_dav2(Path::new(&tc.encoder.weights))?;
         let grid = match report.resampled_from {
@@ -119,7 +130,7 @@ pub fn warmup(
         on_stage("encoder");
         let px = shape.side * shape.side;
         let frames: Vec<f32> = steps.iter().flat_map(|s| s.depth.iter().copied()).take(tc.encoder.frames.div_ceil(ranks) * px).collect();
-        let loss = learner.pretrain_encoder(&frames, collective)?;
+        let loss = learner.pretrain_encoder(&frames, collective, stop)?;
         tracing::info!("encoder pre-trained: depth L1 {loss:.4}");
         sink.json("/worldmodel/eval", &json!({"update": 0, "env_step": 0, "stage": "encoder_pretrain", "depth_l1": loss, "frames": frames.len() / px}))?;
     } else {
@@ -129,7 +140,7 @@ pub fn warmup(
         learner.save_encoder(p)?;
     }
     learner.fill_replay(&steps);
-    if let Some(s) = learner.warmup_world_model(collective)? {
+    if let Some(s) = learner.warmup_world_model(collective, stop)? {
         sink.json("/worldmodel/eval", &json!({"update": 0, "env_step": 0, "stage": "warmup_train", "latent": s.latent, "depth": s.depth, "trajectory": s.trajectory}))?;
     }
     tracing::info!("warm-up and encoder: {:.1} s", t0.elapsed().as_secs_f64());

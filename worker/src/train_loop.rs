@@ -108,8 +108,20 @@ impl Work<'_> {
             let Some(t) = self.trainer.as_mut() else { continue };
             if t.learner.needs_warmup() {
                 let mut sink = BufferedSink::default();
-                if let Err(e) = t.warmup(&mut ring, &mut sink, rank == 0, &mut |stage| tracing::info!("{stage}")) {
-                    self.fault(key, a.generation, &format!("warm-up: {e}"), false, None);
+                // The warm-up takes minutes and writes no checkpoint: a stop, a
+                // signal or a new generation leaves it at once.
+                let shared = self.shared.clone();
+                let stop = move || shared.stopping.load(Ordering::SeqCst) || shared.signals.load(Ordering::SeqCst) || shared.generation.load(Ordering::SeqCst) != key;
+                if let Err(e) = t.warmup(&mut ring, &mut sink, rank == 0, &mut |stage| tracing::info!("{stage}"), &stop) {
+                    if e.is_stopped() {
+                        // Left part-way: the next generation (or none, when the job stops) starts it afresh.
+                        tracing::info!("generation {}: {e}", a.generation);
+                        self.trainer = None;
+                        self.usable = false;
+                        self.shared.state_update.store(-1, Ordering::SeqCst);
+                    } else {
+                        self.fault(key, a.generation, &format!("warm-up: {e}"), false, None);
+                    }
                     continue;
                 }
                 if rank == 0 {
