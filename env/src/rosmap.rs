@@ -237,9 +237,9 @@ mod tests {
         assert!(m.cells.iter().all(|&c| c != Cell::Unknown));
         // Extruded, the map's walls cover exactly its blocked cells.
         let (prisms, _) = m.prisms(2.5);
-        for i in 0..m.grid.len() {
+        for (i, &b) in blocked.iter().enumerate() {
             let c = m.grid.center_of(i);
-            assert_eq!(prisms.iter().any(|p| p.contains(c)), blocked[i], "cell {i}");
+            assert_eq!(prisms.iter().any(|p| p.contains(c)), b, "cell {i}");
         }
         assert!(prisms.iter().all(|p| p.height == 2.5));
         std::fs::remove_dir_all(dir).ok();

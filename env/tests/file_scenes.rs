@@ -4,6 +4,8 @@
 //! imported scene directory, and a ROS map, each loaded by name, its
 //! episodes admitted or skipped with reasons, and run by the baselines.
 
+#![allow(clippy::unwrap_used)] // tests unwrap: a failure is the test failing
+
 use std::path::{Path, PathBuf};
 
 use navthinker_env::baselines::Baseline;

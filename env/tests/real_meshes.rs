@@ -3,6 +3,8 @@
 //! exact against brute force on them, and van-gogh-room's depth matches
 //! habitat-sim's frame. Skipped, with a message, where the assets are absent.
 
+#![allow(clippy::unwrap_used)] // tests unwrap: a failure is the test failing
+
 use std::path::Path;
 
 use glam::Vec3;

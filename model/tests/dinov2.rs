@@ -38,7 +38,7 @@ fn dinov2_weights_load_from_pth_and_safetensors_and_match_pytorch() {
     let input = Tensor::<4>::from_data(TensorData::new(floats(&fx["input"]), dims::<4>(&fx["input_shape"])), &dev);
     let want = floats(&fx["features"]);
     let diff = |enc: &navthinker_model::PatchEncoder| -> f32 {
-        let got: Vec<f32> = enc.forward(input.clone()).into_data().convert::<f32>().to_vec().unwrap();
+        let got: Vec<f32> = enc.forward(input.clone()).into_data().convert::<f32>().try_into_vec::<f32>().unwrap();
         assert_eq!(got.len(), want.len());
         got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max)
     };
@@ -63,7 +63,7 @@ fn dinov2_weights_load_from_pth_and_safetensors_and_match_pytorch() {
         for file in ["dinov2-tiny.pth", "dinov2-tiny.safetensors"] {
             let (enc, report) = tiny().with_image_size(s).init(&dev).load_dinov2(&data(file)).unwrap_or_else(|e| panic!("{e}"));
             assert_eq!((report.resampled_from, report.applied), (Some(2), 2 + 1 + 1 + 2 * 14 + 2), "{file} at {s}");
-            let got: Vec<f32> = enc.forward(input.clone()).into_data().convert::<f32>().to_vec().unwrap();
+            let got: Vec<f32> = enc.forward(input.clone()).into_data().convert::<f32>().try_into_vec::<f32>().unwrap();
             assert_eq!(got.len(), want.len());
             let d = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
             eprintln!("{file} at {s} x {s}: max |ours - pytorch| = {d:.3e}");
@@ -102,7 +102,7 @@ fn full_size_vits_matches_pytorch() {
         let (enc, report) = PatchEncoderConfig::depth_anything_v2_vits().init(&dev).load_dinov2(Path::new(&format!("{prefix}.{ext}"))).unwrap_or_else(|e| panic!("{e}"));
         let load = t0.elapsed();
         let t1 = std::time::Instant::now();
-        let got: Vec<f32> = enc.forward(input.clone()).into_data().convert::<f32>().to_vec().unwrap();
+        let got: Vec<f32> = enc.forward(input.clone()).into_data().convert::<f32>().try_into_vec::<f32>().unwrap();
         let d = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
         eprintln!("{ext}: {} tensors applied, load {:.2} s, forward of {} images {:.2} s, max |ours - pytorch| = {d:.3e}", report.applied, load.as_secs_f64(), fx["input_shape"][0], t1.elapsed().as_secs_f64());
         assert!(d <= 1e-4, "{ext}: {d}");
@@ -113,7 +113,7 @@ fn full_size_vits_matches_pytorch() {
             let want = floats(&r["features"]);
             let (enc, report) = PatchEncoderConfig::depth_anything_v2_vits().with_image_size(s).init(&dev).load_dinov2(Path::new(&format!("{prefix}.{ext}"))).unwrap_or_else(|e| panic!("{e}"));
             assert_eq!(report.resampled_from, Some(37));
-            let got: Vec<f32> = enc.forward(input).into_data().convert::<f32>().to_vec().unwrap();
+            let got: Vec<f32> = enc.forward(input).into_data().convert::<f32>().try_into_vec::<f32>().unwrap();
             let d = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
             eprintln!("{ext} at {s} x {s}: max |ours - pytorch| = {d:.3e}");
             assert!(d <= 1e-4, "{ext} at {s}: {d}");

@@ -188,7 +188,7 @@ mod tests {
         holes[2 * centre] = 0;
         holes[2 * centre + 1] = 0;
         plan.convert(&holes, &mut out).unwrap();
-        assert!(out.iter().any(|&v| v == 1.0));
+        assert!(out.contains(&1.0));
     }
 
     #[test]

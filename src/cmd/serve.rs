@@ -60,7 +60,7 @@ pub(crate) fn runtime() -> Result<tokio::runtime::Runtime> {
 pub fn serve(a: ServeArgs) -> Result<()> {
     let addr: std::net::SocketAddr = a.listen.parse().with_context(|| format!("--listen `{}`: expected HOST:PORT with a numeric host", a.listen))?;
     let token = job_token(a.token_file.as_deref(), a.insecure_loopback, addr.ip().is_loopback(), &format!("listening on {}", a.listen))?;
-    if !(a.idle_timeout_s > 0.0 && a.idle_timeout_s.is_finite()) || !(a.batch_window_ms >= 0.0 && a.batch_window_ms <= 1000.0) || a.max_batch == 0 || a.max_sessions == 0 {
+    if !(a.idle_timeout_s > 0.0 && a.idle_timeout_s.is_finite() && a.batch_window_ms >= 0.0 && a.batch_window_ms <= 1000.0) || a.max_batch == 0 || a.max_sessions == 0 {
         bail!("--idle-timeout-s must be > 0, --batch-window-ms in [0, 1000], --max-batch and --max-sessions >= 1");
     }
     let (nets, desc) = navthinker_serve::load(&a.checkpoint).with_context(|| format!("loading {}", a.checkpoint.display()))?;
@@ -285,7 +285,7 @@ async fn act_all(client: &navthinker_proto::PolicyClient, reqs: Vec<pb::ActReque
 /// clock of `rate` Hz from a random phase, as a robot's control loop is.
 #[allow(clippy::too_many_arguments)]
 pub fn bench_serve(checkpoint: &std::path::Path, sessions: &[usize], seconds: f32, stream: bool, batch_window_ms: f32, summary: bool, rate: f32, as_json: bool) -> Result<()> {
-    if sessions.is_empty() || sessions.contains(&0) || !(seconds > 0.0) {
+    if sessions.is_empty() || sessions.contains(&0) || !seconds.is_finite() || seconds <= 0.0 {
         bail!("--sessions must list counts >= 1 and --seconds be > 0");
     }
     if !(rate.is_finite() && (0.0..=1000.0).contains(&rate)) {
