@@ -54,6 +54,9 @@ pub struct TrainOutcome {
     pub eval: Option<Summary>,
     /// Cluster jobs: the median interval between merged updates, as updates per second.
     pub updates_per_s_median: Option<f64>,
+    /// Methods with the trajectory reward (TrajR): the updates of this job whose
+    /// reward was not 0, and the updates this job trained.
+    pub traj_reward: Option<(u64, u64)>,
 }
 
 impl TrainOutcome {
@@ -71,6 +74,9 @@ impl TrainOutcome {
                 if let Some(m) = &self.method {
                     o.insert("method".into(), json!(m));
                 }
+                if let Some((nonzero, of)) = self.traj_reward {
+                    o.insert("traj_reward".into(), json!({"nonzero_updates": nonzero, "updates": of}));
+                }
                 if let Some(g) = self.generations {
                     o.insert("generations".into(), json!(g));
                     o.insert("updates_per_s_median".into(), json!(self.updates_per_s_median));
@@ -87,5 +93,35 @@ impl TrainOutcome {
         if let Some(s) = &self.eval {
             println!("held-out eval: SR {:.1} SPL {:.1} PSC {:.1} H-Coll {:.1} ({} episodes)", 100.0 * s.sr, 100.0 * s.spl, 100.0 * s.psc, 100.0 * s.h_coll, s.episodes);
         }
+        if let Some((nonzero, of)) = self.traj_reward {
+            println!("trajectory reward (TrajR): not 0 at {nonzero} of the {of} updates trained");
+        }
+        if let Some(w) = self.traj_reward_warning() {
+            eprintln!("warning: {w}");
+        }
+    }
+
+    /// A TrajR run whose reward was 0 at every update trained as its method without TrajR would.
+    pub fn traj_reward_warning(&self) -> Option<String> {
+        match self.traj_reward {
+            Some((0, of)) if of > 0 => Some(format!(
+                "the trajectory reward (TrajR) was 0 at all {of} updates: the trajectory head never predicted a human present within `train.traj_reward.margin` of the robot, so this run trained as navthinker-lookahead would (charts/social_reward_mean in metrics.mcap)"
+            )),
+            _ => None,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_trajectory_reward_that_never_fired_is_warned_about() {
+        let o = |t| TrainOutcome { traj_reward: t, ..Default::default() };
+        assert!(o(Some((0, 300))).traj_reward_warning().is_some_and(|w| w.contains("0 at all 300 updates")));
+        assert!(o(Some((1, 300))).traj_reward_warning().is_none());
+        assert!(o(Some((0, 0))).traj_reward_warning().is_none(), "nothing trained, nothing to say");
+        assert!(o(None).traj_reward_warning().is_none(), "a method without TrajR");
     }
 }

@@ -59,6 +59,9 @@ fn train_resume_and_eval_through_the_launcher() {
     assert_eq!(out["generations"], 1);
     let m = metrics(&rd.join("metrics.mcap"));
     check_stats(&m, 4, 16);
+    // TrajR (the smoke config's method is navthinker): the updates whose reward was not 0, as merged.
+    let nonzero = m["/train/stats"].iter().filter(|s| s["charts/social_reward_mean"] != 0.0).count();
+    assert_eq!(out["traj_reward"], serde_json::json!({"nonzero_updates": nonzero, "updates": 4}), "{out}");
     let ev = &m["/eval/val"];
     assert_eq!(ev.len(), 2, "evaluations after updates 2 and 4");
     assert!(ev.iter().all(|e| e["episodes"] == 3), "the 3 val episodes, dealt to 2 workers and gathered");
@@ -72,6 +75,7 @@ fn train_resume_and_eval_through_the_launcher() {
     let o = run(&["train", "--resume", rds, "--updates", "6", "--json"]);
     let out: Value = last_json_line(&o);
     assert_eq!((out["updates"].as_u64(), out["env_steps"].as_u64()), (Some(6), Some(6 * 32)));
+    assert_eq!(out["traj_reward"]["updates"], 2, "the updates this job trained: {out}");
     check_stats(&metrics(&rd.join("metrics.mcap")), 6, 16);
 
     // An eval job over 2 workers gives the records of a single-process evaluation.

@@ -39,8 +39,10 @@ fn navthinker_smoke_run_resume_and_eval() {
         }
         assert!(s["losses/entropy"].as_f64().unwrap() > 0.0);
     }
-    // TrajR: the social term is a cost (never positive).
+    // TrajR: the social term is a cost (never positive), and the outcome counts the updates where it was not 0.
     assert!(stats.iter().all(|s| s["charts/social_reward_mean"].as_f64().unwrap() <= 0.0));
+    let nonzero = stats.iter().filter(|s| s["charts/social_reward_mean"] != 0.0).count();
+    assert_eq!(o["traj_reward"], serde_json::json!({"nonzero_updates": nonzero, "updates": 3}), "{o}");
     let wm = &m["/worldmodel/eval"];
     assert!(wm.iter().any(|w| w.get("stage").is_some_and(|s| s == "encoder_pretrain")));
     let held: Vec<&Value> = wm.iter().filter(|w| w.get("cos_sim").is_some()).collect();
@@ -146,6 +148,7 @@ fn the_other_methods_train_end_to_end() {
         let o = json_out(&run(&["train", "--in-process", "--config", "configs/smoke.toml", "--config", &method, "--run-dir", rd.to_str().unwrap(), "--updates", "2", "--json"]));
         assert_eq!(o["method"], m);
         assert_eq!(o["updates"], 2);
+        assert!(o.get("traj_reward").is_none(), "{m} has no TrajR to count: {o}");
         let mm = metrics(&rd.join("metrics.mcap"));
         let s = &mm["/train/stats"][1];
         if let Some(k) = extra {

@@ -99,6 +99,9 @@ pub struct Outcome {
     pub requeue: bool,
     /// Wall-clock seconds between consecutive merged updates, in order.
     pub update_seconds: Vec<f64>,
+    /// Updates this coordinator merged, and those whose trajectory reward (TrajR) was not 0.
+    pub merged_updates: u64,
+    pub traj_reward_nonzero: u64,
 }
 
 /// Whether `addr` only accepts connections from this machine.
@@ -156,6 +159,8 @@ pub async fn serve(spec: CoordinatorSpec, listener: tokio::net::TcpListener, sto
             final_report: false,
             last_merge: None,
             update_seconds: Vec::new(),
+            merged_updates: 0,
+            traj_reward_nonzero: 0,
             stop_deadline: None,
             idle_since: None,
             failed: None,
@@ -270,6 +275,8 @@ pub async fn serve(spec: CoordinatorSpec, listener: tokio::net::TcpListener, sto
         failed: st.failed.clone(),
         requeue: st.requeue,
         update_seconds: st.update_seconds.clone(),
+        merged_updates: st.merged_updates,
+        traj_reward_nonzero: st.traj_reward_nonzero,
     })
 }
 

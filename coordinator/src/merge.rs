@@ -80,6 +80,10 @@ impl Shared {
             }
         }
         self.log(st, "/train/stats", &serde_json::to_value(&stats).unwrap_or_default());
+        st.merged_updates += 1;
+        if stats.social_reward_mean != 0.0 {
+            st.traj_reward_nonzero += 1;
+        }
         let evals: Vec<&pb::EpisodeResult> = reps.values().flat_map(|(r, _)| &r.eval).collect();
         if !evals.is_empty() {
             let mut recs: Vec<(u32, EpisodeRecord)> = Vec::new();

@@ -62,6 +62,9 @@ pub(crate) struct State {
     pub(crate) final_report: bool,
     pub(crate) last_merge: Option<Instant>,
     pub(crate) update_seconds: Vec<f64>,
+    /// Updates merged by this coordinator, and those whose trajectory reward (TrajR) was not 0.
+    pub(crate) merged_updates: u64,
+    pub(crate) traj_reward_nonzero: u64,
     pub(crate) stop_deadline: Option<Instant>,
     pub(crate) idle_since: Option<Instant>,
     pub(crate) failed: Option<String>,

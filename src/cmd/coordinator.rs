@@ -146,6 +146,7 @@ pub fn coordinator(files: &[PathBuf], a: CoordinatorArgs) -> Result<()> {
         }
     });
     let eval_job = matches!(spec.job, Job::Eval { .. });
+    let traj_reward = !eval_job && navthinker_train::AppConfig::from_toml(&spec.config_toml, "the job's configuration").is_ok_and(|c| c.train.method.uses_traj_reward());
     let run_dir = spec.run_dir.clone();
     let out = rt.block_on(navthinker_coordinator::serve(spec, listener, stop, requeue))?;
     rt.shutdown_timeout(Duration::from_secs(1));
@@ -169,6 +170,7 @@ pub fn coordinator(files: &[PathBuf], a: CoordinatorArgs) -> Result<()> {
         checkpoint: out.last_checkpoint.clone(),
         eval: out.last_eval,
         updates_per_s_median: dts.get(dts.len() / 2).map(|d| 1.0 / d.max(1e-9)),
+        traj_reward: traj_reward.then_some((out.traj_reward_nonzero, out.merged_updates)),
     }
     .print(a.json);
     if out.requeue {

@@ -76,6 +76,7 @@ pub fn run(files: &[PathBuf], a: TrainArgs) -> Result<()> {
         interrupted: out.interrupted,
         checkpoint: out.last_checkpoint.as_ref().map(|p| p.display().to_string()),
         eval: out.last_eval,
+        traj_reward: cfg.train.method.uses_traj_reward().then_some((out.traj_reward_nonzero, out.trained_updates)),
         ..Default::default()
     }
     .print(a.json);

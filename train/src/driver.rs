@@ -50,6 +50,10 @@ pub struct RunOutcome {
     /// The last held-out evaluation (if any ran).
     pub last_eval: Option<Summary>,
     pub warnings: Vec<String>,
+    /// Updates of this job whose trajectory reward (TrajR) was not 0.
+    pub traj_reward_nonzero: u64,
+    /// Updates this job trained.
+    pub trained_updates: u64,
 }
 
 /// Train in this process until `train.updates`, or until `stop` is set
@@ -99,7 +103,7 @@ pub fn train(spec: &RunSpec, stop: &AtomicBool, on_progress: &mut dyn FnMut(&Pro
             tracing::info!("{e}: no update was trained, so no checkpoint is written");
             metrics.finish()?;
             let last_checkpoint = resumed.as_ref().map(|(p, _)| p.clone());
-            return Ok(RunOutcome { updates: t.learner.update, env_steps: t.learner.env_steps, interrupted: true, last_checkpoint, last_eval: None, warnings });
+            return Ok(RunOutcome { updates: t.learner.update, env_steps: t.learner.env_steps, interrupted: true, last_checkpoint, last_eval: None, warnings, traj_reward_nonzero: 0, trained_updates: 0 });
         }
         r => r?,
     }
@@ -107,6 +111,7 @@ pub fn train(spec: &RunSpec, stop: &AtomicBool, on_progress: &mut dyn FnMut(&Pro
     // The newest checkpoint known to be good: the one resumed from, then each written.
     let (mut last_ckpt, mut last_eval, mut interrupted) = (resumed.as_ref().map(|(p, _)| p.clone()), None, false);
     let started_at = t.learner.update;
+    let mut traj_reward_nonzero = 0;
     while t.learner.update < updates {
         let stepped = t.step(&mut collective, &mut |_| if stop.load(Ordering::Relaxed) { Control::Abort } else { Control::Continue }, &mut |_| {});
         let Some(done) = stepped?
@@ -116,6 +121,9 @@ pub fn train(spec: &RunSpec, stop: &AtomicBool, on_progress: &mut dyn FnMut(&Pro
         };
         t.step_messages(&done.collected, true, &mut metrics)?;
         metrics.json("/train/stats", &serde_json::to_value(&done.stats).unwrap_or_default())?;
+        if done.stats.social_reward_mean != 0.0 {
+            traj_reward_nonzero += 1;
+        }
         if t.diverged() {
             metrics.finish()?;
             return Err(TrainError::Diverged { update: t.learner.update, in_row: t.learner.nonfinite_in_row, last_checkpoint: last_ckpt });
@@ -157,5 +165,6 @@ pub fn train(spec: &RunSpec, stop: &AtomicBool, on_progress: &mut dyn FnMut(&Pro
         }
     }
     metrics.finish()?;
-    Ok(RunOutcome { updates: t.learner.update, env_steps: t.learner.env_steps, interrupted, last_checkpoint: last_ckpt, last_eval, warnings })
+    let trained_updates = t.learner.update - started_at;
+    Ok(RunOutcome { updates: t.learner.update, env_steps: t.learner.env_steps, interrupted, last_checkpoint: last_ckpt, last_eval, warnings, traj_reward_nonzero, trained_updates })
 }
