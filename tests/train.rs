@@ -269,3 +269,42 @@ fn the_paper_configuration_builds_and_takes_an_update() {
     let size = std::fs::metadata(&ck).unwrap().len();
     assert!(size > 20_000_000, "checkpoint of {size} bytes");
 }
+
+/// `trajectory_conditioning = "state-goal"` (NavThinker's release's head):
+/// it trains with TrajR, the checkpoint keeps it, and an evaluation, its
+/// Foxglove replay and wm-eval give it the episode's human states.
+#[test]
+fn the_state_goal_trajectory_head_trains_and_evaluates() {
+    let d = dir("state-goal");
+    let rd = d.0.join("run");
+    let o = json_out(&run(&["train", "--in-process", "--config", "configs/smoke.toml", "--config", "configs/methods/navthinker-state-goal.toml", "--run-dir", rd.to_str().unwrap(), "--updates", "2", "--json"]));
+    assert_eq!((o["method"].as_str(), o["updates"].as_u64()), (Some("navthinker"), Some(2)), "{o}");
+    assert_eq!(o["traj_reward"]["updates"], 2, "{o}");
+    let stored = std::fs::read_to_string(rd.join("config.toml")).unwrap();
+    assert!(stored.contains("trajectory_conditioning = \"state-goal\""), "{stored}");
+    let ck = rd.join("checkpoints/ckpt-2.mcap");
+    let agent = format!("checkpoint:{}", ck.display());
+    let ep = d.0.join("val.json.gz");
+    run(&["--config", "configs/smoke.toml", "episodes", "generate", "--family", "hm3d-like", "--split", "val", "--count", "2", "--seed", "5", "--out", ep.to_str().unwrap()]);
+    let mc = d.0.join("mcap");
+    let e = json_out(&run(&["eval", "--agent", &agent, "--episodes", ep.to_str().unwrap(), "--mcap", mc.to_str().unwrap(), "--mcap-episodes", "1", "--json"]));
+    assert_eq!(e["episodes"], 2, "{e}");
+    let replays: Vec<_> = walk(&mc).into_iter().filter(|p| p.extension().is_some_and(|x| x == "mcap")).collect();
+    assert_eq!(replays.len(), 1, "{replays:?}");
+    let (_, other) = common::messages(&replays[0]);
+    assert!(other.get("/predicted/humans").is_some_and(|&n| n > 0), "the conditioned head's predictions are drawn: {other:?}");
+    // Every human as a target, so the smoke episodes have some in every window.
+    let w = json_out(&run(&["wm-eval", "--checkpoint", ck.to_str().unwrap(), "--episodes", ep.to_str().unwrap(), "--trajectory-targets", "all", "--json"]));
+    assert_eq!(w["settings"]["trajectory_conditioning"], "state-goal", "{w}");
+    assert!(w["trajectory_points"].as_u64().unwrap() > 0 && w["ade"].as_f64().is_some_and(f64::is_finite), "{w}");
+}
+
+/// Every file under `dir`.
+fn walk(dir: &std::path::Path) -> Vec<std::path::PathBuf> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir(dir).unwrap() {
+        let p = e.unwrap().path();
+        if p.is_dir() { out.extend(walk(&p)) } else { out.push(p) }
+    }
+    out
+}

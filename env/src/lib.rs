@@ -44,7 +44,7 @@ pub use episode::{Dataset, Episode};
 pub use error::EnvError;
 pub use glam::{Vec2, Vec3};
 pub use metrics::{EpisodeRecord, Summary};
-pub use sim::{Action, Env, StepResult};
+pub use sim::{Action, Env, HUMAN_STATE_DIM, StepResult};
 pub use vec_env::VecEnv;
 
 /// FNV-1a (64 bit) of `bytes`: the seed of a scene from its id, of a random

@@ -16,7 +16,7 @@ use crate::assets::AssetCache;
 use crate::episode::Dataset;
 use crate::metrics::EpisodeRecord;
 use crate::render::RenderScratch;
-use crate::sim::{Action, Env, StepResult};
+use crate::sim::{Action, Env, HUMAN_STATE_DIM, StepResult};
 
 #[derive(Debug)]
 struct Slot {
@@ -42,6 +42,9 @@ pub struct Buffers {
     pub human_future: Vec<f32>,
     /// 1 for a real human in the slot, `[N·K, max_count]`.
     pub human_mask: Vec<f32>,
+    /// Privileged state and goal of each human slot, robot frame,
+    /// `[N·K, max_count, HUMAN_STATE_DIM]` (see [`Env::human_state`]).
+    pub human_state: Vec<f32>,
     /// 1 where the robot's camera sees the slot's human in this frame
     /// (see [`Env::visible_humans`]), `[N·K, max_count]`.
     pub human_visible: Vec<f32>,
@@ -62,6 +65,7 @@ struct Rows<'a> {
     pose: &'a mut [f32],
     future: &'a mut [f32],
     mask: &'a mut [f32],
+    state: &'a mut [f32],
     visible: &'a mut [f32],
     reward: &'a mut [f32],
     done: &'a mut [bool],
@@ -81,12 +85,13 @@ impl Buffers {
             .zip(self.pose.chunks_mut(3 * k))
             .zip(self.human_future.chunks_mut(f))
             .zip(self.human_mask.chunks_mut(m))
+            .zip(self.human_state.chunks_mut(m * HUMAN_STATE_DIM))
             .zip(self.human_visible.chunks_mut(m))
             .zip(self.reward.chunks_mut(k))
             .zip(self.done.chunks_mut(k))
             .zip(self.active.chunks_mut(k))
             .zip(self.reset.iter_mut())
-            .map(|(((((((((depth, gps), pose), future), mask), visible), reward), done), active), reset)| Rows { depth, gps, pose, future, mask, visible, reward, done, active, reset })
+            .map(|((((((((((depth, gps), pose), future), mask), state), visible), reward), done), active), reset)| Rows { depth, gps, pose, future, mask, state, visible, reward, done, active, reset })
             .collect()
     }
 }
@@ -129,6 +134,7 @@ impl VecEnv {
             pose: vec![0.0; n * 3],
             human_future: vec![0.0; n * m * t * 2],
             human_mask: vec![0.0; n * m],
+            human_state: vec![0.0; n * m * HUMAN_STATE_DIM],
             human_visible: vec![0.0; n * m],
             reward: vec![0.0; n],
             done: vec![false; n],
@@ -224,6 +230,7 @@ fn observe(s: &mut Slot, r: &mut Rows<'_>) {
         let robot = &s.env.robots()[j];
         r.pose[j * 3..j * 3 + 3].copy_from_slice(&[robot.position.x, robot.position.y, robot.yaw]);
         s.env.privileged(j, &mut r.future[j * fx..(j + 1) * fx], &mut r.mask[j * mx..(j + 1) * mx]);
+        s.env.human_state(j, &mut r.state[j * mx * HUMAN_STATE_DIM..(j + 1) * mx * HUMAN_STATE_DIM]);
         s.env.visible_humans(j, &r.depth[j * px..(j + 1) * px], inv, &mut r.visible[j * mx..(j + 1) * mx]);
     }
 }

@@ -556,3 +556,41 @@ fn vis_slots_beyond_humans_are_zero(env: &Env) -> bool {
     env.visible_humans(0, &vec![10.0; n * n], 0.1, &mut vis);
     vis[env.humans().len()..].iter().all(|&v| v == 0.0)
 }
+
+#[test]
+fn human_state_rows_are_the_humans_in_the_robot_frame() {
+    let assets = Arc::new(AssetCache::new(small_cfg()));
+    let data = Arc::new(dataset(&assets, 6, 1, [2, 4], 21));
+    let mut v = VecEnv::new(assets, data, 2, 5).unwrap();
+    let m = v.buffers.human_mask.len() / 2;
+    let t = v.buffers.human_future.len() / (2 * m * 2);
+    let dim = navthinker_env::HUMAN_STATE_DIM;
+    let mut seen_moving = 0;
+    for step in 0..40 {
+        v.step(&[Action::TurnLeft, Action::Forward], None).unwrap();
+        for e in 0..2 {
+            let env = v.env(e);
+            let r = &env.robots()[0];
+            let (s, c) = r.yaw.sin_cos();
+            for i in 0..m {
+                let st = &v.buffers.human_state[(e * m + i) * dim..][..dim];
+                assert_eq!(st[0], v.buffers.human_mask[e * m + i], "present flag of slot {i} at step {step}");
+                if st[0] == 0.0 {
+                    assert!(st.iter().all(|&x| x == 0.0), "an empty slot is all 0");
+                    continue;
+                }
+                // The position is the privileged track's first point.
+                let now = &v.buffers.human_future[((e * m + i) * t) * 2..][..2];
+                assert_eq!(&st[1..3], now);
+                // Velocity and goal distance: the world values, rotated into the robot frame.
+                let w = env.human_velocity(i);
+                assert!((st[3] - (c * w.x + s * w.y)).abs() < 1e-5 && (st[4] - (-s * w.x + c * w.y)).abs() < 1e-5);
+                let g = Vec2::new(st[5], st[6]);
+                assert!(((g - Vec2::new(st[1], st[2])).length() - st[8]).abs() < 1e-4, "dist is |goal − position|");
+                assert!(st[7].abs() <= std::f32::consts::PI + 1e-6);
+                seen_moving += usize::from(w.length() > 0.1);
+            }
+        }
+    }
+    assert!(seen_moving > 0, "no human walked: the velocity check saw only zeros");
+}

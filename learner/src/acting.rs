@@ -67,6 +67,11 @@ pub struct Observation<'a> {
     pub gps: &'a [f32],
     pub prev_action: &'a [i64],
     pub keep: &'a [f32],
+    /// `[rows, N, HUMAN_STATE_DIM]`: every human's privileged state-goal
+    /// row, by simulator slot, for a conditioned trajectory head (training
+    /// and evaluation only; `None` on a robot, where that head's predictions,
+    /// and so TrajR and the predicted humans, are left out).
+    pub human_state: Option<&'a [f32]>,
 }
 
 /// What one acting step produced (host copies).
@@ -186,8 +191,14 @@ impl ActingNets {
             let [n, na, p, d] = im.dims();
             let z = tensor(out.z.clone(), [n, 1, p, d], &self.device);
             out.change = to_vec((im.clone() - z).powi_scalar(2).mean_dim(3).mean_dim(2).reshape([n * na]));
-            let pred = wm.trajectory.forward(im.reshape([n * na, p, d]));
-            let (pos, pres) = (to_vec(pred.positions), to_vec(sigmoid(pred.presence)));
+            // Each row's state rows once per candidate action.
+            let state = obs.human_state.map(|s| {
+                let per = s.len() / n.max(1);
+                (0..n * na).flat_map(|r| s[(r / na) * per..(r / na + 1) * per].iter().copied()).collect::<Vec<f32>>()
+            });
+            let Some((pos, pres)) = self.predict_humans(wm, im.reshape([n * na, p, d]), state) else {
+                return out;
+            };
             let nh = pres.len() / (n * na).max(1);
             let t = pos.len() / (n * na * nh * 2).max(1);
             out.nearest = (0..n * na)
@@ -205,6 +216,30 @@ impl ActingNets {
             out.presence = pres;
         }
         out
+    }
+
+    /// Whether the trajectory head is the state-goal–conditioned one (it
+    /// needs [`Observation::human_state`]).
+    pub fn trajectory_conditioned(&self) -> bool {
+        self.world.as_ref().is_some_and(|w| w.trajectory.is_conditioned())
+    }
+
+    /// The trajectory head on `z` `[m, P, D]`: positions `[m, N, T, 2]` and
+    /// presence probabilities `[m, N]`. The conditioned head takes `state`
+    /// (`[m, N, S]`, host) and its presence is the state's present flag;
+    /// without `state` it predicts nothing (`None`).
+    fn predict_humans(&self, wm: &WorldModel, z: Tensor<3>, state: Option<Vec<f32>>) -> Option<(Vec<f32>, Vec<f32>)> {
+        if !wm.trajectory.is_conditioned() {
+            let pred = wm.trajectory.forward(z);
+            return Some((to_vec(pred.positions), to_vec(sigmoid(pred.presence))));
+        }
+        let state = state?;
+        let m = z.dims()[0];
+        let dim = crate::HUMAN_STATE_DIM;
+        let nh = state.len() / (m * dim).max(1);
+        let present: Vec<f32> = state.chunks_exact(dim).map(|r| r[0]).collect();
+        let pred = wm.trajectory.forward_conditioned(z, tensor(state, [m, nh, dim], &self.device));
+        Some((to_vec(pred.positions), present))
     }
 
     /// The step, and the imagined frames `[rows, |A|, P, D]` of lookahead methods.
@@ -272,8 +307,9 @@ impl ActingNets {
             // ẑ^{(a_t)}_{t+1} of the executed action, per row.
             let idx: Vec<i64> = out.actions.iter().enumerate().map(|(i, &a)| (i * na) as i64 + a).collect();
             let chosen = im.reshape([n * na, p, d]).select(0, int_tensor(idx, [n], dev));
-            let pred = wm.trajectory.forward(chosen);
-            out.social = social_cost(&to_vec(pred.positions), &to_vec(sigmoid(pred.presence)), n, cfg);
+            if let Some((pos, pres)) = self.predict_humans(wm, chosen, obs.human_state.map(<[f32]>::to_vec)) {
+                out.social = social_cost(&pos, &pres, n, cfg);
+            }
         }
         out.world_seconds += t2.elapsed().as_secs_f64();
         (out, imagined)

@@ -402,6 +402,9 @@ pub struct WorldModelConfig {
     pub transition: TransitionKind,
     /// Whose futures the trajectory head is trained to predict.
     pub trajectory_targets: TrajectoryTargets,
+    /// What the trajectory head sees besides the frame's features.
+    #[serde(skip_serializing_if = "TrajectoryConditioning::is_none")]
+    pub trajectory_conditioning: TrajectoryConditioning,
     /// Coupling losses (the paper's Table V): the depth and trajectory
     /// losses of the heads applied to the prediction `ẑ_τ`, with these
     /// weights, so they reach the transition model (and the heads). 0 with
@@ -452,6 +455,27 @@ pub enum TrajectoryTargets {
     All,
 }
 
+/// `train.world_model.trajectory_conditioning`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum TrajectoryConditioning {
+    /// The head reads only `z` (what a robot can have).
+    #[default]
+    None,
+    /// NavThinker's release: each human's privileged state and goal
+    /// (position, velocity, next path vertex, heading, distance to it, in
+    /// the robot frame) conditions the head, which predicts displacements
+    /// from the current position. Training only: a served policy has no
+    /// such input, and the head is not a policy input.
+    StateGoal,
+}
+
+impl TrajectoryConditioning {
+    fn is_none(&self) -> bool {
+        *self == TrajectoryConditioning::None
+    }
+}
+
 impl Default for WorldModelConfig {
     fn default() -> Self {
         WorldModelConfig {
@@ -472,6 +496,7 @@ impl Default for WorldModelConfig {
             decoder_input: DecoderInput::Encoder,
             transition: TransitionKind::Learned,
             trajectory_targets: TrajectoryTargets::Visible,
+            trajectory_conditioning: TrajectoryConditioning::None,
             coupling_depth_weight: 0.0,
             coupling_traj_weight: 0.0,
         }
@@ -537,7 +562,11 @@ impl LearnerConfig {
     /// Every network's configuration for observations shaped `shape`, with
     /// the patch encoder `encoder` chooses.
     pub fn networks(&self, shape: crate::ObsShape) -> Result<NetworksConfig, LearnerError> {
-        self.model.networks_for(shape.side, shape.humans, shape.horizon, &self.encoder)
+        let mut net = self.model.networks_for(shape.side, shape.humans, shape.horizon, &self.encoder)?;
+        if self.world_model.trajectory_conditioning == TrajectoryConditioning::StateGoal {
+            net.trajectory.state_dim = crate::HUMAN_STATE_DIM;
+        }
+        Ok(net)
     }
 
     /// The backend named by `backend`.

@@ -50,6 +50,9 @@ pub struct StepRows {
     pub future: Vec<f32>,
     /// `[rows, humans]`.
     pub mask: Vec<f32>,
+    /// `[rows, humans, HUMAN_STATE_DIM]`: the state-goal rows of the target
+    /// slots, for a conditioned trajectory head (empty otherwise).
+    pub state: Vec<f32>,
     /// 0 where this step starts an episode.
     pub keep: Vec<f32>,
     pub actions: Vec<i64>,
@@ -185,7 +188,7 @@ impl Learner {
         let world = method.uses_world_model().then(|| WorldTrainer::new(net.init_world_model(&device), &net, &cfg.world_model, &device));
         let frame = net.transition.patches * net.transition.d_model;
         let held_out_rows = if world.is_some() && rows >= 2 { ((cfg.world_model.holdout_fraction * rows as f32).round() as usize).clamp(0, rows - 1) } else { 0 };
-        let rshape = |r: usize| ReplayShape { rows: r, history: net.transition.history, frame, pixels: shape.side * shape.side, humans: shape.humans, horizon: shape.horizon };
+        let rshape = |r: usize| ReplayShape { rows: r, history: net.transition.history, frame, pixels: shape.side * shape.side, humans: shape.humans, horizon: shape.horizon, state: net.trajectory.state_dim };
         let replay = world.as_ref().map(|_| Replay::new(rshape(rows - held_out_rows), cfg.world_model.replay_capacity));
         let holdout = (held_out_rows > 0).then(|| Replay::new(rshape(held_out_rows), (cfg.world_model.replay_capacity / 8).max(64)));
         let learner = Learner { cfg: cfg.clone(), net, shape, device, inner, ppo, world, encoder: None, update: 0, env_steps: 0, nonfinite_in_row: 0, rng, stream_offset, rows, held_out_rows, replay, holdout };
@@ -347,15 +350,16 @@ impl Learner {
         let (d_h, d_t) = s.depth.split_at(n * px);
         let (f_h, f_t) = s.future.split_at(n * fut);
         let (m_h, m_t) = s.mask.split_at(n * humans);
+        let (s_h, s_t) = s.state.split_at((n * humans * self.net.trajectory.state_dim).min(s.state.len()));
         let (k_h, k_t) = s.keep.split_at(n);
         let (r_h, r_t) = s.rewards.split_at(n);
         let (a_h, a_t) = s.actions.split_at(n);
         let (v_h, v_t) = s.active.split_at(n);
         if let Some(rp) = self.replay.as_mut() {
-            rp.push(&ReplayStep { z: z_t, depth: d_t, future: f_t, mask: m_t, keep: k_t, actions: a_t, rewards: r_t, active: v_t });
+            rp.push(&ReplayStep { z: z_t, depth: d_t, future: f_t, mask: m_t, state: s_t, keep: k_t, actions: a_t, rewards: r_t, active: v_t });
         }
         if let Some(h) = self.holdout.as_mut() {
-            h.push(&ReplayStep { z: z_h, depth: d_h, future: f_h, mask: m_h, keep: k_h, actions: a_h, rewards: r_h, active: v_h });
+            h.push(&ReplayStep { z: z_h, depth: d_h, future: f_h, mask: m_h, state: s_h, keep: k_h, actions: a_h, rewards: r_h, active: v_h });
         }
     }
 

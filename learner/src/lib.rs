@@ -35,3 +35,9 @@ pub use error::LearnerError;
 pub use learner::{Learned, Learner, ObsShape, StepRows, load_acting, load_world_model};
 pub use rollout::RolloutStorage;
 pub use step::reduce_clip_step;
+
+/// Width of one human's state-goal row, the input of the conditioned
+/// trajectory head; the environment's `HUMAN_STATE_DIM` (the train crate
+/// checks at compile time that they agree): `[present, x, y, vx, vy, gx, gy,
+/// heading, dist]`, robot frame.
+pub const HUMAN_STATE_DIM: usize = 9;

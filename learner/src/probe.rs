@@ -29,6 +29,10 @@ pub struct ProbeStep<'a> {
     pub imagined: &'a [f32],
     /// The trajectory targets at `t` (see [`crate::targets::select_targets`]).
     pub targets: &'a Targets,
+    /// `[rows, N, HUMAN_STATE_DIM]`: the target slots' state-goal rows at `t`
+    /// (see [`Targets::gather_state`]), the conditioned head's input; empty
+    /// for the head that sees only `z`.
+    pub state: &'a [f32],
     /// `[rows, N, 2]`: every human's position now, world frame.
     pub humans_world: &'a [f32],
     /// `[rows, 3]`: robot pose `[x, y, yaw]`.
@@ -248,7 +252,15 @@ impl WmProbe {
                 let p = self.prev[r].as_ref().expect("scored rows have a previous frame");
                 chosen.extend_from_slice(&p.imagined[p.action * f..(p.action + 1) * f]);
             }
-            let traj = wm.trajectory.forward(tensor(chosen, [m, patches, d], &self.device));
+            let zc = tensor(chosen, [m, patches, d], &self.device);
+            let traj = if s.state.is_empty() {
+                wm.trajectory.forward(zc)
+            } else {
+                let dim = crate::HUMAN_STATE_DIM;
+                let per = self.humans * dim;
+                let st: Vec<f32> = scored.iter().flat_map(|&r| s.state[r * per..(r + 1) * per].iter().copied()).collect();
+                wm.trajectory.forward_conditioned(zc, tensor(st, [m, self.humans, dim], &self.device))
+            };
             let positions = to_vec(traj.positions); // [m, N, T, 2]
             let (nh, t) = (self.humans, self.horizon);
             for (i, &r) in scored.iter().enumerate() {

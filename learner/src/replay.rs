@@ -22,6 +22,9 @@ pub struct ReplayShape {
     pub pixels: usize,
     pub humans: usize,
     pub horizon: usize,
+    /// Width of each human's state-goal row (the conditioned trajectory
+    /// head's input), 0 when the head is not conditioned.
+    pub state: usize,
 }
 
 /// One time step of every row of a replay buffer.
@@ -33,6 +36,8 @@ pub struct ReplayStep<'a> {
     pub future: &'a [f32],
     /// `[rows, humans]`.
     pub mask: &'a [f32],
+    /// `[rows, humans, state]`, the rows of the target slots (empty when `state` is 0).
+    pub state: &'a [f32],
     /// 0 where this step starts an episode.
     pub keep: &'a [f32],
     pub actions: &'a [i64],
@@ -60,6 +65,8 @@ pub struct WindowBatch {
     pub target_future: Vec<f32>,
     /// `[B, humans]`.
     pub target_mask: Vec<f32>,
+    /// `[B, humans, state]`: the humans' state-goal rows at `τ`.
+    pub target_state: Vec<f32>,
     /// `[B]`: `r_{τ−1}`, the reward of the judged action.
     pub target_reward: Vec<f32>,
 }
@@ -75,6 +82,7 @@ pub struct Replay {
     depth: Vec<f32>,
     future: Vec<f32>,
     mask: Vec<f32>,
+    state: Vec<f32>,
     keep: Vec<f32>,
     actions: Vec<i64>,
     rewards: Vec<f32>,
@@ -95,6 +103,7 @@ impl Replay {
             depth: vec![0.0; n * shape.pixels],
             future: vec![0.0; n * shape.humans * shape.horizon * 2],
             mask: vec![0.0; n * shape.humans],
+            state: vec![0.0; n * shape.humans * shape.state],
             keep: vec![0.0; n],
             actions: vec![0; n],
             rewards: vec![0.0; n],
@@ -131,6 +140,7 @@ impl Replay {
         put(&mut self.depth, s.depth, sh.pixels);
         put(&mut self.future, s.future, sh.humans * sh.horizon * 2);
         put(&mut self.mask, s.mask, sh.humans);
+        put(&mut self.state, s.state, sh.humans * sh.state);
         put(&mut self.keep, s.keep, 1);
         put(&mut self.rewards, s.rewards, 1);
         self.actions[slot * r..(slot + 1) * r].copy_from_slice(&s.actions[..r]);
@@ -218,6 +228,8 @@ impl Replay {
             b.last_depth.extend_from_slice(&self.depth[jl * sh.pixels..(jl + 1) * sh.pixels]);
             b.target_future.extend_from_slice(&self.future[j * fut..(j + 1) * fut]);
             b.target_mask.extend_from_slice(&self.mask[j * sh.humans..(j + 1) * sh.humans]);
+            let hs = sh.humans * sh.state;
+            b.target_state.extend_from_slice(&self.state[j * hs..(j + 1) * hs]);
             b.target_reward.push(self.rewards[self.idx(s - 1, r)]);
         }
         b
@@ -230,14 +242,15 @@ mod tests {
     use rand::SeedableRng;
 
     fn shape() -> ReplayShape {
-        ReplayShape { rows: 2, history: 3, frame: 1, pixels: 1, humans: 1, horizon: 1 }
+        ReplayShape { rows: 2, history: 3, frame: 1, pixels: 1, humans: 1, horizon: 1, state: 2 }
     }
 
     fn push(r: &mut Replay, t: usize, keep: [f32; 2]) {
         let z = [t as f32, 100.0 + t as f32];
         let a = [t as i64, 100 + t as i64];
         let rw = [0.5 * t as f32, -1.0];
-        r.push(&ReplayStep { z: &z, depth: &z, future: &[0.0; 4], mask: &[1.0; 2], keep: &keep, actions: &a, rewards: &rw, active: &[true, true] });
+        let st = [t as f32, -(t as f32), 10.0 + t as f32, 0.0];
+        r.push(&ReplayStep { z: &z, depth: &z, future: &[0.0; 4], mask: &[1.0; 2], state: &st, keep: &keep, actions: &a, rewards: &rw, active: &[true, true] });
     }
 
     #[test]
@@ -256,6 +269,7 @@ mod tests {
         assert_eq!(w.target_z, vec![6.0]);
         assert_eq!((w.target_depth.clone(), w.last_depth.clone()), (vec![6.0], vec![5.0]));
         assert_eq!(w.target_reward, vec![2.5]);
+        assert_eq!(w.target_state, vec![6.0, -6.0], "the state rows of τ");
         // Row 1 at time 7: frames 4, 5, 6 all valid.
         let w = r.windows(&[(5, 1)]);
         assert_eq!(w.valid, vec![true, true, true]);

@@ -20,6 +20,23 @@ pub struct Targets {
     pub source: Vec<i32>,
 }
 
+impl Targets {
+    /// The state-goal rows (`state`: `[rows, humans, dim]`, by simulator
+    /// slot) of the humans in the target slots, in target order, zeros in
+    /// empty slots: what a conditioned trajectory head is given beside the
+    /// frame. Empty when `dim` is 0.
+    pub fn gather_state(&self, state: &[f32], dim: usize, humans: usize) -> Vec<f32> {
+        let mut out = vec![0.0; self.source.len() * dim];
+        for (dst, &src) in self.source.iter().enumerate() {
+            if let Ok(i) = usize::try_from(src) {
+                let from = (dst / humans.max(1)) * humans + i;
+                out[dst * dim..(dst + 1) * dim].copy_from_slice(&state[from * dim..(from + 1) * dim]);
+            }
+        }
+        out
+    }
+}
+
 /// Choose the targets from `future_now` (`[rows, N, T + 1, 2]`, position
 /// now then `T` future positions), `mask` (`[rows, N]`, real humans) and
 /// `visible` (`[rows, N]`, the camera sees the human).
@@ -64,6 +81,10 @@ mod tests {
         assert_eq!(t.mask, vec![1.0, 1.0, 0.0]);
         assert_eq!(t.source, vec![2, 0, -1]); // human 2 (2 m) before human 0 (5 m); human 1 unseen
         assert_eq!(t.future, vec![2.0, 0.5, 5.5, 0.0, 0.0, 0.0]);
+        // The state rows follow the targets: slot 0 gets human 2's, slot 1 human 0's.
+        let state = [1.0, 10.0, /**/ 1.0, 11.0, /**/ 1.0, 12.0];
+        assert_eq!(t.gather_state(&state, 2, 3), vec![1.0, 12.0, 1.0, 10.0, 0.0, 0.0]);
+        assert!(t.gather_state(&state, 0, 3).is_empty());
         let a = select_targets(TrajectoryTargets::All, &f, &[1.0, 1.0, 0.0], &visible, 1, 3, 1);
         assert_eq!(a.mask, vec![1.0, 1.0, 0.0]);
         assert_eq!(a.source, vec![0, 1, -1]);

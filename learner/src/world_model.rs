@@ -6,7 +6,7 @@ use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::tensor::{Bool, Device, Int, Tensor};
 use navthinker_collective::Collective;
 use navthinker_model::losses::{ade_fde, cos_sim, depth_l1, depth_rmse, latent_consistency, presence_bce, reward_mse, scalar, trajectory_l2};
-use navthinker_model::{NetworksConfig, WorldModel};
+use navthinker_model::{NetworksConfig, TrajectoryPrediction, WorldModel};
 use serde::Serialize;
 
 use crate::LearnerError;
@@ -66,7 +66,17 @@ struct Windows {
     future: Tensor<4>,
     future_mask: Tensor<3>,
     presence: Tensor<2>,
+    /// The humans' state-goal rows at `τ` (a conditioned trajectory head's input).
+    state: Option<Tensor<3>>,
     reward: Tensor<1>,
+}
+
+/// The trajectory head on `z`, given the state-goal rows when it is conditioned.
+fn predict_trajectory(wm: &WorldModel, z: Tensor<3>, state: &Option<Tensor<3>>) -> TrajectoryPrediction {
+    match state {
+        Some(s) => wm.trajectory.forward_conditioned(z, s.clone()),
+        None => wm.trajectory.forward(z),
+    }
 }
 
 fn windows(b: &WindowBatch, sh: &ReplayShape, p: usize, d: usize, device: &Device) -> Windows {
@@ -86,6 +96,7 @@ fn windows(b: &WindowBatch, sh: &ReplayShape, p: usize, d: usize, device: &Devic
         future: tensor(b.target_future.clone(), [n, sh.humans, sh.horizon, 2], device),
         future_mask: mask.clone().unsqueeze_dim::<3>(2).expand([n, sh.humans, sh.horizon]),
         presence: mask,
+        state: (sh.state > 0).then(|| tensor(b.target_state.clone(), [n, sh.humans, sh.state], device)),
         reward: tensor(b.target_reward.clone(), [n], device),
     }
 }
@@ -121,7 +132,7 @@ pub fn world_losses(wm: &WorldModel, b: &WindowBatch, sh: &ReplayShape, p: usize
     };
     let ones = w.depth.ones_like();
     let depth = depth_l1(wm.depth.forward(heads_in.clone()), w.depth.clone(), ones);
-    let traj = wm.trajectory.forward(heads_in.clone());
+    let traj = predict_trajectory(wm, heads_in.clone(), &w.state);
     let trajectory = trajectory_l2(traj.positions, w.future.clone(), w.future_mask.clone());
     let presence = presence_bce(traj.presence, w.presence);
     let reward = reward_mse(wm.reward.forward(heads_in), w.reward);
@@ -133,7 +144,7 @@ pub fn world_losses(wm: &WorldModel, b: &WindowBatch, sh: &ReplayShape, p: usize
     let zero = || latent.zeros_like();
     let coupling_depth = if cfg.coupling_depth_weight > 0.0 { depth_l1(wm.depth.forward(pred.clone()), w.depth.clone(), w.depth.ones_like()) } else { zero() };
     let coupling_traj = if cfg.coupling_traj_weight > 0.0 {
-        trajectory_l2(wm.trajectory.forward(pred).positions, w.future.clone(), w.future_mask.clone())
+        trajectory_l2(predict_trajectory(wm, pred, &w.state).positions, w.future.clone(), w.future_mask.clone())
     } else {
         zero()
     };
@@ -257,7 +268,7 @@ pub fn evaluate_world(wm: &WorldModel, kind: TransitionKind, b: &WindowBatch, sh
     let pred = next_latent(wm, kind, w.z, w.actions, w.valid, w.last.clone());
     let flat = |t: Tensor<3>| t.reshape([n * p, d]);
     let depth_pred = wm.depth.forward(pred.clone());
-    let traj = wm.trajectory.forward(pred.clone());
+    let traj = predict_trajectory(wm, pred.clone(), &w.state);
     let (ade, fde) = ade_fde(traj.positions, w.future, w.future_mask);
     let first = to_vec(depth_pred.clone().slice_dim(0, 0..1));
     let ones = w.depth.ones_like();

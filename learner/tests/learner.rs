@@ -304,6 +304,7 @@ fn random_windows(n: usize, side: usize, humans: usize, horizon: usize, h: usize
         last_depth: f(n * side * side).iter().map(|x| x + 0.5).collect(),
         target_future: f(n * humans * horizon * 2),
         target_mask: vec![1.0; n * humans],
+        target_state: Vec::new(),
         target_reward: f(n),
     }
 }
@@ -320,7 +321,7 @@ fn the_decoders_reach_the_transition_model_only_when_told() {
     let (side, humans, horizon) = (16, 2, 3);
     let net = small_model().networks(side, humans, horizon).unwrap();
     let (p, d, h) = (net.transition.patches, net.transition.d_model, net.transition.history);
-    let sh = ReplayShape { rows: 1, history: h, frame: p * d, pixels: side * side, humans, horizon };
+    let sh = ReplayShape { rows: 1, history: h, frame: p * d, pixels: side * side, humans, horizon, state: 0 };
     let mut rng = ChaCha8Rng::seed_from_u64(3);
     let b = random_windows(3, side, humans, horizon, h, p * d, &mut rng);
     // A non-zero head so the transition model's output depends on its weights.
@@ -383,6 +384,7 @@ fn the_probe_scores_a_copying_model_as_the_copy_baseline() {
             depth: &depth,
             imagined: &imagined,
             targets: &targets,
+            state: &[],
             humans_world: &[x, 0.0, x, 0.0],
             pose: &[0.0; 6],
             keep: &[if t == 0 { 0.0 } else { 1.0 }, 1.0],
@@ -406,4 +408,76 @@ fn the_probe_scores_a_copying_model_as_the_copy_baseline() {
     assert_eq!(m.trajectory_points, 4 * 2);
     // The untrained decoder predicts near the robot, metres from the target.
     assert!(m.ade > 0.5);
+}
+
+/// NavThinker's state-goal–conditioned trajectory head: it reads each
+/// human's own state row (walkers whose futures the frame cannot tell
+/// apart are predicted from their velocities), and the head that sees only
+/// the frame cannot do the same.
+#[test]
+fn the_state_goal_head_predicts_from_each_humans_state() {
+    use navthinker_learner::HUMAN_STATE_DIM as S;
+    use navthinker_learner::config::{LearnerConfig, TrajectoryConditioning, WorldModelConfig};
+    use navthinker_learner::replay::{ReplayShape, WindowBatch};
+    use navthinker_learner::world_model::{WorldTrainer, evaluate_world};
+    let device = Device::flex().autodiff();
+    let (side, humans, horizon) = (16, 2, 3);
+    let shape = ObsShape { side, humans, horizon };
+    use navthinker_learner::ObsShape;
+    let mut lc = LearnerConfig {
+        method: Method::Navthinker,
+        seed: 3,
+        backend: "flex".into(),
+        updates: 10,
+        ppo: PpoConfig::default(),
+        model: small_model(),
+        encoder: Default::default(),
+        world_model: Default::default(),
+        traj_reward: Default::default(),
+        falcon: Default::default(),
+    };
+    let plain = lc.networks(shape).unwrap();
+    assert_eq!(plain.trajectory.state_dim, 0);
+    lc.world_model.trajectory_conditioning = TrajectoryConditioning::StateGoal;
+    let net = lc.networks(shape).unwrap();
+    assert_eq!(net.trajectory.state_dim, S);
+    let (p, d, h) = (net.transition.patches, net.transition.d_model, net.transition.history);
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    // Humans at random positions walking at random velocities for `horizon` steps of 0.5 s;
+    // the frame features are noise that says nothing about them.
+    let batch = |n: usize, rng: &mut ChaCha8Rng| {
+        let mut b = random_windows(n, side, humans, horizon, h, p * d, rng);
+        b.target_state = vec![0.0; n * humans * S];
+        for j in 0..n * humans {
+            let (x, y, vx, vy) = (rng.random::<f32>() * 4.0 - 2.0, rng.random::<f32>() * 4.0 - 2.0, rng.random::<f32>() * 2.0 - 1.0, rng.random::<f32>() * 2.0 - 1.0);
+            b.target_state[j * S..j * S + 5].copy_from_slice(&[1.0, x, y, vx, vy]);
+            for k in 0..horizon {
+                let t = 0.5 * (k + 1) as f32;
+                b.target_future[(j * horizon + k) * 2..(j * horizon + k) * 2 + 2].copy_from_slice(&[x + vx * t, y + vy * t]);
+            }
+        }
+        b
+    };
+    let held_out = batch(64, &mut rng);
+    let inner = device.clone().inner();
+    let train = |net: &navthinker_model::NetworksConfig, state: usize, rng: &mut ChaCha8Rng| {
+        let cfg = WorldModelConfig { lr: 3e-3, ..lc.world_model.clone() };
+        let sh = ReplayShape { rows: 1, history: h, frame: p * d, pixels: side * side, humans, horizon, state };
+        let mut t = WorldTrainer::new(net.init_world_model(&device), net, &cfg, &device);
+        let strip = |mut b: WindowBatch| {
+            if state == 0 {
+                b.target_state.clear();
+            }
+            b
+        };
+        for _ in 0..150 {
+            t.step(&strip(batch(32, rng)), &sh, &mut Local::single()).unwrap();
+        }
+        let (ev, _) = evaluate_world(&t.inference(), TransitionKind::CopyLast, &strip(held_out.clone()), &sh, net, &inner);
+        ev.ade
+    };
+    use navthinker_learner::config::TransitionKind;
+    let conditioned = train(&net, S, &mut rng);
+    let frame_only = train(&plain, 0, &mut rng);
+    assert!(conditioned < 0.35 * frame_only, "ADE conditioned {conditioned} m against frame-only {frame_only} m");
 }

@@ -223,15 +223,72 @@ pub struct TrajectoryDecoderConfig {
     /// Hidden width.
     #[config(default = 256)]
     pub hidden: usize,
+    /// Width of each human's state-goal row the head is conditioned on
+    /// (NavThinker's release); 0 for the head that sees only `z`.
+    #[config(default = 0)]
+    pub state_dim: usize,
 }
 
 /// `MeanPool(z) → N_h × T × 2` future positions in the robot frame (metres,
 /// x forward, y left) and one presence logit per human.
+///
+/// With `state_dim > 0` it is NavThinker's release's goal-conditioned head:
+/// `MeanPool(z)` through the MLP gives a shared feature; each human's
+/// state-goal row (see [`TrajectoryDecoder::forward_conditioned`]) is
+/// encoded by a shared two-layer MLP, concatenated with it and decoded by a
+/// shared three-layer MLP into `T` displacements from the human's current
+/// position (the residual) and its presence logit.
 #[derive(Module, Debug)]
 pub struct TrajectoryDecoder {
     mlp: PooledMlp,
+    conditioned: Option<StateGoalHead>,
     humans: usize,
     horizon: usize,
+}
+
+/// The per-human part of the conditioned [`TrajectoryDecoder`].
+#[derive(Module, Debug)]
+struct StateGoalHead {
+    enc: Vec<Dense>,
+    body: Vec<Dense>,
+    out: Linear,
+}
+
+/// `SiLU(LayerNorm(Linear(x)))`, the linear without a bias.
+#[derive(Module, Debug)]
+struct Dense {
+    fc: Linear,
+    ln: LayerNorm,
+}
+
+impl Dense {
+    fn new(i: usize, o: usize, device: &Device) -> Self {
+        Dense { fc: LinearConfig::new(i, o).with_bias(false).init(device), ln: LayerNormConfig::new(o).with_epsilon(1e-3).init(device) }
+    }
+
+    fn forward(&self, x: Tensor<3>) -> Tensor<3> {
+        silu(self.ln.forward(self.fc.forward(x)))
+    }
+}
+
+impl StateGoalHead {
+    fn new(state_dim: usize, hidden: usize, outputs: usize, device: &Device) -> Self {
+        StateGoalHead {
+            enc: vec![Dense::new(state_dim, hidden, device), Dense::new(hidden, hidden, device)],
+            body: vec![Dense::new(2 * hidden, hidden, device), Dense::new(hidden, hidden, device), Dense::new(hidden, hidden, device)],
+            out: LinearConfig::new(hidden, outputs).init(device),
+        }
+    }
+
+    /// `shared` `[b, H]`, `state` `[b, N, S]` → `[b, N, outputs]`.
+    fn forward(&self, shared: Tensor<2>, state: Tensor<3>) -> Tensor<3> {
+        let [b, n, _] = state.dims();
+        let h = shared.dims()[1];
+        let s = self.enc.iter().fold(state, |s, l| l.forward(s));
+        let x = Tensor::cat(vec![shared.unsqueeze_dim::<3>(1).expand([b, n, h]), s], 2);
+        let x = self.body.iter().fold(x, |x, l| l.forward(x));
+        self.out.forward(x)
+    }
 }
 
 /// Output of [`TrajectoryDecoder::forward`].
@@ -246,9 +303,13 @@ pub struct TrajectoryPrediction {
 impl TrajectoryDecoderConfig {
     /// Build the decoder on `device`.
     pub fn init(&self, device: &Device) -> TrajectoryDecoder {
-        let out = self.humans * (self.horizon * 2 + 1);
+        let per = self.horizon * 2 + 1;
+        if self.state_dim == 0 {
+            return TrajectoryDecoder { mlp: PooledMlp::new(self.d_model, self.hidden, self.humans * per, device), conditioned: None, humans: self.humans, horizon: self.horizon };
+        }
         TrajectoryDecoder {
-            mlp: PooledMlp::new(self.d_model, self.hidden, out, device),
+            mlp: PooledMlp::new(self.d_model, self.hidden, self.hidden, device),
+            conditioned: Some(StateGoalHead::new(self.state_dim, self.hidden, per, device)),
             humans: self.humans,
             horizon: self.horizon,
         }
@@ -259,10 +320,39 @@ impl TrajectoryDecoder {
     /// # Shapes
     /// - `z`: `[batch, P, D]`
     /// - output: positions `[batch, N_h, T, 2]`, presence `[batch, N_h]`
+    ///
+    /// The conditioned head ([`TrajectoryDecoder::is_conditioned`]) needs
+    /// its state rows: use [`TrajectoryDecoder::forward_conditioned`].
     pub fn forward(&self, z: Tensor<3>) -> TrajectoryPrediction {
         let b = z.dims()[0];
         let (n, t) = (self.humans, self.horizon);
         let y = self.mlp.forward(z).reshape([b, n, 2 * t + 1]); // [b, N_h, 2T+1]
+        Self::split(y, b, n, t)
+    }
+
+    /// Whether this is the state-goal–conditioned head.
+    pub fn is_conditioned(&self) -> bool {
+        self.conditioned.is_some()
+    }
+
+    /// The prediction with each human's state-goal row, `state`
+    /// `[batch, N_h, S]` whose columns 1 and 2 are the human's current
+    /// position in the robot frame (the anchor the displacements are added
+    /// to); the head that sees only `z` ignores it.
+    pub fn forward_conditioned(&self, z: Tensor<3>, state: Tensor<3>) -> TrajectoryPrediction {
+        let Some(head) = &self.conditioned else {
+            return self.forward(z);
+        };
+        let b = z.dims()[0];
+        let (n, t) = (self.humans, self.horizon);
+        let anchor = state.clone().slice_dim(2, 1..3).reshape([b, n, 1, 2]);
+        let y = head.forward(self.mlp.forward(z), state); // [b, N_h, 2T+1]
+        let mut p = Self::split(y, b, n, t);
+        p.positions = p.positions + anchor.expand([b, n, t, 2]);
+        p
+    }
+
+    fn split(y: Tensor<3>, b: usize, n: usize, t: usize) -> TrajectoryPrediction {
         TrajectoryPrediction {
             positions: y.clone().slice_dim(2, 0..2 * t).reshape([b, n, t, 2]),
             presence: y.slice_dim(2, 2 * t..2 * t + 1).reshape([b, n]),

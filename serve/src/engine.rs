@@ -301,7 +301,7 @@ impl Engine {
                 copy_row(sc, 0, c, i);
             }
         }
-        let obs = Observation { depth: &depth, gps: &gps, prev_action: &prev, keep: &keep };
+        let obs = Observation { depth: &depth, gps: &gps, prev_action: &prev, keep: &keep, human_state: None };
         // Greedy and sampled sessions share the pass: each session's action is picked below from its row's probabilities.
         let acted = if summary {
             self.nets.act_summarized(&obs, &hidden, ctx.as_mut(), ActionChoice::Greedy, &u, self.desc.presence_threshold)

@@ -355,6 +355,7 @@ pub fn wm_eval_cmd(a: WmEvalArgs) -> Result<()> {
         "transition": wm.transition,
         "decoder_input": wm.decoder_input,
         "trajectory_targets": wm.trajectory_targets,
+        "trajectory_conditioning": wm.trajectory_conditioning,
     });
     if a.json {
         let mut v = serde_json::to_value(&ev.report)?;
@@ -367,13 +368,14 @@ pub fn wm_eval_cmd(a: WmEvalArgs) -> Result<()> {
         return Ok(());
     }
     println!(
-        "world model of {} on {what}, {} steps max, {} actions; transition {:?}, decoders on {:?}, trajectory targets {:?}",
+        "world model of {} on {what}, {} steps max, {} actions; transition {:?}, decoders on {:?}, trajectory targets {:?}, trajectory head conditioned on {:?}",
         a.checkpoint.display(),
         cfg.env.robot.max_steps,
         if a.greedy { "greedy" } else { "sampled" },
         wm.transition,
         wm.decoder_input,
-        wm.trajectory_targets
+        wm.trajectory_targets,
+        wm.trajectory_conditioning
     );
     println!("policy SR {:.3} over {} episodes; a window is one step whose next frame continued the episode", s.sr, s.episodes);
     print!("{}", table(&ev.report));

@@ -150,7 +150,7 @@ impl Collector {
         }
         let b = &self.venv.buffers;
         let mut peek = Some(ctx.clone());
-        let obs = Observation { depth: &b.depth, gps: &b.gps_compass, prev_action: &self.prev, keep: &self.keep };
+        let obs = Observation { depth: &b.depth, gps: &b.gps_compass, prev_action: &self.prev, keep: &self.keep, human_state: Some(&b.human_state) };
         let acted = nets.act(&obs, &self.hidden, peek.as_mut(), ActionChoice::Greedy, None, &self.uniforms);
         let c = peek.as_ref().expect("the peeked context");
         let px = learner.shape().side * learner.shape().side;
@@ -205,7 +205,7 @@ impl Collector {
         let nets = learner.acting_nets();
         let b = &self.venv.buffers;
         let mut ctx = self.ctx.clone();
-        let obs = Observation { depth: &b.depth, gps: &b.gps_compass, prev_action: &self.prev, keep: &self.keep };
+        let obs = Observation { depth: &b.depth, gps: &b.gps_compass, prev_action: &self.prev, keep: &self.keep, human_state: Some(&b.human_state) };
         let t = Instant::now();
         for _ in 0..self.storage.num_steps {
             nets.act(&obs, &self.hidden, ctx.as_mut(), ActionChoice::Sample, self.traj.as_ref(), &self.uniforms);
@@ -249,7 +249,7 @@ impl Collector {
             for x in self.uniforms.iter_mut() {
                 *x = learner.rng.random::<f32>();
             }
-            let obs = Observation { depth: &b.depth, gps: &b.gps_compass, prev_action: &self.prev, keep: &self.keep };
+            let obs = Observation { depth: &b.depth, gps: &b.gps_compass, prev_action: &self.prev, keep: &self.keep, human_state: Some(&b.human_state) };
             let a = nets.act(&obs, &self.hidden, self.ctx.as_mut(), ActionChoice::Sample, self.traj.as_ref(), &self.uniforms);
             out.world_seconds += a.world_seconds;
             out.policy_seconds += a.policy_seconds;
@@ -264,6 +264,8 @@ impl Collector {
             rollout.human_future[at(t, humans * (horizon + 1) * 2)].copy_from_slice(&b.human_future);
             rollout.human_mask[at(t, humans)].copy_from_slice(&b.human_mask);
             let seen = if learner.has_replay() { b.human_visible.clone() } else { Vec::new() };
+            let state_dim = learner.networks().trajectory.state_dim;
+            let state_t = if learner.has_replay() && state_dim > 0 { b.human_state.clone() } else { Vec::new() };
             rollout.active[at(t, 1)].copy_from_slice(&b.active);
             rollout.actions[at(t, 1)].copy_from_slice(&a.actions);
             rollout.log_probs[at(t, 1)].copy_from_slice(&a.log_probs);
@@ -289,6 +291,7 @@ impl Collector {
                 let targets = select_targets(mode, &rollout.human_future[at(t, humans * (horizon + 1) * 2)], &rollout.human_mask[at(t, humans)], &seen, rows, humans, horizon);
                 let step = StepRows {
                     depth: rollout.depth[at(t, px)].to_vec(),
+                    state: targets.gather_state(&state_t, state_dim, humans),
                     future: targets.future,
                     mask: targets.mask,
                     keep: rollout.keep[j.clone()].to_vec(),
@@ -325,7 +328,7 @@ impl Collector {
             // Bootstrap values of the observation after the rollout (the context is not advanced).
             let b = &self.venv.buffers;
             let mut ctx_peek = self.ctx.clone();
-            let obs = Observation { depth: &b.depth, gps: &b.gps_compass, prev_action: &self.prev, keep: &self.keep };
+            let obs = Observation { depth: &b.depth, gps: &b.gps_compass, prev_action: &self.prev, keep: &self.keep, human_state: Some(&b.human_state) };
             let last = nets.act(&obs, &self.hidden, ctx_peek.as_mut(), ActionChoice::Greedy, None, &self.uniforms);
             rollout.last_values.copy_from_slice(&last.values);
         }

@@ -79,6 +79,9 @@ pub struct ObservedStep<'a> {
     pub future: &'a [f32],
     pub mask: &'a [f32],
     pub visible: &'a [f32],
+    /// `[rows, N, HUMAN_STATE_DIM]`: the humans' state-goal rows at `t`, by
+    /// simulator slot, when the trajectory head is conditioned (else empty).
+    pub state: &'a [f32],
     /// `[rows, 3]`: robot pose `[x, y, yaw]`.
     pub pose: &'a [f32],
     /// `[rows]`: the reward of the action taken at `t` (0 for rows not live).
@@ -189,6 +192,9 @@ fn run_core(
     let (mut future, mut mask, mut visible, mut pose, mut live) =
         if watching { (vec![0.0f32; rows * fut], vec![0.0f32; rows * nh], vec![0.0f32; rows * nh], vec![0.0f32; rows * 3], vec![false; rows]) } else { Default::default() };
     let (mut keep_t, mut rewards) = if watching { (vec![0.0f32; rows], vec![0.0f32; rows]) } else { Default::default() };
+    // The conditioned trajectory head's input, where its predictions are looked at.
+    let sdim = navthinker_env::HUMAN_STATE_DIM;
+    let mut hstate = if nets.trajectory_conditioned() && (watching || watch.is_some()) { vec![0.0f32; rows * nh * sdim] } else { Vec::new() };
     while slots.iter().any(|s| s.env.is_some()) {
         slots.par_iter_mut().zip(depth.par_chunks_mut(k * px)).zip(gps.par_chunks_mut(k * 2)).for_each(|((s, d), g)| {
             if let Some(env) = s.env.as_mut() {
@@ -201,9 +207,16 @@ fn run_core(
         for (i, s) in slots.iter_mut().enumerate() {
             for j in 0..k {
                 u[i * k + j] = s.rng.random::<f32>();
+                if !hstate.is_empty() {
+                    let row = &mut hstate[(i * k + j) * nh * sdim..(i * k + j + 1) * nh * sdim];
+                    match s.env.as_ref() {
+                        Some(env) => env.human_state(j, row),
+                        None => row.fill(0.0),
+                    }
+                }
             }
         }
-        let obs = Observation { depth: &depth, gps: &gps, prev_action: &prev, keep: &keep };
+        let obs = Observation { depth: &depth, gps: &gps, prev_action: &prev, keep: &keep, human_state: (!hstate.is_empty()).then_some(hstate.as_slice()) };
         let acted = match &watch {
             // The same actions, with the imagination's summary for the watch.
             Some((_, threshold)) => nets.act_summarized(&obs, &hidden, ctx.as_mut(), choice, &u, *threshold),
@@ -269,7 +282,7 @@ fn run_core(
             }
         }
         if let Some(f) = observer.as_mut() {
-            let step = ObservedStep { depth: &depth, keep: &keep_t, live: &live, acted: &acted, context: ctx.as_ref(), future: &future, mask: &mask, visible: &visible, pose: &pose, rewards: &rewards };
+            let step = ObservedStep { depth: &depth, keep: &keep_t, live: &live, acted: &acted, context: ctx.as_ref(), future: &future, mask: &mask, visible: &visible, state: &hstate, pose: &pose, rewards: &rewards };
             f(&step);
         }
         for i in restarted {

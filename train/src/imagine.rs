@@ -125,7 +125,7 @@ pub fn imagine_at(nets: &ActingNets, assets: &AssetCache, data: &Dataset, episod
             gps[j * 2..j * 2 + 2].copy_from_slice(&env.gps_compass(j));
         }
         let u: Vec<f32> = (0..k).map(|_| rng.random::<f32>()).collect();
-        let obs = Observation { depth: &depth, gps: &gps, prev_action: &prev, keep: &keep };
+        let obs = Observation { depth: &depth, gps: &gps, prev_action: &prev, keep: &keep, human_state: None };
         let acted = nets.act(&obs, &hidden, Some(&mut ctx), choice, None, &u);
         let acts: Vec<Action> =
             (0..k).map(|j| if env.robots()[j].active { Action::from_index(acted.actions[j] as usize).unwrap_or(Action::Stop) } else { Action::Stop }).collect();

@@ -46,6 +46,10 @@ pub use straggler::StragglerPolicy;
 pub use trainer::Trainer;
 pub use update::{UpdateError, Updated, update};
 
+// The environment writes the human state-goal rows the learner's conditioned
+// trajectory head reads: one width for both.
+const _: () = assert!(navthinker_env::HUMAN_STATE_DIM == navthinker_learner::HUMAN_STATE_DIM);
+
 /// The networks of a checkpoint and the configuration they were trained
 /// with (its stored `config`), ready to act.
 pub fn load_checkpoint_agent(path: &std::path::Path) -> Result<(navthinker_learner::ActingNets, AppConfig), TrainError> {

@@ -9,7 +9,7 @@ use std::time::Instant;
 
 use navthinker_collective::Collective;
 use navthinker_env::baselines::{Agent, Baseline};
-use navthinker_env::{Action, VecEnv};
+use navthinker_env::{Action, HUMAN_STATE_DIM, VecEnv};
 use navthinker_learner::config::TrajectoryTargets;
 use navthinker_learner::targets::select_targets;
 use navthinker_learner::{Learner, StepRows};
@@ -65,6 +65,7 @@ pub fn collect_warmup(
         let t = select_targets(targets, &b.human_future, &b.human_mask, &b.human_visible, rows, humans, horizon);
         let mut step = StepRows {
             depth: b.depth.clone(),
+            state: t.gather_state(&b.human_state, HUMAN_STATE_DIM, humans),
             future: t.future,
             mask: t.mask,
             keep: keep.clone(),

@@ -48,6 +48,7 @@ pub fn wm_eval(
     let mut observe = |s: &ObservedStep<'_>| {
         let Some(imagined) = s.context.and_then(|ctx| nets.imagine_context(ctx)) else { return };
         let targets = select_targets(mode, s.future, s.mask, s.visible, rows, nh, t);
+        let state = targets.gather_state(s.state, if s.state.is_empty() { 0 } else { navthinker_env::HUMAN_STATE_DIM }, nh);
         let per = (t + 1) * 2;
         let mut humans_world = Vec::with_capacity(rows * nh * 2);
         for r in 0..rows {
@@ -61,6 +62,7 @@ pub fn wm_eval(
             depth: s.depth,
             imagined: &imagined,
             targets: &targets,
+            state: &state,
             humans_world: &humans_world,
             pose: s.pose,
             keep: s.keep,

@@ -86,12 +86,13 @@ fn collect(nets: &ActingNets, cfg: &AppConfig, assets: &AssetCache, data: &Datas
     // Room for `batch` slots each running its share of the episodes to the step budget; a ring that
     // still overflows (very uneven slots) drops its oldest steps.
     let steps: usize = (data.episodes.len().div_ceil(batch.max(1)) + 1) * (cfg.env.robot.max_steps as usize + 1);
-    let rshape = ReplayShape { rows, history: net.transition.history, frame: net.transition.patches * net.transition.d_model, pixels: shape.side * shape.side, humans: shape.humans, horizon: shape.horizon };
+    let rshape = ReplayShape { rows, history: net.transition.history, frame: net.transition.patches * net.transition.d_model, pixels: shape.side * shape.side, humans: shape.humans, horizon: shape.horizon, state: net.trajectory.state_dim };
     let mut replay = Replay::new(rshape, steps * rows);
     let mode = cfg.train.world_model.trajectory_targets;
     let mut observe = |s: &ObservedStep<'_>| {
         let t = select_targets(mode, s.future, s.mask, s.visible, rows, shape.humans, shape.horizon);
-        replay.push(&ReplayStep { z: &s.acted.z, depth: s.depth, future: &t.future, mask: &t.mask, keep: s.keep, actions: &s.acted.actions, rewards: s.rewards, active: s.live });
+        let state = t.gather_state(s.state, rshape.state, shape.humans);
+        replay.push(&ReplayStep { z: &s.acted.z, depth: s.depth, future: &t.future, mask: &t.mask, state: &state, keep: s.keep, actions: &s.acted.actions, rewards: s.rewards, active: s.live });
     };
     let all: Vec<usize> = (0..data.episodes.len()).collect();
     run_episodes_observed(nets, assets, data, &all, batch, ActionChoice::Sample, cfg.train.seed, progress, Some(&mut observe))?;

@@ -241,4 +241,29 @@ impl Env {
         self.humans.len()
     }
 
+    /// Each human's state and goal for robot `k` (training only, never a
+    /// policy input), `[max_count][HUMAN_STATE_DIM]`, the conditioning of
+    /// NavThinker's state-goal trajectory head: `[present, x, y, vx, vy, gx,
+    /// gy, heading, dist]` with the position, velocity (m/s) and next path
+    /// vertex (`g`) in the robot frame (x forward, y left), the facing
+    /// direction relative to the robot's and the distance to that vertex.
+    /// Empty slots are all 0 (`present` 0).
+    pub fn human_state(&self, k: usize, out: &mut [f32]) {
+        let r = &self.robots[k];
+        let (s, c) = r.yaw.sin_cos();
+        let rotate = |d: Vec2| [c * d.x + s * d.y, -s * d.x + c * d.y];
+        out.fill(0.0);
+        let n = self.humans.len().min(out.len() / HUMAN_STATE_DIM);
+        for i in 0..n {
+            let h = &self.humans[i];
+            let p0 = self.crowd.position(i);
+            let goal = h.path.as_deref().and_then(|p| p.get(h.next)).copied().unwrap_or_else(|| h.route[h.target]);
+            let (p, v, g) = (rotate(p0 - r.position), rotate(self.crowd.velocity(i)), rotate(goal - r.position));
+            let heading = if h.heading.is_nan() { 0.0 } else { wrap_angle(h.heading - r.yaw) };
+            out[i * HUMAN_STATE_DIM..(i + 1) * HUMAN_STATE_DIM].copy_from_slice(&[1.0, p[0], p[1], v[0], v[1], g[0], g[1], heading, (goal - p0).length()]);
+        }
+    }
 }
+
+/// Width of one human's [`Env::human_state`] row.
+pub const HUMAN_STATE_DIM: usize = 9;

@@ -21,7 +21,7 @@ use crate::orca::Crowd;
 use crate::render::{Cylinder, RenderScratch};
 
 mod humans;
-pub use humans::Human;
+pub use humans::{HUMAN_STATE_DIM, Human};
 
 /// Habitat's discrete actions, in Habitat's order.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
