@@ -105,7 +105,7 @@ impl TrainOutcome {
     pub fn traj_reward_warning(&self) -> Option<String> {
         match self.traj_reward {
             Some((0, of)) if of > 0 => Some(format!(
-                "the trajectory reward (TrajR) was 0 at all {of} updates: the trajectory head never predicted a human present within `train.traj_reward.margin` of the robot, so this run trained as navthinker-lookahead would (charts/social_reward_mean in metrics.mcap)"
+                "the trajectory reward (TrajR) was 0 at all {of} updates: the trajectory head never predicted a human present within `train.traj_reward.margin` of the robot, so this run trained as navthinker-lookahead would (charts/social_reward_mean in metrics.mcap); configs/methods/navthinker-state-goal.toml gives the head each human's state and goal, as NavThinker's release does"
             )),
             _ => None,
         }
