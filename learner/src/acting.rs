@@ -192,7 +192,7 @@ impl ActingNets {
             let z = tensor(out.z.clone(), [n, 1, p, d], &self.device);
             out.change = to_vec((im.clone() - z).powi_scalar(2).mean_dim(3).mean_dim(2).reshape([n * na]));
             // Each row's state rows once per candidate action.
-            let state = obs.human_state.map(|s| {
+            let state = obs.human_state.filter(|_| wm.trajectory.is_conditioned()).map(|s| {
                 let per = s.len() / n.max(1);
                 (0..n * na).flat_map(|r| s[(r / na) * per..(r / na + 1) * per].iter().copied()).collect::<Vec<f32>>()
             });

@@ -15,6 +15,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::LearnerError;
 
+mod switches;
+pub use switches::{DecoderInput, TrajectoryConditioning, TrajectoryTargets, TransitionKind};
+
 /// The rows of the paper's tables, all trained by the same code.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -411,69 +414,6 @@ pub struct WorldModelConfig {
     /// `decoder_input = "encoder"` is Eq. 7 as written.
     pub coupling_depth_weight: f32,
     pub coupling_traj_weight: f32,
-}
-
-/// Where the world model's decoders (depth, trajectory, reward) read from
-/// (`train.world_model.decoder_input`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum DecoderInput {
-    /// The paper's Eq. 7: the heads are trained on the real encoder
-    /// features `z_τ` against the targets at `τ`, independent of the
-    /// transition model (whose only loss is the latent one), and applied to
-    /// `ẑ_{t+1}` when imagining. NavThinker's release does the same.
-    #[default]
-    Encoder,
-    /// The heads are trained on the prediction `ẑ_τ`, so their losses
-    /// also reach the transition model (the reading under which the
-    /// paper's Table V, where a depth loss raises CosSim, can hold).
-    Predicted,
-}
-
-/// `train.world_model.transition`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum TransitionKind {
-    /// The causal transformer.
-    #[default]
-    Learned,
-    /// `ẑ^{(a)}_{t+1} = z_t` for every action: the same pipeline with an
-    /// "imagination" that is the current frame.
-    CopyLast,
-}
-
-/// `train.world_model.trajectory_targets`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum TrajectoryTargets {
-    /// The humans the camera sees in the frame (at least one pixel, not
-    /// occluded), nearest first in the first slots: what the robot can know.
-    #[default]
-    Visible,
-    /// Every human of the episode in its fixed slot, seen or not
-    /// (privileged; the earlier behaviour).
-    All,
-}
-
-/// `train.world_model.trajectory_conditioning`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum TrajectoryConditioning {
-    /// The head reads only `z` (what a robot can have).
-    #[default]
-    None,
-    /// NavThinker's release: each human's privileged state and goal
-    /// (position, velocity, next path vertex, heading, distance to it, in
-    /// the robot frame) conditions the head, which predicts displacements
-    /// from the current position. Training only: a served policy has no
-    /// such input, and the head is not a policy input.
-    StateGoal,
-}
-
-impl TrajectoryConditioning {
-    fn is_none(&self) -> bool {
-        *self == TrajectoryConditioning::None
-    }
 }
 
 impl Default for WorldModelConfig {

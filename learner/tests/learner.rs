@@ -73,6 +73,22 @@ fn reducer_then_global_clip_then_step() {
     assert!(info.grad_norm < 100.0);
 }
 
+/// A learner configuration of `method` with [`small_model`] and defaults elsewhere.
+fn small_learner(method: Method) -> navthinker_learner::LearnerConfig {
+    navthinker_learner::LearnerConfig {
+        method,
+        seed: 3,
+        backend: "flex".into(),
+        updates: 10,
+        ppo: PpoConfig::default(),
+        model: small_model(),
+        encoder: Default::default(),
+        world_model: Default::default(),
+        traj_reward: Default::default(),
+        falcon: Default::default(),
+    }
+}
+
 fn small_model() -> ModelConfig {
     ModelConfig { policy_hidden: 16, policy_base_planes: 8, patch_size: 8, d_model: 16, encoder_layers: 1, heads: 2, transition_layers: 1, history: 3, d_lookahead: 4, decoder_features: 8, ..Default::default() }
 }
@@ -265,19 +281,8 @@ fn parity_two_in_memory_ranks_take_the_one_rank_step() {
 /// generation draw the same actions, minibatches or replay windows.
 #[test]
 fn every_rank_samples_from_its_own_stream() {
-    use navthinker_learner::{Learner, LearnerConfig, ObsShape};
-    let cfg = LearnerConfig {
-        method: Method::Ppo,
-        seed: 3,
-        backend: "flex".into(),
-        updates: 10,
-        ppo: PpoConfig::default(),
-        model: small_model(),
-        encoder: Default::default(),
-        world_model: Default::default(),
-        traj_reward: Default::default(),
-        falcon: Default::default(),
-    };
+    use navthinker_learner::{Learner, ObsShape};
+    let cfg = small_learner(Method::Ppo);
     let shape = ObsShape { side: 32, humans: 3, horizon: 5 };
     let stream = |offset: u64| Learner::new(&cfg, shape, 2, offset).unwrap().rng.get_stream();
     assert_ne!(stream(1), stream(2));
@@ -417,25 +422,14 @@ fn the_probe_scores_a_copying_model_as_the_copy_baseline() {
 #[test]
 fn the_state_goal_head_predicts_from_each_humans_state() {
     use navthinker_learner::HUMAN_STATE_DIM as S;
-    use navthinker_learner::config::{LearnerConfig, TrajectoryConditioning, WorldModelConfig};
+    use navthinker_learner::config::{TrajectoryConditioning, WorldModelConfig};
     use navthinker_learner::replay::{ReplayShape, WindowBatch};
     use navthinker_learner::world_model::{WorldTrainer, evaluate_world};
     let device = Device::flex().autodiff();
     let (side, humans, horizon) = (16, 2, 3);
     let shape = ObsShape { side, humans, horizon };
     use navthinker_learner::ObsShape;
-    let mut lc = LearnerConfig {
-        method: Method::Navthinker,
-        seed: 3,
-        backend: "flex".into(),
-        updates: 10,
-        ppo: PpoConfig::default(),
-        model: small_model(),
-        encoder: Default::default(),
-        world_model: Default::default(),
-        traj_reward: Default::default(),
-        falcon: Default::default(),
-    };
+    let mut lc = small_learner(Method::Navthinker);
     let plain = lc.networks(shape).unwrap();
     assert_eq!(plain.trajectory.state_dim, 0);
     lc.world_model.trajectory_conditioning = TrajectoryConditioning::StateGoal;
