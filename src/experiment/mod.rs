@@ -97,6 +97,19 @@ impl Planned {
     }
 }
 
+/// The order the learned (row, seed) jobs are taken in (`None`: evaluated): the evaluated ones
+/// first, so the first table written already has every measured row; then the trained ones, so
+/// their evaluations do not wait behind the training of others; then those to train.
+fn run_order(states: &[Option<RunState>]) -> Vec<usize> {
+    let mut order: Vec<usize> = (0..states.len()).collect();
+    order.sort_by_key(|&k| match states[k] {
+        None => 0,
+        Some(RunState::Done) => 1,
+        Some(RunState::Stopped(_) | RunState::New) => 2,
+    });
+    order
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum RunState {
     Done,
@@ -366,10 +379,8 @@ pub fn run(file: &Path, o: &Options) -> Result<()> {
     }
     write_report(&e, &sets, &planned, &outcomes, &o.out, workers)?;
 
-    // The learned rows: train, then evaluate, one (row, seed) at a time; the ones already trained
-    // first, so their evaluations do not wait behind the training of others.
-    let mut order: Vec<usize> = (0..planned.len()).collect();
-    order.sort_by_key(|&k| !matches!(states[k], None | Some(RunState::Done)));
+    // The learned rows: train, then evaluate, one (row, seed) at a time.
+    let order = run_order(&states);
     let (mut trained_steps, mut trained_s) = (0u64, 0f64);
     for (n, &k) in order.iter().enumerate() {
         let p = &planned[k];
@@ -563,4 +574,15 @@ fn write_report(e: &Experiment, sets: &[EvalSet], planned: &[Planned], outcomes:
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn evaluated_jobs_come_first_then_trained_then_the_rest_each_in_plan_order() {
+        let states = [Some(RunState::New), None, Some(RunState::Done), Some(RunState::Stopped(4)), None, Some(RunState::Done)];
+        assert_eq!(run_order(&states), vec![1, 4, 2, 5, 0, 3]);
+    }
 }
