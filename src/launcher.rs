@@ -20,8 +20,9 @@ pub const ADDR_LINE: &str = "coordinator listening on ";
 enum Stdout {
     /// Printed on this process's stdout as it comes.
     Relay,
-    /// Kept, and returned when the coordinator ends (its last line is the result).
-    Keep,
+    /// Read and dropped (the caller prints its own result; the coordinator's
+    /// comes back in a file).
+    Drop,
 }
 
 /// Children of a local launch: the coordinator first, then the workers.
@@ -29,7 +30,7 @@ struct Local {
     coordinator: Child,
     workers: Vec<Child>,
     addr: String,
-    stdout: Option<std::thread::JoinHandle<Vec<String>>>,
+    stdout: Option<std::thread::JoinHandle<()>>,
 }
 
 impl Local {
@@ -62,17 +63,13 @@ impl Local {
             let status = coordinator.wait()?;
             bail!("the coordinator did not start ({status})");
         };
-        // Relay (or keep) the rest of the coordinator's stdout.
+        // Relay (or drop) the rest of the coordinator's stdout.
         let stdout = std::thread::spawn(move || {
-            let mut kept = Vec::new();
             for line in rd.lines().map_while(Result::ok) {
-                if output == Stdout::Keep {
-                    kept.push(line);
-                } else {
+                if output == Stdout::Relay {
                     println!("{line}");
                 }
             }
-            kept
         });
         let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(2);
         let threads = (cores / workers.max(1)).max(1);
@@ -100,7 +97,7 @@ impl Local {
     }
 
     /// Wait for the coordinator (forwarding SIGINT/SIGTERM to it), then for the workers.
-    fn wait(mut self, signal: &AtomicBool) -> Result<(std::process::ExitStatus, Vec<String>)> {
+    fn wait(mut self, signal: &AtomicBool) -> Result<std::process::ExitStatus> {
         let mut forwarded = false;
         let status = loop {
             if let Some(s) = self.coordinator.try_wait()? {
@@ -127,8 +124,10 @@ impl Local {
                 }
             }
         }
-        let lines = self.stdout.take().and_then(|h| h.join().ok()).unwrap_or_default();
-        Ok((status, lines))
+        if let Some(h) = self.stdout.take() {
+            let _ = h.join();
+        }
+        Ok(status)
     }
 }
 
@@ -190,7 +189,7 @@ pub fn train_local(job: &LocalTrain) -> Result<()> {
     }
     let local = Local::start(layers, &args, n, slowdown, Stdout::Relay)?;
     tracing::info!("coordinator at {} with {n} workers", local.addr);
-    let (status, _) = local.wait(&signal)?;
+    let status = local.wait(&signal)?;
     if !status.success() {
         bail!("the coordinator exited with {status}");
     }
@@ -205,7 +204,9 @@ pub fn eval_local(
     workers: usize,
 ) -> Result<Vec<EpisodeRecord>> {
     // The exact episodes the caller loaded, so the result matches a single-process evaluation.
-    let file = std::env::temp_dir().join(format!("navthinker-eval-{}.json.gz", std::process::id()));
+    let tmp = std::env::temp_dir();
+    let file = tmp.join(format!("navthinker-eval-{}.json.gz", std::process::id()));
+    let out = tmp.join(format!("navthinker-eval-{}-records.json", std::process::id()));
     data.write(&file)?;
     let mut args = vec![
         "--workers".to_string(),
@@ -214,27 +215,29 @@ pub fn eval_local(
         checkpoint.display().to_string(),
         "--episodes".into(),
         file.display().to_string(),
+        "--records".into(),
+        out.display().to_string(),
     ];
     if greedy {
         args.push("--greedy".into());
     }
     let signal = Arc::new(AtomicBool::new(false));
     let res = (|| {
-        let local = Local::start(&ConfigLayers::default(), &args, workers, None, Stdout::Keep)?;
-        let (status, lines) = local.wait(&signal)?;
+        let local = Local::start(&ConfigLayers::default(), &args, workers, None, Stdout::Drop)?;
+        let status = local.wait(&signal)?;
         if !status.success() {
             bail!("the eval coordinator exited with {status}");
         }
-        let last = lines.last().ok_or_else(|| anyhow!("the eval coordinator printed no result"))?;
-        let v: serde_json::Value =
-            serde_json::from_str(last).context("the eval coordinator's result")?;
-        let recs: Vec<EpisodeRecord> = serde_json::from_value(v["records"].clone())
-            .context("the eval coordinator's records")?;
+        let text = std::fs::read_to_string(&out)
+            .with_context(|| format!("reading the eval coordinator's records {}", out.display()))?;
+        let recs: Vec<EpisodeRecord> =
+            serde_json::from_str(&text).context("the eval coordinator's records")?;
         if recs.len() != data.episodes.len() {
             bail!("the eval job returned {} of {} episodes", recs.len(), data.episodes.len());
         }
         Ok(recs)
     })();
     let _ = std::fs::remove_file(&file);
+    let _ = std::fs::remove_file(&out);
     res
 }

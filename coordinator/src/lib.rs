@@ -10,6 +10,7 @@
 mod generations;
 mod lifecycle;
 mod merge;
+mod reports;
 mod service;
 mod shards;
 mod state;
@@ -362,44 +363,42 @@ mod tests {
         (addr, stop)
     }
 
-    /// A report of `update` from `worker` as `rank` of `generation`, with stats and `topics`.
+    /// A report of the end of `update` from `worker` as `rank` of
+    /// `generation` (with stats, or, without, a warm-up's end), carrying
+    /// `episodes` training episodes.
     fn report(
         worker: u64,
         generation: u64,
         rank: u32,
         update: u64,
         stats: bool,
-        topics: &[&str],
+        episodes: usize,
     ) -> pb::UpdateReport {
+        use pb::update_report::Intent;
+        let intent = if stats {
+            let stats =
+                pb::TrainStats { update, env_step: 16 * update, policy: 0.5, ..Default::default() };
+            Intent::Done(pb::UpdateDone { stats: Some(stats), ..Default::default() })
+        } else {
+            Intent::Warmup(pb::WarmupDone {})
+        };
+        let episode = pb::TrainEpisode { update, ..Default::default() };
         pb::UpdateReport {
             worker_id: worker,
             generation,
             rank,
             update,
-            stats: stats.then(|| pb::TrainStats {
-                update,
-                env_step: 16 * update,
-                policy: 0.5,
-                ..Default::default()
-            }),
-            messages: topics
-                .iter()
-                .map(|t| pb::MetricsMessage {
-                    topic: t.to_string(),
-                    json: format!(
-                        r#"{{"update": {update}, "env_step": 0, "sr": 1.0, "robots": []}}"#
-                    ),
-                })
-                .collect(),
+            messages: vec![pb::Metric::Episode(episode).into(); episodes],
             env_steps: 16 * update,
-            ..Default::default()
+            intent: Some(intent),
         }
     }
 
     /// Nothing is merged that the coordinator did not ask for: reports from a
     /// registered worker that is not a member, for another rank, for an
-    /// invented generation or a far update; topics workers do not write;
-    /// rollout counts from outside the membership. The member's own report merges.
+    /// invented generation or a far update; reports without an intent or an
+    /// update's without its stats; rollout counts from outside the
+    /// membership. The member's own report merges.
     #[test]
     fn only_the_membership_reports() {
         let rt = tokio::runtime::Builder::new_multi_thread()
@@ -460,26 +459,35 @@ mod tests {
                 .into_inner()
                 .worker_id;
             for (what, r, code) in [
-                (
-                    "an outsider",
-                    report(outsider, 1, 0, 1, true, &[]),
-                    tonic::Code::PermissionDenied,
-                ),
-                ("another rank", report(member, 1, 1, 1, true, &[]), tonic::Code::PermissionDenied),
+                ("an outsider", report(outsider, 1, 0, 1, true, 0), tonic::Code::PermissionDenied),
+                ("another rank", report(member, 1, 1, 1, true, 0), tonic::Code::PermissionDenied),
                 (
                     "an invented generation",
-                    report(member, 7, 0, 1, true, &[]),
+                    report(member, 7, 0, 1, true, 0),
                     tonic::Code::PermissionDenied,
                 ),
                 (
                     "a far update",
-                    report(member, 1, 0, 1_000_000_000_000, true, &[]),
+                    report(member, 1, 0, 1_000_000_000_000, true, 0),
                     tonic::Code::InvalidArgument,
                 ),
                 (
                     "an outsider's messages",
-                    report(outsider, 1, 0, 0, false, &["/train/episodes"]),
+                    report(outsider, 1, 0, 0, false, 1),
                     tonic::Code::PermissionDenied,
+                ),
+                (
+                    "a report without an intent",
+                    pb::UpdateReport { intent: None, ..report(member, 1, 0, 1, true, 1) },
+                    tonic::Code::InvalidArgument,
+                ),
+                (
+                    "an update without its statistics",
+                    pb::UpdateReport {
+                        intent: Some(pb::update_report::Intent::Done(pb::UpdateDone::default())),
+                        ..report(member, 1, 0, 1, true, 1)
+                    },
+                    tonic::Code::InvalidArgument,
                 ),
             ] {
                 let e = c.report_update(r).await.expect_err(what);
@@ -500,10 +508,10 @@ mod tests {
                 navthinker_proto::error_kind(&e),
                 Some(navthinker_proto::ErrorKind::NotMember)
             );
-            // The member's report merges; its message on /eval/val (the coordinator's own topic) does not.
-            c.report_update(report(member, 1, 0, 1, true, &["/train/episodes", "/eval/val"]))
-                .await
-                .expect("the member's report");
+            // The member's report merges, and its message with it; an empty message is dropped.
+            let mut r = report(member, 1, 0, 1, true, 1);
+            r.messages.push(pb::MetricsMessage { payload: None });
+            c.report_update(r).await.expect("the member's report");
             drop(events);
         });
         let out = rt.block_on(job).expect("join").expect("serve");
@@ -528,7 +536,7 @@ mod tests {
             (Some(1), Some(0.5), Some(1))
         );
         assert_eq!(topics.get("/train/episodes").map(Vec::len), Some(1));
-        assert!(!topics.contains_key("/eval/val"), "a worker cannot write /eval/val");
+        assert_eq!(topics["/train/episodes"][0]["update"].as_u64(), Some(1));
         let _ = std::fs::remove_dir_all(&dir);
     }
 

@@ -2,20 +2,19 @@
 //! `.proto` in the `proto` crate; the token is checked by its interceptor
 //! before any body runs).
 
-use std::collections::BTreeMap;
 use std::pin::Pin;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use navthinker_proto::pb::coordinator_server::Coordinator;
 use navthinker_proto::{ErrorKind, JobState, PROTOCOL_VERSION, error, pb};
-use serde_json::Value;
 use tokio::sync::mpsc;
 use tokio_stream::Stream;
 use tonic::{Code, Request, Response, Status};
 
 use crate::Job;
-use crate::state::{MAX_RING_EVICTIONS, Pending, Phase, Shared, WORKER_TOPICS, Worker, lock};
+use crate::reports::Sender;
+use crate::state::{MAX_RING_EVICTIONS, Phase, Shared, Worker, lock};
 
 pub(crate) struct Service(pub(crate) Arc<Shared>);
 
@@ -205,10 +204,17 @@ impl Coordinator for Service {
         &self,
         req: Request<pb::UpdateReport>,
     ) -> Result<Response<pb::Ack>, Status> {
-        let mut r = req.into_inner();
+        let r = req.into_inner();
+        let Some(intent) = r.intent else {
+            return Err(error(
+                ErrorKind::Invalid,
+                Code::InvalidArgument,
+                "a report must say what it reports (its intent)",
+            ));
+        };
         let mut st = lock(&self.0);
         // Only what the coordinator asked for: a member's report, for its rank, of an
-        // update it can be at; messages only on the topics workers write.
+        // update it can be at.
         let member = st.is_member(r.generation, r.rank, r.worker_id);
         let pending_member = st.reports.get(&r.update).is_some_and(|p| {
             p.generation == r.generation && p.expected.get(r.rank as usize) == Some(&r.worker_id)
@@ -223,140 +229,15 @@ impl Coordinator for Service {
             );
             return Err(not_member(r.worker_id, r.generation));
         }
-        let before = r.messages.len();
-        r.messages.retain(|m| WORKER_TOPICS.contains(&m.topic.as_str()));
-        if r.messages.len() < before {
-            tracing::warn!(
-                "worker {}: {} messages on topics workers do not write, dropped",
-                r.worker_id,
-                before - r.messages.len()
-            );
-        }
-        if let Some(w) = st.workers.get_mut(&r.worker_id) {
-            w.state_update = r.update as i64;
-            w.last_seen = Instant::now();
-        }
-        let stats = r.stats.as_ref().map(|p| p.reported_by(r.rank));
-        let Some(stats) = stats else {
-            if r.rank != 0 || !member {
-                return Err(error(
-                    ErrorKind::Invalid,
-                    Code::FailedPrecondition,
-                    "only rank 0 of the current generation reports outside an update",
-                ));
-            }
-            // Not an update: rank 0's state sync or warm-up messages, or the final checkpoint of a stopped job.
-            for m in &r.messages {
-                if let Ok(v) = serde_json::from_str::<Value>(&m.json) {
-                    self.0.log(&mut st, &m.topic, &v);
-                }
-            }
-            if !r.checkpoint.is_empty() {
-                tracing::info!("checkpoint {} (update {})", r.checkpoint, r.update);
-                st.checkpoints.push(r.checkpoint.clone());
-            }
-            if !r.checkpoint_error.is_empty() && st.phase == Phase::Stopping {
-                // The checkpoint of a stop: what was learned since the last one is lost.
-                tracing::error!(
-                    "update {}: rank 0 could not write the final checkpoint: {}",
-                    r.update,
-                    r.checkpoint_error
-                );
-                st.final_checkpoint_failed(r.update, &r.checkpoint_error);
-            }
-            if st.phase == Phase::Running && r.generation == st.generation && r.rank == 0 {
-                // Rank 0 after the state sync of a generation: where the members now are
-                // (behind the last merged update when they went back to a checkpoint).
-                if r.update < st.update {
-                    // Updates after the checkpoint were merged and are redone: a new timeline.
-                    tracing::warn!(
-                        "generation {}: the members went back to update {} (from {})",
-                        r.generation,
-                        r.update,
-                        st.update
-                    );
-                    st.reports.retain(|&u, _| u <= r.update);
-                    st.timeline += 1;
-                    let msg = serde_json::json!({"generation": r.generation, "world": st.members.len(), "update": r.update, "rolled_back_from": st.update, "timeline": st.timeline});
-                    self.0.log(&mut st, "/cluster/generations", &msg);
-                    // SPS counts again from here (the env steps went back too).
-                    st.t_start = Some(Instant::now());
-                    st.steps_at_start = r.env_steps;
-                }
-                st.update = r.update;
-                st.env_steps = r.env_steps;
-                if let Job::Train { updates, .. } = self.0.spec.job
-                    && r.update >= updates
-                {
-                    // The members hold the last update, whose reports were lost (a coordinator
-                    // that stopped answering): nothing is left to merge.
-                    tracing::warn!(
-                        "generation {}: the members are at update {} of {updates}: finishing",
-                        r.generation,
-                        r.update
-                    );
-                    self.0.finish(&mut st, "finished", false);
-                }
-            }
-            if st.phase == Phase::Stopping && r.rank == 0 {
-                st.final_report = true;
-                self.0.complete_pending(&mut st);
-            }
-            return Ok(Response::new(pb::Ack {}));
-        };
-        if r.update <= st.update {
-            tracing::warn!(
-                "late report of update {} from generation {} (now at update {}): dropped",
-                r.update,
-                r.generation,
-                st.update
-            );
-            return Ok(Response::new(pb::Ack {}));
-        }
-        // Members are at most one update apart (the ring keeps them in step): the
-        // next update, or the one after while a slower member's report is in flight.
-        if r.update > st.update + 2 {
-            return Err(error(
-                ErrorKind::Invalid,
-                Code::InvalidArgument,
-                format!("report of update {} while the job is at update {}", r.update, st.update),
-            ));
-        }
-        if !member && !st.reports.contains_key(&r.update) {
-            // A superseded generation's report opens no update of its own.
-            return Err(not_member(r.worker_id, r.generation));
-        }
-        let u = r.update;
-        let members = if r.generation == st.generation { st.members.clone() } else { Vec::new() };
-        let stale = st.reports.get(&u).is_some_and(|p| p.generation < r.generation);
-        if stale {
-            tracing::warn!(
-                "update {u} is being redone in generation {}: the reports of generation {} are dropped",
-                r.generation,
-                st.reports[&u].generation
-            );
-            st.reports.remove(&u);
-        }
-        let p = st.reports.entry(u).or_insert_with(|| Pending {
+        let from = Sender {
+            worker: r.worker_id,
             generation: r.generation,
-            world: members.len(),
-            expected: members,
-            reports: BTreeMap::new(),
-        });
-        if p.generation != r.generation {
-            tracing::warn!(
-                "report of update {u} from generation {} while generation {} is collecting it: dropped",
-                r.generation,
-                p.generation
-            );
-            return Ok(Response::new(pb::Ack {}));
-        }
-        p.reports.insert(r.rank, (r, stats));
-        let before = st.update;
-        self.0.complete_pending(&mut st);
-        if st.update > before && st.join_pending && st.phase == Phase::Running {
-            self.0.regenerate(&mut st, "a worker joined");
-        }
+            rank: r.rank,
+            update: r.update,
+            env_steps: r.env_steps,
+            member,
+        };
+        self.0.report(&mut st, from, intent, r.messages)?;
         Ok(Response::new(pb::Ack {}))
     }
 
@@ -499,7 +380,7 @@ impl Coordinator for Service {
 }
 
 /// The refusal of a call from a worker that is not a member of the generation it names.
-fn not_member(worker: u64, generation: u64) -> Status {
+pub(crate) fn not_member(worker: u64, generation: u64) -> Status {
     error(
         ErrorKind::NotMember,
         Code::PermissionDenied,

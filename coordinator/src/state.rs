@@ -102,7 +102,18 @@ pub(crate) struct Pending {
     pub(crate) generation: u64,
     pub(crate) world: usize,
     pub(crate) expected: Vec<u64>,
-    pub(crate) reports: BTreeMap<u32, (pb::UpdateReport, TrainStats)>,
+    pub(crate) reports: BTreeMap<u32, RankReport>,
+}
+
+/// One rank's report of a finished update, as the merge uses it.
+pub(crate) struct RankReport {
+    pub(crate) worker_id: u64,
+    pub(crate) rank: u32,
+    pub(crate) env_steps: u64,
+    pub(crate) messages: Vec<pb::MetricsMessage>,
+    pub(crate) done: pb::UpdateDone,
+    /// `done.stats` as the rank reported it, the coordinator's fields cleared.
+    pub(crate) stats: TrainStats,
 }
 
 pub(crate) struct Shared {
@@ -135,17 +146,6 @@ impl Shared {
         }
     }
 }
-
-/// Topics a worker may put in a report's messages (the coordinator writes
-/// `/train/stats` and `/eval/val` itself, from what it merged).
-pub(crate) const WORKER_TOPICS: [&str; 6] = [
-    "/train/episodes",
-    "/worldmodel/eval",
-    "/cluster/generations",
-    "/images/depth",
-    "/images/predicted_depth",
-    "/worldmodel/imagined",
-];
 
 impl State {
     /// The job fails: the checkpoint of its last update could not be written.

@@ -27,6 +27,9 @@ pub enum EnvError {
     /// A mesh without a walkable level at the height asked for (an episode's start).
     #[error("{}: no walkable level at height {height:.2} m (levels at {levels})", path.display())]
     NoLevel { path: PathBuf, height: f32, levels: String },
+    /// A file that could not be written (names the file).
+    #[error(transparent)]
+    Write(#[from] navthinker_runfiles::RunsError),
     /// An I/O error on a named file.
     #[error("{}: {source}", path.display())]
     Io {

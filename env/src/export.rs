@@ -4,9 +4,8 @@
 //! the same directory, fsync, rename — an error leaves no half-written file.
 
 use std::fmt::Write as _;
-use std::fs::{self, File};
-use std::io::{self, BufWriter, Write};
-use std::path::{Path, PathBuf};
+use std::io::{self, Write};
+use std::path::Path;
 
 use glam::Vec2;
 
@@ -314,42 +313,15 @@ fn check_len(path: &Path, depth: &[f32], n: usize) -> Result<(), EnvError> {
     Ok(())
 }
 
-/// Writes `path` through `body` into a temporary file in the same
-/// directory, fsyncs it and renames it over `path`; on any error the
-/// temporary file is removed and `path` is left untouched.
+/// Writes `path` through `body` atomically (the run files' one atomic
+/// write: a temporary file, fsync, rename); on any error `path` is left
+/// untouched.
 pub fn write_atomic(
     path: &Path,
-    body: impl FnOnce(&mut BufWriter<&mut File>) -> io::Result<()>,
+    body: impl FnOnce(&mut dyn Write) -> io::Result<()>,
 ) -> Result<(), EnvError> {
-    let err = |e| EnvError::io(path, e);
-    let name = path
-        .file_name()
-        .ok_or_else(|| err(io::Error::new(io::ErrorKind::InvalidInput, "path has no file name")))?;
-    let dir = match path.parent() {
-        Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
-        _ => PathBuf::from("."),
-    };
-    let mut tmp_name = std::ffi::OsString::from(".");
-    tmp_name.push(name);
-    tmp_name.push(format!(".tmp{}", std::process::id()));
-    let tmp = dir.join(tmp_name);
-    let result = (|| {
-        let mut file = File::create(&tmp)?;
-        {
-            let mut w = BufWriter::new(&mut file);
-            body(&mut w)?;
-            w.flush()?;
-        }
-        file.sync_all()?;
-        fs::rename(&tmp, path)?;
-        // Best effort: persist the rename itself.
-        if let Ok(d) = File::open(&dir) {
-            let _ = d.sync_all();
-        }
-        Ok(())
-    })();
-    if result.is_err() {
-        let _ = fs::remove_file(&tmp);
-    }
-    result.map_err(err)
+    navthinker_runfiles::write_atomic_with(path, body).map_err(|e| match e {
+        navthinker_runfiles::RunsError::Io { path, source } => EnvError::Io { path, source },
+        other => EnvError::Write(other),
+    })
 }

@@ -30,32 +30,8 @@ pub struct WorldStats {
     pub grad_norm: f32,
 }
 
-/// Held-out metrics (`/worldmodel/eval`), each beside the copy-last-frame
-/// guess `ẑ_{t+1} = z_t` that a model has to beat.
-#[derive(Debug, Clone, Copy, Default, Serialize)]
-pub struct WorldEval {
-    pub windows: usize,
-    /// Cosine similarity of `ẑ_{t+1}` to `z_{t+1}` over patches.
-    pub cos_sim: f32,
-    /// The same for the copy-last-frame guess.
-    pub cos_sim_copy: f32,
-    /// Cosine of the predicted change `ẑ_{t+1} − z_t` to the true change
-    /// `z_{t+1} − z_t` (0 for the copy guess, 1 for a perfect model; not
-    /// saturated the way `cos_sim` is when consecutive frames are alike).
-    pub cos_sim_delta: f32,
-    /// Latent MSE `‖ẑ_{t+1} − z_{t+1}‖²` per patch.
-    pub latent: f32,
-    pub latent_copy: f32,
-    /// Depth decoded from `ẑ_{t+1}` against the true depth at `t+1` (normalized depth).
-    pub depth_rmse: f32,
-    /// The true depth at `t` as the guess for `t+1`.
-    pub depth_rmse_copy: f32,
-    /// Depth decoded from the true `z_{t+1}`: the decoder's own floor.
-    pub depth_rmse_autoencode: f32,
-    /// Trajectories decoded from `ẑ_{t+1}` (metres).
-    pub ade: f32,
-    pub fde: f32,
-}
+/// Held-out metrics (`/worldmodel/eval`): the run files' type.
+pub use navthinker_runfiles::WorldEval;
 
 /// Tensors of a window batch on `device`.
 struct Windows {
@@ -339,7 +315,7 @@ pub fn evaluate_world(
     let first = to_vec(depth_pred.clone().slice_dim(0, 0..1));
     let ones = w.depth.ones_like();
     let ev = WorldEval {
-        windows: n,
+        windows: n as u64,
         cos_sim: cos_sim(flat(pred.clone()), flat(w.target_z.clone())),
         cos_sim_copy: cos_sim(flat(w.last.clone()), flat(w.target_z.clone())),
         cos_sim_delta: cos_sim(

@@ -16,12 +16,13 @@ use tonic::{Request, Status};
 #[allow(missing_debug_implementations, clippy::all)]
 pub mod pb {
     tonic::include_proto!("navthinker.coordinator.v1");
-    /// `EpisodeRecord` and `RobotRecord` of the .proto are the simulator's records.
-    pub use navthinker_env::{EpisodeRecord, RobotRecord};
-    /// `TrainStats` of the .proto is the record type of `metrics.mcap`'s
-    /// `/train/stats` (an `extern_path` in `build.rs`): one type from the
-    /// learner to the file.
-    pub use navthinker_runfiles::TrainStats;
+    /// These messages of the .proto are the run files' types (`extern_path`s
+    /// in `build.rs`): a rank's stats, the episode records and the metrics
+    /// messages are one type from the learner to the file.
+    pub use navthinker_runfiles::{
+        DepthImage, EpisodeRecord, GenerationSync, Metric, MetricsMessage, RobotRecord, Timestamp,
+        TrainEpisode, TrainStats, WarmupMetrics, WorldEval, WorldModelEval,
+    };
 }
 
 /// The policy server's protocol (`navthinker/policy/v1/policy.proto`): what
@@ -57,11 +58,13 @@ pub use credentials::{CredentialError, job_token, new_token, read_pem, read_toke
 pub use pb::{ErrorKind, JobKind, JobState};
 
 /// Version of the protocol in the `.proto`; a worker of another version is refused.
-/// (5: evaluated episodes as typed `EpisodeRecord`s instead of JSON text; the
+/// (6: typed metrics messages instead of JSON text; one intent per report
+/// (an update, a state sync, the warm-up's end, a stop's checkpoint).
+/// 5: evaluated episodes as typed `EpisodeRecord`s instead of JSON text; the
 /// coordinator-set stats fields on the wire. 4: checkpoint errors, failed
 /// stops, ring suspects, non-finite step counts; the ring's wire version 2
 /// with its authenticated handshake.)
-pub const PROTOCOL_VERSION: u32 = 5;
+pub const PROTOCOL_VERSION: u32 = 6;
 /// Upper bound on any message, both directions.
 pub const MAX_MESSAGE_BYTES: usize = 64 << 20;
 
@@ -357,5 +360,94 @@ mod tests {
             );
         }
         assert_eq!(rm.descriptor().fields().count(), 10);
+    }
+
+    fn pool() -> prost_reflect::DescriptorPool {
+        prost_reflect::DescriptorPool::decode(
+            &include_bytes!(concat!(env!("OUT_DIR"), "/descriptor.bin"))[..],
+        )
+        .expect("descriptor")
+    }
+
+    /// A message of `desc` with every field set, each to a value made from
+    /// its tag (nested messages likewise, one element in each list).
+    fn filled(desc: &prost_reflect::MessageDescriptor) -> prost_reflect::DynamicMessage {
+        use prost_reflect::{Kind, Value};
+        let mut m = prost_reflect::DynamicMessage::new(desc.clone());
+        for f in desc.fields() {
+            let n = f.number();
+            let one = match f.kind() {
+                Kind::Double => Value::F64(f64::from(n)),
+                Kind::Float => Value::F32(n as f32),
+                Kind::Uint64 => Value::U64(u64::from(n)),
+                Kind::Uint32 => Value::U32(n),
+                Kind::Bool => Value::Bool(true),
+                Kind::String => Value::String(n.to_string()),
+                Kind::Bytes => Value::Bytes(vec![n as u8; 3].into()),
+                Kind::Message(d) => Value::Message(filled(&d)),
+                other => panic!("`{}`: no test value for {other:?}", f.full_name()),
+            };
+            let v = if f.is_list() { Value::List(vec![one]) } else { one };
+            m.set_field(&f, v);
+        }
+        m
+    }
+
+    /// Decoded into the Rust type and encoded again, a message of `name`
+    /// with every field set comes back whole: each .proto field is a Rust
+    /// field of the same tag and type.
+    fn round_trips<T: prost::Message + Default>(name: &str) {
+        use prost::Message;
+        let desc = pool().get_message_by_name(name).expect("message");
+        let m = filled(&desc);
+        let back = T::decode(m.encode_to_vec().as_slice()).expect("decode into Rust");
+        let again = prost_reflect::DynamicMessage::decode(desc, back.encode_to_vec().as_slice())
+            .expect("decode again");
+        assert_eq!(again, m, "{name} does not survive the Rust type");
+    }
+
+    #[test]
+    fn the_run_files_types_are_the_protos_messages() {
+        round_trips::<pb::TrainEpisode>("navthinker.coordinator.v1.TrainEpisode");
+        round_trips::<pb::WorldModelEval>("navthinker.coordinator.v1.WorldModelEval");
+        round_trips::<pb::WarmupMetrics>("navthinker.coordinator.v1.WarmupMetrics");
+        round_trips::<pb::GenerationSync>("navthinker.coordinator.v1.GenerationSync");
+        round_trips::<pb::DepthImage>("navthinker.coordinator.v1.DepthImage");
+        round_trips::<pb::EpisodeRecord>("navthinker.coordinator.v1.EpisodeRecord");
+        round_trips::<pb::TrainStats>("navthinker.coordinator.v1.TrainStats");
+        // A oneof holds one variant at a time: each in turn.
+        let desc =
+            pool().get_message_by_name("navthinker.coordinator.v1.MetricsMessage").expect("m");
+        for f in desc.fields() {
+            let mut m = prost_reflect::DynamicMessage::new(desc.clone());
+            let prost_reflect::Kind::Message(d) = f.kind() else { panic!("{}", f.name()) };
+            m.set_field(&f, prost_reflect::Value::Message(filled(&d)));
+            let bytes = prost::Message::encode_to_vec(&m);
+            let back =
+                <pb::MetricsMessage as prost::Message>::decode(bytes.as_slice()).expect("decode");
+            let again = prost_reflect::DynamicMessage::decode(
+                desc.clone(),
+                prost::Message::encode_to_vec(&back).as_slice(),
+            )
+            .expect("again");
+            assert_eq!(again, m, "MetricsMessage.{}", f.name());
+        }
+    }
+
+    /// Records travel typed: no message of either protocol has a field of
+    /// JSON text (the last two, `MetricsMessage.json` and
+    /// `EpisodeResult.json`, are reserved).
+    #[test]
+    fn no_message_carries_json_text() {
+        for m in pool().all_messages() {
+            for f in m.fields() {
+                let name = f.name().to_ascii_lowercase();
+                assert!(
+                    !(name == "json" || name.ends_with("_json")),
+                    "{} is JSON text on the wire",
+                    f.full_name()
+                );
+            }
+        }
     }
 }

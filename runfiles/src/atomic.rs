@@ -1,27 +1,42 @@
 //! The one atomic write of a run directory.
 
 use std::fs::File;
-use std::io::Write;
+use std::io::{BufWriter, Write};
 use std::path::Path;
 
 use crate::RunsError;
 
 /// Write `data` to `path` so that `path` holds either its old content or all
-/// of `data`, also across a crash: a temporary file next to it, fsync,
-/// rename over `path`, fsync of the directory (which makes the rename itself
-/// durable). The temporary name starts with a dot and ends in `.tmp`, so no
-/// reader of the directory mistakes it for the real file.
+/// of `data`, also across a crash ([`write_atomic_with`]).
 pub fn write_atomic(path: &Path, data: &[u8]) -> Result<(), RunsError> {
+    write_atomic_with(path, |w| w.write_all(data))
+}
+
+/// Write `path` through `body` so that `path` holds either its old content
+/// or all that `body` wrote, also across a crash: a temporary file next to
+/// it, fsync, rename over `path`, fsync of the directory (which makes the
+/// rename itself durable). On any error the temporary file is removed and
+/// `path` is untouched. The temporary name starts with a dot and ends in
+/// `.tmp`, so no reader of the directory mistakes it for the real file, and
+/// carries the process id, so two processes never share one.
+pub fn write_atomic_with(
+    path: &Path,
+    body: impl FnOnce(&mut dyn Write) -> std::io::Result<()>,
+) -> Result<(), RunsError> {
     let name = path.file_name().ok_or_else(|| RunsError::file(path, "not a file path"))?;
     let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    let tmp = dir.join(format!(".{}.tmp", name.to_string_lossy()));
+    let tmp = dir.join(format!(".{}.{}.tmp", name.to_string_lossy(), std::process::id()));
     let written = File::create(&tmp).and_then(|mut f| {
-        f.write_all(data)?;
+        let mut w = BufWriter::new(&mut f);
+        body(&mut w)?;
+        w.flush()?;
+        drop(w);
         f.sync_all()
     });
     if let Err(e) = written {
+        // Named by the file asked for: the temporary one is an implementation detail.
         let _ = std::fs::remove_file(&tmp);
-        return Err(RunsError::io(&tmp, e));
+        return Err(RunsError::io(path, e));
     }
     if let Err(e) = std::fs::rename(&tmp, path) {
         let _ = std::fs::remove_file(&tmp);

@@ -8,39 +8,43 @@ use std::path::{Path, PathBuf};
 use serde_json::Value;
 
 use crate::RunsError;
+use crate::topics::{self, Metric};
 
 /// Channels of `metrics.mcap`: topic, schema name, JSON schema.
-pub const CHANNELS: [(&str, &str, &str); 8] = [
+pub const CHANNELS: [(&str, &str, &str); 9] = [
     (
-        "/train/stats",
+        topics::TRAIN_STATS,
         "navthinker.TrainStats",
         r#"{"type":"object","description":"One PPO update: losses/*, charts/* and worldmodel/* keyed by env_step","properties":{"update":{"type":"integer"},"env_step":{"type":"integer"}},"required":["update","env_step"]}"#,
     ),
     (
-        "/train/episodes",
+        topics::TRAIN_EPISODES,
         "navthinker.Episode",
         r#"{"type":"object","description":"One finished training episode: its metrics per robot","properties":{"env_step":{"type":"integer"},"episode_id":{"type":"string"},"scene_id":{"type":"string"},"robots":{"type":"array"}},"required":["env_step","robots"]}"#,
     ),
     (
-        "/worldmodel/eval",
+        topics::WORLD_MODEL_EVAL,
         "navthinker.WorldModelEval",
         r#"{"type":"object","description":"Held-out world-model metrics","properties":{"env_step":{"type":"integer"},"cos_sim":{"type":"number"},"depth_rmse":{"type":"number"},"ade":{"type":"number"},"fde":{"type":"number"}},"required":["env_step"]}"#,
     ),
     (
-        "/eval/val",
+        topics::WORLD_MODEL_WARMUP,
+        "navthinker.WorldModelWarmup",
+        r#"{"type":"object","description":"Where a warm-up stage of the world model ended (encoder_pretrain: depth_l1, frames; warmup_train: latent, depth, trajectory)","properties":{"stage":{"type":"string"},"depth_l1":{"type":"number"},"frames":{"type":"integer"},"latent":{"type":"number"},"depth":{"type":"number"},"trajectory":{"type":"number"}},"required":["stage"]}"#,
+    ),
+    (
+        topics::EVAL_VAL,
         "navthinker.Evaluation",
         r#"{"type":"object","description":"Evaluation of the current policy on the held-out episodes (rates in [0, 1])","properties":{"env_step":{"type":"integer"},"sr":{"type":"number"},"spl":{"type":"number"},"psc":{"type":"number"},"h_coll":{"type":"number"}},"required":["env_step","sr"]}"#,
     ),
     (
-        "/cluster/generations",
+        topics::CLUSTER_GENERATIONS,
         "navthinker.Generation",
         r#"{"type":"object","description":"A new generation of the cluster: its members, ranks and scene shards","properties":{"generation":{"type":"integer"},"update":{"type":"integer"},"world":{"type":"integer"},"members":{"type":"array"}},"required":["generation","world"]}"#,
     ),
-    ("/images/depth", "foxglove.RawImage", RAW_IMAGE_SCHEMA),
-    ("/images/predicted_depth", "foxglove.RawImage", RAW_IMAGE_SCHEMA),
-    // Top row: current depth, true next depth after STOP, FORWARD, LEFT, RIGHT;
-    // bottom row: depth decoded from the current features, then from each action's imagination.
-    ("/worldmodel/imagined", "foxglove.RawImage", RAW_IMAGE_SCHEMA),
+    (topics::IMAGES_DEPTH, "foxglove.RawImage", RAW_IMAGE_SCHEMA),
+    (topics::IMAGES_PREDICTED_DEPTH, "foxglove.RawImage", RAW_IMAGE_SCHEMA),
+    (topics::WORLD_MODEL_IMAGINED, "foxglove.RawImage", RAW_IMAGE_SCHEMA),
 ];
 
 /// Foxglove's `RawImage` as a JSON schema (bytes are base64 in JSON).
@@ -422,24 +426,24 @@ mod test_budget {
 /// Where a run's metrics messages go: the run's `metrics.mcap` in one
 /// process, a buffer sent to the coordinator in the cluster.
 pub trait MetricsSink {
-    fn json(&mut self, topic: &str, msg: &Value) -> Result<(), RunsError>;
+    fn write(&mut self, m: Metric) -> Result<(), RunsError>;
 }
 
 impl MetricsSink for MetricsWriter {
-    fn json(&mut self, topic: &str, msg: &Value) -> Result<(), RunsError> {
-        MetricsWriter::json(self, topic, msg)
+    fn write(&mut self, m: Metric) -> Result<(), RunsError> {
+        self.json(m.topic(), &m.to_json())
     }
 }
 
 /// Messages kept in memory (a worker's share of an update, sent to the coordinator).
 #[derive(Debug, Default)]
 pub struct BufferedSink {
-    pub messages: Vec<(String, Value)>,
+    pub messages: Vec<Metric>,
 }
 
 impl MetricsSink for BufferedSink {
-    fn json(&mut self, topic: &str, msg: &Value) -> Result<(), RunsError> {
-        self.messages.push((topic.to_string(), msg.clone()));
+    fn write(&mut self, m: Metric) -> Result<(), RunsError> {
+        self.messages.push(m);
         Ok(())
     }
 }
@@ -464,6 +468,7 @@ pub(crate) fn mcap_writer<W: std::io::Write + std::io::Seek>(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::DepthImage;
 
     #[test]
     fn metrics_resume_keeps_messages_up_to_the_checkpoint() {
@@ -475,16 +480,8 @@ mod tests {
             w.json("/train/stats", &serde_json::json!({"update": u, "env_step": u * 10}))
                 .expect("write");
         }
-        w.json(
-            "/images/depth",
-            &crate::raw_image(
-                "robot0",
-                2,
-                &[0.0, 0.25, 0.5, 1.0],
-                serde_json::json!({"update": 5}),
-            ),
-        )
-        .expect("image");
+        w.write(Metric::Depth(DepthImage::square("robot0", 2, &[0.0, 0.25, 0.5, 1.0]).at(5, 50)))
+            .expect("image");
         w.finish().expect("finish");
         let mut w = MetricsWriter::create(&p, Some(3)).expect("reopen");
         w.json("/train/stats", &serde_json::json!({"update": 4, "env_step": 40})).expect("write");

@@ -13,6 +13,7 @@ use std::path::{Path, PathBuf};
 
 use navthinker_env::Action;
 use navthinker_proto::policy as pb;
+use navthinker_runfiles::{DepthImage, Timestamp, topics};
 use navthinker_train::foxglove::{self, Decision, Lookahead, McapOut, Motion};
 use serde_json::{Value, json};
 
@@ -94,10 +95,14 @@ impl SessionLog {
         });
         self.out.json("/serve/act", ("navthinker.ServeAct", ACT_SCHEMA), t, &msg)?;
         let side = self.camera.side;
-        let img =
-            navthinker_runfiles::raw_image("policy_input", side, input, json!({"step": r.step}));
+        // At the /serve/act message's log time, which carries the session's step.
+        let img = DepthImage {
+            timestamp: Some(Timestamp::of_ns(t)),
+            ..DepthImage::square("policy_input", side, input)
+        };
+        let img = serde_json::to_value(&img).unwrap_or_default();
         self.out.json(
-            "/images/depth",
+            topics::IMAGES_DEPTH,
             ("foxglove.RawImage", navthinker_runfiles::RAW_IMAGE_SCHEMA),
             t,
             &img,

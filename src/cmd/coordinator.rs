@@ -18,7 +18,7 @@ use serde_json::json;
 
 use crate::launcher::ADDR_LINE;
 use crate::run_dir::resolve_run;
-use crate::summary::TrainOutcome;
+use crate::summary::{TrainOutcome, summary_json, table};
 
 #[derive(Debug, Args)]
 pub struct CoordinatorArgs {
@@ -59,6 +59,10 @@ pub struct CoordinatorArgs {
     /// Eval jobs: greedy actions instead of sampled ones.
     #[arg(long)]
     greedy: bool,
+    /// Eval jobs: write every episode's record to this file (a JSON array of
+    /// records, in the episode file's order; written atomically once all are in).
+    #[arg(long, value_name = "FILE", requires = "eval")]
+    records: Option<PathBuf>,
     /// Print the outcome as one JSON object (eval jobs: with every episode's record).
     #[arg(long)]
     json: bool,
@@ -126,7 +130,20 @@ pub fn coordinator(layers: &ConfigLayers, a: CoordinatorArgs) -> Result<()> {
         bail!("the job failed: {f}");
     }
     if eval_job {
-        println!("{}", serde_json::to_string(&json!({"records": out.records}))?);
+        if let Some(p) = &a.records {
+            write_atomic(p, serde_json::to_string_pretty(&out.records)?.as_bytes())?;
+        }
+        let s = navthinker_env::Summary::of(&out.records);
+        if a.json {
+            println!(
+                "{}",
+                serde_json::to_string(
+                    &json!({"summary": summary_json(&s), "records": out.records})
+                )?
+            );
+        } else {
+            println!("{}", table(&[("checkpoint".to_string(), s)], s.robot_episodes > s.episodes));
+        }
         return Ok(());
     }
     // Updates per second: the median interval between merged updates (the first interval, after warm-up, counts too).

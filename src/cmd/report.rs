@@ -9,6 +9,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Result, bail};
 use base64::Engine as _;
 use clap::Args;
+use navthinker_runfiles::topics;
 use serde_json::Value;
 
 use crate::curves::{label, messages, series_of};
@@ -30,12 +31,12 @@ pub struct ReportArgs {
 }
 
 const TOPICS: [&str; 6] = [
-    "/train/stats",
-    "/eval/val",
-    "/worldmodel/eval",
-    "/images/depth",
-    "/images/predicted_depth",
-    "/worldmodel/imagined",
+    topics::TRAIN_STATS,
+    topics::EVAL_VAL,
+    topics::WORLD_MODEL_EVAL,
+    topics::IMAGES_DEPTH,
+    topics::IMAGES_PREDICTED_DEPTH,
+    topics::WORLD_MODEL_IMAGINED,
 ];
 
 /// The curves: (title, topic, field).

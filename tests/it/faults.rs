@@ -266,11 +266,9 @@ fn calls_without_the_token_are_refused_before_their_messages_are_read() {
         tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
     rt.block_on(async {
         let cl = navthinker_proto::connect(&c.addr, Some("not the token".into())).await.unwrap();
+        let image = pb::DepthImage { data: vec![7; 60 << 20], ..Default::default() };
         let big = pb::UpdateReport {
-            messages: vec![pb::MetricsMessage {
-                topic: "/train/episodes".into(),
-                json: "x".repeat(60 << 20),
-            }],
+            messages: vec![pb::Metric::Depth(image).into()],
             ..Default::default()
         };
         let calls: Vec<_> = (0..8)

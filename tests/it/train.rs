@@ -63,8 +63,9 @@ fn navthinker_smoke_run_resume_and_eval() {
         serde_json::json!({"nonzero_updates": nonzero, "updates": 3}),
         "{o}"
     );
+    let warm = &m["/worldmodel/warmup"];
+    assert!(warm.iter().any(|w| w["stage"] == "encoder_pretrain" && w["depth_l1"].is_number()));
     let wm = &m["/worldmodel/eval"];
-    assert!(wm.iter().any(|w| w.get("stage").is_some_and(|s| s == "encoder_pretrain")));
     let held: Vec<&Value> = wm.iter().filter(|w| w.get("cos_sim").is_some()).collect();
     assert_eq!(held.len(), 3, "eval_every = 1");
     assert!(

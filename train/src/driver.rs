@@ -10,7 +10,7 @@ use navthinker_collective::Local;
 use navthinker_env::{AssetCache, EpisodeRecord, Summary};
 use navthinker_learner::Ran;
 use navthinker_runfiles::{
-    BuildInfo, MetricsWriter, list_checkpoints, newest_checkpoint, write_atomic,
+    BuildInfo, MetricsWriter, list_checkpoints, newest_checkpoint, topics, write_atomic,
 };
 
 use crate::TrainError;
@@ -187,7 +187,8 @@ pub fn train(
             break;
         };
         t.step_messages(&done.collected, true, &mut metrics)?;
-        metrics.json("/train/stats", &serde_json::to_value(&done.stats).unwrap_or_default())?;
+        metrics
+            .json(topics::TRAIN_STATS, &serde_json::to_value(&done.stats).unwrap_or_default())?;
         if done.stats.social_reward_mean != 0.0 {
             traj_reward_nonzero += 1;
         }
@@ -214,7 +215,7 @@ pub fn train(
             let recs: Vec<EpisodeRecord> =
                 t.evaluate_val(&all)?.into_iter().map(|(_, r)| r).collect();
             let (m, s) = eval_message(t.learner.update, t.learner.env_steps, &recs);
-            metrics.json("/eval/val", &serde_json::to_value(&m).unwrap_or_default())?;
+            metrics.json(topics::EVAL_VAL, &serde_json::to_value(&m).unwrap_or_default())?;
             last_eval = Some(s);
         }
         if t.checkpoint_due() && t.learner.update < updates {

@@ -4,8 +4,9 @@
 
 use navthinker_env::{EpisodeRecord, Summary};
 use navthinker_learner::Learner;
-use navthinker_runfiles::{EvalMessage, MetricsSink, raw_image, raw_image_wh};
-use serde_json::{Value, json};
+use navthinker_runfiles::{
+    DepthImage, EvalMessage, Metric, MetricsSink, TrainEpisode, WorldModelEval,
+};
 
 use crate::TrainError;
 use crate::collector::{Collected, Collector};
@@ -19,12 +20,8 @@ pub fn episode_messages(
     sink: &mut dyn MetricsSink,
 ) -> Result<(), TrainError> {
     for rec in &c.episodes {
-        let mut m = serde_json::to_value(rec).unwrap_or(Value::Null);
-        if let Value::Object(o) = &mut m {
-            o.insert("env_step".into(), json!(env_steps));
-            o.insert("update".into(), json!(update));
-        }
-        sink.json("/train/episodes", &m)?;
+        let record = Some(rec.clone());
+        sink.write(Metric::Episode(TrainEpisode { update, env_step: env_steps, record }))?;
     }
     Ok(())
 }
@@ -38,8 +35,8 @@ pub fn world_messages(
     schedule: &Schedule,
     sink: &mut dyn MetricsSink,
 ) -> Result<(), TrainError> {
-    let (update, env_steps, side) = (learner.update, learner.env_steps, learner.shape().side);
-    let tag = json!({"update": update, "env_step": env_steps});
+    let (update, env_step, side) = (learner.update, learner.env_steps, learner.shape().side);
+    let image = |depth: &[f32]| DepthImage::square("robot", side, depth).at(update, env_step);
     if learner.has_replay() {
         if !schedule.world_eval_due(update) {
             return Ok(());
@@ -47,31 +44,18 @@ pub fn world_messages(
         let Some((ev, held_out, target, predicted)) = learner.evaluate_world_model() else {
             return Ok(());
         };
-        let mut m = serde_json::to_value(ev).unwrap_or(Value::Null);
-        if let Value::Object(o) = &mut m {
-            o.insert("update".into(), json!(update));
-            o.insert("env_step".into(), json!(env_steps));
-            o.insert("held_out".into(), json!(held_out));
-        }
-        sink.json("/worldmodel/eval", &m)?;
+        let eval = Some(ev);
+        sink.write(Metric::WorldModel(WorldModelEval { update, env_step, held_out, eval }))?;
         if schedule.image_due(update) {
-            sink.json("/images/depth", &raw_image("robot", side, &target, tag.clone()))?;
-            sink.json(
-                "/images/predicted_depth",
-                &raw_image("robot", side, &predicted, tag.clone()),
-            )?;
+            sink.write(Metric::Depth(image(&target)))?;
+            sink.write(Metric::PredictedDepth(image(&predicted)))?;
             if let Some(p) = collector.imagine_panel(learner)? {
-                sink.json(
-                    "/worldmodel/imagined",
-                    &raw_image_wh("robot", p.width, p.height, &p.pixels, tag),
-                )?;
+                let panel = DepthImage::new("robot", p.width, p.height, &p.pixels);
+                sink.write(Metric::Imagined(panel.at(update, env_step)))?;
             }
         }
     } else if schedule.image_due(update) {
-        sink.json(
-            "/images/depth",
-            &raw_image("robot", side, &collector.depth()[..side * side], tag),
-        )?;
+        sink.write(Metric::Depth(image(&collector.depth()[..side * side])))?;
     }
     Ok(())
 }
@@ -79,18 +63,5 @@ pub fn world_messages(
 /// The `/eval/val` message of a set of records, and their summary.
 pub fn eval_message(update: u64, env_steps: u64, recs: &[EpisodeRecord]) -> (EvalMessage, Summary) {
     let s = Summary::of(recs);
-    (
-        EvalMessage {
-            update,
-            env_step: env_steps,
-            sr: s.sr,
-            spl: s.spl,
-            psc: s.psc,
-            h_coll: s.h_coll,
-            t_sr: s.t_sr,
-            t_spl: s.t_spl,
-            episodes: s.episodes,
-        },
-        s,
-    )
+    (s.eval_message(update, env_steps), s)
 }

@@ -13,10 +13,9 @@ use navthinker_env::{Action, HUMAN_STATE_DIM, VecEnv};
 use navthinker_learner::config::TrajectoryTargets;
 use navthinker_learner::targets::select_targets;
 use navthinker_learner::{Learner, Ran, StepRows, done_or_return};
-use navthinker_runfiles::MetricsSink;
+use navthinker_runfiles::{Metric, MetricsSink, WarmupMetrics};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
-use serde_json::json;
 
 use crate::TrainError;
 use crate::collector::Collector;
@@ -214,7 +213,12 @@ pub fn warmup(
         )?);
         finished(p);
         tracing::info!("encoder pre-trained: depth L1 {loss:.4}");
-        sink.json("/worldmodel/eval", &json!({"update": 0, "env_step": 0, "stage": "encoder_pretrain", "depth_l1": loss, "frames": frames.len() / px}))?;
+        sink.write(Metric::Warmup(WarmupMetrics {
+            stage: "encoder_pretrain".into(),
+            depth_l1: Some(f64::from(loss)),
+            frames: Some((frames.len() / px) as u64),
+            ..Default::default()
+        }))?;
     } else {
         learner.load_encoder(Path::new(&tc.encoder.file))?;
     }
@@ -232,7 +236,13 @@ pub fn warmup(
         done_or_return!(learner.warmup_world_model(collective, &ticking(p, 1, &on_stage, stop))?);
     finished(p);
     if let Some(s) = wm {
-        sink.json("/worldmodel/eval", &json!({"update": 0, "env_step": 0, "stage": "warmup_train", "latent": s.latent, "depth": s.depth, "trajectory": s.trajectory}))?;
+        sink.write(Metric::Warmup(WarmupMetrics {
+            stage: "warmup_train".into(),
+            latent: Some(f64::from(s.latent)),
+            depth: Some(f64::from(s.depth)),
+            trajectory: Some(f64::from(s.trajectory)),
+            ..Default::default()
+        }))?;
     }
     tracing::info!("warm-up and encoder: {:.1} s", t0.elapsed().as_secs_f64());
     collector.start_clock(learner.env_steps);

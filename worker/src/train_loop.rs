@@ -10,10 +10,10 @@ use std::sync::atomic::Ordering;
 use anyhow::{Result, bail};
 use navthinker_collective::Ring;
 use navthinker_env::{AssetCache, Dataset};
+use navthinker_proto::pb::update_report::Intent;
 use navthinker_proto::{pb, request};
-use navthinker_runfiles::{BufferedSink, TrainStats};
+use navthinker_runfiles::{BufferedSink, GenerationSync, Metric};
 use navthinker_train::{Collected, Control, StragglerPolicy, Trainer, UpdateError, load_splits};
-use serde_json::json;
 
 use crate::{Faults, Next, Work, WorkerOutcome};
 
@@ -137,9 +137,16 @@ impl Work<'_> {
                 a.generation
             );
             if rank == 0 {
-                let mut sink = BufferedSink::default();
-                sink.messages.push(("/cluster/generations".into(), json!({"generation": a.generation, "world": world, "synced_update": at, "env_steps": env_steps, "source": source, "param_hash": format!("{hash:016x}")})));
-                self.report(&a, at, None, sink, Vec::new(), Ok(String::new()), hash)?;
+                let sync = GenerationSync {
+                    generation: a.generation,
+                    world: world as u32,
+                    synced_update: at,
+                    env_steps,
+                    source: source.to_string(),
+                    param_hash: format!("{hash:016x}"),
+                };
+                let sink = BufferedSink { messages: vec![Metric::Synced(sync)] };
+                self.report(&a, at, Intent::Synced(pb::StateSynced { param_hash: hash }), sink);
             }
             let Some(t) = self.trainer.as_mut() else { continue };
             if t.learner.needs_warmup() {
@@ -180,7 +187,7 @@ impl Work<'_> {
                     }
                 }
                 if rank == 0 {
-                    self.report(&a, 0, None, sink, Vec::new(), Ok(String::new()), 0)?;
+                    self.report(&a, 0, Intent::Warmup(pb::WarmupDone {}), sink);
                 }
             }
             match self.updates(key, &a, &mut ring, world, rank) {
@@ -322,7 +329,18 @@ impl Work<'_> {
             if let Err(e) = &ckpt {
                 tracing::warn!("update {update}: checkpoint not written: {e}");
             }
-            self.report(a, update, Some(stats), sink, eval, ckpt, hash)?;
+            let (checkpoint, checkpoint_error) = match ckpt {
+                Ok(p) => (p, String::new()),
+                Err(e) => (String::new(), e),
+            };
+            let done = pb::UpdateDone {
+                stats: Some(stats),
+                eval,
+                checkpoint,
+                checkpoint_error,
+                param_hash: hash,
+            };
+            self.report(a, update, Intent::Done(done), sink);
             if let Some((in_row, max)) = diverged {
                 // Every rank skipped the same steps: rank 0 says so, all wait for the stop.
                 if rank == 0 {
@@ -350,45 +368,25 @@ impl Work<'_> {
         }
     }
 
-    #[allow(clippy::too_many_arguments)]
-    fn report(
-        &mut self,
-        a: &pb::Assignment,
-        update: u64,
-        stats: Option<TrainStats>,
-        sink: BufferedSink,
-        eval: Vec<pb::EpisodeResult>,
-        checkpoint: Result<String, String>,
-        hash: u64,
-    ) -> Result<()> {
-        let (checkpoint, checkpoint_error) = match checkpoint {
-            Ok(p) => (p, String::new()),
-            Err(e) => (String::new(), e),
-        };
+    /// Tell the coordinator `intent` about `update`, with the messages of `sink`.
+    /// A report that does not arrive is not retried: the coordinator treats
+    /// the missing rank as it treats a dead one.
+    fn report(&mut self, a: &pb::Assignment, update: u64, intent: Intent, sink: BufferedSink) {
         let env_steps = self.trainer.as_ref().map(|t| t.learner.env_steps).unwrap_or(0);
         let r = pb::UpdateReport {
             worker_id: self.id(),
             generation: a.generation,
             rank: a.rank,
             update,
-            stats,
-            messages: sink
-                .messages
-                .into_iter()
-                .map(|(topic, v)| pb::MetricsMessage { topic, json: v.to_string() })
-                .collect(),
-            eval,
-            checkpoint,
-            param_hash: hash,
+            messages: sink.messages.into_iter().map(pb::MetricsMessage::from).collect(),
             env_steps,
-            checkpoint_error,
+            intent: Some(intent),
         };
         if let Err(s) =
             self.rt.block_on(self.client.report_update(request(r, self.shared.call_deadline())))
         {
             tracing::warn!("report of update {update}: {}", s.message());
         }
-        Ok(())
     }
 
     /// The job is stopping: rank 0 of the last generation checkpoints.
@@ -402,7 +400,7 @@ impl Work<'_> {
         if let (true, Some(a)) = (s.checkpoint, a.as_ref())
             && a.rank == 0
         {
-            let (ckpt, checkpoint_error) = match self.trainer.as_ref() {
+            let (checkpoint, error) = match self.trainer.as_ref() {
                 Some(t) if t.learner.update > 0 => match t.save_checkpoint() {
                     Ok(p) => (p.display().to_string(), String::new()),
                     Err(e) => {
@@ -414,19 +412,8 @@ impl Work<'_> {
                 },
                 _ => (String::new(), String::new()),
             };
-            let r = pb::UpdateReport {
-                worker_id: self.id(),
-                generation: a.generation,
-                rank: 0,
-                update,
-                checkpoint: ckpt,
-                env_steps,
-                checkpoint_error,
-                ..Default::default()
-            };
-            let _ = self
-                .rt
-                .block_on(self.client.report_update(request(r, self.shared.call_deadline())));
+            let last = Intent::FinalCheckpoint(pb::FinalCheckpoint { checkpoint, error });
+            self.report(a, update, last, BufferedSink::default());
         }
         Ok(WorkerOutcome { update, env_steps, reason: s.reason.clone() })
     }

@@ -13,7 +13,6 @@
 //! a failed import leaves nothing behind; an existing non-empty directory is
 //! refused.
 
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
