@@ -77,6 +77,10 @@ impl Local {
         for i in 0..workers {
             let mut w = Command::new(&exe);
             w.env("NAVTHINKER_TOKEN", &token);
+            if let Some(d) = &layers.scene_dir {
+                // This machine's scene files, for the job's configuration (the coordinator's).
+                w.arg("--scene-dir").arg(d);
+            }
             w.arg("worker")
                 .arg("--coordinator")
                 .arg(&addr)
@@ -199,6 +203,7 @@ pub fn train_local(job: &LocalTrain) -> Result<()> {
 /// `navthinker eval --agent checkpoint:PATH --workers N`: the episodes dealt to N workers through a coordinator.
 pub fn eval_local(
     checkpoint: &Path,
+    layers: &ConfigLayers,
     data: &Dataset,
     greedy: bool,
     workers: usize,
@@ -223,7 +228,10 @@ pub fn eval_local(
     }
     let signal = Arc::new(AtomicBool::new(false));
     let res = (|| {
-        let local = Local::start(&ConfigLayers::default(), &args, workers, None, Stdout::Drop)?;
+        // The checkpoint's configuration is the job's: of the caller's layers, only this machine's paths.
+        let local_paths =
+            ConfigLayers { scene_dir: layers.scene_dir.clone(), ..Default::default() };
+        let local = Local::start(&local_paths, &args, workers, None, Stdout::Drop)?;
         let status = local.wait(&signal)?;
         if !status.success() {
             bail!("the eval coordinator exited with {status}");

@@ -100,32 +100,26 @@ fn main() -> ExitCode {
         )
         .init();
     let cli = Cli::parse();
-    if let Some(dir) = &cli.scene_dir {
-        if !dir.is_dir() {
-            eprintln!("error: --scene-dir {}: not a directory", dir.display());
-            return ExitCode::FAILURE;
-        }
-        // Absolute, so that workers started elsewhere resolve the same files.
-        navthinker_train::config::override_scene_dir(
-            std::fs::canonicalize(dir).unwrap_or_else(|_| dir.clone()),
-        );
-    }
-    let layers = ConfigLayers { files: cli.config, sets: cli.set };
+    let scene_dir = match cli.scene_dir.as_deref().map(local_dir).transpose() {
+        Ok(d) => d,
+        Err(e) => return finish(Err(e)),
+    };
+    let layers = ConfigLayers { files: cli.config, sets: cli.set, scene_dir };
     let cfg = || AppConfig::resolve(&layers);
     finish(match cli.command {
         Command::Train(a) => cmd::train::run(&layers, a),
         Command::Coordinator(a) => cmd::coordinator::coordinator(&layers, a),
-        Command::Worker(a) => cmd::worker::worker(a),
+        Command::Worker(a) => cmd::worker::worker(&layers, a),
         Command::Experiment(a) => cmd::experiment::experiment(&layers, a),
         Command::Config(c) => cmd::config::config(&layers, c),
         Command::Plot(a) => cmd::plot::run(a),
-        Command::WmEval(a) => cmd::wm::wm_eval_cmd(a),
-        Command::Imagine(a) => cmd::wm::imagine_cmd(a),
-        Command::WmFit(a) => cmd::wm::wm_fit_cmd(a),
+        Command::WmEval(a) => cmd::wm::wm_eval_cmd(&layers, a),
+        Command::Imagine(a) => cmd::wm::imagine_cmd(&layers, a),
+        Command::WmFit(a) => cmd::wm::wm_fit_cmd(&layers, a),
         Command::Serve(a) => cmd::serve::serve(a),
         Command::Export(a) => cmd::export::export(a),
         Command::Report(a) => cmd::report::report(a),
-        Command::Eval(a) => cfg().map_err(Into::into).and_then(|c| cmd::eval::eval(&c, a)),
+        Command::Eval(a) => cmd::eval::eval(&layers, a),
         Command::Calibrate(a) => {
             cfg().map_err(Into::into).and_then(|c| cmd::calibrate::calibrate(&c, a))
         }
@@ -137,6 +131,14 @@ fn main() -> ExitCode {
         Command::Bench(b) => cfg().map_err(Into::into).and_then(|c| cmd::bench::bench(&c, b)),
         Command::Robot(a) => cfg().map_err(Into::into).and_then(|c| cmd::serve::robot(&c, a)),
     })
+}
+
+/// `--scene-dir`, absolute, so that workers started elsewhere resolve the same files.
+fn local_dir(dir: &std::path::Path) -> anyhow::Result<std::path::PathBuf> {
+    if !dir.is_dir() {
+        anyhow::bail!("--scene-dir {}: not a directory", dir.display());
+    }
+    Ok(std::fs::canonicalize(dir).unwrap_or_else(|_| dir.to_path_buf()))
 }
 
 fn finish(result: anyhow::Result<()>) -> ExitCode {

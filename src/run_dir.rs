@@ -15,13 +15,13 @@ pub fn resolve_run(
 ) -> Result<(AppConfig, PathBuf, bool)> {
     match resume {
         Some(dir) => {
-            if layers != &ConfigLayers::default() {
+            if !layers.files.is_empty() || !layers.sets.is_empty() {
                 bail!("--resume takes the run's own config.toml; do not pass --config or --set");
             }
             let p = dir.join("config.toml");
             let text =
                 std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?;
-            Ok((AppConfig::from_toml(&text, &p.display().to_string())?, dir.to_path_buf(), true))
+            Ok((layers.stored(&text, &p.display().to_string())?, dir.to_path_buf(), true))
         }
         None => {
             let cfg = AppConfig::resolve(layers)?;

@@ -55,7 +55,10 @@ impl From<ServeError> for Status {
 pub fn load(
     checkpoint: &Path,
 ) -> Result<(navthinker_learner::ActingNets, PolicyDesc), navthinker_train::TrainError> {
-    let (nets, cfg) = navthinker_train::load_checkpoint_agent(checkpoint)?;
+    let (nets, cfg) = navthinker_train::load_checkpoint_agent(
+        checkpoint,
+        &navthinker_train::ConfigLayers::default(),
+    )?;
     let update = update_of(checkpoint);
     let e = &cfg.env;
     let camera = camera::PolicyCamera {

@@ -13,7 +13,7 @@ use navthinker_coordinator::{CoordinatorSpec, Job, resume_point};
 use navthinker_env::{AssetCache, Dataset};
 use navthinker_proto::{job_token, pb, read_pem};
 use navthinker_runfiles::{list_checkpoints, read_checkpoint, write_atomic};
-use navthinker_train::{AppConfig, ConfigLayers, load_splits};
+use navthinker_train::{ConfigLayers, load_splits};
 use serde_json::json;
 
 use crate::launcher::ADDR_LINE;
@@ -78,8 +78,11 @@ pub fn coordinator(layers: &ConfigLayers, a: CoordinatorArgs) -> Result<()> {
         loopback,
         &format!("listening on {}", a.listen),
     )?;
-    let spec =
-        if let Some(ck_path) = &a.eval { eval_spec(ck_path, &a)? } else { train_spec(layers, &a)? };
+    let spec = if let Some(ck_path) = &a.eval {
+        eval_spec(layers, ck_path, &a)?
+    } else {
+        train_spec(layers, &a)?
+    };
     let tls = match (&a.tls_cert, &a.tls_key) {
         (Some(c), Some(k)) => Some(navthinker_proto::ServerTls {
             cert_pem: read_pem(c, "--tls-cert")?,
@@ -225,14 +228,18 @@ fn train_spec(layers: &ConfigLayers, a: &CoordinatorArgs) -> Result<CoordinatorS
     })
 }
 
-fn eval_spec(ck_path: &Path, a: &CoordinatorArgs) -> Result<CoordinatorSpec> {
+fn eval_spec(
+    layers: &ConfigLayers,
+    ck_path: &Path,
+    a: &CoordinatorArgs,
+) -> Result<CoordinatorSpec> {
     let ck = read_checkpoint(ck_path)?;
     let text = ck
         .resume
         .get("config")
         .with_context(|| format!("{}: the `resume` record has no config", ck_path.display()))?
         .clone();
-    let cfg = AppConfig::from_toml(&text, &format!("{} (stored config)", ck_path.display()))?;
+    let cfg = layers.stored(&text, &format!("{} (stored config)", ck_path.display()))?;
     let episodes = a.episodes.clone().ok_or_else(|| anyhow!("--eval needs --episodes FILE"))?;
     let data = Dataset::read_limited(&episodes, cfg.episodes.max_file_mib << 20)?;
     if data.episodes.is_empty() {

@@ -11,7 +11,8 @@ use navthinker_env::{AssetCache, Dataset, EpisodeRecord, Summary, export};
 use navthinker_learner::ActionChoice;
 use navthinker_train::foxglove::{self, BaselineReplay, PolicyReplays};
 use navthinker_train::{
-    AppConfig, load_checkpoint_agent, load_dataset, run_episodes, run_episodes_watched,
+    AppConfig, ConfigLayers, load_checkpoint_agent, load_dataset, run_episodes,
+    run_episodes_watched,
 };
 
 use crate::summary;
@@ -69,13 +70,13 @@ fn load_episodes(
 }
 
 /// What a checkpoint was trained for: its step budget and its episodes' geodesic filter (0: none).
-fn trained_for(path: &Path) -> Result<(u32, f32)> {
+fn trained_for(path: &Path, layers: &ConfigLayers) -> Result<(u32, f32)> {
     let ck = navthinker_runfiles::read_checkpoint(path)?;
     let text = ck
         .resume
         .get("config")
         .with_context(|| format!("{}: the `resume` record has no config", path.display()))?;
-    let cfg = AppConfig::from_toml(text, &format!("{} (stored config)", path.display()))?;
+    let cfg = layers.stored(text, &format!("{} (stored config)", path.display()))?;
     Ok((cfg.env.robot.max_steps, cfg.train.episodes.max_geodesic))
 }
 
@@ -137,7 +138,8 @@ impl AgentSpec {
     }
 }
 
-pub fn eval(cfg: &AppConfig, a: EvalArgs) -> Result<()> {
+pub fn eval(layers: &ConfigLayers, a: EvalArgs) -> Result<()> {
+    let cfg = &AppConfig::resolve(layers)?;
     let agents: Vec<AgentSpec> = a
         .agent
         .split(',')
@@ -158,7 +160,7 @@ pub fn eval(cfg: &AppConfig, a: EvalArgs) -> Result<()> {
         if let AgentSpec::Checkpoint(p) = ag {
             trained.push((
                 p.clone(),
-                trained_for(p).with_context(|| format!("reading {}", p.display()))?,
+                trained_for(p, layers).with_context(|| format!("reading {}", p.display()))?,
             ));
         }
     }
@@ -317,10 +319,13 @@ pub fn eval(cfg: &AppConfig, a: EvalArgs) -> Result<()> {
                 }
             }
             AgentSpec::Checkpoint(p) => match (a.workers, &replay_dir) {
-                (Some(n), _) if n >= 1 => crate::launcher::eval_local(p, &data, a.greedy, n)?,
+                (Some(n), _) if n >= 1 => {
+                    crate::launcher::eval_local(p, layers, &data, a.greedy, n)?
+                }
                 (Some(_), _) => bail!("--workers must be >= 1"),
                 (None, Some(dir)) => eval_checkpoint_replayed(
                     p,
+                    layers,
                     &data,
                     a.greedy,
                     max_steps,
@@ -330,7 +335,7 @@ pub fn eval(cfg: &AppConfig, a: EvalArgs) -> Result<()> {
                     &|| b.inc(1),
                 )?,
                 (None, None) => {
-                    eval_checkpoint_with(p, &data, a.greedy, Some(max_steps), &|| b.inc(1))?
+                    eval_checkpoint_with(p, layers, &data, a.greedy, Some(max_steps), &|| b.inc(1))?
                 }
             },
         };
@@ -378,11 +383,12 @@ pub fn eval(cfg: &AppConfig, a: EvalArgs) -> Result<()> {
 /// Evaluate a checkpoint on `data`: the networks and environment settings come from the checkpoint's own configuration.
 pub fn eval_checkpoint(
     path: &Path,
+    layers: &ConfigLayers,
     data: &Dataset,
     greedy: bool,
     progress: &(dyn Fn() + Sync),
 ) -> Result<Vec<EpisodeRecord>> {
-    eval_checkpoint_with(path, data, greedy, None, progress)
+    eval_checkpoint_with(path, layers, data, greedy, None, progress)
 }
 
 /// [`eval_checkpoint_with`], writing the Foxglove replays of the first
@@ -390,6 +396,7 @@ pub fn eval_checkpoint(
 #[allow(clippy::too_many_arguments)]
 fn eval_checkpoint_replayed(
     path: &Path,
+    layers: &ConfigLayers,
     data: &Dataset,
     greedy: bool,
     max_steps: u32,
@@ -398,7 +405,7 @@ fn eval_checkpoint_replayed(
     replayed: usize,
     progress: &(dyn Fn() + Sync),
 ) -> Result<Vec<EpisodeRecord>> {
-    let (nets, mut cfg) = load_checkpoint_agent(path)?;
+    let (nets, mut cfg) = load_checkpoint_agent(path, layers)?;
     cfg.env.robot.max_steps = max_steps;
     let assets = AssetCache::new(cfg.env.clone());
     let choice = if greedy { ActionChoice::Greedy } else { ActionChoice::Sample };
@@ -424,12 +431,13 @@ fn eval_checkpoint_replayed(
 /// [`eval_checkpoint`] with another step budget than the checkpoint's own.
 pub fn eval_checkpoint_with(
     path: &Path,
+    layers: &ConfigLayers,
     data: &Dataset,
     greedy: bool,
     max_steps: Option<u32>,
     progress: &(dyn Fn() + Sync),
 ) -> Result<Vec<EpisodeRecord>> {
-    let (nets, mut cfg) = load_checkpoint_agent(path)?;
+    let (nets, mut cfg) = load_checkpoint_agent(path, layers)?;
     if let Some(m) = max_steps {
         cfg.env.robot.max_steps = m;
     }

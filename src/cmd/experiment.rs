@@ -54,6 +54,11 @@ pub fn experiment(layers: &ConfigLayers, a: ExperimentArgs) -> Result<()> {
             "experiment takes no --set: a table's rows are configured in its experiment file (`override`)"
         );
     }
+    if layers.scene_dir.is_some() {
+        bail!(
+            "experiment takes no --scene-dir: every row of a table reads the same files, so set env.scenes.dir in the experiment's configuration"
+        );
+    }
     let files = layers.files.as_slice();
     let file = match (a.table, files) {
         (Some(_), [_, ..]) => bail!("give either --table N or --config FILE, not both"),

@@ -37,7 +37,7 @@ pub fn export(a: ExportArgs) -> Result<()> {
     if !(1..=1024).contains(&a.check_rows) {
         bail!("--check-rows {}: give 1 to 1024", a.check_rows);
     }
-    let (nets, cfg) = navthinker_train::load_checkpoint_agent(&a.checkpoint)
+    let (nets, cfg) = navthinker_train::load_checkpoint_agent(&a.checkpoint, &Default::default())
         .with_context(|| format!("loading {}", a.checkpoint.display()))?;
     let shape = cfg.obs_shape();
     let net = cfg.train.learner().networks(shape)?;

@@ -4,6 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result, bail};
 use clap::Subcommand;
+use navthinker_env::mesh::floor::NavOptions;
 use navthinker_env::render::SceneRenderer;
 use navthinker_env::scene::{Family, PrismKind, ProceduralId, Scene, SceneId, Split};
 use navthinker_env::{SceneAssets, Vec2, export};
@@ -44,16 +45,16 @@ pub enum SceneCmd {
         #[arg(long)]
         out: PathBuf,
         /// Floor cells, metres.
-        #[arg(long, default_value_t = 0.05)]
+        #[arg(long, default_value_t = NavOptions::default().resolution)]
         resolution: f32,
         /// Free height needed above the floor, metres.
-        #[arg(long, default_value_t = 1.5)]
+        #[arg(long, default_value_t = NavOptions::default().agent_height)]
         agent_height: f32,
         /// Largest step between neighbouring cells, metres.
-        #[arg(long, default_value_t = 0.2)]
+        #[arg(long, default_value_t = NavOptions::default().max_climb)]
         max_climb: f32,
         /// Steepest walkable surface, degrees.
-        #[arg(long, default_value_t = 45.0)]
+        #[arg(long, default_value_t = NavOptions::default().max_slope_degrees)]
         max_slope: f32,
         /// Take the level at this height (default: the lowest large level).
         #[arg(long)]
@@ -116,7 +117,7 @@ pub fn scene(cfg: &AppConfig, c: SceneCmd) -> Result<()> {
             floor_height,
             json,
         } => {
-            use navthinker_env::mesh::{MeshOptions, floor::NavOptions, import::import};
+            use navthinker_env::mesh::{MeshOptions, import::import};
             let opts = MeshOptions {
                 up: up.map(|s| s.parse()).transpose()?,
                 unit: unit.map(|s| s.parse()).transpose()?,
@@ -140,7 +141,7 @@ pub fn scene(cfg: &AppConfig, c: SceneCmd) -> Result<()> {
                     floor.levels[floor.chosen].area_m2,
                     floor.grid.width,
                     floor.grid.height,
-                    resolution,
+                    nav.resolution,
                     floor.levels.len()
                 );
                 for (k, l) in floor.levels.iter().take(8).enumerate() {

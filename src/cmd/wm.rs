@@ -14,7 +14,7 @@ use navthinker_learner::config::{DecoderInput, TrajectoryTargets, TransitionKind
 use navthinker_learner::wm_score::{WmMetrics, WmReport};
 use navthinker_train::imagine::{GAP, imagine_at};
 use navthinker_train::wm_fit::{FitInit, FitPoint, FitSettings, collect_fit_data, wm_fit};
-use navthinker_train::{AppConfig, load_checkpoint_agent, load_dataset, wm_eval};
+use navthinker_train::{AppConfig, ConfigLayers, load_checkpoint_agent, load_dataset, wm_eval};
 use serde_json::json;
 
 #[derive(Debug, Args)]
@@ -140,8 +140,8 @@ fn paper_table5() -> Result<Vec<(String, [f32; 4])>> {
         .collect())
 }
 
-pub fn wm_fit_cmd(a: WmFitArgs) -> Result<()> {
-    let (nets, mut cfg) = load_checkpoint_agent(&a.checkpoint)
+pub fn wm_fit_cmd(layers: &ConfigLayers, a: WmFitArgs) -> Result<()> {
+    let (nets, mut cfg) = load_checkpoint_agent(&a.checkpoint, layers)
         .with_context(|| format!("loading {}", a.checkpoint.display()))?;
     let init = a.init;
     let w = &mut cfg.train.world_model;
@@ -402,8 +402,8 @@ pub fn table(r: &WmReport) -> String {
     t
 }
 
-pub fn wm_eval_cmd(a: WmEvalArgs) -> Result<()> {
-    let (nets, mut cfg) = load_checkpoint_agent(&a.checkpoint)
+pub fn wm_eval_cmd(layers: &ConfigLayers, a: WmEvalArgs) -> Result<()> {
+    let (nets, mut cfg) = load_checkpoint_agent(&a.checkpoint, layers)
         .with_context(|| format!("loading {}", a.checkpoint.display()))?;
     if let Some(t) = a.trajectory_targets {
         cfg.train.world_model.trajectory_targets = t;
@@ -464,8 +464,8 @@ pub fn wm_eval_cmd(a: WmEvalArgs) -> Result<()> {
     Ok(())
 }
 
-pub fn imagine_cmd(a: ImagineArgs) -> Result<()> {
-    let (nets, cfg) = load_checkpoint_agent(&a.checkpoint)
+pub fn imagine_cmd(layers: &ConfigLayers, a: ImagineArgs) -> Result<()> {
+    let (nets, cfg) = load_checkpoint_agent(&a.checkpoint, layers)
         .with_context(|| format!("loading {}", a.checkpoint.display()))?;
     let (what, data) = episodes(&cfg, a.episodes.as_deref(), a.episode + 1)?;
     let assets = AssetCache::new(cfg.env.clone());

@@ -7,6 +7,7 @@ use std::time::Duration;
 
 use anyhow::{Context, Result, anyhow, bail};
 use clap::Args;
+use navthinker_train::ConfigLayers;
 use navthinker_worker::{Faults, WorkerOptions, run as run_worker};
 
 #[derive(Debug, Args)]
@@ -50,7 +51,7 @@ pub struct WorkerArgs {
 }
 
 /// `navthinker worker`.
-pub fn worker(a: WorkerArgs) -> Result<()> {
+pub fn worker(layers: &ConfigLayers, a: WorkerArgs) -> Result<()> {
     let loopback = a.coordinator.starts_with("127.")
         || a.coordinator.starts_with("localhost")
         || a.coordinator.starts_with("[::1]");
@@ -81,6 +82,8 @@ pub fn worker(a: WorkerArgs) -> Result<()> {
             None => None,
         },
         build: crate::build_info::current(),
+        // Only this machine's paths: the job's configuration is the coordinator's.
+        local: ConfigLayers { scene_dir: layers.scene_dir.clone(), ..ConfigLayers::default() },
         faults: Faults {
             slowdown: a.slowdown,
             die_at: match a.die_at.as_deref() {

@@ -543,6 +543,11 @@ fn train(p: &Planned, state: RunState, workers: usize) -> Result<()> {
     crate::launcher::train_local(&job).with_context(|| format!("training {}", p.dir.display()))
 }
 
+/// An experiment's checkpoints are evaluated with their own configuration
+/// (an experiment takes no `--set` or `--scene-dir`).
+const NO_LAYERS: ConfigLayers =
+    ConfigLayers { files: Vec::new(), sets: Vec::new(), scene_dir: None };
+
 fn evaluate_checkpoint(
     ck: &Path,
     kind: SetKind,
@@ -555,15 +560,16 @@ fn evaluate_checkpoint(
         SetKind::Navigation => {
             let greedy = choice == ActionChoice::Greedy;
             let records = if workers > 1 {
-                crate::launcher::eval_local(ck, data, greedy, workers)?
+                crate::launcher::eval_local(ck, &NO_LAYERS, data, greedy, workers)?
             } else {
-                crate::cmd::eval::eval_checkpoint(ck, data, greedy, &|| check_stop(stop))?
+                let progress = || check_stop(stop);
+                crate::cmd::eval::eval_checkpoint(ck, &NO_LAYERS, data, greedy, &progress)?
             };
             Ok(Outcome::Navigation { records })
         }
         SetKind::WorldModel => {
-            let (nets, cfg) =
-                load_checkpoint_agent(ck).with_context(|| format!("loading {}", ck.display()))?;
+            let (nets, cfg) = load_checkpoint_agent(ck, &NO_LAYERS)
+                .with_context(|| format!("loading {}", ck.display()))?;
             if nets.world.is_none() {
                 return Ok(Outcome::NotApplicable {
                     why: format!("method {} has no world model", cfg.train.method.name()),

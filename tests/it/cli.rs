@@ -284,6 +284,18 @@ fn episodes_on_scene_files_evaluate_and_train() {
         "the scene file used is said: {}",
         stderr(&o)
     );
+    // The same file trained on through a coordinator and a worker: `--scene-dir`
+    // reaches the processes the launcher starts.
+    let run = dir("scene-dir-cluster").join("run");
+    let o = bin()
+        .args(["--config", "configs/smoke.toml", "--scene-dir", p(&scenes), "train"])
+        .args(["--run-dir", p(&run), "--updates", "1", "--workers", "1", "--json"])
+        .env("NAVTHINKER__TRAIN__EPISODES__TRAIN", p(&habitat))
+        .env("NAVTHINKER__TRAIN__EPISODES__VAL", p(&habitat))
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(run.join("checkpoints/ckpt-1.mcap").is_file());
     // Without the scene directory the file is not found, and the error says where it looked.
     let o = output(&["eval", "--agent", "astar", "--episodes", p(&habitat)]);
     assert!(

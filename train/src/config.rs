@@ -18,16 +18,6 @@ use serde::{Deserialize, Serialize};
 use crate::TrainError;
 
 /// The embedded default configuration.
-/// The command line's `--scene-dir`, set once at start-up.
-static SCENE_DIR: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
-
-/// `--scene-dir`: `env.scenes.dir` in every configuration this process loads
-/// from now on (files, stored checkpoints, a coordinator's), over every
-/// layer. The first call wins.
-pub fn override_scene_dir(dir: PathBuf) {
-    let _ = SCENE_DIR.set(dir);
-}
-
 pub const DEFAULT_TOML: &str = include_str!("../../configs/default.toml");
 
 /// The resolved configuration tree.
@@ -115,9 +105,6 @@ impl AppConfig {
         }
         if let Some(v) = ppo.min_fraction.take() {
             cfg.train.cluster.min_fraction = v;
-        }
-        if let Some(dir) = SCENE_DIR.get() {
-            cfg.env.scenes.dir = dir.clone();
         }
         cfg.validate()?;
         Ok(cfg)

@@ -21,11 +21,30 @@ pub struct ConfigLayers {
     pub files: Vec<PathBuf>,
     /// `--set section.key=value`, after every file.
     pub sets: Vec<String>,
+    /// `--scene-dir`: where this machine finds scene files. It is
+    /// `env.scenes.dir` over every layer, and over every configuration this
+    /// process loads that another run or machine wrote ([`ConfigLayers::stored`]).
+    pub scene_dir: Option<PathBuf>,
 }
 
 impl ConfigLayers {
     pub fn files(files: &[PathBuf]) -> ConfigLayers {
-        ConfigLayers { files: files.to_vec(), sets: Vec::new() }
+        ConfigLayers { files: files.to_vec(), ..ConfigLayers::default() }
+    }
+
+    /// A configuration a run stored (its `config.toml`, a checkpoint's, a
+    /// coordinator's), with this machine's paths.
+    pub fn stored(&self, text: &str, origin: &str) -> Result<AppConfig, TrainError> {
+        let mut cfg = AppConfig::from_toml(text, origin)?;
+        self.localize(&mut cfg);
+        Ok(cfg)
+    }
+
+    /// This machine's paths over `cfg`'s.
+    pub fn localize(&self, cfg: &mut AppConfig) {
+        if let Some(d) = &self.scene_dir {
+            cfg.env.scenes.dir = d.clone();
+        }
     }
 
     /// The `--set` settings as `(origin, TOML text)` layers.
@@ -41,6 +60,9 @@ impl ConfigLayers {
         }
         for s in &self.sets {
             a.extend(["--set".to_string(), s.clone()]);
+        }
+        if let Some(d) = &self.scene_dir {
+            a.extend(["--scene-dir".to_string(), d.display().to_string()]);
         }
         a
     }
@@ -96,7 +118,9 @@ pub fn env_settings() -> Vec<(String, String)> {
 impl AppConfig {
     /// The configuration of the command line's layers (see the module doc).
     pub fn resolve(layers: &ConfigLayers) -> Result<AppConfig, TrainError> {
-        AppConfig::load_layers(&layers.files, &layers.set_texts()?)
+        let mut cfg = AppConfig::load_layers(&layers.files, &layers.set_texts()?)?;
+        layers.localize(&mut cfg);
+        Ok(cfg)
     }
 }
 
@@ -129,6 +153,9 @@ pub fn explain(layers: &ConfigLayers) -> Result<Vec<(String, String, String)>, T
     }
     for (var, key) in env_settings() {
         origins.insert(key, format!("${var}"));
+    }
+    if layers.scene_dir.is_some() {
+        origins.insert("env.scenes.dir".into(), "--scene-dir".into());
     }
     let resolved: toml::Table = cfg.to_toml()?.parse().map_err(|e: toml::de::Error| {
         TrainError::Config { origin: "the resolved configuration".into(), message: e.to_string() }
@@ -229,15 +256,13 @@ mod tests {
 
     #[test]
     fn sets_layer_after_files_and_unknown_keys_name_the_setting() {
-        let layers = ConfigLayers {
-            files: vec![],
-            sets: vec!["train.ppo.lr=1e-4".into(), "train.ppo.lr=3e-4".into()],
+        let sets = |s: &[&str]| ConfigLayers {
+            sets: s.iter().map(|s| s.to_string()).collect(),
+            ..ConfigLayers::default()
         };
+        let layers = sets(&["train.ppo.lr=1e-4", "train.ppo.lr=3e-4"]);
         assert_eq!(AppConfig::resolve(&layers).unwrap().train.ppo.lr, 3e-4);
-        let bad = ConfigLayers {
-            files: vec![],
-            sets: vec!["train.seed=2".into(), "train.ppo.lrr=1".into()],
-        };
+        let bad = sets(&["train.seed=2", "train.ppo.lrr=1"]);
         let e = AppConfig::resolve(&bad).unwrap_err().to_string();
         assert!(
             e.contains("--set train.ppo.lrr=1")
@@ -245,19 +270,44 @@ mod tests {
                 && e.contains("lrr"),
             "{e}"
         );
-        let range = ConfigLayers { files: vec![], sets: vec!["train.num_envs=0".into()] };
+        let range = sets(&["train.num_envs=0"]);
         let e = AppConfig::resolve(&range).unwrap_err().to_string();
         assert!(e.contains("--set train.num_envs=0"), "{e}");
     }
 
     #[test]
     fn explain_names_the_layer_of_each_value() {
-        let layers = ConfigLayers { files: vec![], sets: vec!["train.ppo.lr=1e-4".into()] };
+        let layers = ConfigLayers {
+            sets: vec!["train.ppo.lr=1e-4".into()],
+            scene_dir: Some("/data/scenes".into()),
+            ..ConfigLayers::default()
+        };
         let rows = explain(&layers).unwrap();
         let get = |k: &str| rows.iter().find(|(key, _, _)| key == k).cloned().unwrap();
         assert_eq!(get("train.ppo.lr").2, "--set train.ppo.lr=1e-4");
         assert_eq!(get("train.ppo.lr").1, "0.0001");
         assert_eq!(get("train.ppo.epochs").2, "configs/default.toml (embedded)");
+        assert_eq!(
+            get("env.scenes.dir"),
+            ("env.scenes.dir".into(), "\"/data/scenes\"".into(), "--scene-dir".into())
+        );
+    }
+
+    /// `--scene-dir` is this machine's: over the layers, over a stored
+    /// configuration, and handed to child processes.
+    #[test]
+    fn the_scene_directory_is_over_every_configuration() {
+        let layers =
+            ConfigLayers { scene_dir: Some("/data/scenes".into()), ..ConfigLayers::default() };
+        let dir = std::path::PathBuf::from("/data/scenes");
+        assert_eq!(AppConfig::resolve(&layers).unwrap().env.scenes.dir, dir);
+        let mut other = AppConfig::default();
+        other.env.scenes.dir = "/elsewhere".into();
+        let stored = layers.stored(&other.to_toml().unwrap(), "a run's config.toml").unwrap();
+        assert_eq!(stored.env.scenes.dir, dir);
+        assert_eq!(layers.args(), ["--scene-dir", "/data/scenes"]);
+        let none = ConfigLayers::default().stored(&other.to_toml().unwrap(), "t").unwrap();
+        assert_eq!(none.env.scenes.dir, std::path::PathBuf::from("/elsewhere"));
     }
 
     #[test]

@@ -59,12 +59,13 @@ const _: () = assert!(navthinker_env::HUMAN_STATE_DIM == navthinker_learner::HUM
 /// with (its stored `config`), ready to act.
 pub fn load_checkpoint_agent(
     path: &std::path::Path,
+    layers: &ConfigLayers,
 ) -> Result<(navthinker_learner::ActingNets, AppConfig), TrainError> {
     let ck = navthinker_runfiles::read_checkpoint(path)?;
     let text = ck.resume.get("config").ok_or_else(|| {
         navthinker_runfiles::RunsError::file(path, "the `resume` record has no config")
     })?;
-    let cfg = AppConfig::from_toml(text, &format!("{} (stored config)", path.display()))?;
+    let cfg = layers.stored(text, &format!("{} (stored config)", path.display()))?;
     let (nets, _) =
         navthinker_learner::load_acting(&ck, path, &cfg.train.learner(), cfg.obs_shape())?;
     Ok((nets, cfg))

@@ -10,8 +10,9 @@ pub struct StragglerPolicy {
 }
 
 impl Default for StragglerPolicy {
+    /// `train.cluster`'s defaults (habitat's 0.6 and 0.25), stated there once.
     fn default() -> Self {
-        StragglerPolicy { sync_frac: 0.6, min_fraction: 0.25 }
+        (&crate::config::ClusterConfig::default()).into()
     }
 }
 

@@ -56,6 +56,8 @@ pub struct WorkerOptions {
     pub faults: Faults,
     /// The build this worker runs (recorded in the checkpoints it writes).
     pub build: navthinker_runfiles::BuildInfo,
+    /// This machine's paths over the job's configuration (`--scene-dir`).
+    pub local: navthinker_train::ConfigLayers,
 }
 
 /// Test knobs: what a fault test does to a worker.
@@ -150,7 +152,9 @@ pub fn run(
         }
     };
     let run_dir = PathBuf::from(&reply.run_dir);
-    let cfg = AppConfig::from_toml(&reply.config_toml, "the coordinator's configuration")
+    let cfg = opts
+        .local
+        .stored(&reply.config_toml, "the coordinator's configuration")
         .context("the job's configuration")?;
     shared.reconnect_ms.store((cfg.train.cluster.reconnect_s * 1000.0) as u64, Ordering::SeqCst);
     let mut w = Work {
