@@ -15,7 +15,6 @@ mod service;
 mod shards;
 mod state;
 
-use std::collections::{BTreeMap, HashMap};
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
@@ -119,7 +118,41 @@ pub async fn serve(
     requeue: Arc<std::sync::atomic::AtomicBool>,
 ) -> Result<Outcome, CoordinatorError> {
     let addr = listener.local_addr().map_err(|e| CoordinatorError::Serve(e.to_string()))?;
-    if spec.token.is_none() && !is_loopback(&addr) {
+    let state = initial_state(&spec, &addr)?;
+    let shared = Arc::new(Shared { state: Mutex::new(state), spec, done: Notify::new() });
+    let (server, server_done) = start_server(&shared, listener)?;
+    let watchdog = tokio::spawn(watchdog(shared.clone()));
+    tokio::select! {
+        _ = shared.done.notified() => {}
+        _ = stop.notified() => {
+            let wait = {
+                let mut st = lock(&shared);
+                let requeue = requeue.load(std::sync::atomic::Ordering::SeqCst);
+                shared.stop(&mut st, if requeue { "signal (SIGUSR1: requeue)" } else { "signal" }, requeue);
+                st.phase != Phase::Done
+            };
+            if wait {
+                // notify_one keeps a permit, so a Done set in between is not missed.
+                shared.done.notified().await;
+            }
+        }
+    }
+    // Let the workers read their Stop before the server goes.
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    server_done.notify_one();
+    watchdog.abort();
+    let _ = server.await;
+    let mut st = lock(&shared);
+    if let Some(m) = st.metrics.take() {
+        m.finish()?;
+    }
+    Ok(st.outcome())
+}
+
+/// The job's state before any worker came: its metrics file (training),
+/// where a resumed job is. A spec that cannot run is refused here.
+fn initial_state(spec: &CoordinatorSpec, addr: &SocketAddr) -> Result<State, CoordinatorError> {
+    if spec.token.is_none() && !is_loopback(addr) {
         return Err(CoordinatorError::Config(format!(
             "listening on {addr} (not loopback) needs a token: --token-file FILE or NAVTHINKER_TOKEN"
         )));
@@ -127,69 +160,40 @@ pub async fn serve(
     if spec.expected_workers == 0 {
         return Err(CoordinatorError::Config("the job needs at least one worker".into()));
     }
-    let metrics = match &spec.job {
-        Job::Train { .. } => {
-            std::fs::create_dir_all(&spec.run_dir).map_err(|e| {
-                CoordinatorError::Config(format!("{}: {e}", spec.run_dir.display()))
-            })?;
-            Some(MetricsWriter::create(
-                &spec.run_dir.join("metrics.mcap"),
-                spec.resume.as_ref().map(|(_, u)| *u),
-            )?)
-        }
-        Job::Eval { .. } => None,
-    };
     let (update, env_steps) = match &spec.resume {
-        Some((p, u)) => {
-            let ck = read_checkpoint(p)?;
-            (*u, ResumeRecord::of(&ck, p)?.env_steps)
-        }
+        Some((p, u)) => (*u, ResumeRecord::of(&read_checkpoint(p)?, p)?.env_steps),
         None => (0, 0),
     };
-    let shared = Arc::new(Shared {
-        state: Mutex::new(State {
-            workers: BTreeMap::new(),
-            next_id: 1,
-            generation: 0,
-            members: Vec::new(),
-            num_done: HashMap::new(),
-            eval_assigned: BTreeMap::new(),
-            reports: BTreeMap::new(),
-            update,
-            env_steps,
-            steps_at_start: env_steps,
-            t_start: None,
-            metrics,
-            checkpoints: spec.resume.iter().map(|(p, _)| p.display().to_string()).collect(),
-            phase: Phase::Waiting,
-            resume: spec.resume.as_ref().map(|(p, _)| p.display().to_string()),
-            join_pending: false,
-            last_eval: None,
-            best_eval: None,
-            eval_results: BTreeMap::new(),
-            interrupted: false,
-            requeue: false,
-            final_report: false,
-            last_merge: None,
-            update_seconds: Vec::new(),
-            merged_updates: 0,
-            traj_reward_nonzero: 0,
-            stop_deadline: None,
-            idle_since: None,
-            failed: None,
-            timeline: 0,
-            ring_faults: Default::default(),
-        }),
-        spec,
-        done: Notify::new(),
-    });
-    if let Job::Train { updates, .. } = shared.spec.job
+    if let Job::Train { updates, .. } = spec.job
         && update >= updates
     {
         return Err(CoordinatorError::Config(format!(
             "the run is already at update {update} of {updates}: raise --updates to continue it"
         )));
     }
+    let metrics = match &spec.job {
+        Job::Train { .. } => {
+            let dir = &spec.run_dir;
+            std::fs::create_dir_all(dir).map_err(|e| navthinker_runfiles::RunsError::io(dir, e))?;
+            let keep = spec.resume.as_ref().map(|(_, u)| *u);
+            Some(MetricsWriter::create(&dir.join("metrics.mcap"), keep)?)
+        }
+        Job::Eval { .. } => None,
+    };
+    let resume = spec.resume.as_ref().map(|(p, _)| p.display().to_string());
+    Ok(State::new(metrics, resume, update, env_steps))
+}
+
+/// The gRPC server on `listener` (TLS when the spec has it, the token
+/// checked on every call); it runs until the returned `Notify` fires.
+#[allow(clippy::type_complexity)]
+fn start_server(
+    shared: &Arc<Shared>,
+    listener: tokio::net::TcpListener,
+) -> Result<
+    (tokio::task::JoinHandle<Result<(), tonic::transport::Error>>, Arc<Notify>),
+    CoordinatorError,
+> {
     let svc = CoordinatorServer::new(Service(shared.clone()))
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES);
@@ -221,94 +225,82 @@ pub async fn serve(
             .serve_with_incoming_shutdown(incoming, async move { d2.notified().await })
             .await
     });
-    // The watchdog: heartbeat deaths, the stop deadline, idleness.
-    let sh = shared.clone();
-    let watchdog = tokio::spawn(async move {
-        let tick = Duration::from_millis(250);
-        let mut last_tick = Instant::now();
-        loop {
-            tokio::time::sleep(tick).await;
-            // A tick far behind its time (this process was paused, or starved): the
-            // workers' silence is ours, not theirs. Count their time from now.
-            let late = last_tick.elapsed() > (sh.spec.heartbeat_timeout / 2).max(tick * 8);
-            last_tick = Instant::now();
-            let dead: Vec<u64> = {
-                let mut st = lock(&sh);
-                if late {
-                    tracing::warn!(
-                        "the watchdog ran late (this process was paused?): heartbeats are counted from now, nobody is evicted for it"
-                    );
-                    st.workers
-                        .values_mut()
-                        .filter(|w| w.alive)
-                        .for_each(|w| w.last_seen = Instant::now());
-                }
-                st.prune_departed();
-                if st.phase == Phase::Done {
-                    break;
-                }
-                if st.stop_deadline.is_some_and(|d| Instant::now() > d) {
-                    tracing::error!("no checkpoint arrived after the stop: giving up waiting");
-                    st.phase = Phase::Done;
-                    sh.done.notify_one();
-                    break;
-                }
-                if st.idle_since.is_some_and(|t| t.elapsed() > sh.spec.idle_timeout) {
-                    st.failed = Some(format!("no workers for {:?}", sh.spec.idle_timeout));
-                    st.phase = Phase::Done;
-                    sh.done.notify_one();
-                    break;
-                }
-                st.workers
-                    .iter()
-                    .filter(|(_, w)| w.alive && w.last_seen.elapsed() > sh.spec.heartbeat_timeout)
-                    .map(|(&id, _)| id)
-                    .collect()
-            };
-            for id in dead {
-                sh.mark_dead(id, "no heartbeat within the timeout");
-            }
-        }
-    });
-    tokio::select! {
-        _ = shared.done.notified() => {}
-        _ = stop.notified() => {
-            let wait = {
-                let mut st = lock(&shared);
-                let requeue = requeue.load(std::sync::atomic::Ordering::SeqCst);
-                shared.stop(&mut st, if requeue { "signal (SIGUSR1: requeue)" } else { "signal" }, requeue);
-                st.phase != Phase::Done
-            };
-            if wait {
-                // notify_one keeps a permit, so a Done set in between is not missed.
-                shared.done.notified().await;
-            }
+    Ok((server, done))
+}
+
+/// Every 250 ms until the job is done: heartbeat deaths, the stop
+/// deadline, idleness.
+async fn watchdog(sh: Arc<Shared>) {
+    let tick = Duration::from_millis(250);
+    let mut last_tick = Instant::now();
+    loop {
+        tokio::time::sleep(tick).await;
+        // A tick far behind its time (this process was paused, or starved): the
+        // workers' silence is ours, not theirs. Count their time from now.
+        let late = last_tick.elapsed() > (sh.spec.heartbeat_timeout / 2).max(tick * 8);
+        last_tick = Instant::now();
+        let Some(dead) = sh.watch(late) else { break };
+        for id in dead {
+            sh.mark_dead(id, "no heartbeat within the timeout");
         }
     }
-    // Let the workers read their Stop before the server goes.
-    tokio::time::sleep(Duration::from_millis(300)).await;
-    done.notify_one();
-    watchdog.abort();
-    let _ = server.await;
-    let mut st = lock(&shared);
-    if let Some(m) = st.metrics.take() {
-        m.finish()?;
+}
+
+impl Shared {
+    /// One watchdog tick: the workers whose heartbeats stopped, or `None`
+    /// once the job is done (finished, past its stop deadline, or idle).
+    fn watch(&self, late: bool) -> Option<Vec<u64>> {
+        let mut st = lock(self);
+        if late {
+            tracing::warn!(
+                "the watchdog ran late (this process was paused?): heartbeats are counted from now, nobody is evicted for it"
+            );
+            st.workers.values_mut().filter(|w| w.alive).for_each(|w| w.last_seen = Instant::now());
+        }
+        st.prune_departed();
+        if st.phase == Phase::Done {
+            return None;
+        }
+        if st.stop_deadline.is_some_and(|d| Instant::now() > d) {
+            tracing::error!("no checkpoint arrived after the stop: giving up waiting");
+            st.phase = Phase::Done;
+            self.done.notify_one();
+            return None;
+        }
+        if st.idle_since.is_some_and(|t| t.elapsed() > self.spec.idle_timeout) {
+            st.failed = Some(format!("no workers for {:?}", self.spec.idle_timeout));
+            st.phase = Phase::Done;
+            self.done.notify_one();
+            return None;
+        }
+        let timeout = self.spec.heartbeat_timeout;
+        Some(
+            st.workers
+                .iter()
+                .filter(|(_, w)| w.alive && w.last_seen.elapsed() > timeout)
+                .map(|(&id, _)| id)
+                .collect(),
+        )
     }
-    let records = st.eval_results.values().cloned().collect();
-    Ok(Outcome {
-        updates: st.update,
-        env_steps: st.env_steps,
-        interrupted: st.interrupted,
-        generations: st.generation,
-        last_checkpoint: st.checkpoints.last().cloned(),
-        last_eval: st.last_eval,
-        records,
-        failed: st.failed.clone(),
-        requeue: st.requeue,
-        update_seconds: st.update_seconds.clone(),
-        merged_updates: st.merged_updates,
-        traj_reward_nonzero: st.traj_reward_nonzero,
-    })
+}
+
+impl State {
+    fn outcome(&self) -> Outcome {
+        Outcome {
+            updates: self.update,
+            env_steps: self.env_steps,
+            interrupted: self.interrupted,
+            generations: self.generation,
+            last_checkpoint: self.checkpoints.last().cloned(),
+            last_eval: self.last_eval,
+            records: self.eval_results.values().cloned().collect(),
+            failed: self.failed.clone(),
+            requeue: self.requeue,
+            update_seconds: self.update_seconds.clone(),
+            merged_updates: self.merged_updates,
+            traj_reward_nonzero: self.traj_reward_nonzero,
+        }
+    }
 }
 
 /// The newest checkpoint of a run directory, as the coordinator resumes it.
@@ -326,6 +318,7 @@ pub fn resume_point(run_dir: &Path) -> Result<Option<(PathBuf, u64)>, Coordinato
 mod tests {
     use super::*;
     use navthinker_proto::PROTOCOL_VERSION;
+    use std::collections::BTreeMap;
 
     /// A running eval-job coordinator on a free loopback port (eval jobs write no files).
     fn serve_eval(rt: &tokio::runtime::Runtime, token: Option<&str>) -> (String, Arc<Notify>) {

@@ -148,6 +148,49 @@ impl Shared {
 }
 
 impl State {
+    /// A job's state before any worker registered: at `update` with
+    /// `env_steps` (a resumed job's, from its checkpoint `resume`).
+    pub(crate) fn new(
+        metrics: Option<MetricsWriter>,
+        resume: Option<String>,
+        update: u64,
+        env_steps: u64,
+    ) -> State {
+        State {
+            workers: BTreeMap::new(),
+            next_id: 1,
+            generation: 0,
+            members: Vec::new(),
+            num_done: HashMap::new(),
+            eval_assigned: BTreeMap::new(),
+            reports: BTreeMap::new(),
+            update,
+            env_steps,
+            steps_at_start: env_steps,
+            t_start: None,
+            metrics,
+            checkpoints: resume.iter().cloned().collect(),
+            phase: Phase::Waiting,
+            resume,
+            join_pending: false,
+            last_eval: None,
+            best_eval: None,
+            eval_results: BTreeMap::new(),
+            interrupted: false,
+            requeue: false,
+            final_report: false,
+            last_merge: None,
+            update_seconds: Vec::new(),
+            merged_updates: 0,
+            traj_reward_nonzero: 0,
+            stop_deadline: None,
+            idle_since: None,
+            failed: None,
+            timeline: 0,
+            ring_faults: RingFaults::default(),
+        }
+    }
+
     /// The job fails: the checkpoint of its last update could not be written.
     pub(crate) fn final_checkpoint_failed(&mut self, update: u64, why: &str) {
         self.failed = Some(format!(

@@ -17,15 +17,15 @@ pub fn write_atomic(path: &Path, data: &[u8]) -> Result<(), RunsError> {
 /// it, fsync, rename over `path`, fsync of the directory (which makes the
 /// rename itself durable). On any error the temporary file is removed and
 /// `path` is untouched. The temporary name starts with a dot and ends in
-/// `.tmp`, so no reader of the directory mistakes it for the real file, and
-/// carries the process id, so two processes never share one.
+/// `.tmp` (`.NAME.tmp`), so no reader of the directory mistakes it for the
+/// real file.
 pub fn write_atomic_with(
     path: &Path,
     body: impl FnOnce(&mut dyn Write) -> std::io::Result<()>,
 ) -> Result<(), RunsError> {
     let name = path.file_name().ok_or_else(|| RunsError::file(path, "not a file path"))?;
     let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    let tmp = dir.join(format!(".{}.{}.tmp", name.to_string_lossy(), std::process::id()));
+    let tmp = dir.join(format!(".{}.tmp", name.to_string_lossy()));
     let written = File::create(&tmp).and_then(|mut f| {
         let mut w = BufWriter::new(&mut f);
         body(&mut w)?;

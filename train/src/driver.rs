@@ -10,7 +10,8 @@ use navthinker_collective::Local;
 use navthinker_env::{AssetCache, EpisodeRecord, Summary};
 use navthinker_learner::Ran;
 use navthinker_runfiles::{
-    BuildInfo, MetricsWriter, list_checkpoints, newest_checkpoint, topics, write_atomic,
+    BuildInfo, Checkpoint, MetricsWriter, RunsError, list_checkpoints, newest_checkpoint, topics,
+    write_atomic,
 };
 
 use crate::TrainError;
@@ -19,6 +20,7 @@ use crate::config::AppConfig;
 use crate::dataset::load_splits;
 use crate::messages::eval_message;
 use crate::trainer::Trainer;
+use crate::update::Updated;
 
 /// Everything a run needs.
 #[derive(Debug, Clone)]
@@ -71,34 +73,97 @@ pub fn train(
     stop: &AtomicBool,
     on_progress: &mut dyn FnMut(&Progress),
 ) -> Result<RunOutcome, TrainError> {
-    let cfg = &spec.config;
-    cfg.validate()?;
-    let tc = &cfg.train;
-    let dir = &spec.run_dir;
-    let ck_dir = dir.join("checkpoints");
-    std::fs::create_dir_all(&ck_dir).map_err(|e| navthinker_runfiles::RunsError::io(&ck_dir, e))?;
+    spec.config.validate()?;
     let mut warnings = Vec::new();
     // Resume state first: it decides what the run directory's files become.
-    let resumed = if spec.resume {
-        match newest_checkpoint(&ck_dir)? {
-            Some((p, ck, w)) => {
-                warnings.extend(w);
-                Some((p, ck))
-            }
-            None => {
-                return Err(navthinker_runfiles::RunsError::file(
-                    &ck_dir,
-                    "no readable checkpoint to resume from",
-                )
-                .into());
-            }
-        }
-    } else {
-        if !list_checkpoints(&ck_dir)?.is_empty() {
-            return Err(navthinker_runfiles::RunsError::file(dir, "the run directory already has checkpoints: use --resume to continue it, or another --run-dir").into());
-        }
-        None
+    let resumed = resume_state(spec, &mut warnings)?;
+    let (mut t, mut metrics) = start(spec, resumed.as_ref(), &mut warnings)?;
+    let updates = spec.config.train.updates;
+    let mut collective = Local::single();
+    // A stop during the warm-up ends the run at once: nothing is trained
+    // yet, so there is no checkpoint to write.
+    let warm = t.warmup(
+        &mut collective,
+        &mut metrics,
+        true,
+        &mut |w| {
+            let stage = w.stage;
+            on_progress(&Progress { updates, stage, warmup: Some(*w), ..Default::default() })
+        },
+        &|| stop.load(Ordering::Relaxed),
+    )?;
+    let mut run = Run {
+        // The newest checkpoint known to be good: the one resumed from, then each written.
+        last_checkpoint: resumed.map(|(p, _)| p),
+        last_eval: None,
+        interrupted: false,
+        traj_reward_nonzero: 0,
+        started_at: t.learner.update,
+        warnings,
     };
+    if let Ran::Stopped(during) = warm {
+        tracing::info!(
+            "stopped during {during}: no update was trained, so no checkpoint is written"
+        );
+        metrics.finish()?;
+        run.interrupted = true;
+        return Ok(run.outcome(&t));
+    }
+    while t.learner.update < updates {
+        let stepped = t.step(
+            &mut collective,
+            &mut |_| if stop.load(Ordering::Relaxed) { Control::Abort } else { Control::Continue },
+            &mut |_| {},
+        );
+        let Some(done) = stepped? else {
+            run.interrupted = true;
+            break;
+        };
+        run.record(&mut t, &done, &mut metrics)?;
+        if t.diverged() {
+            metrics.finish()?;
+            return Err(TrainError::Diverged {
+                update: t.learner.update,
+                in_row: t.learner.nonfinite_in_row,
+                last_checkpoint: run.last_checkpoint,
+            });
+        }
+        run.after_update(&mut t, &done, &mut metrics, on_progress)?;
+    }
+    run.finish(&t, metrics)
+}
+
+/// The newest readable checkpoint to resume from (`spec.resume`); a fresh
+/// run refuses a directory that has checkpoints already.
+fn resume_state(
+    spec: &RunSpec,
+    warnings: &mut Vec<String>,
+) -> Result<Option<(PathBuf, Checkpoint)>, TrainError> {
+    let ck_dir = spec.run_dir.join("checkpoints");
+    std::fs::create_dir_all(&ck_dir).map_err(|e| RunsError::io(&ck_dir, e))?;
+    if !spec.resume {
+        if !list_checkpoints(&ck_dir)?.is_empty() {
+            return Err(RunsError::file(&spec.run_dir, "the run directory already has checkpoints: use --resume to continue it, or another --run-dir").into());
+        }
+        return Ok(None);
+    }
+    match newest_checkpoint(&ck_dir)? {
+        Some((p, ck, w)) => {
+            warnings.extend(w);
+            Ok(Some((p, ck)))
+        }
+        None => Err(RunsError::file(&ck_dir, "no readable checkpoint to resume from").into()),
+    }
+}
+
+/// The run's `config.toml`, its trainer (restored from `resumed`) and its
+/// metrics file (kept up to the resumed update).
+fn start(
+    spec: &RunSpec,
+    resumed: Option<&(PathBuf, Checkpoint)>,
+    warnings: &mut Vec<String>,
+) -> Result<(Trainer, MetricsWriter), TrainError> {
+    let (cfg, dir) = (&spec.config, &spec.run_dir);
     let header = spec.build.config_header(&cfg.train.backend);
     write_atomic(&dir.join("config.toml"), format!("{header}{}", spec.config_toml).as_bytes())?;
     let assets = Arc::new(AssetCache::new(cfg.env.clone()));
@@ -113,96 +178,63 @@ pub fn train(
         0,
     )?
     .with_build(spec.build.clone());
-    if let Some((p, ck)) = &resumed {
+    if let Some((p, ck)) = resumed {
         t.restore(ck, p, 0)?;
-        tracing::info!(
-            "resuming {} at update {}, {} env steps",
-            p.display(),
-            t.learner.update,
-            t.learner.env_steps
-        );
+        let (u, steps) = (t.learner.update, t.learner.env_steps);
+        tracing::info!("resuming {} at update {u}, {steps} env steps", p.display());
     }
-    let mut metrics = MetricsWriter::create(
-        &dir.join("metrics.mcap"),
-        resumed.as_ref().map(|_| t.learner.update),
-    )?;
+    let path = dir.join("metrics.mcap");
+    let metrics = MetricsWriter::create(&path, resumed.map(|_| t.learner.update))?;
     if let Some(p) = metrics.set_aside() {
         warnings.push(format!(
             "{}: not readable, kept as {}; the run's metrics start again here",
-            dir.join("metrics.mcap").display(),
+            path.display(),
             p.display()
         ));
     }
-    let updates = tc.updates;
-    let mut collective = Local::single();
-    // A stop during the warm-up ends the run at once: nothing is trained
-    // yet, so there is no checkpoint to write.
-    match t.warmup(
-        &mut collective,
-        &mut metrics,
-        true,
-        &mut |w| {
-            on_progress(&Progress {
-                updates,
-                stage: w.stage,
-                warmup: Some(*w),
-                ..Default::default()
-            })
-        },
-        &|| stop.load(Ordering::Relaxed),
-    )? {
-        Ran::Stopped(during) => {
-            tracing::info!(
-                "stopped during {during}: no update was trained, so no checkpoint is written"
-            );
-            metrics.finish()?;
-            let last_checkpoint = resumed.as_ref().map(|(p, _)| p.clone());
-            return Ok(RunOutcome {
-                updates: t.learner.update,
-                env_steps: t.learner.env_steps,
-                interrupted: true,
-                last_checkpoint,
-                last_eval: None,
-                warnings,
-                traj_reward_nonzero: 0,
-                trained_updates: 0,
-            });
-        }
-        Ran::Done(()) => {}
-    }
+    Ok((t, metrics))
+}
 
-    // The newest checkpoint known to be good: the one resumed from, then each written.
-    let (mut last_ckpt, mut last_eval, mut interrupted) =
-        (resumed.as_ref().map(|(p, _)| p.clone()), None, false);
-    let started_at = t.learner.update;
-    let mut traj_reward_nonzero = 0;
-    while t.learner.update < updates {
-        let stepped = t.step(
-            &mut collective,
-            &mut |_| if stop.load(Ordering::Relaxed) { Control::Abort } else { Control::Continue },
-            &mut |_| {},
-        );
-        let Some(done) = stepped? else {
-            interrupted = true;
-            break;
-        };
-        t.step_messages(&done.collected, true, &mut metrics)?;
+/// What a run has done so far.
+struct Run {
+    last_checkpoint: Option<PathBuf>,
+    last_eval: Option<Summary>,
+    interrupted: bool,
+    traj_reward_nonzero: u64,
+    /// The update the run started (or resumed) at.
+    started_at: u64,
+    warnings: Vec<String>,
+}
+
+impl Run {
+    /// An update's messages and stats.
+    fn record(
+        &mut self,
+        t: &mut Trainer,
+        done: &Updated,
+        metrics: &mut MetricsWriter,
+    ) -> Result<(), TrainError> {
+        t.step_messages(&done.collected, true, metrics)?;
         metrics
             .json(topics::TRAIN_STATS, &serde_json::to_value(&done.stats).unwrap_or_default())?;
         if done.stats.social_reward_mean != 0.0 {
-            traj_reward_nonzero += 1;
+            self.traj_reward_nonzero += 1;
         }
-        if t.diverged() {
-            metrics.finish()?;
-            return Err(TrainError::Diverged {
-                update: t.learner.update,
-                in_row: t.learner.nonfinite_in_row,
-                last_checkpoint: last_ckpt,
-            });
-        }
+        Ok(())
+    }
+
+    /// After an update: the held-out evaluation and the checkpoint when
+    /// due, the metrics flushed, the progress told.
+    fn after_update(
+        &mut self,
+        t: &mut Trainer,
+        done: &Updated,
+        metrics: &mut MetricsWriter,
+        on_progress: &mut dyn FnMut(&Progress),
+    ) -> Result<(), TrainError> {
         let prog = |t: &Trainer, stage| Progress {
             update: t.learner.update,
-            updates,
+            updates: t.config().train.updates,
             env_steps: t.learner.env_steps,
             sps: done.stats.sps.unwrap_or(0.0),
             recent_sr: t.collector.recent_sr(),
@@ -210,64 +242,73 @@ pub fn train(
             warmup: None,
         };
         if t.eval_due() {
-            on_progress(&prog(&t, "eval"));
+            on_progress(&prog(t, "eval"));
             let all: Vec<usize> = (0..t.val_data().episodes.len()).collect();
             let recs: Vec<EpisodeRecord> =
                 t.evaluate_val(&all)?.into_iter().map(|(_, r)| r).collect();
             let (m, s) = eval_message(t.learner.update, t.learner.env_steps, &recs);
             metrics.json(topics::EVAL_VAL, &serde_json::to_value(&m).unwrap_or_default())?;
-            last_eval = Some(s);
+            self.last_eval = Some(s);
         }
-        if t.checkpoint_due() && t.learner.update < updates {
-            // A failed periodic checkpoint (a full disk, a read-only directory) does not end
-            // the run: it is said, and the next one is tried at its time. The final one must be written.
-            match t.save_checkpoint() {
-                Ok(p) => last_ckpt = Some(p),
-                Err(e) => {
-                    let w = format!(
-                        "update {}: checkpoint not written ({e}); training goes on, the next one is due in {} updates",
-                        t.learner.update, tc.checkpoint.every
-                    );
-                    tracing::warn!("{w}");
-                    warnings.push(w);
-                }
-            }
+        if t.checkpoint_due() && t.learner.update < t.config().train.updates {
+            self.periodic_checkpoint(t);
         }
         if let Err(e) = metrics.flush() {
             // A full disk: the messages wait in memory, the next flush tries again.
-            tracing::warn!(
-                "update {}: {e} ({} messages kept in memory)",
-                t.learner.update,
-                metrics.pending()
-            );
+            let (u, n) = (t.learner.update, metrics.pending());
+            tracing::warn!("update {u}: {e} ({n} messages kept in memory)");
         }
-        on_progress(&prog(&t, "train"));
+        on_progress(&prog(t, "train"));
+        Ok(())
     }
-    if t.learner.update > 0
-        && (interrupted || (t.learner.update > started_at && t.checkpoint_due()))
-    {
+
+    /// A failed periodic checkpoint (a full disk, a read-only directory) does
+    /// not end the run: it is said, and the next one is tried at its time.
+    fn periodic_checkpoint(&mut self, t: &Trainer) {
         match t.save_checkpoint() {
-            Ok(p) => last_ckpt = Some(p),
+            Ok(p) => self.last_checkpoint = Some(p),
             Err(e) => {
-                metrics.finish()?;
-                return Err(TrainError::FinalCheckpoint {
-                    update: t.learner.update,
-                    message: e.to_string(),
-                    last_checkpoint: last_ckpt,
-                });
+                let w = format!(
+                    "update {}: checkpoint not written ({e}); training goes on, the next one is due in {} updates",
+                    t.learner.update,
+                    t.config().train.checkpoint.every
+                );
+                tracing::warn!("{w}");
+                self.warnings.push(w);
             }
         }
     }
-    metrics.finish()?;
-    let trained_updates = t.learner.update - started_at;
-    Ok(RunOutcome {
-        updates: t.learner.update,
-        env_steps: t.learner.env_steps,
-        interrupted,
-        last_checkpoint: last_ckpt,
-        last_eval,
-        warnings,
-        traj_reward_nonzero,
-        trained_updates,
-    })
+
+    /// The last checkpoint (it must be written) and the metrics file closed.
+    fn finish(mut self, t: &Trainer, metrics: MetricsWriter) -> Result<RunOutcome, TrainError> {
+        let u = t.learner.update;
+        if u > 0 && (self.interrupted || (u > self.started_at && t.checkpoint_due())) {
+            match t.save_checkpoint() {
+                Ok(p) => self.last_checkpoint = Some(p),
+                Err(e) => {
+                    metrics.finish()?;
+                    return Err(TrainError::FinalCheckpoint {
+                        update: u,
+                        message: e.to_string(),
+                        last_checkpoint: self.last_checkpoint,
+                    });
+                }
+            }
+        }
+        metrics.finish()?;
+        Ok(self.outcome(t))
+    }
+
+    fn outcome(self, t: &Trainer) -> RunOutcome {
+        RunOutcome {
+            updates: t.learner.update,
+            env_steps: t.learner.env_steps,
+            interrupted: self.interrupted,
+            last_checkpoint: self.last_checkpoint,
+            last_eval: self.last_eval,
+            warnings: self.warnings,
+            traj_reward_nonzero: self.traj_reward_nonzero,
+            trained_updates: t.learner.update - self.started_at,
+        }
+    }
 }

@@ -176,15 +176,81 @@ fn run_core(
     mut observer: Option<&mut dyn FnMut(&ObservedStep<'_>)>,
     mut watch: Option<(&mut dyn PolicyWatch, f32)>,
 ) -> Result<Vec<(usize, EpisodeRecord)>, TrainError> {
+    let Some(k) = robots_per_episode(data, indices)? else { return Ok(Vec::new()) };
+    let cfg = Arc::new(assets.config().clone());
+    let b = batch.clamp(1, indices.len());
+    let mut eps = Episodes {
+        data,
+        assets,
+        cfg: cfg.clone(),
+        indices,
+        seed,
+        next: 0,
+        slots: Vec::with_capacity(b),
+        records: vec![None; indices.len()],
+    };
+    for i in 0..b {
+        eps.start_next(i, k)?;
+    }
+    let watching = observer.is_some();
+    let conditioned = nets.trajectory_conditioned() && (watching || watch.is_some());
+    let mut rows = Rows::new(&cfg, nets.ac.policy.state_size(), b, k, conditioned);
+    let mut ctx = nets.encoder.as_ref().map(|_| Context::new(b * k, nets.history, nets.frame));
+    let mut seen = if watching { Privileged::new(&cfg, b * k) } else { Privileged::default() };
+    let inv = 1.0 / cfg.depth.max_depth;
+    while eps.running() {
+        rows.observe(&mut eps.slots, inv);
+        let obs = rows.observation();
+        let acted = match &watch {
+            // The same actions, with the imagination's summary for the watch.
+            Some((_, threshold)) => {
+                nets.act_summarized(&obs, &rows.hidden, ctx.as_mut(), choice, &rows.u, *threshold)
+            }
+            None => nets.act(&obs, &rows.hidden, ctx.as_mut(), choice, None, &rows.u),
+        };
+        if let Some((w, _)) = watch.as_mut() {
+            rows.show(&eps, *w, &acted)?;
+        }
+        if watching {
+            seen.take(&eps.slots, &rows, inv);
+        }
+        rows.hidden.copy_from_slice(&acted.hidden);
+        rows.keep.iter_mut().for_each(|x| *x = 1.0);
+        let restarted = step_all(&mut eps, &mut rows, &acted, &mut seen, &mut watch, progress)?;
+        if let Some(f) = observer.as_mut() {
+            f(&ObservedStep {
+                depth: &rows.depth,
+                keep: &seen.keep,
+                live: &seen.live,
+                acted: &acted,
+                context: ctx.as_ref(),
+                future: &seen.future,
+                mask: &seen.mask,
+                visible: &seen.visible,
+                state: &rows.hstate,
+                pose: &seen.pose,
+                rewards: &seen.rewards,
+            });
+        }
+        for i in restarted {
+            rows.restart(i);
+        }
+    }
+    Ok(indices.iter().copied().zip(eps.records).filter_map(|(i, r)| r.map(|r| (i, r))).collect())
+}
+
+/// The robots per episode of `data` (every episode must have as many), or
+/// `None` when there is nothing to run; an index outside the file is an error.
+fn robots_per_episode(data: &Dataset, indices: &[usize]) -> Result<Option<usize>, TrainError> {
     if let Some(&bad) = indices.iter().find(|&&i| i >= data.episodes.len()) {
         return Err(TrainError::field(
             "episodes",
             format!("episode index {bad} outside a file of {} episodes", data.episodes.len()),
         ));
     }
-    let Some(first) = data.episodes.first() else { return Ok(Vec::new()) };
+    let Some(first) = data.episodes.first() else { return Ok(None) };
     if indices.is_empty() {
-        return Ok(Vec::new());
+        return Ok(None);
     }
     let k = first.robots.len();
     if let Some(e) = data.episodes.iter().find(|e| e.robots.len() != k) {
@@ -193,66 +259,150 @@ fn run_core(
             format!("episode {} has {} robots, the first has {k}", e.episode_id, e.robots.len()),
         ));
     }
-    let cfg = Arc::new(assets.config().clone());
-    let side = cfg.depth.resolution;
-    let px = side * side;
-    let inv = 1.0 / cfg.depth.max_depth;
-    let b = batch.clamp(1, indices.len());
-    let rows = b * k;
-    let hs = nets.ac.policy.state_size();
-    let mut next = 0usize;
-    let start = |i: usize| -> Result<Env, TrainError> {
-        let ep = data.episodes[indices[i]].clone();
-        Ok(Env::new(cfg.clone(), assets.get(&ep.scene)?, ep)?)
-    };
-    let mut slots: Vec<Slot> = Vec::with_capacity(b);
-    for _ in 0..b {
-        let env = Some(start(next)?);
-        slots.push(Slot {
-            env,
-            episode: next,
-            rng: episode_rng(seed, indices[next]),
-            scratch: RenderScratch::new(),
-            out: vec![StepResult::default(); k],
-        });
-        next += 1;
+    Ok(Some(k))
+}
+
+/// Step every running environment with its rows' actions; an episode that
+/// ends is recorded and its slot takes the next one. Returns the slots
+/// that restarted.
+fn step_all(
+    eps: &mut Episodes<'_>,
+    rows: &mut Rows,
+    acted: &Acted,
+    seen: &mut Privileged,
+    watch: &mut Option<(&mut dyn PolicyWatch, f32)>,
+    progress: &(dyn Fn() + Sync),
+) -> Result<Vec<usize>, TrainError> {
+    let k = rows.k;
+    let mut restarted = Vec::new();
+    for i in 0..eps.slots.len() {
+        let s = &mut eps.slots[i];
+        let Some(env) = s.env.as_mut() else { continue };
+        let acts: Vec<Action> = (0..k)
+            .map(|j| {
+                if env.robots()[j].active {
+                    Action::from_index(acted.actions[i * k + j] as usize).unwrap_or(Action::Stop)
+                } else {
+                    Action::Stop
+                }
+            })
+            .collect();
+        env.step(&acts, None, &mut s.out);
+        for j in 0..k {
+            rows.prev[i * k + j] = acted.actions[i * k + j];
+            if !seen.rewards.is_empty() {
+                seen.rewards[i * k + j] = s.out[j].reward;
+            }
+        }
+        if !env.done() {
+            continue;
+        }
+        let record = env.record();
+        if let Some((w, _)) = watch.as_mut() {
+            w.finished(eps.indices[s.episode], env, &record)?;
+        }
+        eps.records[s.episode] = Some(record);
+        progress();
+        eps.start_next(i, k)?;
+        restarted.push(i);
     }
-    let mut records: Vec<Option<EpisodeRecord>> = vec![None; indices.len()];
-    let mut hidden = vec![0.0f32; rows * hs];
-    let mut prev = vec![Action::COUNT as i64; rows];
-    let mut keep = vec![0.0f32; rows];
-    let mut depth = vec![0.0f32; rows * px];
-    let mut gps = vec![0.0f32; rows * 2];
-    let mut ctx = nets.encoder.as_ref().map(|_| Context::new(rows, nets.history, nets.frame));
-    let mut u = vec![0.0f32; rows];
-    let (nh, fut) =
-        (cfg.humans.max_count, cfg.humans.max_count * (cfg.humans.future_steps + 1) * 2);
-    let watching = observer.is_some();
-    let (mut future, mut mask, mut visible, mut pose, mut live) = if watching {
-        (
-            vec![0.0f32; rows * fut],
-            vec![0.0f32; rows * nh],
-            vec![0.0f32; rows * nh],
-            vec![0.0f32; rows * 3],
-            vec![false; rows],
-        )
-    } else {
-        Default::default()
-    };
-    let (mut keep_t, mut rewards) =
-        if watching { (vec![0.0f32; rows], vec![0.0f32; rows]) } else { Default::default() };
-    // The conditioned trajectory head's input, where its predictions are looked at.
-    let sdim = navthinker_env::HUMAN_STATE_DIM;
-    let mut hstate = if nets.trajectory_conditioned() && (watching || watch.is_some()) {
-        vec![0.0f32; rows * nh * sdim]
-    } else {
-        Vec::new()
-    };
-    while slots.iter().any(|s| s.env.is_some()) {
+    Ok(restarted)
+}
+
+/// The episodes being run: one slot per batch place, each with its
+/// environment (`None` once the file is exhausted) and sampling stream.
+struct Episodes<'a> {
+    data: &'a Dataset,
+    assets: &'a AssetCache,
+    cfg: Arc<navthinker_env::EnvConfig>,
+    indices: &'a [usize],
+    seed: u64,
+    /// The next position in `indices` to start.
+    next: usize,
+    slots: Vec<Slot>,
+    records: Vec<Option<EpisodeRecord>>,
+}
+
+impl Episodes<'_> {
+    /// Start the episode at `indices[next]` in slot `slot` (a new slot
+    /// when `slot` is the next one), or empty it when none is left.
+    fn start_next(&mut self, slot: usize, k: usize) -> Result<(), TrainError> {
+        if self.next >= self.indices.len() {
+            if let Some(s) = self.slots.get_mut(slot) {
+                s.env = None;
+            }
+            return Ok(());
+        }
+        let i = self.next;
+        let ep = self.data.episodes[self.indices[i]].clone();
+        let env = Env::new(self.cfg.clone(), self.assets.get(&ep.scene)?, ep)?;
+        let rng = episode_rng(self.seed, self.indices[i]);
+        match self.slots.get_mut(slot) {
+            Some(s) => (s.env, s.episode, s.rng) = (Some(env), i, rng),
+            None => self.slots.push(Slot {
+                env: Some(env),
+                episode: i,
+                rng,
+                scratch: RenderScratch::new(),
+                out: vec![StepResult::default(); k],
+            }),
+        }
+        self.next += 1;
+        Ok(())
+    }
+
+    fn running(&self) -> bool {
+        self.slots.iter().any(|s| s.env.is_some())
+    }
+}
+
+/// The policy's inputs and state, one row per robot of each slot.
+struct Rows {
+    /// Robots per episode.
+    k: usize,
+    px: usize,
+    hs: usize,
+    /// Humans per row in `hstate`.
+    nh: usize,
+    hidden: Vec<f32>,
+    prev: Vec<i64>,
+    keep: Vec<f32>,
+    depth: Vec<f32>,
+    gps: Vec<f32>,
+    /// One uniform draw per row and step, from the row's episode stream.
+    u: Vec<f32>,
+    /// The conditioned trajectory head's input, where its predictions are
+    /// looked at (else empty).
+    hstate: Vec<f32>,
+}
+
+impl Rows {
+    fn new(cfg: &navthinker_env::EnvConfig, hs: usize, b: usize, k: usize, state: bool) -> Rows {
+        let (rows, px, nh) = (b * k, cfg.depth.resolution.pow(2), cfg.humans.max_count);
+        let sdim = navthinker_env::HUMAN_STATE_DIM;
+        Rows {
+            k,
+            px,
+            hs,
+            nh,
+            hidden: vec![0.0; rows * hs],
+            prev: vec![Action::COUNT as i64; rows],
+            keep: vec![0.0; rows],
+            depth: vec![0.0; rows * px],
+            gps: vec![0.0; rows * 2],
+            u: vec![0.0; rows],
+            hstate: if state { vec![0.0; rows * nh * sdim] } else { Vec::new() },
+        }
+    }
+
+    /// What every robot sees now (depth scaled by `inv`, its goal), its
+    /// draw for this step and, where wanted, the humans' state rows.
+    fn observe(&mut self, slots: &mut [Slot], inv: f32) {
+        let (k, px) = (self.k, self.px);
         slots
             .par_iter_mut()
-            .zip(depth.par_chunks_mut(k * px))
-            .zip(gps.par_chunks_mut(k * 2))
+            .zip(self.depth.par_chunks_mut(k * px))
+            .zip(self.gps.par_chunks_mut(k * 2))
             .for_each(|((s, d), g)| {
                 if let Some(env) = s.env.as_mut() {
                     for j in 0..k {
@@ -266,11 +416,13 @@ fn run_core(
                     }
                 }
             });
+        let w = self.nh * navthinker_env::HUMAN_STATE_DIM;
         for (i, s) in slots.iter_mut().enumerate() {
             for j in 0..k {
-                u[i * k + j] = s.rng.random::<f32>();
-                if !hstate.is_empty() {
-                    let row = &mut hstate[(i * k + j) * nh * sdim..(i * k + j + 1) * nh * sdim];
+                let r = i * k + j;
+                self.u[r] = s.rng.random::<f32>();
+                if !self.hstate.is_empty() {
+                    let row = &mut self.hstate[r * w..(r + 1) * w];
                     match s.env.as_ref() {
                         Some(env) => env.human_state(j, row),
                         None => row.fill(0.0),
@@ -278,130 +430,109 @@ fn run_core(
                 }
             }
         }
-        let obs = Observation {
-            depth: &depth,
-            gps: &gps,
-            prev_action: &prev,
-            keep: &keep,
-            human_state: (!hstate.is_empty()).then_some(hstate.as_slice()),
-        };
-        let acted = match &watch {
-            // The same actions, with the imagination's summary for the watch.
-            Some((_, threshold)) => {
-                nets.act_summarized(&obs, &hidden, ctx.as_mut(), choice, &u, *threshold)
-            }
-            None => nets.act(&obs, &hidden, ctx.as_mut(), choice, None, &u),
-        };
-        if let Some((w, _)) = watch.as_mut() {
-            for (i, s) in slots.iter().enumerate() {
-                if let Some(env) = s.env.as_ref() {
-                    w.before_step(
-                        indices[s.episode],
-                        env,
-                        &depth[i * k * px..(i + 1) * k * px],
-                        &acted,
-                        i * k..(i + 1) * k,
-                    )?;
-                }
-            }
-        }
-        if watching {
-            for (i, s) in slots.iter().enumerate() {
-                for j in 0..k {
-                    let row = i * k + j;
-                    match s.env.as_ref() {
-                        Some(env) => {
-                            env.privileged(
-                                j,
-                                &mut future[row * fut..(row + 1) * fut],
-                                &mut mask[row * nh..(row + 1) * nh],
-                            );
-                            env.visible_humans(
-                                j,
-                                &depth[row * px..(row + 1) * px],
-                                inv,
-                                &mut visible[row * nh..(row + 1) * nh],
-                            );
-                            let r = &env.robots()[j];
-                            pose[row * 3..row * 3 + 3].copy_from_slice(&[
-                                r.position.x,
-                                r.position.y,
-                                r.yaw,
-                            ]);
-                            live[row] = r.active;
-                        }
-                        None => live[row] = false,
-                    }
-                }
-            }
-            keep_t.copy_from_slice(&keep);
-            rewards.fill(0.0);
-        }
-        hidden.copy_from_slice(&acted.hidden);
-        keep.iter_mut().for_each(|x| *x = 1.0);
-        let mut restarted = Vec::new();
-        for (i, s) in slots.iter_mut().enumerate() {
-            let Some(env) = s.env.as_mut() else { continue };
-            let acts: Vec<Action> = (0..k)
-                .map(|j| {
-                    if env.robots()[j].active {
-                        Action::from_index(acted.actions[i * k + j] as usize)
-                            .unwrap_or(Action::Stop)
-                    } else {
-                        Action::Stop
-                    }
-                })
-                .collect();
-            env.step(&acts, None, &mut s.out);
-            for j in 0..k {
-                prev[i * k + j] = acted.actions[i * k + j];
-                if watching {
-                    rewards[i * k + j] = s.out[j].reward;
-                }
-            }
-            if env.done() {
-                let record = env.record();
-                if let Some((w, _)) = watch.as_mut() {
-                    w.finished(indices[s.episode], env, &record)?;
-                }
-                records[s.episode] = Some(record);
-                progress();
-                if next < indices.len() {
-                    s.env = Some(start(next)?);
-                    s.episode = next;
-                    s.rng = episode_rng(seed, indices[next]);
-                    next += 1;
-                } else {
-                    s.env = None;
-                }
-                restarted.push(i);
-            }
-        }
-        if let Some(f) = observer.as_mut() {
-            let step = ObservedStep {
-                depth: &depth,
-                keep: &keep_t,
-                live: &live,
-                acted: &acted,
-                context: ctx.as_ref(),
-                future: &future,
-                mask: &mask,
-                visible: &visible,
-                state: &hstate,
-                pose: &pose,
-                rewards: &rewards,
-            };
-            f(&step);
-        }
-        for i in restarted {
-            for j in i * k..(i + 1) * k {
-                keep[j] = 0.0;
-                prev[j] = Action::COUNT as i64;
-                hidden[j * hs..(j + 1) * hs].iter_mut().for_each(|x| *x = 0.0);
-            }
+    }
+
+    fn observation(&self) -> Observation<'_> {
+        Observation {
+            depth: &self.depth,
+            gps: &self.gps,
+            prev_action: &self.prev,
+            keep: &self.keep,
+            human_state: (!self.hstate.is_empty()).then_some(self.hstate.as_slice()),
         }
     }
-    Ok(indices.iter().copied().zip(records).filter_map(|(i, r)| r.map(|r| (i, r))).collect())
+
+    /// Show the watch every running episode before its step.
+    fn show(
+        &self,
+        eps: &Episodes<'_>,
+        w: &mut dyn PolicyWatch,
+        acted: &Acted,
+    ) -> Result<(), TrainError> {
+        let (k, px) = (self.k, self.px);
+        for (i, s) in eps.slots.iter().enumerate() {
+            if let Some(env) = s.env.as_ref() {
+                let depth = &self.depth[i * k * px..(i + 1) * k * px];
+                w.before_step(eps.indices[s.episode], env, depth, acted, i * k..(i + 1) * k)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Slot `i` starts a new episode: its rows forget the last one.
+    fn restart(&mut self, i: usize) {
+        let (k, hs) = (self.k, self.hs);
+        for j in i * k..(i + 1) * k {
+            self.keep[j] = 0.0;
+            self.prev[j] = Action::COUNT as i64;
+            self.hidden[j * hs..(j + 1) * hs].iter_mut().for_each(|x| *x = 0.0);
+        }
+    }
+}
+
+/// What an observer is shown of each step besides what the policy sees
+/// (empty buffers when there is no observer).
+#[derive(Default)]
+struct Privileged {
+    future: Vec<f32>,
+    mask: Vec<f32>,
+    visible: Vec<f32>,
+    pose: Vec<f32>,
+    live: Vec<bool>,
+    /// The rows' `keep` at `t` (before the step resets it).
+    keep: Vec<f32>,
+    rewards: Vec<f32>,
+}
+
+impl Privileged {
+    fn new(cfg: &navthinker_env::EnvConfig, rows: usize) -> Privileged {
+        let nh = cfg.humans.max_count;
+        Privileged {
+            future: vec![0.0; rows * nh * (cfg.humans.future_steps + 1) * 2],
+            mask: vec![0.0; rows * nh],
+            visible: vec![0.0; rows * nh],
+            pose: vec![0.0; rows * 3],
+            live: vec![false; rows],
+            keep: vec![0.0; rows],
+            rewards: vec![0.0; rows],
+        }
+    }
+
+    /// The humans now and along their plans, which of them the camera
+    /// sees, each robot's pose, before the step.
+    fn take(&mut self, slots: &[Slot], rows: &Rows, inv: f32) {
+        let (k, px, nh) = (rows.k, rows.px, rows.nh);
+        let fut = self.future.len() / self.live.len();
+        for (i, s) in slots.iter().enumerate() {
+            for j in 0..k {
+                let row = i * k + j;
+                let Some(env) = s.env.as_ref() else {
+                    self.live[row] = false;
+                    continue;
+                };
+                env.privileged(
+                    j,
+                    &mut self.future[row * fut..(row + 1) * fut],
+                    &mut self.mask[row * nh..(row + 1) * nh],
+                );
+                env.visible_humans(
+                    j,
+                    &rows.depth[row * px..(row + 1) * px],
+                    inv,
+                    &mut self.visible[row * nh..(row + 1) * nh],
+                );
+                let r = &env.robots()[j];
+                self.pose[row * 3..row * 3 + 3].copy_from_slice(&[
+                    r.position.x,
+                    r.position.y,
+                    r.yaw,
+                ]);
+                self.live[row] = r.active;
+            }
+        }
+        self.keep.copy_from_slice(&rows.keep);
+        self.rewards.fill(0.0);
+    }
 }
 
 /// The sampling stream of episode `episode` (its index in the set).

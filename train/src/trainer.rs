@@ -41,6 +41,11 @@ pub struct Trainer {
 }
 
 impl Trainer {
+    /// The run's configuration.
+    pub fn config(&self) -> &AppConfig {
+        &self.cfg
+    }
+
     /// Fresh networks from `train.seed` (the same on every rank), environments
     /// over `train_data` (this rank's shard); `rank` separates the episode
     /// streams and sampling streams of ranks.
