@@ -13,7 +13,9 @@ use navthinker_env::{AssetCache, Dataset};
 use navthinker_proto::pb::update_report::Intent;
 use navthinker_proto::{pb, request};
 use navthinker_runfiles::{BufferedSink, GenerationSync, Metric};
-use navthinker_train::{Collected, Control, StragglerPolicy, Trainer, UpdateError, load_splits};
+use navthinker_train::{
+    Collected, Control, StragglerPolicy, Trainer, UpdateError, Updated, load_splits,
+};
 
 use crate::{Faults, Next, Work, WorkerOutcome};
 
@@ -71,23 +73,7 @@ impl Work<'_> {
             seen = key;
             let rank = a.rank as usize;
             let world = a.world as usize;
-            let scenes: BTreeSet<&str> = a.scenes.iter().map(String::as_str).collect();
-            let shard = Arc::new(Dataset {
-                episodes: train_all
-                    .episodes
-                    .iter()
-                    .filter(|e| scenes.contains(e.scene.to_string().as_str()))
-                    .cloned()
-                    .collect(),
-                skipped: Vec::new(),
-            });
-            if shard.episodes.is_empty() {
-                bail!(
-                    "generation {}: the shard of {} scenes has no training episodes",
-                    a.generation,
-                    a.scenes.len()
-                );
-            }
+            let shard = Arc::new(shard_of(&train_all, &a)?);
             if self.trainer.is_none() {
                 self.trainer = Some(
                     Trainer::new(
@@ -148,47 +134,8 @@ impl Work<'_> {
                 let sink = BufferedSink { messages: vec![Metric::Synced(sync)] };
                 self.report(&a, at, Intent::Synced(pb::StateSynced { param_hash: hash }), sink);
             }
-            let Some(t) = self.trainer.as_mut() else { continue };
-            if t.learner.needs_warmup() {
-                let mut sink = BufferedSink::default();
-                let mut progress = crate::progress::WarmupLog::default();
-                // The warm-up takes minutes and writes no checkpoint: a stop, a
-                // signal or a new generation leaves it at once.
-                let shared = self.shared.clone();
-                let stop = move || {
-                    shared.stopping.load(Ordering::SeqCst)
-                        || shared.signals.load(Ordering::SeqCst)
-                        || shared.generation.load(Ordering::SeqCst) != key
-                };
-                let ran = t.warmup(
-                    &mut ring,
-                    &mut sink,
-                    rank == 0,
-                    &mut |w| {
-                        if rank == 0 {
-                            progress.show(w)
-                        }
-                    },
-                    &stop,
-                );
-                match ran {
-                    Ok(navthinker_learner::Ran::Done(())) => {}
-                    Ok(navthinker_learner::Ran::Stopped(during)) => {
-                        // Left part-way: the next generation (or none, when the job stops) starts it afresh.
-                        tracing::info!("generation {}: stopped during {during}", a.generation);
-                        self.trainer = None;
-                        self.usable = false;
-                        self.shared.state_update.store(-1, Ordering::SeqCst);
-                        continue;
-                    }
-                    Err(e) => {
-                        self.fault(key, a.generation, &format!("warm-up: {e}"), false, None);
-                        continue;
-                    }
-                }
-                if rank == 0 {
-                    self.report(&a, 0, Intent::Warmup(pb::WarmupDone {}), sink);
-                }
+            if !self.warm_up(key, &a, &mut ring)? {
+                continue;
             }
             match self.updates(key, &a, &mut ring, world, rank) {
                 Ok(Some(out)) => return Ok(out),
@@ -196,6 +143,57 @@ impl Work<'_> {
                 Err(e) => return Err(e),
             }
         }
+    }
+
+    /// The world model's warm-up and the encoder's pre-training, if still
+    /// due: `false` when it was left part-way (a stop, a signal, a new
+    /// generation) or failed (reported as a fault): the generation is over.
+    fn warm_up(&mut self, key: u64, a: &pb::Assignment, ring: &mut Ring) -> Result<bool> {
+        let rank = a.rank as usize;
+        let Some(t) = self.trainer.as_mut() else { return Ok(false) };
+        if !t.learner.needs_warmup() {
+            return Ok(true);
+        }
+        let mut sink = BufferedSink::default();
+        let mut progress = crate::progress::WarmupLog::default();
+        // The warm-up takes minutes and writes no checkpoint: a stop, a
+        // signal or a new generation leaves it at once.
+        let shared = self.shared.clone();
+        let stop = move || {
+            shared.stopping.load(Ordering::SeqCst)
+                || shared.signals.load(Ordering::SeqCst)
+                || shared.generation.load(Ordering::SeqCst) != key
+        };
+        let ran = t.warmup(
+            ring,
+            &mut sink,
+            rank == 0,
+            &mut |w| {
+                if rank == 0 {
+                    progress.show(w)
+                }
+            },
+            &stop,
+        );
+        match ran {
+            Ok(navthinker_learner::Ran::Done(())) => {}
+            Ok(navthinker_learner::Ran::Stopped(during)) => {
+                // Left part-way: the next generation (or none, when the job stops) starts it afresh.
+                tracing::info!("generation {}: stopped during {during}", a.generation);
+                self.trainer = None;
+                self.usable = false;
+                self.shared.state_update.store(-1, Ordering::SeqCst);
+                return Ok(false);
+            }
+            Err(e) => {
+                self.fault(key, a.generation, &format!("warm-up: {e}"), false, None);
+                return Ok(false);
+            }
+        }
+        if rank == 0 {
+            self.report(a, 0, Intent::Warmup(pb::WarmupDone {}), sink);
+        }
+        Ok(true)
     }
 
     /// The update loop of one generation: `Some` when the job ended, `None` for a new generation.
@@ -209,7 +207,6 @@ impl Work<'_> {
     ) -> Result<Option<WorkerOutcome>> {
         let tc = self.cfg.train.clone();
         let policy = StragglerPolicy::from(&tc.cluster);
-        let num_steps = tc.ppo.num_steps;
         let generation = a.generation;
         loop {
             let Some(at) = self.trainer.as_ref().map(|t| t.learner.update) else { return Ok(None) };
@@ -234,59 +231,7 @@ impl Work<'_> {
             {
                 return Ok(None);
             }
-            let target = at + 1;
-            let faults = self.opts.faults.clone();
-            let mut knobs = Knobs::new(&faults, target, num_steps);
-            let (dies, poisons) = (knobs.dies_in_allreduce(), knobs.poisons_gradients());
-            let Some(t) = self.trainer.as_mut() else { return Ok(None) };
-            let id = shared.worker_id.load(Ordering::SeqCst);
-            let deadline = shared.call_deadline();
-            let (rt, client) = (self.rt, &mut *self.client);
-            let mut control = |done: usize| {
-                knobs.before_step(done);
-                if shared.stopping.load(Ordering::SeqCst)
-                    || shared.generation.load(Ordering::SeqCst) != key
-                    || shared.signals.load(Ordering::SeqCst)
-                {
-                    return Control::Abort;
-                }
-                if done < num_steps
-                    && policy.should_stop(
-                        done,
-                        num_steps,
-                        shared.num_done(key, target) as usize,
-                        world,
-                    )
-                {
-                    return Control::Preempt;
-                }
-                Control::Continue
-            };
-            let mut after_rollout = |c: &Collected| {
-                let done = pb::RolloutDoneRequest {
-                    worker_id: id,
-                    generation,
-                    update: target,
-                    steps: c.steps as u32,
-                    preempted: c.preempted,
-                };
-                let _ = rt.block_on(client.rollout_done(request(done, deadline)));
-            };
-            #[cfg(feature = "faults")]
-            let stepped = if dies || poisons {
-                t.step(
-                    &mut crate::faults::Faulty::new(ring, dies, poisons),
-                    &mut control,
-                    &mut after_rollout,
-                )
-            } else {
-                t.step(ring, &mut control, &mut after_rollout)
-            };
-            #[cfg(not(feature = "faults"))]
-            let stepped = {
-                let _ = (dies, poisons);
-                t.step(ring, &mut control, &mut after_rollout)
-            };
+            let stepped = self.step(key, generation, ring, world, at + 1, &policy);
             let done = match stepped {
                 Ok(Some(d)) => d,
                 Ok(None) => continue,
@@ -300,71 +245,132 @@ impl Work<'_> {
                     return Ok(None);
                 }
             };
-            let Some(t) = self.trainer.as_ref() else { return Ok(None) };
-            let mut sink = BufferedSink::default();
-            t.step_messages(&done.collected, rank == 0, &mut sink)?;
-            let mut eval = Vec::new();
-            if t.eval_due() {
-                let mine: Vec<usize> = (rank..t.val_data().episodes.len()).step_by(world).collect();
-                for (i, r) in t.evaluate_val(&mine)? {
-                    eval.push(pb::EpisodeResult { index: i as u32, record: Some(r) });
-                }
-            }
-            // A checkpoint that cannot be written (a full disk, a read-only directory) is
-            // told to the coordinator; the job goes on and tries again at the next one.
-            let ckpt = if rank == 0 && t.checkpoint_due() {
-                t.save_checkpoint().map(|p| p.display().to_string()).map_err(|e| e.to_string())
-            } else {
-                Ok(String::new())
-            };
-            let (hash, update) = (t.learner.param_hash(), t.learner.update);
-            let diverged = t
-                .diverged()
-                .then(|| (t.learner.nonfinite_in_row, self.cfg.train.max_nonfinite_updates));
-            let mut stats = done.stats;
-            stats.preempted = Some(f64::from(u8::from(done.collected.preempted)));
-            stats.rank = Some(rank as u32);
-            tracing::info!("update {update}: parameter hash {hash:016x}");
-            self.shared.state_update.store(update as i64, Ordering::SeqCst);
-            if let Err(e) = &ckpt {
-                tracing::warn!("update {update}: checkpoint not written: {e}");
-            }
-            let (checkpoint, checkpoint_error) = match ckpt {
-                Ok(p) => (p, String::new()),
-                Err(e) => (String::new(), e),
-            };
-            let done = pb::UpdateDone {
-                stats: Some(stats),
-                eval,
-                checkpoint,
-                checkpoint_error,
-                param_hash: hash,
-            };
-            self.report(a, update, Intent::Done(done), sink);
-            if let Some((in_row, max)) = diverged {
-                // Every rank skipped the same steps: rank 0 says so, all wait for the stop.
+            let diverged = self.report_done(a, done, rank, world)?;
+            if let Some((update, in_row)) = diverged {
                 if rank == 0 {
-                    let reason = format!(
-                        "update {update}: {in_row} updates in a row had a non-finite gradient (those optimizer steps were skipped on every rank; the weights are finite): the run stops (train.max_nonfinite_updates = {max})"
-                    );
-                    tracing::error!("{reason}");
-                    let stop = pb::StopRequest {
-                        worker_id: self.id(),
-                        reason,
-                        requeue: false,
-                        failed: true,
-                    };
-                    if let Err(s) = self.rt.block_on(
-                        self.client.request_stop(request(stop, self.shared.call_deadline())),
-                    ) {
-                        tracing::warn!("asking the coordinator to stop: {}", s.message());
-                    }
+                    self.ask_to_stop_diverged(update, in_row);
                 }
+                // Every rank skipped the same steps: all wait for the stop.
                 return match self.next(u64::MAX)? {
                     Next::Stop(s) => self.stopped(&s).map(Some),
                     Next::Assignment(..) => Ok(None),
                 };
             }
+        }
+    }
+
+    /// Collect and learn update `target` with the ring, under DD-PPO's
+    /// preemption rule; the coordinator is told when the rollout is done.
+    fn step(
+        &mut self,
+        key: u64,
+        generation: u64,
+        ring: &mut Ring,
+        world: usize,
+        target: u64,
+        policy: &StragglerPolicy,
+    ) -> Result<Option<Updated>, UpdateError> {
+        let num_steps = self.cfg.train.ppo.num_steps;
+        let shared = self.shared.clone();
+        let faults = self.opts.faults.clone();
+        let mut knobs = Knobs::new(&faults, target, num_steps);
+        let (dies, poisons) = (knobs.dies_in_allreduce(), knobs.poisons_gradients());
+        let Some(t) = self.trainer.as_mut() else { return Ok(None) };
+        let id = shared.worker_id.load(Ordering::SeqCst);
+        let deadline = shared.call_deadline();
+        let (rt, client) = (self.rt, &mut *self.client);
+        let mut control = |done: usize| {
+            knobs.before_step(done);
+            if shared.stopping.load(Ordering::SeqCst)
+                || shared.generation.load(Ordering::SeqCst) != key
+                || shared.signals.load(Ordering::SeqCst)
+            {
+                return Control::Abort;
+            }
+            if done < num_steps
+                && policy.should_stop(done, num_steps, shared.num_done(key, target) as usize, world)
+            {
+                return Control::Preempt;
+            }
+            Control::Continue
+        };
+        let mut after_rollout = |c: &Collected| {
+            let done = pb::RolloutDoneRequest {
+                worker_id: id,
+                generation,
+                update: target,
+                steps: c.steps as u32,
+                preempted: c.preempted,
+            };
+            let _ = rt.block_on(client.rollout_done(request(done, deadline)));
+        };
+        #[cfg(feature = "faults")]
+        if dies || poisons {
+            let mut faulty = crate::faults::Faulty::new(ring, dies, poisons);
+            return t.step(&mut faulty, &mut control, &mut after_rollout);
+        }
+        let _ = (dies, poisons);
+        t.step(ring, &mut control, &mut after_rollout)
+    }
+
+    /// Report a finished update: its messages, this rank's share of the
+    /// held-out evaluation when due, rank 0's checkpoint when due. Returns
+    /// `(update, in_row)` when the run diverged (too many updates in a row
+    /// with a non-finite gradient).
+    fn report_done(
+        &mut self,
+        a: &pb::Assignment,
+        done: Updated,
+        rank: usize,
+        world: usize,
+    ) -> Result<Option<(u64, u32)>> {
+        let Some(t) = self.trainer.as_ref() else { return Ok(None) };
+        let mut sink = BufferedSink::default();
+        t.step_messages(&done.collected, rank == 0, &mut sink)?;
+        let mut eval = Vec::new();
+        if t.eval_due() {
+            let mine: Vec<usize> = (rank..t.val_data().episodes.len()).step_by(world).collect();
+            for (i, r) in t.evaluate_val(&mine)? {
+                eval.push(pb::EpisodeResult { index: i as u32, record: Some(r) });
+            }
+        }
+        // A checkpoint that cannot be written (a full disk, a read-only directory) is
+        // told to the coordinator; the job goes on and tries again at the next one.
+        let (mut checkpoint, mut checkpoint_error) = (String::new(), String::new());
+        let (hash, update) = (t.learner.param_hash(), t.learner.update);
+        if rank == 0 && t.checkpoint_due() {
+            match t.save_checkpoint() {
+                Ok(p) => checkpoint = p.display().to_string(),
+                Err(e) => {
+                    tracing::warn!("update {update}: checkpoint not written: {e}");
+                    checkpoint_error = e.to_string();
+                }
+            }
+        }
+        let diverged = t.diverged().then_some((update, t.learner.nonfinite_in_row));
+        let mut stats = done.stats;
+        stats.preempted = Some(f64::from(u8::from(done.collected.preempted)));
+        stats.rank = Some(rank as u32);
+        tracing::info!("update {update}: parameter hash {hash:016x}");
+        self.shared.state_update.store(update as i64, Ordering::SeqCst);
+        let stats = Some(stats);
+        let done = pb::UpdateDone { stats, eval, checkpoint, checkpoint_error, param_hash: hash };
+        self.report(a, update, Intent::Done(done), sink);
+        Ok(diverged)
+    }
+
+    /// Rank 0 of a diverged run asks the coordinator to end the job as failed.
+    fn ask_to_stop_diverged(&mut self, update: u64, in_row: u32) {
+        let max = self.cfg.train.max_nonfinite_updates;
+        let reason = format!(
+            "update {update}: {in_row} updates in a row had a non-finite gradient (those optimizer steps were skipped on every rank; the weights are finite): the run stops (train.max_nonfinite_updates = {max})"
+        );
+        tracing::error!("{reason}");
+        let stop = pb::StopRequest { worker_id: self.id(), reason, requeue: false, failed: true };
+        if let Err(s) =
+            self.rt.block_on(self.client.request_stop(request(stop, self.shared.call_deadline())))
+        {
+            tracing::warn!("asking the coordinator to stop: {}", s.message());
         }
     }
 
@@ -417,4 +423,23 @@ impl Work<'_> {
         }
         Ok(WorkerOutcome { update, env_steps, reason: s.reason.clone() })
     }
+}
+
+/// The training episodes of this worker's scenes in generation `a`.
+fn shard_of(train_all: &Dataset, a: &pb::Assignment) -> Result<Dataset> {
+    let scenes: BTreeSet<&str> = a.scenes.iter().map(String::as_str).collect();
+    let episodes: Vec<_> = train_all
+        .episodes
+        .iter()
+        .filter(|e| scenes.contains(e.scene.to_string().as_str()))
+        .cloned()
+        .collect();
+    if episodes.is_empty() {
+        bail!(
+            "generation {}: the shard of {} scenes has no training episodes",
+            a.generation,
+            a.scenes.len()
+        );
+    }
+    Ok(Dataset { episodes, skipped: Vec::new() })
 }
