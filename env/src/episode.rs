@@ -9,7 +9,9 @@
 
 mod generate;
 
-pub use generate::{DEFAULT_SETS, DefaultSet, GenerateConfig, generate, generate_on};
+pub use generate::{
+    DEFAULT_SETS, DefaultSet, GenerateConfig, generate, generate_on, generate_on_where,
+};
 
 use std::io::{Read, Write};
 use std::path::Path;

@@ -204,3 +204,26 @@ fn human_counts_follow_the_scene_area_and_share_the_agent_slots() {
     let d = generate(&assets, Family::Mp3dLike, Split::Val, 10, 1, 17, &u).unwrap();
     assert!(d.episodes.iter().all(|e| e.humans.len() == 2));
 }
+
+/// A worker's shard: the episodes of some scenes, drawn alone, are those
+/// of the whole set (ids, streams, order), and the set's per-scene counts
+/// are known without drawing.
+#[test]
+fn a_shard_draws_the_same_episodes_as_the_whole_set() {
+    let assets = AssetCache::new(EnvConfig::default());
+    let set = DefaultSet { count: 23, ..DefaultSet::find("hm3d-like/val").unwrap() };
+    let cfg = GenerateConfig::default();
+    let whole = set.generate(&assets, &cfg).unwrap();
+    let mine = |id: &navthinker_env::scene::SceneId| {
+        id.to_string().ends_with("/1") || id.to_string().ends_with("/7")
+    };
+    let shard = set.generate_where(&assets, &cfg, &mine).unwrap();
+    let want: Vec<_> = whole.episodes.iter().filter(|e| mine(&e.scene)).cloned().collect();
+    assert_eq!(shard.episodes.len(), 5, "scenes 1 and 7 of 10 hold 3 + 2 of 23");
+    assert_eq!(shard.episodes, want);
+    let counts = set.scene_counts();
+    assert_eq!(counts.iter().map(|(_, n)| n).sum::<usize>(), 23);
+    for (id, n) in counts {
+        assert_eq!(whole.episodes.iter().filter(|e| e.scene == id).count(), n, "{id}");
+    }
+}

@@ -1,6 +1,5 @@
 //! `navthinker coordinator`: serve a training or eval job's coordinator.
 
-use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -13,7 +12,7 @@ use navthinker_coordinator::{CoordinatorSpec, Job, resume_point};
 use navthinker_env::{AssetCache, Dataset};
 use navthinker_proto::{job_token, pb, read_pem};
 use navthinker_runfiles::{list_checkpoints, read_checkpoint, write_atomic};
-use navthinker_train::{ConfigLayers, load_splits};
+use navthinker_train::{ConfigLayers, episode_counts};
 use serde_json::json;
 
 use crate::launcher::ADDR_LINE;
@@ -206,21 +205,18 @@ fn train_spec(layers: &ConfigLayers, a: &CoordinatorArgs) -> Result<CoordinatorS
     std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
     let header = crate::build_info::current().config_header(&cfg.train.backend);
     write_atomic(&run_dir.join("config.toml"), format!("{header}{text}").as_bytes())?;
+    // What to deal: the episodes per scene (counted, not drawn, for a default set).
     let assets = AssetCache::new(cfg.env.clone());
-    let (train, val) = load_splits(&cfg, &assets)?;
-    let mut scenes: BTreeMap<String, usize> = BTreeMap::new();
-    for e in &train.episodes {
-        *scenes.entry(e.scene.to_string()).or_default() += 1;
-    }
+    let (scenes, val_episodes) = episode_counts(&cfg, &assets)?;
     let c = &cfg.train.cluster;
     Ok(CoordinatorSpec {
         config_toml: text,
         run_dir: std::path::absolute(&run_dir).unwrap_or(run_dir),
-        job: Job::Train { updates: cfg.train.updates, val_episodes: val.episodes.len() },
+        job: Job::Train { updates: cfg.train.updates, val_episodes },
         expected_workers: c.workers,
         heartbeat_timeout: Duration::from_secs_f32(c.heartbeat_timeout_s),
         heartbeat_interval: Duration::from_millis(u64::from(c.heartbeat_interval_ms)),
-        scenes: scenes.into_iter().collect(),
+        scenes,
         token: None,
         tls: None,
         resume: resume_at,

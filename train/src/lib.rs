@@ -37,7 +37,9 @@ pub mod wm_fit;
 pub use bench::{TrainBench, bench_train};
 pub use collector::{Collected, Collector, Control};
 pub use config::{AppConfig, ClusterConfig, TrainConfig};
-pub use dataset::{load_dataset, load_splits};
+pub use dataset::{
+    episode_counts, load_dataset, load_splits, load_train_where, load_val, scene_filter,
+};
 pub use driver::{Progress, RunOutcome, RunSpec, train};
 pub use error::TrainError;
 pub use evaluate::{

@@ -3,7 +3,6 @@
 //! training step with DD-PPO's preemption rule as its rollout control and
 //! the ring as its collective — each reported to the coordinator.
 
-use std::collections::BTreeSet;
 use std::sync::Arc;
 use std::sync::atomic::Ordering;
 
@@ -14,7 +13,8 @@ use navthinker_proto::pb::update_report::Intent;
 use navthinker_proto::{pb, request};
 use navthinker_runfiles::{BufferedSink, GenerationSync, Metric};
 use navthinker_train::{
-    Collected, Control, StragglerPolicy, Trainer, UpdateError, Updated, load_splits,
+    Collected, Control, StragglerPolicy, Trainer, UpdateError, Updated, load_train_where, load_val,
+    scene_filter,
 };
 
 use crate::{Faults, Next, Work, WorkerOutcome};
@@ -62,8 +62,12 @@ impl Work<'_> {
     pub(crate) fn train_loop(&mut self) -> Result<WorkerOutcome> {
         let cfg = self.cfg.clone();
         let assets = Arc::new(AssetCache::new(cfg.env.clone()));
-        let (train_all, val) = load_splits(&cfg, &assets)?;
-        let val = Arc::new(val);
+        // Each generation draws (or reads) only its shard's training episodes.
+        let val = match load_val(&cfg, &assets) {
+            Ok(v) => Arc::new(v),
+            Err(e) => return Err(self.fail_job(format!("the validation episodes: {e}"))),
+        };
+        let mut shard: Option<(Vec<String>, Arc<Dataset>)> = None;
         let mut seen = 0u64;
         loop {
             let (key, a) = match self.next(seen)? {
@@ -73,7 +77,17 @@ impl Work<'_> {
             seen = key;
             let rank = a.rank as usize;
             let world = a.world as usize;
-            let shard = Arc::new(shard_of(&train_all, &a)?);
+            if shard.as_ref().is_none_or(|(scenes, _)| *scenes != a.scenes) {
+                let t0 = std::time::Instant::now();
+                let d = shard_of(&cfg, &assets, &a).map_err(|e| self.fail_job(format!("{e:#}")))?;
+                shard = Some((a.scenes.clone(), Arc::new(d)));
+                tracing::info!(
+                    "generation {}: the shard's episodes loaded in {:.1} s",
+                    a.generation,
+                    t0.elapsed().as_secs_f64()
+                );
+            }
+            let shard = shard.as_ref().map(|(_, d)| d.clone()).unwrap_or_default();
             if self.trainer.is_none() {
                 self.trainer = Some(
                     Trainer::new(
@@ -359,6 +373,25 @@ impl Work<'_> {
         Ok(diverged)
     }
 
+    /// The job's configuration cannot run here (its episodes cannot be
+    /// drawn or read): the same on every worker, so the coordinator is asked
+    /// to end the job as failed, with `reason`, which is also returned.
+    fn fail_job(&mut self, reason: String) -> anyhow::Error {
+        tracing::error!("{reason}");
+        let stop = pb::StopRequest {
+            worker_id: self.id(),
+            reason: reason.clone(),
+            requeue: false,
+            failed: true,
+        };
+        if let Err(s) =
+            self.rt.block_on(self.client.request_stop(request(stop, self.shared.call_deadline())))
+        {
+            tracing::warn!("asking the coordinator to stop: {}", s.message());
+        }
+        anyhow::anyhow!(reason)
+    }
+
     /// Rank 0 of a diverged run asks the coordinator to end the job as failed.
     fn ask_to_stop_diverged(&mut self, update: u64, in_row: u32) {
         let max = self.cfg.train.max_nonfinite_updates;
@@ -426,20 +459,18 @@ impl Work<'_> {
 }
 
 /// The training episodes of this worker's scenes in generation `a`.
-fn shard_of(train_all: &Dataset, a: &pb::Assignment) -> Result<Dataset> {
-    let scenes: BTreeSet<&str> = a.scenes.iter().map(String::as_str).collect();
-    let episodes: Vec<_> = train_all
-        .episodes
-        .iter()
-        .filter(|e| scenes.contains(e.scene.to_string().as_str()))
-        .cloned()
-        .collect();
-    if episodes.is_empty() {
+fn shard_of(
+    cfg: &navthinker_train::AppConfig,
+    assets: &AssetCache,
+    a: &pb::Assignment,
+) -> Result<Dataset> {
+    let d = load_train_where(cfg, assets, &scene_filter(&a.scenes))?;
+    if d.episodes.is_empty() {
         bail!(
             "generation {}: the shard of {} scenes has no training episodes",
             a.generation,
             a.scenes.len()
         );
     }
-    Ok(Dataset { episodes, skipped: Vec::new() })
+    Ok(d)
 }

@@ -128,6 +128,21 @@ pub fn generate_on(
     seed: u64,
     cfg: &GenerateConfig,
 ) -> Result<Dataset, EnvError> {
+    generate_on_where(assets, scenes, count, robots, seed, cfg, &|_| true)
+}
+
+/// The episodes of [`generate_on`] whose scene `keep` accepts, and only
+/// those are drawn (a worker's shard): each episode is the same as in the
+/// whole set (its own stream, its id), and so is their order.
+pub fn generate_on_where(
+    assets: &AssetCache,
+    scenes: &[SceneId],
+    count: usize,
+    robots: usize,
+    seed: u64,
+    cfg: &GenerateConfig,
+    keep: &dyn Fn(&SceneId) -> bool,
+) -> Result<Dataset, EnvError> {
     cfg.validate()?;
     if scenes.is_empty() {
         return Err(EnvError::config("scenes", "at least one scene is needed"));
@@ -146,6 +161,9 @@ pub fn generate_on(
     let mut episodes = Vec::with_capacity(count);
     for k in 0..count {
         let id = &scenes[k % scenes.len()];
+        if !keep(id) {
+            continue;
+        }
         let a = assets.get(id)?;
         // One stream per episode: episodes do not depend on each other.
         let mut rng =
@@ -329,7 +347,35 @@ impl DefaultSet {
 
     /// Generates the set with `cfg` (its `scenes` replaced by the set's).
     pub fn generate(&self, assets: &AssetCache, cfg: &GenerateConfig) -> Result<Dataset, EnvError> {
+        self.generate_where(assets, cfg, &|_| true)
+    }
+
+    /// The episodes of [`DefaultSet::generate`] on the scenes `keep` accepts
+    /// (see [`generate_on_where`]).
+    pub fn generate_where(
+        &self,
+        assets: &AssetCache,
+        cfg: &GenerateConfig,
+        keep: &dyn Fn(&SceneId) -> bool,
+    ) -> Result<Dataset, EnvError> {
         let cfg = GenerateConfig { scenes: self.scenes, ..cfg.clone() };
-        generate(assets, self.family, self.split, self.count, self.robots, self.seed, &cfg)
+        let (n, r, seed) = (self.count, self.robots, self.seed);
+        generate_on_where(assets, &self.scene_ids(), n, r, seed, &cfg, keep)
+    }
+
+    fn scene_ids(&self) -> Vec<SceneId> {
+        (0..self.scenes).map(|i| SceneId::new(self.family, self.split, i)).collect()
+    }
+
+    /// How many of the set's episodes each scene holds, without drawing
+    /// any: episode `k` is on scene `k mod scenes`.
+    pub fn scene_counts(&self) -> Vec<(SceneId, usize)> {
+        let ids = self.scene_ids();
+        let n = ids.len().max(1);
+        ids.into_iter()
+            .enumerate()
+            .map(|(i, id)| (id, self.count / n + usize::from(i < self.count % n)))
+            .filter(|(_, c)| *c > 0)
+            .collect()
     }
 }
