@@ -25,9 +25,9 @@ pub(crate) fn token_key(token: &str) -> [u8; 32] {
 }
 
 /// A fresh random nonce.
-pub(crate) fn nonce() -> Result<[u8; NONCE], String> {
+pub(crate) fn nonce() -> Result<[u8; NONCE], getrandom::Error> {
     let mut n = [0u8; NONCE];
-    getrandom::fill(&mut n).map_err(|e| format!("no randomness for a nonce: {e}"))?;
+    getrandom::fill(&mut n)?;
     Ok(n)
 }
 

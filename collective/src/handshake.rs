@@ -67,7 +67,8 @@ pub(crate) fn connect_next(
         match TcpStream::connect_timeout(&next, Duration::from_secs(2)) {
             Ok(mut s) => {
                 let _ = s.set_read_timeout(Some(Duration::from_secs(5)));
-                let nonce_c = auth::nonce().map_err(form_err)?;
+                let nonce_c = auth::nonce()
+                    .map_err(|e| form_err(format!("no randomness for a nonce: {e}")))?;
                 let hello = agreed.hello(&nonce_c);
                 let mut verdict = [0u8; 1];
                 match s.write_all(&hello).and_then(|_| s.read_exact(&mut verdict)) {

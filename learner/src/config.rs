@@ -354,7 +354,7 @@ impl ModelConfig {
                     .with_humans(max_humans)
                     .with_horizon(horizon),
             );
-        net.check().map_err(|m| LearnerError::config("train.model", m))?;
+        net.check().map_err(|m| LearnerError::config("train.model", m.0))?;
         Ok(net)
     }
 }

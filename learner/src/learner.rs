@@ -63,7 +63,7 @@ pub struct StepRows {
 
 /// What one [`Learner::learn`] did.
 #[derive(Debug, Clone, Copy, Default)]
-pub struct Learned {
+pub struct LearnReport {
     pub lr: f64,
     pub ppo: PpoStats,
     /// The last world-model update's losses (world-model methods, when the replay had windows).
@@ -485,7 +485,7 @@ impl Learner {
             .encoder
             .init(&self.inner)
             .load_dinov2(path)
-            .map_err(|e| LearnerError::config("train.encoder.weights", e))?;
+            .map_err(|e| LearnerError::config("train.encoder.weights", e.to_string()))?;
         self.encoder = Some(enc);
         Ok(report)
     }
@@ -637,7 +637,7 @@ impl Learner {
         robots: usize,
         global_robot_steps: u64,
         collective: &mut dyn Collective,
-    ) -> Result<Learned, LearnerError> {
+    ) -> Result<LearnReport, LearnerError> {
         let tp = Instant::now();
         let lr = self.ppo.lr(self.update, self.cfg.updates);
         let ppo = self.ppo.update(rollout, robots, lr, collective, &mut self.rng)?;
@@ -661,7 +661,7 @@ impl Learner {
                 self.nonfinite_in_row
             );
         }
-        Ok(Learned { lr, ppo, world, ppo_seconds, world_seconds, nonfinite_steps })
+        Ok(LearnReport { lr, ppo, world, ppo_seconds, world_seconds, nonfinite_steps })
     }
 
     /// Held-out world-model metrics on up to `train.world_model.eval_windows`

@@ -33,7 +33,7 @@ pub mod world_model;
 pub use acting::{ActingNets, ActionChoice, Context, Observation};
 pub use config::{LearnerConfig, Method};
 pub use error::LearnerError;
-pub use learner::{Learned, Learner, ObsShape, StepRows, load_acting, load_world_model};
+pub use learner::{LearnReport, Learner, ObsShape, StepRows, load_acting, load_world_model};
 pub use ran::Ran;
 pub use rollout::RolloutStorage;
 pub use step::reduce_clip_step;

@@ -1,5 +1,6 @@
 //! The networks of one method, configured together so their sizes agree.
 
+use crate::ShapeError;
 use burn::config::Config;
 use burn::module::Module;
 use burn::tensor::Device;
@@ -50,10 +51,10 @@ impl NetworksConfig {
 
     /// Check that every size agrees (the encoder's `P`, `D` and grid feed
     /// the transition model and decoders; action counts match).
-    pub fn check(&self) -> Result<(), String> {
-        self.encoder.check().map_err(|e| format!("encoder: {e}"))?;
-        self.transition.check().map_err(|e| format!("transition: {e}"))?;
-        self.policy.encoder.check().map_err(|e| format!("policy.encoder: {e}"))?;
+    pub fn check(&self) -> Result<(), ShapeError> {
+        self.encoder.check().map_err(|e| e.within("encoder"))?;
+        self.transition.check().map_err(|e| e.within("transition"))?;
+        self.policy.encoder.check().map_err(|e| e.within("policy.encoder"))?;
         let d = self.encoder.d_model;
         let p = self.encoder.num_patches();
         let mut bad = Vec::new();
@@ -94,7 +95,7 @@ impl NetworksConfig {
                 self.falcon.hidden, self.policy.hidden
             ));
         }
-        if bad.is_empty() { Ok(()) } else { Err(bad.join("; ")) }
+        if bad.is_empty() { Ok(()) } else { Err(ShapeError(bad.join("; "))) }
     }
 
     /// Build the world model (transition model and decoders) on `device`.

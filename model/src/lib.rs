@@ -21,6 +21,7 @@ pub mod backend;
 pub mod bench;
 mod bundle;
 pub mod decoders;
+mod error;
 pub mod grads;
 pub mod gru;
 pub mod losses;
@@ -37,6 +38,7 @@ pub use decoders::{
     DepthDecoder, DepthDecoderConfig, LookaheadConfig, LookaheadProjection, RewardDecoder,
     RewardDecoderConfig, TrajectoryDecoder, TrajectoryDecoderConfig, TrajectoryPrediction,
 };
+pub use error::{ShapeError, WeightsError};
 pub use gru::{GruCell, GruCellConfig, LstmCell, LstmCellConfig};
 pub use policy::{
     FalconHeads, FalconHeadsConfig, FalconOutput, Policy, PolicyConfig, PolicyInput, PolicyOutput,

@@ -6,6 +6,7 @@
 //! linear layer with ReLU. GroupNorm instead of BatchNorm, because rollouts
 //! see batches of a few correlated frames.
 
+use crate::ShapeError;
 use burn::config::Config;
 use burn::module::Module;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
@@ -121,25 +122,28 @@ impl ResNetEncoderConfig {
     }
 
     /// Check the sizes: every width divisible by its GroupNorm group count, output non-empty.
-    pub fn check(&self) -> Result<(), String> {
+    pub fn check(&self) -> Result<(), ShapeError> {
         if self.final_spatial() == 0 {
-            return Err(format!(
+            return Err(ShapeError(format!(
                 "input_size {} is too small for a ResNet (needs ≥ 32)",
                 self.input_size
-            ));
+            )));
         }
         for stage in 0..4 {
             let c = self.base_planes << stage;
             if !c.is_multiple_of(self.num_groups.min(c)) {
-                return Err(format!("num_groups {} does not divide width {c}", self.num_groups));
+                return Err(ShapeError(format!(
+                    "num_groups {} does not divide width {c}",
+                    self.num_groups
+                )));
             }
         }
         let cc = self.compression_channels();
         if !cc.is_multiple_of(self.num_groups.min(cc)) {
-            return Err(format!(
+            return Err(ShapeError(format!(
                 "num_groups {} does not divide the {cc} compression channels",
                 self.num_groups
-            ));
+            )));
         }
         Ok(())
     }

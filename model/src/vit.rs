@@ -8,6 +8,7 @@
 //! final LayerNorm), so [`PatchEncoderConfig::depth_anything_v2_vits`] has
 //! the shape of Depth Anything V2's ViT-S encoder.
 
+use crate::{ShapeError, WeightsError};
 use burn::config::Config;
 use burn::module::{Module, Param};
 use burn::nn::conv::{Conv2d, Conv2dConfig};
@@ -89,18 +90,18 @@ impl PatchEncoderConfig {
     }
 
     /// Check the sizes.
-    pub fn check(&self) -> Result<(), String> {
+    pub fn check(&self) -> Result<(), ShapeError> {
         if self.patch_size == 0 || !self.image_size.is_multiple_of(self.patch_size) {
-            return Err(format!(
+            return Err(ShapeError(format!(
                 "image_size {} is not a multiple of patch_size {}",
                 self.image_size, self.patch_size
-            ));
+            )));
         }
         if self.heads == 0 || !self.d_model.is_multiple_of(self.heads) {
-            return Err(format!(
+            return Err(ShapeError(format!(
                 "d_model {} is not a multiple of heads {}",
                 self.d_model, self.heads
-            ));
+            )));
         }
         Ok(())
     }
@@ -173,10 +174,10 @@ impl PatchEncoder {
     pub fn load_dinov2(
         mut self,
         path: &std::path::Path,
-    ) -> Result<(PatchEncoder, LoadReport), String> {
-        let name = path.display();
+    ) -> Result<(PatchEncoder, LoadReport), WeightsError> {
+        let bad = |message: String| WeightsError { path: path.to_path_buf(), message };
         if !path.is_file() {
-            return Err(format!("{name}: no such file"));
+            return Err(bad("no such file".into()));
         }
         let mut result = self.apply_dinov2(path)?;
         let mut resampled_from = None;
@@ -202,7 +203,7 @@ impl PatchEncoder {
                 .into_data()
                 .convert::<f32>()
                 .try_into_vec::<f32>()
-                .map_err(|e| format!("{name}: pos_embed: {e:?}"))?;
+                .map_err(|e| bad(format!("pos_embed: {e:?}")))?;
             let cls = usize::from(self.class_token.is_some());
             let mut ours = theirs[..cls * d].to_vec();
             ours.extend(resample_positions(&theirs[cls * d..], m, g, d));
@@ -216,19 +217,19 @@ impl PatchEncoder {
         }
         if !result.errors.is_empty() {
             let errs: Vec<String> = result.errors.iter().take(3).map(|e| e.to_string()).collect();
-            return Err(format!(
-                "{name}: {} tensors do not fit this encoder (is it the configured ViT size?): {}",
+            return Err(bad(format!(
+                "{} tensors do not fit this encoder (is it the configured ViT size?): {}",
                 result.errors.len(),
                 errs.join("; ")
-            ));
+            )));
         }
         if !result.missing.is_empty() {
             let miss: Vec<&str> = result.missing.iter().take(8).map(|(p, _)| p.as_str()).collect();
-            return Err(format!(
-                "{name}: {} of the encoder's tensors are not in the file (first: {}); expected Depth-Anything-V2 / DINOv2 names such as `pretrained.blocks.0.attn.qkv.weight`",
+            return Err(bad(format!(
+                "{} of the encoder's tensors are not in the file (first: {}); expected Depth-Anything-V2 / DINOv2 names such as `pretrained.blocks.0.attn.qkv.weight`",
                 result.missing.len(),
                 miss.join(", ")
-            ));
+            )));
         }
         Ok((
             self,
@@ -246,9 +247,12 @@ impl PatchEncoder {
     }
 
     /// One pass of the file's tensors into this encoder.
-    fn apply_dinov2(&mut self, path: &std::path::Path) -> Result<burn::store::ApplyResult, String> {
+    fn apply_dinov2(
+        &mut self,
+        path: &std::path::Path,
+    ) -> Result<burn::store::ApplyResult, WeightsError> {
+        let bad = |message: String| WeightsError { path: path.to_path_buf(), message };
         use burn::store::{ModuleSnapshot, PyTorchToBurnAdapter, PytorchStore, SafetensorsStore};
-        let name = path.display();
         let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("");
         let result = match ext {
             "safetensors" => {
@@ -259,18 +263,18 @@ impl PatchEncoder {
                 for (from, to) in DINOV2_KEYS {
                     store = store.with_key_remapping(from, to);
                 }
-                self.load_from(&mut store).map_err(|e| format!("{name}: {e}"))?
+                self.load_from(&mut store).map_err(|e| bad(e.to_string()))?
             }
             "pth" | "pt" | "bin" => {
                 let mut store = PytorchStore::from_file(path).allow_partial(true).validate(false);
                 for (from, to) in DINOV2_KEYS {
                     store = store.with_key_remapping(from, to);
                 }
-                self.load_from(&mut store).map_err(|e| format!("{name}: {e}"))?
+                self.load_from(&mut store).map_err(|e| bad(e.to_string()))?
             }
             _ => {
-                return Err(format!(
-                    "{name}: expected a PyTorch state dict (.pth, .pt) or a .safetensors file"
+                return Err(bad(
+                    "expected a PyTorch state dict (.pth, .pt) or a .safetensors file".into(),
                 ));
             }
         };

@@ -13,6 +13,7 @@
 //! (an episode start) is a window whose first slots are empty. The head
 //! predicts a residual on `z_t`, so an untrained model copies the last frame.
 
+use crate::ShapeError;
 use burn::config::Config;
 use burn::module::{Module, Param};
 use burn::nn::{
@@ -54,15 +55,15 @@ pub struct TransitionModelConfig {
 
 impl TransitionModelConfig {
     /// Check the sizes.
-    pub fn check(&self) -> Result<(), String> {
+    pub fn check(&self) -> Result<(), ShapeError> {
         if self.heads == 0 || !self.d_model.is_multiple_of(self.heads) {
-            return Err(format!(
+            return Err(ShapeError(format!(
                 "d_model {} is not a multiple of heads {}",
                 self.d_model, self.heads
-            ));
+            )));
         }
         if self.history == 0 {
-            return Err("history must be at least 1 frame".into());
+            return Err(ShapeError("history must be at least 1 frame".into()));
         }
         Ok(())
     }

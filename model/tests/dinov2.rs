@@ -108,17 +108,21 @@ fn dinov2_weights_load_from_pth_and_safetensors_and_match_pytorch() {
         .with_heads(2)
         .init(&dev)
         .load_dinov2(&data("dinov2-tiny.pth"))
-        .unwrap_err();
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("dinov2-tiny.pth") && e.contains("do not fit"), "{e}");
-    let e = tiny().init(&dev).load_dinov2(&data("dinov2-tiny.json")).unwrap_err();
+    let e = tiny().init(&dev).load_dinov2(&data("dinov2-tiny.json")).unwrap_err().to_string();
     assert!(e.contains("expected a PyTorch state dict"), "{e}");
     let junk = std::env::temp_dir().join(format!("navthinker-junk-{}.pth", std::process::id()));
     std::fs::write(&junk, b"not a pickle").unwrap();
-    let e = tiny().init(&dev).load_dinov2(&junk).unwrap_err();
+    let e = tiny().init(&dev).load_dinov2(&junk).unwrap_err().to_string();
     let _ = std::fs::remove_file(&junk);
     assert!(e.contains("navthinker-junk"), "{e}");
     let e = tiny().init(&dev).load_dinov2(Path::new("no/such/file.pth")).unwrap_err();
-    assert!(e.contains("no such file"), "{e}");
+    assert_eq!(
+        (e.path.as_path(), e.message.as_str()),
+        (Path::new("no/such/file.pth"), "no such file")
+    );
 }
 
 /// The full size, once, where a fixture of it exists

@@ -95,9 +95,9 @@ fn defaults_are_consistent_and_checked() {
     small().check().unwrap();
     let bad = NetworksConfig::new().with_depth(DepthDecoderConfig::new().with_d_model(64));
     let e = bad.check().unwrap_err();
-    assert!(e.contains("depth.d_model = 64"), "{e}");
+    assert!(e.0.contains("depth.d_model = 64"), "{e}");
     let bad = NetworksConfig::new().with_encoder(PatchEncoderConfig::new().with_patch_size(7));
-    assert!(bad.check().unwrap_err().contains("patch_size"));
+    assert!(bad.check().unwrap_err().0.contains("patch_size"));
     ResNetEncoderConfig::resnet18_256().check().unwrap();
     ResNetEncoderConfig::resnet50_256().check().unwrap();
     assert_eq!(ResNetEncoderConfig::resnet18_256().final_spatial(), 8);

@@ -13,7 +13,7 @@ use std::path::{Path, PathBuf};
 
 use navthinker_env::Action;
 use navthinker_proto::policy as pb;
-use navthinker_runfiles::{DepthImage, Timestamp, topics};
+use navthinker_runfiles::{DepthImage, RunsError, Timestamp, topics};
 use navthinker_train::foxglove::{self, Decision, Lookahead, McapOut, Motion};
 use serde_json::{Value, json};
 
@@ -57,15 +57,13 @@ impl SessionLog {
         camera: PolicyCamera,
         motion: Motion,
         session: Value,
-    ) -> Result<SessionLog, String> {
+    ) -> Result<SessionLog, RunsError> {
         let path = dir.join(format!("session-{id}.mcap"));
-        let out = McapOut::create_in_place(&path, "navthinker-serve").map_err(|e| e.to_string())?;
+        let out = McapOut::create_in_place(&path, "navthinker-serve")?;
         let mut log = SessionLog { out, camera, motion, path };
         let t = navthinker_runfiles::now_ns();
-        log.out
-            .json("/serve/session", ("navthinker.ServeSession", SESSION_SCHEMA), t, &session)
-            .map_err(|e| e.to_string())?;
-        log.out.flush().map_err(|e| e.to_string())?;
+        log.out.json("/serve/session", ("navthinker.ServeSession", SESSION_SCHEMA), t, &session)?;
+        log.out.flush()?;
         Ok(log)
     }
 
@@ -75,8 +73,8 @@ impl SessionLog {
         r: &pb::ActReply,
         input: &[f32],
         scene: &ActScene<'_>,
-    ) -> Result<(), String> {
-        self.write(r, input, scene).map_err(|e| e.to_string())
+    ) -> Result<(), RunsError> {
+        self.write(r, input, scene)
     }
 
     fn write(
@@ -145,7 +143,7 @@ impl SessionLog {
     }
 
     /// Writes the summary and closes the file.
-    pub fn finish(self) -> Result<(), String> {
-        self.out.finish(None).map(|_| ()).map_err(|e| e.to_string())
+    pub fn finish(self) -> Result<(), RunsError> {
+        self.out.finish(None).map(|_| ())
     }
 }

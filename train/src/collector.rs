@@ -30,7 +30,7 @@ pub enum Control {
 
 /// One rollout.
 #[derive(Debug, Default)]
-pub struct Collected {
+pub struct RolloutReport {
     /// Steps taken (each a step of every row).
     pub steps: usize,
     /// Robot-steps taken.
@@ -299,7 +299,7 @@ impl Collector {
         &mut self,
         learner: &mut Learner,
         control: &mut dyn FnMut(usize) -> Control,
-    ) -> Result<Collected, TrainError> {
+    ) -> Result<RolloutReport, TrainError> {
         let t_update = Instant::now();
         let (rows, k) = (self.rows, self.robots);
         let envs = rows / k.max(1);
@@ -307,7 +307,7 @@ impl Collector {
         let (humans, horizon, px) = (shape.humans, shape.horizon, shape.side * shape.side);
         let hs = learner.networks().policy.state_size();
         let nets = learner.acting_nets();
-        let mut out = Collected::default();
+        let mut out = RolloutReport::default();
         let rollout = &mut self.storage;
         let look_dim = rollout.lookahead_dim;
         rollout.clear();

@@ -20,7 +20,7 @@ use crate::config::AppConfig;
 use crate::dataset::load_splits;
 use crate::messages::eval_message;
 use crate::trainer::Trainer;
-use crate::update::Updated;
+use crate::update::StepReport;
 
 /// Everything a run needs.
 #[derive(Debug, Clone)]
@@ -211,7 +211,7 @@ impl Run {
     fn record(
         &mut self,
         t: &mut Trainer,
-        done: &Updated,
+        done: &StepReport,
         metrics: &mut MetricsWriter,
     ) -> Result<(), TrainError> {
         t.step_messages(&done.collected, true, metrics)?;
@@ -228,7 +228,7 @@ impl Run {
     fn after_update(
         &mut self,
         t: &mut Trainer,
-        done: &Updated,
+        done: &StepReport,
         metrics: &mut MetricsWriter,
         on_progress: &mut dyn FnMut(&Progress),
     ) -> Result<(), TrainError> {

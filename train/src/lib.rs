@@ -35,7 +35,7 @@ pub mod wm_eval;
 pub mod wm_fit;
 
 pub use bench::{TrainBench, bench_train};
-pub use collector::{Collected, Collector, Control};
+pub use collector::{Collector, Control, RolloutReport};
 pub use config::{AppConfig, ClusterConfig, TrainConfig};
 pub use dataset::{
     episode_counts, load_dataset, load_splits, load_train_where, load_val, scene_filter,
@@ -50,7 +50,7 @@ pub use layers::ConfigLayers;
 pub use schedule::Schedule;
 pub use straggler::StragglerPolicy;
 pub use trainer::Trainer;
-pub use update::{UpdateError, Updated, update};
+pub use update::{StepReport, UpdateError, update};
 pub use wm_eval::{WmEvaluation, wm_eval};
 
 // The environment writes the human state-goal rows the learner's conditioned

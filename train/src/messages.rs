@@ -9,12 +9,12 @@ use navthinker_runfiles::{
 };
 
 use crate::TrainError;
-use crate::collector::{Collected, Collector};
+use crate::collector::{Collector, RolloutReport};
 use crate::schedule::Schedule;
 
 /// `/train/episodes`: every episode the rollout finished, tagged with the update it fed.
 pub fn episode_messages(
-    c: &Collected,
+    c: &RolloutReport,
     update: u64,
     env_steps: u64,
     sink: &mut dyn MetricsSink,

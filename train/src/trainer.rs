@@ -15,12 +15,12 @@ use navthinker_runfiles::{
 };
 
 use crate::TrainError;
-use crate::collector::{Collected, Collector, Control};
+use crate::collector::{Collector, Control, RolloutReport};
 use crate::config::AppConfig;
 use crate::evaluate::run_episodes_at;
 use crate::messages::{episode_messages, world_messages};
 use crate::schedule::Schedule;
-use crate::update::{UpdateError, Updated, update};
+use crate::update::{StepReport, UpdateError, update};
 use crate::warmup::warmup;
 
 /// One rank of a run.
@@ -139,8 +139,8 @@ impl Trainer {
         &mut self,
         collective: &mut dyn Collective,
         control: &mut dyn FnMut(usize) -> Control,
-        after_rollout: &mut dyn FnMut(&Collected),
-    ) -> Result<Option<Updated>, UpdateError> {
+        after_rollout: &mut dyn FnMut(&RolloutReport),
+    ) -> Result<Option<StepReport>, UpdateError> {
         update(&mut self.learner, &mut self.collector, collective, control, after_rollout)
     }
 
@@ -148,7 +148,7 @@ impl Trainer {
     /// (`world`: on rank 0) the due world-model metrics and pictures.
     pub fn step_messages(
         &self,
-        c: &Collected,
+        c: &RolloutReport,
         world: bool,
         sink: &mut dyn MetricsSink,
     ) -> Result<(), TrainError> {

@@ -8,16 +8,16 @@
 //! [`Local::single`]: navthinker_collective::Local::single
 
 use navthinker_collective::{Collective, CollectiveError};
-use navthinker_learner::{Learned, Learner, LearnerError};
+use navthinker_learner::{LearnReport, Learner, LearnerError};
 use navthinker_runfiles::TrainStats;
 
 use crate::TrainError;
-use crate::collector::{Collected, Collector, Control};
+use crate::collector::{Collector, Control, RolloutReport};
 
 /// A finished training step.
 #[derive(Debug)]
-pub struct Updated {
-    pub collected: Collected,
+pub struct StepReport {
+    pub collected: RolloutReport,
     /// This rank's `/train/stats` of the update.
     pub stats: TrainStats,
 }
@@ -45,8 +45,8 @@ pub fn update(
     collector: &mut Collector,
     collective: &mut dyn Collective,
     control: &mut dyn FnMut(usize) -> Control,
-    after_rollout: &mut dyn FnMut(&Collected),
-) -> Result<Option<Updated>, UpdateError> {
+    after_rollout: &mut dyn FnMut(&RolloutReport),
+) -> Result<Option<StepReport>, UpdateError> {
     let collected = collector.collect(learner, control).map_err(UpdateError::Collect)?;
     if collected.aborted {
         return Ok(None);
@@ -71,11 +71,16 @@ pub fn update(
         learned.ppo_seconds,
         learned.world_seconds
     );
-    Ok(Some(Updated { collected, stats }))
+    Ok(Some(StepReport { collected, stats }))
 }
 
 /// This rank's stats of the update just learned.
-fn stats(learner: &Learner, collector: &Collector, c: &Collected, l: &Learned) -> TrainStats {
+fn stats(
+    learner: &Learner,
+    collector: &Collector,
+    c: &RolloutReport,
+    l: &LearnReport,
+) -> TrainStats {
     let rollout = &collector.storage;
     let n = (rollout.len * rollout.rows).max(1) as f64;
     let p = &l.ppo;

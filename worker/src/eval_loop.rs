@@ -3,25 +3,25 @@
 
 use std::path::Path;
 
-use anyhow::Result;
 use navthinker_env::AssetCache;
 use navthinker_learner::{ActionChoice, load_acting};
 use navthinker_proto::{pb, request};
 use navthinker_runfiles::read_checkpoint;
 use navthinker_train::{load_dataset, run_episodes_at};
 
-use crate::{Next, Work, WorkerOutcome};
+use crate::error::Result;
+use crate::{Order, WorkerJob, WorkerOutcome};
 
-impl Work<'_> {
+impl WorkerJob<'_> {
     pub(crate) fn eval_loop(&mut self) -> Result<WorkerOutcome> {
         let assets = AssetCache::new(self.cfg.env.clone());
         let mut seen = 0;
         loop {
             let a = match self.next(seen)? {
-                Next::Stop(s) => {
+                Order::Stop(s) => {
                     return Ok(WorkerOutcome { reason: s.reason, ..Default::default() });
                 }
-                Next::Assignment(k, a) => {
+                Order::Assignment(k, a) => {
                     seen = k;
                     a
                 }
@@ -62,7 +62,7 @@ impl Work<'_> {
                     worker_id: id,
                     generation: a.generation,
                     results: Vec::new(),
-                    error: format!("{e:#}"),
+                    error: e.to_string(),
                 },
             };
             let _ = self

@@ -8,32 +8,32 @@ use std::sync::Arc;
 use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
-use anyhow::{Context, Result, anyhow};
 use navthinker_collective::{Ring, RingAbort, RingOptions, RingPlace};
 use navthinker_env::Dataset;
 use navthinker_proto::pb;
 use navthinker_runfiles::{checkpoint_bytes, newest_checkpoint, parse_checkpoint, read_checkpoint};
 
-use crate::Work;
+use crate::WorkerJob;
+use crate::error::{Result, WorkerError};
 
-impl Work<'_> {
+impl WorkerJob<'_> {
     pub(crate) fn form_ring(&mut self, key: u64, a: &pb::Assignment) -> Result<Ring> {
         let world = a.world as usize;
         let rank = a.rank as usize;
-        let next = if world > 1 {
-            let p = a
-                .peers
-                .get((rank + 1) % world)
-                .ok_or_else(|| anyhow!("assignment without peer addresses"))?;
-            Some(
-                p.to_socket_addrs()
-                    .with_context(|| format!("peer address {p}"))?
-                    .next()
-                    .ok_or_else(|| anyhow!("peer address {p} resolves to nothing"))?,
-            )
-        } else {
-            None
-        };
+        let next =
+            if world > 1 {
+                let p = a.peers.get((rank + 1) % world).ok_or_else(|| {
+                    WorkerError::Job("an assignment without peer addresses".into())
+                })?;
+                let resolved = p
+                    .to_socket_addrs()
+                    .map_err(|e| WorkerError::io(format!("peer address {p}"), e))?;
+                Some(resolved.into_iter().next().ok_or_else(|| {
+                    WorkerError::Job(format!("peer address {p} resolves to nothing"))
+                })?)
+            } else {
+                None
+            };
         let c = &self.cfg.train.cluster;
         let opts = RingOptions {
             connect_timeout: Duration::from_secs_f32(c.connect_timeout_s),
@@ -81,7 +81,9 @@ impl Work<'_> {
     ) -> Result<String> {
         let rank = a.rank as u64;
         let usable = self.usable;
-        let t = self.trainer.as_mut().ok_or_else(|| anyhow!("no trainer"))?;
+        let Some(t) = self.trainer.as_mut() else {
+            return Err(WorkerError::Job("a state sync without a trainer".into()));
+        };
         let source;
         if !a.resume_checkpoint.is_empty() {
             let p = Path::new(&a.resume_checkpoint);

@@ -13,6 +13,7 @@
 //! generation ([`generation`]), the train and eval loops, and (feature
 //! `faults`) the fault tests' knobs.
 
+mod error;
 mod eval_loop;
 #[cfg(feature = "faults")]
 mod faults;
@@ -21,6 +22,9 @@ mod progress;
 mod session;
 mod train_loop;
 
+use error::Result;
+pub use error::WorkerError;
+
 use std::net::TcpListener;
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -28,7 +32,6 @@ use std::sync::atomic::{AtomicBool, AtomicI64, AtomicU64, Ordering};
 use std::sync::{Condvar, Mutex};
 use std::time::Duration;
 
-use anyhow::{Context, Result, bail};
 use navthinker_collective::RingAbort;
 use navthinker_proto::{Client, JobKind, pb, request};
 use navthinker_train::{AppConfig, ClusterConfig, Trainer};
@@ -101,14 +104,14 @@ pub fn run(
     signals: Arc<AtomicBool>,
     usr1: Arc<AtomicBool>,
 ) -> Result<WorkerOutcome> {
-    let listener = TcpListener::bind(&opts.ring_bind)
-        .with_context(|| format!("binding the ring listener on {}", opts.ring_bind))?;
-    let ring_port = listener.local_addr()?.port();
+    let bind = |e| WorkerError::io(format!("binding the ring listener on {}", opts.ring_bind), e);
+    let listener = TcpListener::bind(&opts.ring_bind).map_err(bind)?;
+    let ring_port = listener.local_addr().map_err(bind)?.port();
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
         .build()
-        .context("starting the async runtime")?;
+        .map_err(|e| WorkerError::io("starting the async runtime", e))?;
     let shared = Arc::new(Shared {
         inbox: Mutex::new(Inbox::default()),
         cv: Condvar::new(),
@@ -133,7 +136,7 @@ pub fn run(
             opts.token.clone(),
             opts.tls.as_ref(),
         ))
-        .with_context(|| format!("connecting to the coordinator at {}", opts.coordinator))?;
+        .map_err(|source| WorkerError::Connect { addr: opts.coordinator.clone(), source })?;
     // Wait for the registration.
     let reply = {
         let mut ib = shared.inbox();
@@ -142,7 +145,7 @@ pub fn run(
                 break r;
             }
             if let Some(f) = ib.fatal.clone() {
-                bail!("{f}");
+                return Err(WorkerError::Ended(f));
             }
             ib = shared
                 .cv
@@ -152,12 +155,9 @@ pub fn run(
         }
     };
     let run_dir = PathBuf::from(&reply.run_dir);
-    let cfg = opts
-        .local
-        .stored(&reply.config_toml, "the coordinator's configuration")
-        .context("the job's configuration")?;
+    let cfg = opts.local.stored(&reply.config_toml, "the coordinator's configuration")?;
     shared.reconnect_ms.store((cfg.train.cluster.reconnect_s * 1000.0) as u64, Ordering::SeqCst);
-    let mut w = Work {
+    let mut w = WorkerJob {
         shared: shared.clone(),
         opts: opts.clone(),
         cfg: Arc::new(cfg),
@@ -177,7 +177,9 @@ pub fn run(
     out
 }
 
-pub(crate) struct Work<'a> {
+/// A worker's part in one job: its session with the coordinator, its ring
+/// listener, and the trainer it holds across generations.
+pub(crate) struct WorkerJob<'a> {
     shared: Arc<Shared>,
     opts: WorkerOptions,
     cfg: Arc<AppConfig>,
@@ -193,12 +195,13 @@ pub(crate) struct Work<'a> {
     stop_sent: bool,
 }
 
-pub(crate) enum Next {
+/// What the coordinator tells the training thread next.
+pub(crate) enum Order {
     Assignment(u64, pb::Assignment),
     Stop(pb::Stop),
 }
 
-impl Work<'_> {
+impl WorkerJob<'_> {
     pub(crate) fn id(&self) -> u64 {
         self.shared.worker_id.load(Ordering::SeqCst)
     }
@@ -218,18 +221,18 @@ impl Work<'_> {
     }
 
     /// Block until an assignment with a key above `seen`, or a stop.
-    pub(crate) fn next(&mut self, seen: u64) -> Result<Next> {
+    pub(crate) fn next(&mut self, seen: u64) -> Result<Order> {
         loop {
             self.forward_signal();
             let mut ib = self.shared.inbox();
             if let Some(s) = ib.stop.clone() {
-                return Ok(Next::Stop(s));
+                return Ok(Order::Stop(s));
             }
             if let Some(f) = ib.fatal.clone() {
-                bail!("{f}");
+                return Err(WorkerError::Ended(f));
             }
             if let Some((k, a)) = ib.assignment.as_ref().filter(|(k, _)| *k > seen) {
-                return Ok(Next::Assignment(*k, a.clone()));
+                return Ok(Order::Assignment(*k, a.clone()));
             }
             ib = self
                 .shared

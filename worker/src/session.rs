@@ -7,7 +7,6 @@ use std::sync::atomic::{AtomicBool, AtomicI64, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
-use anyhow::{Context, Result, anyhow};
 use navthinker_collective::RingAbort;
 use navthinker_proto::{ErrorKind, error_kind, pb, request};
 
@@ -72,77 +71,57 @@ impl Shared {
 pub(crate) async fn session(shared: Arc<Shared>, opts: WorkerOptions, ring_port: u16) {
     let mut lost_since: Option<Instant> = None;
     loop {
-        match run_session(&shared, &opts, ring_port).await {
+        let e = match run_session(&shared, &opts, ring_port).await {
             Ok(()) => return,
-            Err(e) => {
-                let t = *lost_since.get_or_insert_with(Instant::now);
-                if shared.stopping.load(Ordering::SeqCst) {
-                    return;
-                }
-                if let Some(fatal) = e.downcast_ref::<Fatal>() {
-                    let mut ib = shared.inbox();
-                    ib.fatal = Some(fatal.0.clone());
-                    shared.cv.notify_all();
-                    return;
-                }
-                let reconnect = Duration::from_millis(shared.reconnect_ms.load(Ordering::SeqCst));
-                if t.elapsed() > reconnect {
-                    let mut ib = shared.inbox();
-                    ib.fatal = Some(format!(
-                        "lost the coordinator at {} for {reconnect:?}: {e:#}",
-                        opts.coordinator
-                    ));
-                    shared.cv.notify_all();
-                    return;
-                }
-                // Whatever ring was in flight belongs to a coordinator that is gone.
-                shared.abort_ring();
-                tracing::warn!("coordinator: {e:#}; retrying");
-                tokio::time::sleep(Duration::from_millis(500)).await;
+            Err(SessionEnd::Refused(why)) => {
+                let mut ib = shared.inbox();
+                ib.fatal = Some(why);
+                shared.cv.notify_all();
+                return;
             }
+            Err(SessionEnd::Lost(e)) => e,
+        };
+        let t = *lost_since.get_or_insert_with(Instant::now);
+        if shared.stopping.load(Ordering::SeqCst) {
+            return;
         }
+        let reconnect = Duration::from_millis(shared.reconnect_ms.load(Ordering::SeqCst));
+        if t.elapsed() > reconnect {
+            let mut ib = shared.inbox();
+            ib.fatal = Some(format!(
+                "lost the coordinator at {} for {reconnect:?}: {e}",
+                opts.coordinator
+            ));
+            shared.cv.notify_all();
+            return;
+        }
+        // Whatever ring was in flight belongs to a coordinator that is gone.
+        shared.abort_ring();
+        tracing::warn!("coordinator: {e}; retrying");
+        tokio::time::sleep(Duration::from_millis(500)).await;
         lost_since = None;
     }
 }
 
-/// A refusal the worker cannot get past by retrying.
+/// Why a session with the coordinator ended.
 #[derive(Debug)]
-struct Fatal(String);
-impl std::fmt::Display for Fatal {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(&self.0)
-    }
+enum SessionEnd {
+    /// A refusal the worker cannot get past by retrying (the protocol
+    /// version, the token, a job that is over).
+    Refused(String),
+    /// The coordinator was lost (a connection, a call, the event stream,
+    /// heartbeats unanswered): tried again for `train.cluster.reconnect_s`.
+    Lost(String),
 }
-impl std::error::Error for Fatal {}
 
-async fn run_session(shared: &Arc<Shared>, opts: &WorkerOptions, ring_port: u16) -> Result<()> {
-    let mut client =
-        navthinker_proto::connect_with(&opts.coordinator, opts.token.clone(), opts.tls.as_ref())
-            .await
-            .with_context(|| format!("connecting to {}", opts.coordinator))?;
-    let req = pb::RegisterRequest {
-        protocol_version: navthinker_proto::PROTOCOL_VERSION,
-        name: opts.name.clone(),
-        ring_port: u32::from(ring_port),
-        ring_host: opts.ring_host.clone(),
-        state_update: shared.state_update.load(Ordering::SeqCst),
-    };
-    let reply = match client.register(request(req, shared.call_deadline())).await {
-        Ok(r) => r.into_inner(),
-        Err(s) => {
-            return Err(match error_kind(&s) {
-                Some(
-                    ErrorKind::ProtocolVersion | ErrorKind::Unauthenticated | ErrorKind::Invalid,
-                ) => Fatal(format!(
-                    "the coordinator refused to register this worker: {}",
-                    s.message()
-                ))
-                .into(),
-                Some(ErrorKind::JobOver) => Fatal("the job is over".into()).into(),
-                _ => anyhow!("register: {}", s.message()),
-            });
-        }
-    };
+/// One session: register, then hold the event stream open (with
+/// heartbeats beside it) until it ends.
+async fn run_session(
+    shared: &Arc<Shared>,
+    opts: &WorkerOptions,
+    ring_port: u16,
+) -> Result<(), SessionEnd> {
+    let (mut client, reply) = register(shared, opts, ring_port).await?;
     let id = reply.worker_id;
     shared.worker_id.store(id, Ordering::SeqCst);
     let session = shared.session.fetch_add(1, Ordering::SeqCst) + 1;
@@ -159,22 +138,74 @@ async fn run_session(shared: &Arc<Shared>, opts: &WorkerOptions, ring_port: u16)
     let mut stream = client
         .events(pb::EventsRequest { worker_id: id })
         .await
-        .map_err(|s| anyhow!("events: {}", s.message()))?
+        .map_err(|s| SessionEnd::Lost(format!("events: {}", s.message())))?
         .into_inner();
-    let mut hb_client = client.clone();
-    // A coordinator that stops answering (hung, SIGSTOPped, its machine gone
-    // without closing the connection) is noticed here: no heartbeat answered
-    // for the job's heartbeat timeout ends the session.
-    let timeout = shared.call_deadline();
-    let (lost_tx, mut lost) = tokio::sync::oneshot::channel::<String>();
+    let (heart, mut lost) = heartbeats(client.clone(), id, hb, shared.call_deadline());
+    let res = loop {
+        let next = tokio::select! {
+            why = &mut lost => break Err(SessionEnd::Lost(why.unwrap_or_else(|_| "the heartbeat stopped".into()))),
+            m = stream.message() => m,
+        };
+        match next {
+            Ok(Some(ev)) => event(shared, session, ev),
+            Ok(None) => {
+                break Err(SessionEnd::Lost("the coordinator closed the event stream".into()));
+            }
+            Err(s) => break Err(SessionEnd::Lost(format!("event stream: {}", s.message()))),
+        }
+    };
+    heart.abort();
+    res
+}
+
+/// Connect and register: the client and the coordinator's reply.
+async fn register(
+    shared: &Arc<Shared>,
+    opts: &WorkerOptions,
+    ring_port: u16,
+) -> Result<(navthinker_proto::Client, pb::RegisterReply), SessionEnd> {
+    let mut client =
+        navthinker_proto::connect_with(&opts.coordinator, opts.token.clone(), opts.tls.as_ref())
+            .await
+            .map_err(|e| SessionEnd::Lost(format!("connecting to {}: {e}", opts.coordinator)))?;
+    let req = pb::RegisterRequest {
+        protocol_version: navthinker_proto::PROTOCOL_VERSION,
+        name: opts.name.clone(),
+        ring_port: u32::from(ring_port),
+        ring_host: opts.ring_host.clone(),
+        state_update: shared.state_update.load(Ordering::SeqCst),
+    };
+    match client.register(request(req, shared.call_deadline())).await {
+        Ok(r) => Ok((client, r.into_inner())),
+        Err(s) => Err(match error_kind(&s) {
+            Some(ErrorKind::ProtocolVersion | ErrorKind::Unauthenticated | ErrorKind::Invalid) => {
+                SessionEnd::Refused(format!(
+                    "the coordinator refused to register this worker: {}",
+                    s.message()
+                ))
+            }
+            Some(ErrorKind::JobOver) => SessionEnd::Refused("the job is over".into()),
+            _ => SessionEnd::Lost(format!("register: {}", s.message())),
+        }),
+    }
+}
+
+/// Heartbeats every `hb` beside the event stream. A coordinator that stops
+/// answering (hung, SIGSTOPped, its machine gone without closing the
+/// connection) is noticed here: no heartbeat answered for `timeout` (the
+/// job's heartbeat timeout) sends why on the returned channel.
+fn heartbeats(
+    mut client: navthinker_proto::Client,
+    id: u64,
+    hb: Duration,
+    timeout: Duration,
+) -> (tokio::task::JoinHandle<()>, tokio::sync::oneshot::Receiver<String>) {
+    let (lost_tx, lost) = tokio::sync::oneshot::channel::<String>();
     let heart = tokio::spawn(async move {
         let mut answered = Instant::now();
         loop {
             tokio::time::sleep(hb).await;
-            match hb_client
-                .heartbeat(request(pb::HeartbeatRequest { worker_id: id }, timeout))
-                .await
-            {
+            match client.heartbeat(request(pb::HeartbeatRequest { worker_id: id }, timeout)).await {
                 Ok(r) if !r.get_ref().known => {
                     let _ = lost_tx.send("the coordinator no longer counts this worker".into());
                     return;
@@ -190,47 +221,40 @@ async fn run_session(shared: &Arc<Shared>, opts: &WorkerOptions, ring_port: u16)
             }
         }
     });
-    let res = loop {
-        let next = tokio::select! {
-            why = &mut lost => break Err(anyhow!("{}", why.unwrap_or_else(|_| "the heartbeat stopped".into()))),
-            m = stream.message() => m,
-        };
-        match next {
-            Ok(Some(ev)) => match ev.kind {
-                Some(pb::event::Kind::Assignment(a)) => {
-                    tracing::info!(
-                        "generation {}: rank {} of {}, {} scenes",
-                        a.generation,
-                        a.rank,
-                        a.world,
-                        a.scenes.len()
-                    );
-                    let key = (session << 40) | a.generation;
-                    shared.generation.store(key, Ordering::SeqCst);
-                    shared.abort_ring();
-                    let mut ib = shared.inbox();
-                    ib.assignment = Some((key, a));
-                    shared.cv.notify_all();
-                }
-                Some(pb::event::Kind::NumDone(n)) => {
-                    let mut ib = shared.inbox();
-                    ib.num_done = ((session << 40) | n.generation, n.update, n.count);
-                }
-                Some(pb::event::Kind::Stop(s)) => {
-                    tracing::info!("stop: {}", s.reason);
-                    shared.stopping.store(true, Ordering::SeqCst);
-                    let mut ib = shared.inbox();
-                    ib.stop = Some(s);
-                    shared.cv.notify_all();
-                    // Keep the stream open: it closing tells the coordinator this worker is gone,
-                    // and the training thread still has to report what it finished.
-                }
-                None => {}
-            },
-            Ok(None) => break Err(anyhow!("the coordinator closed the event stream")),
-            Err(s) => break Err(anyhow!("event stream: {}", s.message())),
+    (heart, lost)
+}
+
+/// One pushed event into the inbox the training thread reads.
+fn event(shared: &Arc<Shared>, session: u64, ev: pb::Event) {
+    match ev.kind {
+        Some(pb::event::Kind::Assignment(a)) => {
+            tracing::info!(
+                "generation {}: rank {} of {}, {} scenes",
+                a.generation,
+                a.rank,
+                a.world,
+                a.scenes.len()
+            );
+            let key = (session << 40) | a.generation;
+            shared.generation.store(key, Ordering::SeqCst);
+            shared.abort_ring();
+            let mut ib = shared.inbox();
+            ib.assignment = Some((key, a));
+            shared.cv.notify_all();
         }
-    };
-    heart.abort();
-    res
+        Some(pb::event::Kind::NumDone(n)) => {
+            let mut ib = shared.inbox();
+            ib.num_done = ((session << 40) | n.generation, n.update, n.count);
+        }
+        Some(pb::event::Kind::Stop(s)) => {
+            tracing::info!("stop: {}", s.reason);
+            shared.stopping.store(true, Ordering::SeqCst);
+            let mut ib = shared.inbox();
+            ib.stop = Some(s);
+            shared.cv.notify_all();
+            // Keep the stream open: it closing tells the coordinator this worker is gone,
+            // and the training thread still has to report what it finished.
+        }
+        None => {}
+    }
 }

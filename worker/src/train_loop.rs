@@ -6,29 +6,29 @@
 use std::sync::Arc;
 use std::sync::atomic::Ordering;
 
-use anyhow::{Result, bail};
 use navthinker_collective::Ring;
 use navthinker_env::{AssetCache, Dataset};
 use navthinker_proto::pb::update_report::Intent;
 use navthinker_proto::{pb, request};
 use navthinker_runfiles::{BufferedSink, GenerationSync, Metric};
 use navthinker_train::{
-    Collected, Control, StragglerPolicy, Trainer, UpdateError, Updated, load_train_where, load_val,
-    scene_filter,
+    Control, RolloutReport, StepReport, StragglerPolicy, Trainer, UpdateError, load_train_where,
+    load_val, scene_filter,
 };
 
-use crate::{Faults, Next, Work, WorkerOutcome};
+use crate::error::{Result, WorkerError};
+use crate::{Faults, Order, WorkerJob, WorkerOutcome};
 
 /// The fault tests' knobs for one update (inert without the `faults` feature).
-pub(crate) struct Knobs {
+pub(crate) struct FaultKnobs {
     #[cfg(feature = "faults")]
     inner: crate::faults::Active,
 }
 
-impl Knobs {
+impl FaultKnobs {
     #[allow(unused_variables)]
-    pub(crate) fn new(f: &Faults, update: u64, num_steps: usize) -> Knobs {
-        Knobs {
+    pub(crate) fn new(f: &Faults, update: u64, num_steps: usize) -> FaultKnobs {
+        FaultKnobs {
             #[cfg(feature = "faults")]
             inner: crate::faults::Active::new(f, update, num_steps),
         }
@@ -58,7 +58,7 @@ impl Knobs {
     }
 }
 
-impl Work<'_> {
+impl WorkerJob<'_> {
     pub(crate) fn train_loop(&mut self) -> Result<WorkerOutcome> {
         let cfg = self.cfg.clone();
         let assets = Arc::new(AssetCache::new(cfg.env.clone()));
@@ -71,15 +71,15 @@ impl Work<'_> {
         let mut seen = 0u64;
         loop {
             let (key, a) = match self.next(seen)? {
-                Next::Stop(s) => return self.stopped(&s),
-                Next::Assignment(k, a) => (k, a),
+                Order::Stop(s) => return self.stopped(&s),
+                Order::Assignment(k, a) => (k, a),
             };
             seen = key;
             let rank = a.rank as usize;
             let world = a.world as usize;
             if shard.as_ref().is_none_or(|(scenes, _)| *scenes != a.scenes) {
                 let t0 = std::time::Instant::now();
-                let d = shard_of(&cfg, &assets, &a).map_err(|e| self.fail_job(format!("{e:#}")))?;
+                let d = shard_of(&cfg, &assets, &a).map_err(|e| self.fail_job(e.to_string()))?;
                 shard = Some((a.scenes.clone(), Arc::new(d)));
                 tracing::info!(
                     "generation {}: the shard's episodes loaded in {:.1} s",
@@ -106,17 +106,8 @@ impl Work<'_> {
             let mut ring = match self.form_ring(key, &a) {
                 Ok(r) => r,
                 Err(e) => {
-                    let suspect = e
-                        .downcast_ref::<navthinker_collective::CollectiveError>()
-                        .and_then(|c| c.peer())
-                        .map(|r| r as u32);
-                    self.fault(
-                        key,
-                        a.generation,
-                        &format!("forming the ring: {e:#}"),
-                        true,
-                        suspect,
-                    );
+                    let suspect = e.ring_suspect();
+                    self.fault(key, a.generation, &format!("forming the ring: {e}"), true, suspect);
                     continue;
                 }
             };
@@ -124,7 +115,7 @@ impl Work<'_> {
             let source = match self.sync_state(&a, &mut ring, shard.clone()) {
                 Ok(s) => s,
                 Err(e) => {
-                    self.fault(key, a.generation, &format!("state sync: {e:#}"), false, None);
+                    self.fault(key, a.generation, &format!("state sync: {e}"), false, None);
                     continue;
                 }
             };
@@ -227,16 +218,16 @@ impl Work<'_> {
             if at >= tc.updates {
                 // Done: wait for the coordinator's stop.
                 return match self.next(u64::MAX)? {
-                    Next::Stop(s) => self.stopped(&s).map(Some),
-                    Next::Assignment(..) => Ok(None),
+                    Order::Stop(s) => self.stopped(&s).map(Some),
+                    Order::Assignment(..) => Ok(None),
                 };
             }
             self.forward_signal();
             if self.shared.signals.load(Ordering::SeqCst) {
                 // Asked the coordinator to stop: wait for its Stop.
                 return match self.next(u64::MAX)? {
-                    Next::Stop(s) => self.stopped(&s).map(Some),
-                    Next::Assignment(..) => Ok(None),
+                    Order::Stop(s) => self.stopped(&s).map(Some),
+                    Order::Assignment(..) => Ok(None),
                 };
             }
             let shared = self.shared.clone();
@@ -266,8 +257,8 @@ impl Work<'_> {
                 }
                 // Every rank skipped the same steps: all wait for the stop.
                 return match self.next(u64::MAX)? {
-                    Next::Stop(s) => self.stopped(&s).map(Some),
-                    Next::Assignment(..) => Ok(None),
+                    Order::Stop(s) => self.stopped(&s).map(Some),
+                    Order::Assignment(..) => Ok(None),
                 };
             }
         }
@@ -283,11 +274,11 @@ impl Work<'_> {
         world: usize,
         target: u64,
         policy: &StragglerPolicy,
-    ) -> Result<Option<Updated>, UpdateError> {
+    ) -> Result<Option<StepReport>, UpdateError> {
         let num_steps = self.cfg.train.ppo.num_steps;
         let shared = self.shared.clone();
         let faults = self.opts.faults.clone();
-        let mut knobs = Knobs::new(&faults, target, num_steps);
+        let mut knobs = FaultKnobs::new(&faults, target, num_steps);
         let (dies, poisons) = (knobs.dies_in_allreduce(), knobs.poisons_gradients());
         let Some(t) = self.trainer.as_mut() else { return Ok(None) };
         let id = shared.worker_id.load(Ordering::SeqCst);
@@ -308,7 +299,7 @@ impl Work<'_> {
             }
             Control::Continue
         };
-        let mut after_rollout = |c: &Collected| {
+        let mut after_rollout = |c: &RolloutReport| {
             let done = pb::RolloutDoneRequest {
                 worker_id: id,
                 generation,
@@ -334,7 +325,7 @@ impl Work<'_> {
     fn report_done(
         &mut self,
         a: &pb::Assignment,
-        done: Updated,
+        done: StepReport,
         rank: usize,
         world: usize,
     ) -> Result<Option<(u64, u32)>> {
@@ -376,7 +367,7 @@ impl Work<'_> {
     /// The job's configuration cannot run here (its episodes cannot be
     /// drawn or read): the same on every worker, so the coordinator is asked
     /// to end the job as failed, with `reason`, which is also returned.
-    fn fail_job(&mut self, reason: String) -> anyhow::Error {
+    fn fail_job(&mut self, reason: String) -> WorkerError {
         tracing::error!("{reason}");
         let stop = pb::StopRequest {
             worker_id: self.id(),
@@ -389,7 +380,7 @@ impl Work<'_> {
         {
             tracing::warn!("asking the coordinator to stop: {}", s.message());
         }
-        anyhow::anyhow!(reason)
+        WorkerError::Job(reason)
     }
 
     /// Rank 0 of a diverged run asks the coordinator to end the job as failed.
@@ -466,11 +457,11 @@ fn shard_of(
 ) -> Result<Dataset> {
     let d = load_train_where(cfg, assets, &scene_filter(&a.scenes))?;
     if d.episodes.is_empty() {
-        bail!(
+        return Err(WorkerError::Job(format!(
             "generation {}: the shard of {} scenes has no training episodes",
             a.generation,
             a.scenes.len()
-        );
+        )));
     }
     Ok(d)
 }
