@@ -353,10 +353,10 @@ fn check(ok: bool, field: &str, message: impl Into<String>) -> Result<(), EnvErr
     if ok { Ok(()) } else { Err(EnvError::config(field, message)) }
 }
 
-impl EnvConfig {
-    /// Checks every range; the error names the field.
+impl RobotConfig {
+    /// Checks `env.robot`'s ranges; the error names the field.
     pub fn validate(&self) -> Result<(), EnvError> {
-        let r = &self.robot;
+        let r = self;
         check(
             r.radius > 0.0 && r.radius < 1.0,
             "env.robot.radius",
@@ -387,7 +387,14 @@ impl EnvConfig {
             "env.robot.max_steps",
             format!("{} must be in 1..=100000", r.max_steps),
         )?;
-        let h = &self.humans;
+        Ok(())
+    }
+}
+
+impl HumanConfig {
+    /// Checks `env.humans`'s ranges; the error names the field.
+    pub fn validate(&self) -> Result<(), EnvError> {
+        let h = self;
         check(
             h.radius > 0.0 && h.radius < 1.0,
             "env.humans.radius",
@@ -439,7 +446,14 @@ impl EnvConfig {
             "env.humans.future_steps",
             "must be in 1..=50",
         )?;
-        let d = &self.depth;
+        Ok(())
+    }
+}
+
+impl DepthConfig {
+    /// Checks `env.depth`'s ranges; the error names the field.
+    pub fn validate(&self) -> Result<(), EnvError> {
+        let d = self;
         check(
             (32..=256).contains(&d.resolution),
             "env.depth.resolution",
@@ -460,7 +474,14 @@ impl EnvConfig {
             "env.depth.max_depth",
             format!("{} must be in (0, 100] m", d.max_depth),
         )?;
-        let w = &self.reward;
+        Ok(())
+    }
+}
+
+impl RewardConfig {
+    /// Checks `env.reward`'s ranges; the error names the field.
+    pub fn validate(&self) -> Result<(), EnvError> {
+        let w = self;
         for (v, f) in [
             (w.proximity, "env.reward.proximity"),
             (w.contact, "env.reward.contact"),
@@ -495,6 +516,17 @@ impl EnvConfig {
         ] {
             check(v.is_finite(), f, "must be finite")?;
         }
+        Ok(())
+    }
+}
+
+impl EnvConfig {
+    /// Checks every range; the error names the field.
+    pub fn validate(&self) -> Result<(), EnvError> {
+        self.robot.validate()?;
+        self.humans.validate()?;
+        self.depth.validate()?;
+        self.reward.validate()?;
         let m = &self.metrics;
         check(
             m.psc_distance > 0.0 && m.psc_distance <= 10.0,

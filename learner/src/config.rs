@@ -608,7 +608,37 @@ impl LearnerConfig {
     /// minibatches (they are split by environment).
     pub fn validate(&self, num_envs: usize) -> Result<(), LearnerError> {
         self.backend()?;
-        let p = &self.ppo;
+        self.ppo.validate(num_envs)?;
+        self.encoder.validate(self.method)?;
+        self.world_model.validate()?;
+        check(
+            (0.0..=100.0).contains(&self.traj_reward.c_soc),
+            "train.traj_reward.c_soc",
+            "must be in [0, 100]",
+        )?;
+        check(
+            (0.0..=10.0).contains(&self.traj_reward.margin),
+            "train.traj_reward.margin",
+            "must be in [0, 10] m",
+        )?;
+        check(
+            (0.0..=1.0).contains(&self.traj_reward.presence_threshold),
+            "train.traj_reward.presence_threshold",
+            "must be in [0, 1]",
+        )?;
+        check(
+            (0.0..=100.0).contains(&self.falcon.aux_coef),
+            "train.falcon.aux_coef",
+            "must be in [0, 100]",
+        )?;
+        Ok(())
+    }
+}
+
+impl PpoConfig {
+    /// `train.ppo`'s ranges; `num_envs` bounds the minibatches.
+    pub fn validate(&self, num_envs: usize) -> Result<(), LearnerError> {
+        let p = self;
         check(p.num_steps >= 1, "train.ppo.num_steps", "must be >= 1")?;
         check((0.0..=1.0).contains(&p.gamma), "train.ppo.gamma", "must be in [0, 1]")?;
         check((0.0..=1.0).contains(&p.gae_lambda), "train.ppo.gae_lambda", "must be in [0, 1]")?;
@@ -637,7 +667,14 @@ impl LearnerConfig {
             "train.ppo.minibatches",
             "must be in 1..=num_envs (minibatches are split by environment)",
         )?;
-        let e = &self.encoder;
+        Ok(())
+    }
+}
+
+impl EncoderConfig {
+    /// `train.encoder`'s ranges and what `method` needs of it.
+    pub fn validate(&self, method: Method) -> Result<(), LearnerError> {
+        let e = self;
         if e.kind == EncoderKind::Dav2Vits {
             check(
                 !e.weights.is_empty(),
@@ -649,7 +686,7 @@ impl LearnerConfig {
                 "train.encoder.file",
                 "give either an encoder record (file) or dav2-vits weights, not both",
             )?;
-        } else if e.file.is_empty() && self.method.uses_world_model() {
+        } else if e.file.is_empty() && method.uses_world_model() {
             check(
                 e.frames >= e.batch && e.batch >= 1,
                 "train.encoder.frames",
@@ -662,7 +699,14 @@ impl LearnerConfig {
             "train.encoder.astar_noise",
             "must be in [0, 1]",
         )?;
-        let w = &self.world_model;
+        Ok(())
+    }
+}
+
+impl WorldModelConfig {
+    /// `train.world_model`'s ranges.
+    pub fn validate(&self) -> Result<(), LearnerError> {
+        let w = self;
         check(w.batch >= 1, "train.world_model.batch", "must be >= 1")?;
         check(w.replay_capacity >= 64, "train.world_model.replay_capacity", "must be >= 64")?;
         check(w.lr > 0.0 && w.lr < 1.0, "train.world_model.lr", "must be in (0, 1)")?;
@@ -692,26 +736,6 @@ impl LearnerConfig {
             "must be in [0, 0.9)",
         )?;
         check(w.eval_windows >= 1, "train.world_model.eval_windows", "must be >= 1")?;
-        check(
-            (0.0..=100.0).contains(&self.traj_reward.c_soc),
-            "train.traj_reward.c_soc",
-            "must be in [0, 100]",
-        )?;
-        check(
-            (0.0..=10.0).contains(&self.traj_reward.margin),
-            "train.traj_reward.margin",
-            "must be in [0, 10] m",
-        )?;
-        check(
-            (0.0..=1.0).contains(&self.traj_reward.presence_threshold),
-            "train.traj_reward.presence_threshold",
-            "must be in [0, 1]",
-        )?;
-        check(
-            (0.0..=100.0).contains(&self.falcon.aux_coef),
-            "train.falcon.aux_coef",
-            "must be in [0, 100]",
-        )?;
         Ok(())
     }
 }

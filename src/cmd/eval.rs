@@ -140,19 +140,7 @@ impl AgentSpec {
 
 pub fn eval(layers: &ConfigLayers, a: EvalArgs) -> Result<()> {
     let cfg = &AppConfig::resolve(layers)?;
-    let agents: Vec<AgentSpec> = a
-        .agent
-        .split(',')
-        .map(|s| s.trim())
-        .filter(|s| !s.is_empty())
-        .map(|s| match s.strip_prefix("checkpoint:") {
-            Some(p) => Ok(AgentSpec::Checkpoint(PathBuf::from(p))),
-            None => s.parse().map(AgentSpec::Baseline),
-        })
-        .collect::<Result<_, _>>()?;
-    if agents.is_empty() {
-        bail!("--agent: give at least one controller");
-    }
+    let agents = parse_agents(&a.agent)?;
     // Like with like: every agent runs the same episodes under the same step budget, by default the
     // ones the checkpoints were trained for.
     let mut trained = Vec::new();
@@ -179,8 +167,102 @@ pub fn eval(layers: &ConfigLayers, a: EvalArgs) -> Result<()> {
     let mut env = cfg.env.clone();
     env.robot.max_steps = max_steps;
     let assets = AssetCache::new(env);
-    let data = load_episodes(cfg, &assets, &a.episodes, max_geodesic)
-        .with_context(|| format!("loading episodes `{}`", a.episodes))?;
+    let data = eval_set(cfg, &assets, &a.episodes, max_geodesic)?;
+    let longest = data
+        .episodes
+        .iter()
+        .flat_map(|e| e.robots.iter().map(|r| r.geodesic))
+        .fold(0.0f32, f32::max);
+    let settings = settings_line(&a, &data, max_steps, max_geodesic, longest);
+    warn_mismatches(&trained, max_steps, longest);
+    if a.workers.is_some() && a.mcap.is_some() && !trained.is_empty() {
+        bail!("--mcap replays a checkpoint's episodes from this process; drop --workers");
+    }
+    if a.workers.is_some() && trained.iter().any(|t| t.1.0 != max_steps) {
+        bail!(
+            "--workers runs a checkpoint under its own training step budget; drop --workers to evaluate under {max_steps} steps"
+        );
+    }
+    let run = EvalRun { a: &a, layers, assets: &assets, data: &data, max_steps };
+    let mut rows = Vec::new();
+    let mut all_records = serde_json::Map::new();
+    let mut replay_dirs: Vec<PathBuf> = Vec::new();
+    for agent in agents {
+        let name = agent.name();
+        let replay_dir = a.mcap.as_ref().map(|d| unique_dir(d, &agent, &mut replay_dirs));
+        let recs = run.agent(&agent, replay_dir.as_deref())?;
+        all_records.insert(name.clone(), serde_json::to_value(&recs)?);
+        rows.push((name, Summary::of(&recs)));
+    }
+    if let Some(p) = &a.records {
+        let text = serde_json::to_string_pretty(&all_records)?;
+        export::write_atomic(p, |w| std::io::Write::write_all(w, text.as_bytes()))?;
+    }
+    if a.json {
+        print_json(&a, &data, &rows, (max_geodesic, longest, max_steps));
+        return Ok(());
+    }
+    println!("{settings}");
+    let multi = data.episodes.iter().any(|e| e.robots.len() > 1);
+    print!("{}", summary::table(&rows, multi));
+    Ok(())
+}
+
+/// The `--json` output: one object per agent (an array when several),
+/// each with the set's settings `(max_geodesic, longest, max_steps)`.
+fn print_json(a: &EvalArgs, data: &Dataset, rows: &[(String, Summary)], set: (f32, f32, u32)) {
+    let (max_geodesic, longest, max_steps) = set;
+    let actions = if a.greedy { "greedy" } else { "sampled" };
+    let skipped: Vec<serde_json::Value> = data
+        .skipped
+        .iter()
+        .map(|s| serde_json::json!({"episode_id": s.episode_id, "reason": s.reason}))
+        .collect();
+    let set = serde_json::json!({"episodes": a.episodes, "count": data.episodes.len(), "skipped": skipped, "max_geodesic": max_geodesic, "longest_geodesic": longest, "max_steps": max_steps, "actions": actions});
+    let objs: Vec<serde_json::Value> = rows
+        .iter()
+        .map(|(ag, s)| {
+            let mut v = summary::agent_json(ag, s);
+            if let serde_json::Value::Object(o) = &mut v {
+                o.insert("settings".into(), set.clone());
+            }
+            v
+        })
+        .collect();
+    let v = if objs.len() == 1 {
+        objs.into_iter().next().unwrap_or_default()
+    } else {
+        serde_json::Value::Array(objs)
+    };
+    println!("{v}");
+}
+
+/// `--agent`: the controllers, comma separated.
+fn parse_agents(list: &str) -> Result<Vec<AgentSpec>> {
+    let agents: Vec<AgentSpec> = list
+        .split(',')
+        .map(|s| s.trim())
+        .filter(|s| !s.is_empty())
+        .map(|s| match s.strip_prefix("checkpoint:") {
+            Some(p) => Ok(AgentSpec::Checkpoint(PathBuf::from(p))),
+            None => s.parse().map(AgentSpec::Baseline),
+        })
+        .collect::<Result<_, _>>()?;
+    if agents.is_empty() {
+        bail!("--agent: give at least one controller");
+    }
+    Ok(agents)
+}
+
+/// The episodes every agent runs; where each scene file came from is said.
+fn eval_set(
+    cfg: &AppConfig,
+    assets: &AssetCache,
+    episodes: &str,
+    max_geodesic: f32,
+) -> Result<Dataset> {
+    let data = load_episodes(cfg, assets, episodes, max_geodesic)
+        .with_context(|| format!("loading episodes `{episodes}`"))?;
     if data.episodes.is_empty() {
         let why: Vec<String> = data
             .skipped
@@ -189,8 +271,7 @@ pub fn eval(layers: &ConfigLayers, a: EvalArgs) -> Result<()> {
             .map(|s| format!("{}: {}", s.episode_id, s.reason))
             .collect();
         bail!(
-            "{}: no episodes to run{}",
-            a.episodes,
+            "{episodes}: no episodes to run{}",
             if why.is_empty() {
                 String::new()
             } else {
@@ -211,11 +292,17 @@ pub fn eval(layers: &ConfigLayers, a: EvalArgs) -> Result<()> {
             assets.get(id)?.source
         );
     }
-    let longest = data
-        .episodes
-        .iter()
-        .flat_map(|e| e.robots.iter().map(|r| r.geodesic))
-        .fold(0.0f32, f32::max);
+    Ok(data)
+}
+
+/// The first line of the table: the set, its filter, the step budget.
+fn settings_line(
+    a: &EvalArgs,
+    data: &Dataset,
+    max_steps: u32,
+    max_geodesic: f32,
+    longest: f32,
+) -> String {
     let filter = if max_geodesic > 0.0 && a.episodes.starts_with("default:") {
         format!("geodesic <= {max_geodesic} m")
     } else {
@@ -227,13 +314,18 @@ pub fn eval(layers: &ConfigLayers, a: EvalArgs) -> Result<()> {
     } else {
         format!(", {} skipped", data.skipped.len())
     };
-    let settings = format!(
+    format!(
         "episodes: {} ({} episodes{skipped}, {} robot(s) each, {filter}); {max_steps} steps max for every agent; checkpoint actions {actions}",
         a.episodes,
         data.episodes.len(),
         data.episodes[0].robots.len()
-    );
-    for (p, (steps, geo)) in &trained {
+    )
+}
+
+/// A checkpoint evaluated under another budget or on longer episodes than
+/// it was trained for gets a WARNING.
+fn warn_mismatches(trained: &[(PathBuf, (u32, f32))], max_steps: u32, longest: f32) {
+    for (p, (steps, geo)) in trained {
         let mut differs = Vec::new();
         if *steps != max_steps {
             differs.push(format!(
@@ -251,133 +343,108 @@ pub fn eval(layers: &ConfigLayers, a: EvalArgs) -> Result<()> {
             );
         }
     }
-    if a.workers.is_some() && a.mcap.is_some() && !trained.is_empty() {
-        bail!("--mcap replays a checkpoint's episodes from this process; drop --workers");
+}
+
+/// The agent's replay directory under `root`, made unique among `taken`.
+fn unique_dir(root: &Path, agent: &AgentSpec, taken: &mut Vec<PathBuf>) -> PathBuf {
+    let base = root.join(foxglove::file_stem(&agent.dir_name()));
+    let mut dir = base.clone();
+    let mut i = 2;
+    while taken.contains(&dir) {
+        dir = PathBuf::from(format!("{}-{i}", base.display()));
+        i += 1;
     }
-    if a.workers.is_some() && trained.iter().any(|t| t.1.0 != max_steps) {
-        bail!(
-            "--workers runs a checkpoint under its own training step budget; drop --workers to evaluate under {max_steps} steps"
-        );
-    }
-    let multi = data.episodes.iter().any(|e| e.robots.len() > 1);
-    let mut rows = Vec::new();
-    let mut all_records = serde_json::Map::new();
-    let replayed = if a.mcap_episodes == 0 {
-        data.episodes.len()
-    } else {
-        a.mcap_episodes.min(data.episodes.len())
-    };
-    let mut replay_dirs: Vec<PathBuf> = Vec::new();
-    for agent in agents {
+    taken.push(dir.clone());
+    dir
+}
+
+/// What every agent of one `eval` shares.
+struct EvalRun<'a> {
+    a: &'a EvalArgs,
+    layers: &'a ConfigLayers,
+    assets: &'a AssetCache,
+    data: &'a Dataset,
+    max_steps: u32,
+}
+
+impl EvalRun<'_> {
+    /// The records of `agent` on the set (its Foxglove replays into `replay_dir`).
+    fn agent(&self, agent: &AgentSpec, replay_dir: Option<&Path>) -> Result<Vec<EpisodeRecord>> {
+        let (a, data) = (self.a, self.data);
         let name = agent.name();
-        let replay_dir = a.mcap.as_ref().map(|d| {
-            let base = d.join(foxglove::file_stem(&agent.dir_name()));
-            let mut dir = base.clone();
-            let mut i = 2;
-            while replay_dirs.contains(&dir) {
-                dir = PathBuf::from(format!("{}-{i}", base.display()));
-                i += 1;
-            }
-            replay_dirs.push(dir.clone());
-            dir
-        });
-        let b = bar(
-            data.episodes.len(),
-            a.json,
-            if matches!(agent, AgentSpec::Checkpoint(_)) { "policy" } else { &name },
-        );
-        let recs = match &agent {
-            AgentSpec::Baseline(bl) => {
-                let viz = a.viz.as_ref().map(|d| d.join(bl.name()));
-                match &replay_dir {
-                    Some(dir) => {
-                        let ids: Vec<&str> = data
-                            .episodes
-                            .iter()
-                            .take(replayed)
-                            .map(|e| e.episode_id.as_str())
-                            .collect();
-                        let make = |ep: &navthinker_env::Episode| -> Result<
-                            Option<Box<dyn StepWatch>>,
-                            navthinker_env::EnvError,
-                        > {
-                            Ok(ids.contains(&ep.episode_id.as_str()).then(|| {
-                                Box::new(BaselineReplay::new(dir, bl.name(), &ep.episode_id))
-                                    as Box<dyn StepWatch>
-                            }))
-                        };
-                        evaluate_watched(
-                            &assets,
-                            &data,
-                            &|| bl.make(),
-                            viz.as_deref(),
-                            Some(&make),
-                            &|| b.inc(1),
-                        )?
-                    }
-                    None => evaluate(&assets, &data, &|| bl.make(), viz.as_deref(), &|| b.inc(1))?,
-                }
-            }
-            AgentSpec::Checkpoint(p) => match (a.workers, &replay_dir) {
-                (Some(n), _) if n >= 1 => {
-                    crate::launcher::eval_local(p, layers, &data, a.greedy, n)?
-                }
-                (Some(_), _) => bail!("--workers must be >= 1"),
-                (None, Some(dir)) => eval_checkpoint_replayed(
-                    p,
-                    layers,
-                    &data,
-                    a.greedy,
-                    max_steps,
-                    dir,
-                    &name,
-                    replayed,
-                    &|| b.inc(1),
-                )?,
-                (None, None) => {
-                    eval_checkpoint_with(p, layers, &data, a.greedy, Some(max_steps), &|| b.inc(1))?
-                }
-            },
+        let replayed = if a.mcap_episodes == 0 {
+            data.episodes.len()
+        } else {
+            a.mcap_episodes.min(data.episodes.len())
         };
-        if let Some(dir) = &replay_dir {
+        let what = if matches!(agent, AgentSpec::Checkpoint(_)) { "policy" } else { &name };
+        let b = bar(data.episodes.len(), a.json, what);
+        let recs = match agent {
+            AgentSpec::Baseline(bl) => self.baseline(bl, replay_dir, replayed, &|| b.inc(1))?,
+            AgentSpec::Checkpoint(p) => {
+                self.checkpoint(p, &name, replay_dir, replayed, &|| b.inc(1))?
+            }
+        };
+        if let Some(dir) = replay_dir {
             eprintln!("{name}: {} Foxglove replay(s) in {}", replayed, dir.display());
         }
         b.finish_and_clear();
-        all_records.insert(name.clone(), serde_json::to_value(&recs)?);
-        rows.push((name, Summary::of(&recs)));
+        Ok(recs)
     }
-    if let Some(p) = &a.records {
-        let text = serde_json::to_string_pretty(&all_records)?;
-        export::write_atomic(p, |w| std::io::Write::write_all(w, text.as_bytes()))?;
-    }
-    if a.json {
-        let skipped: Vec<serde_json::Value> = data
-            .skipped
-            .iter()
-            .map(|s| serde_json::json!({"episode_id": s.episode_id, "reason": s.reason}))
-            .collect();
-        let set = serde_json::json!({"episodes": a.episodes, "count": data.episodes.len(), "skipped": skipped, "max_geodesic": max_geodesic, "longest_geodesic": longest, "max_steps": max_steps, "actions": actions});
-        let objs: Vec<serde_json::Value> = rows
-            .iter()
-            .map(|(ag, s)| {
-                let mut v = summary::agent_json(ag, s);
-                if let serde_json::Value::Object(o) = &mut v {
-                    o.insert("settings".into(), set.clone());
-                }
-                v
-            })
-            .collect();
-        let v = if objs.len() == 1 {
-            objs.into_iter().next().unwrap_or_default()
-        } else {
-            serde_json::Value::Array(objs)
+
+    fn baseline(
+        &self,
+        bl: &Baseline,
+        replay_dir: Option<&Path>,
+        replayed: usize,
+        tick: &(dyn Fn() + Sync),
+    ) -> Result<Vec<EpisodeRecord>> {
+        let (a, data, assets) = (self.a, self.data, self.assets);
+        let viz = a.viz.as_ref().map(|d| d.join(bl.name()));
+        let Some(dir) = replay_dir else {
+            return Ok(evaluate(assets, data, &|| bl.make(), viz.as_deref(), tick)?);
         };
-        println!("{v}");
-        return Ok(());
+        let ids: Vec<&str> =
+            data.episodes.iter().take(replayed).map(|e| e.episode_id.as_str()).collect();
+        let make = |ep: &navthinker_env::Episode| -> Result<
+            Option<Box<dyn StepWatch>>,
+            navthinker_env::EnvError,
+        > {
+            Ok(ids.contains(&ep.episode_id.as_str()).then(|| {
+                Box::new(BaselineReplay::new(dir, bl.name(), &ep.episode_id)) as Box<dyn StepWatch>
+            }))
+        };
+        Ok(evaluate_watched(assets, data, &|| bl.make(), viz.as_deref(), Some(&make), tick)?)
     }
-    println!("{settings}");
-    print!("{}", summary::table(&rows, multi));
-    Ok(())
+
+    fn checkpoint(
+        &self,
+        p: &Path,
+        name: &str,
+        replay_dir: Option<&Path>,
+        replayed: usize,
+        tick: &(dyn Fn() + Sync),
+    ) -> Result<Vec<EpisodeRecord>> {
+        let (a, data, layers) = (self.a, self.data, self.layers);
+        match (a.workers, replay_dir) {
+            (Some(n), _) if n >= 1 => crate::launcher::eval_local(p, layers, data, a.greedy, n),
+            (Some(_), _) => bail!("--workers must be >= 1"),
+            (None, Some(dir)) => eval_checkpoint_replayed(
+                p,
+                layers,
+                data,
+                a.greedy,
+                self.max_steps,
+                dir,
+                name,
+                replayed,
+                tick,
+            ),
+            (None, None) => {
+                eval_checkpoint_with(p, layers, data, a.greedy, Some(self.max_steps), tick)
+            }
+        }
+    }
 }
 
 /// Evaluate a checkpoint on `data`: the networks and environment settings come from the checkpoint's own configuration.

@@ -6,12 +6,13 @@ use std::collections::VecDeque;
 use std::sync::Arc;
 use std::time::Instant;
 
+use navthinker_env::vec_env::Buffers;
 use navthinker_env::{Action, AssetCache, Dataset, EpisodeRecord, VecEnv};
-use navthinker_learner::acting::{ActionChoice, Context, Observation};
-use navthinker_learner::config::TrajRewardConfig;
+use navthinker_learner::acting::{Acted, ActionChoice, Context, Observation};
+use navthinker_learner::config::{TrajRewardConfig, TrajectoryTargets};
 use navthinker_learner::targets::select_targets;
 use navthinker_learner::tensors::goal_features;
-use navthinker_learner::{Learner, RolloutStorage, StepRows};
+use navthinker_learner::{ActingNets, Learner, ObsShape, RolloutStorage, StepRows};
 use rand::Rng;
 
 use crate::TrainError;
@@ -301,20 +302,13 @@ impl Collector {
         control: &mut dyn FnMut(usize) -> Control,
     ) -> Result<RolloutReport, TrainError> {
         let t_update = Instant::now();
-        let (rows, k) = (self.rows, self.robots);
-        let envs = rows / k.max(1);
-        let shape = learner.shape();
-        let (humans, horizon, px) = (shape.humans, shape.horizon, shape.side * shape.side);
         let hs = learner.networks().policy.state_size();
         let nets = learner.acting_nets();
         let mut out = RolloutReport::default();
-        let rollout = &mut self.storage;
-        let look_dim = rollout.lookahead_dim;
-        rollout.clear();
-        rollout.hidden[..rows * hs].copy_from_slice(&self.hidden);
-        let at = |t: usize, per: usize| t * rows * per..(t + 1) * rows * per;
-        while !rollout.is_full() {
-            match control(rollout.len) {
+        self.storage.clear();
+        self.storage.hidden[..self.rows * hs].copy_from_slice(&self.hidden);
+        while !self.storage.is_full() {
+            match control(self.storage.len) {
                 Control::Continue => {}
                 Control::Preempt => {
                     out.preempted = true;
@@ -325,145 +319,202 @@ impl Collector {
                     break;
                 }
             }
-            let t = rollout.len;
-            let b = &self.venv.buffers;
-            for x in self.uniforms.iter_mut() {
-                *x = learner.rng.random::<f32>();
-            }
-            let obs = Observation {
-                depth: &b.depth,
-                gps: &b.gps_compass,
-                prev_action: &self.prev,
-                keep: &self.keep,
-                human_state: Some(&b.human_state),
-            };
-            let a = nets.act(
-                &obs,
-                &self.hidden,
-                self.ctx.as_mut(),
-                ActionChoice::Sample,
-                self.traj.as_ref(),
-                &self.uniforms,
-            );
-            out.world_seconds += a.world_seconds;
-            out.policy_seconds += a.policy_seconds;
-            // The observation side of step t.
-            rollout.depth[at(t, px)].copy_from_slice(&b.depth);
-            rollout.goal[at(t, 3)].copy_from_slice(&goal_features(&b.gps_compass));
-            rollout.prev_action[at(t, 1)].copy_from_slice(&self.prev);
-            rollout.keep[at(t, 1)].copy_from_slice(&self.keep);
-            if look_dim > 0 {
-                rollout.lookahead[at(t, look_dim)].copy_from_slice(&a.pooled);
-            }
-            rollout.human_future[at(t, humans * (horizon + 1) * 2)]
-                .copy_from_slice(&b.human_future);
-            rollout.human_mask[at(t, humans)].copy_from_slice(&b.human_mask);
-            let seen = if learner.has_replay() { b.human_visible.clone() } else { Vec::new() };
-            let state_dim = learner.networks().trajectory.state_dim;
-            let state_t = if learner.has_replay() && state_dim > 0 {
-                b.human_state.clone()
-            } else {
-                Vec::new()
-            };
-            rollout.active[at(t, 1)].copy_from_slice(&b.active);
-            rollout.actions[at(t, 1)].copy_from_slice(&a.actions);
-            rollout.log_probs[at(t, 1)].copy_from_slice(&a.log_probs);
-            rollout.values[at(t, 1)].copy_from_slice(&a.values);
-            let actions: Vec<Action> = a
-                .actions
-                .iter()
-                .zip(&b.active)
-                .map(|(&x, &act)| {
-                    if act {
-                        Action::from_index(x as usize).unwrap_or(Action::Stop)
-                    } else {
-                        Action::Stop
-                    }
-                })
-                .collect();
-            let extra: Vec<f32> = a
-                .social
-                .iter()
-                .zip(&b.active)
-                .map(|(&s, &act)| if act { s } else { 0.0 })
-                .collect();
-            out.social_sum += extra.iter().map(|&x| f64::from(x)).sum::<f64>();
-            let te = Instant::now();
-            self.venv.step(&actions, self.traj.as_ref().map(|_| extra.as_slice()))?;
-            out.env_seconds += te.elapsed().as_secs_f64();
-            let b = &self.venv.buffers;
-            rollout.rewards[at(t, 1)].copy_from_slice(&b.reward);
-            rollout.dones[at(t, 1)].copy_from_slice(&b.done);
-            rollout.len += 1;
-            if learner.has_replay() {
-                let j = at(t, 1);
-                let mode = learner.config().world_model.trajectory_targets;
-                let targets = select_targets(
-                    mode,
-                    &rollout.human_future[at(t, humans * (horizon + 1) * 2)],
-                    &rollout.human_mask[at(t, humans)],
-                    &seen,
-                    rows,
-                    humans,
-                    horizon,
-                );
-                let step = StepRows {
-                    depth: rollout.depth[at(t, px)].to_vec(),
-                    state: targets.gather_state(&state_t, state_dim, humans),
-                    future: targets.future,
-                    mask: targets.mask,
-                    keep: rollout.keep[j.clone()].to_vec(),
-                    actions: rollout.actions[j.clone()].to_vec(),
-                    rewards: rollout.rewards[j.clone()].to_vec(),
-                    active: rollout.active[j].to_vec(),
-                };
-                learner.push_replay(&a.z, &step);
-            }
-            self.hidden.copy_from_slice(&a.hidden);
-            self.prev.copy_from_slice(&a.actions);
-            for e in 0..envs {
-                let reset = b.reset[e];
-                for j in e * k..(e + 1) * k {
-                    self.keep[j] = if reset { 0.0 } else { 1.0 };
-                    if reset {
-                        self.prev[j] = Action::COUNT as i64;
-                    }
-                }
-            }
-            for rec in self.venv.take_finished() {
-                for r in &rec.robots {
-                    self.recent.push_back(r.success);
-                    if self.recent.len() > 100 {
-                        self.recent.pop_front();
-                    }
-                }
-                out.episodes.push(rec);
-            }
+            self.step(learner, &nets, &mut out)?;
         }
-        out.steps = rollout.len;
-        out.robot_steps = (rollout.len * rows) as u64;
-        if !out.aborted && rollout.len > 0 {
-            // Bootstrap values of the observation after the rollout (the context is not advanced).
-            let b = &self.venv.buffers;
-            let mut ctx_peek = self.ctx.clone();
-            let obs = Observation {
-                depth: &b.depth,
-                gps: &b.gps_compass,
-                prev_action: &self.prev,
-                keep: &self.keep,
-                human_state: Some(&b.human_state),
-            };
-            let last = nets.act(
-                &obs,
-                &self.hidden,
-                ctx_peek.as_mut(),
-                ActionChoice::Greedy,
-                None,
-                &self.uniforms,
-            );
-            rollout.last_values.copy_from_slice(&last.values);
+        out.steps = self.storage.len;
+        out.robot_steps = (self.storage.len * self.rows) as u64;
+        if !out.aborted && self.storage.len > 0 {
+            self.bootstrap(&nets);
         }
         out.seconds = t_update.elapsed().as_secs_f64();
         Ok(out)
+    }
+
+    /// One step of every row: act, store step `t` of the rollout, step the
+    /// environments, feed the replay, carry the recurrent state on.
+    fn step(
+        &mut self,
+        learner: &mut Learner,
+        nets: &ActingNets,
+        out: &mut RolloutReport,
+    ) -> Result<(), TrainError> {
+        let t = self.storage.len;
+        for x in self.uniforms.iter_mut() {
+            *x = learner.rng.random::<f32>();
+        }
+        let b = &self.venv.buffers;
+        let obs = Observation {
+            depth: &b.depth,
+            gps: &b.gps_compass,
+            prev_action: &self.prev,
+            keep: &self.keep,
+            human_state: Some(&b.human_state),
+        };
+        let a = nets.act(
+            &obs,
+            &self.hidden,
+            self.ctx.as_mut(),
+            ActionChoice::Sample,
+            self.traj.as_ref(),
+            &self.uniforms,
+        );
+        out.world_seconds += a.world_seconds;
+        out.policy_seconds += a.policy_seconds;
+        let shape = learner.shape();
+        store_observation(&mut self.storage, b, &self.prev, &self.keep, &a, t, shape);
+        // What the replay needs of `t` before the environments move on.
+        let replay = learner.has_replay();
+        let seen = if replay { b.human_visible.clone() } else { Vec::new() };
+        let state_dim = learner.networks().trajectory.state_dim;
+        let state_t = if replay && state_dim > 0 { b.human_state.clone() } else { Vec::new() };
+        let (actions, extra) = env_actions(&a, &b.active);
+        out.social_sum += extra.iter().map(|&x| f64::from(x)).sum::<f64>();
+        let te = Instant::now();
+        self.venv.step(&actions, self.traj.as_ref().map(|_| extra.as_slice()))?;
+        out.env_seconds += te.elapsed().as_secs_f64();
+        let rows = self.rows;
+        let rollout = &mut self.storage;
+        let b = &self.venv.buffers;
+        rollout.rewards[t * rows..(t + 1) * rows].copy_from_slice(&b.reward);
+        rollout.dones[t * rows..(t + 1) * rows].copy_from_slice(&b.done);
+        rollout.len += 1;
+        if replay {
+            let mode = learner.config().world_model.trajectory_targets;
+            let step = replay_rows(rollout, t, rows, shape, mode, &seen, &state_t, state_dim);
+            learner.push_replay(&a.z, &step);
+        }
+        self.hidden.copy_from_slice(&a.hidden);
+        self.prev.copy_from_slice(&a.actions);
+        self.after_step(out);
+        Ok(())
+    }
+
+    /// Rows whose episode just reset start afresh; finished episodes are
+    /// counted and kept.
+    fn after_step(&mut self, out: &mut RolloutReport) {
+        let k = self.robots;
+        let b = &self.venv.buffers;
+        for e in 0..self.rows / k.max(1) {
+            let reset = b.reset[e];
+            for j in e * k..(e + 1) * k {
+                self.keep[j] = if reset { 0.0 } else { 1.0 };
+                if reset {
+                    self.prev[j] = Action::COUNT as i64;
+                }
+            }
+        }
+        for rec in self.venv.take_finished() {
+            for r in &rec.robots {
+                self.recent.push_back(r.success);
+                if self.recent.len() > 100 {
+                    self.recent.pop_front();
+                }
+            }
+            out.episodes.push(rec);
+        }
+    }
+
+    /// Bootstrap values of the observation after the rollout (the context is not advanced).
+    fn bootstrap(&mut self, nets: &ActingNets) {
+        let b = &self.venv.buffers;
+        let mut ctx_peek = self.ctx.clone();
+        let obs = Observation {
+            depth: &b.depth,
+            gps: &b.gps_compass,
+            prev_action: &self.prev,
+            keep: &self.keep,
+            human_state: Some(&b.human_state),
+        };
+        let last = nets.act(
+            &obs,
+            &self.hidden,
+            ctx_peek.as_mut(),
+            ActionChoice::Greedy,
+            None,
+            &self.uniforms,
+        );
+        self.storage.last_values.copy_from_slice(&last.values);
+    }
+}
+
+/// The observation side of step `t` and what the policy did on it.
+fn store_observation(
+    rollout: &mut RolloutStorage,
+    b: &Buffers,
+    prev: &[i64],
+    keep: &[f32],
+    a: &Acted,
+    t: usize,
+    shape: ObsShape,
+) {
+    let rows = prev.len();
+    let at = |per: usize| t * rows * per..(t + 1) * rows * per;
+    let (humans, horizon, px) = (shape.humans, shape.horizon, shape.side * shape.side);
+    rollout.depth[at(px)].copy_from_slice(&b.depth);
+    rollout.goal[at(3)].copy_from_slice(&goal_features(&b.gps_compass));
+    rollout.prev_action[at(1)].copy_from_slice(prev);
+    rollout.keep[at(1)].copy_from_slice(keep);
+    let look_dim = rollout.lookahead_dim;
+    if look_dim > 0 {
+        rollout.lookahead[at(look_dim)].copy_from_slice(&a.pooled);
+    }
+    rollout.human_future[at(humans * (horizon + 1) * 2)].copy_from_slice(&b.human_future);
+    rollout.human_mask[at(humans)].copy_from_slice(&b.human_mask);
+    rollout.active[at(1)].copy_from_slice(&b.active);
+    rollout.actions[at(1)].copy_from_slice(&a.actions);
+    rollout.log_probs[at(1)].copy_from_slice(&a.log_probs);
+    rollout.values[at(1)].copy_from_slice(&a.values);
+}
+
+/// The environments' actions (STOP for rows whose robot is done) and each
+/// row's trajectory-reward term (0 for those rows).
+fn env_actions(a: &Acted, active: &[bool]) -> (Vec<Action>, Vec<f32>) {
+    let actions = a
+        .actions
+        .iter()
+        .zip(active)
+        .map(|(&x, &act)| {
+            if act { Action::from_index(x as usize).unwrap_or(Action::Stop) } else { Action::Stop }
+        })
+        .collect();
+    let extra = a.social.iter().zip(active).map(|(&s, &act)| if act { s } else { 0.0 }).collect();
+    (actions, extra)
+}
+
+/// Step `t` of the rollout as the world model's replay keeps it, with the
+/// trajectory targets `mode` selects (`seen`: the humans the camera saw at
+/// `t`; `state_t`: their state rows, when the head is conditioned).
+#[allow(clippy::too_many_arguments)]
+fn replay_rows(
+    rollout: &RolloutStorage,
+    t: usize,
+    rows: usize,
+    shape: ObsShape,
+    mode: TrajectoryTargets,
+    seen: &[f32],
+    state_t: &[f32],
+    state_dim: usize,
+) -> StepRows {
+    let (humans, horizon, px) = (shape.humans, shape.horizon, shape.side * shape.side);
+    let at = |per: usize| t * rows * per..(t + 1) * rows * per;
+    let targets = select_targets(
+        mode,
+        &rollout.human_future[at(humans * (horizon + 1) * 2)],
+        &rollout.human_mask[at(humans)],
+        seen,
+        rows,
+        humans,
+        horizon,
+    );
+    let j = at(1);
+    StepRows {
+        depth: rollout.depth[at(px)].to_vec(),
+        state: targets.gather_state(state_t, state_dim, humans),
+        future: targets.future,
+        mask: targets.mask,
+        keep: rollout.keep[j.clone()].to_vec(),
+        actions: rollout.actions[j.clone()].to_vec(),
+        rewards: rollout.rewards[j.clone()].to_vec(),
+        active: rollout.active[j].to_vec(),
     }
 }

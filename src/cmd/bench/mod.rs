@@ -192,40 +192,7 @@ pub fn bench(cfg: &AppConfig, c: BenchCmd) -> Result<()> {
             json,
         ),
         BenchCmd::Train { method, updates, backend, cold_caches, json } => {
-            let mut cfg = cfg.clone();
-            if let Some(m) = method {
-                cfg.train.method = m.parse().map_err(|e| anyhow!("--method: {e}"))?;
-            }
-            if let Some(b) = backend {
-                cfg.train.backend = b;
-            }
-            let r = navthinker_train::bench_train(&cfg, updates, !cold_caches)?;
-            if json {
-                println!("{}", serde_json::to_string(&r)?);
-            } else {
-                println!(
-                    "{} on {}: {:.0} robot-steps/s, bound {:.0} ({:.0} %) ({} updates after a {:.1} s warm-up, {:.0} robot-steps each, {} threads, caches {}); medians per update:",
-                    r.method,
-                    r.backend,
-                    r.sps,
-                    r.bound_sps,
-                    100.0 * r.sps / r.bound_sps.max(1e-9),
-                    r.updates,
-                    r.warmup_s,
-                    r.robot_steps_per_update,
-                    r.threads,
-                    if r.warm_caches { "warm" } else { "cold" }
-                );
-                for (k, v) in &r.breakdown {
-                    println!("  {k:<20} {v:>8.3} s");
-                }
-                println!("each piece alone (the bound):");
-                for (k, v) in &r.bound {
-                    println!("  {k:<20} {v:>8.3} s");
-                }
-                println!("parameter hash {}", r.param_hash);
-            }
-            Ok(())
+            bench_train(cfg, method, updates, backend, cold_caches, json)
         }
         BenchCmd::Allreduce { workers, floats, iters, macs, json } => {
             bench_allreduce(workers, floats, iters, macs, json)
@@ -234,72 +201,14 @@ pub fn bench(cfg: &AppConfig, c: BenchCmd) -> Result<()> {
             bench_allreduce_peer(rank, world, floats, iters, macs)
         }
         BenchCmd::Env { threads, humans, envs, steps, repeats, json } => {
-            if threads == 0 || steps == 0 || repeats == 0 {
-                bail!("--threads, --steps and --repeats must be >= 1");
-            }
-            let envs = envs.unwrap_or(4 * threads);
-            let r =
-                navthinker_env::bench::bench_env(&cfg.env, threads, envs, humans, steps, repeats)?;
-            if json {
-                println!(
-                    "{}",
-                    json!({"robot_steps_per_s": r.robot_steps_per_s, "threads": r.threads, "humans": r.humans, "resolution": r.resolution, "envs": r.envs, "cold_reset_ms": r.cold_reset_ms})
-                );
-            } else {
-                println!(
-                    "{:.0} robot-steps/s ({} thread(s), {} envs, {} humans, {}² depth; median of {}); a reset into a new episode costs {:.1} ms",
-                    r.robot_steps_per_s,
-                    r.threads,
-                    r.envs,
-                    r.humans,
-                    r.resolution,
-                    r.repeats,
-                    r.cold_reset_ms
-                );
-            }
-            Ok(())
+            bench_env(cfg, threads, humans, envs, steps, repeats, json)
         }
         BenchCmd::Render { scene, up, unit, resolutions, poses, repeats, json } => {
-            if resolutions.is_empty()
-                || resolutions.iter().any(|&n| n == 0 || n > 4096)
-                || poses == 0
-                || repeats == 0
-            {
-                bail!("--resolutions must be in 1..=4096, --poses and --repeats >= 1");
-            }
             let opts = navthinker_env::mesh::MeshOptions {
                 up: up.map(|s| s.parse()).transpose()?,
                 unit: unit.map(|s| s.parse()).transpose()?,
             };
-            let m = navthinker_env::mesh::load(&scene, &opts)?;
-            let r = navthinker_env::bench::bench_render_mesh(
-                &m.mesh,
-                &resolutions,
-                poses,
-                repeats,
-                cfg.env.depth.height,
-            )?;
-            if json {
-                println!("{}", serde_json::to_string(&r)?);
-            } else {
-                println!("{}", m.describe());
-                println!(
-                    "BVH built in {:.0} ms; {} poses, {:.0} % of pixels hit within 10 m; one thread, medians of {}:",
-                    r.bvh_build_ms,
-                    r.poses,
-                    100.0 * r.hit_fraction,
-                    r.repeats
-                );
-                for row in &r.rows {
-                    println!(
-                        "  {:>4}²: {:>8.0} frames/s  {:>6.2} M rays/s",
-                        row.resolution,
-                        row.frames_per_s,
-                        row.rays_per_s / 1e6
-                    );
-                }
-            }
-            Ok(())
+            bench_render(cfg, &scene, &opts, &resolutions, poses, repeats, json)
         }
         BenchCmd::Model {
             backend,
@@ -315,104 +224,259 @@ pub fn bench(cfg: &AppConfig, c: BenchCmd) -> Result<()> {
                 bail!("--iters, --train-envs and --wm-batch must be >= 1");
             }
             let backend: navthinker_model::Backend = backend.parse()?;
-            if let Some(size) = dav2 {
-                if size == 0 || !size.is_multiple_of(14) || size > 1036 {
-                    bail!(
-                        "--dav2 {size}: give the input side, a multiple of 14 up to 1036 (518: the paper's, 224)"
-                    );
-                }
-                let side = cfg.env.depth.resolution;
-                let rows = navthinker_model::bench::bench_dav2_encoder(
-                    backend,
-                    warmup,
-                    iters,
-                    side,
-                    size,
-                    &[1, 8],
-                )?;
-                if json {
-                    let r: Vec<_> = rows.iter().map(|&(b, ms)| serde_json::json!({"batch": b, "ms": ms, "ms_per_frame": ms / b as f64})).collect();
-                    println!(
-                        "{}",
-                        serde_json::json!({"backend": backend.to_string(), "encoder": "dav2-vits", "depth_side": side, "input_size": size, "tokens": (size / 14) * (size / 14), "iters": iters, "results": r})
-                    );
-                } else {
-                    println!(
-                        "Depth-Anything-V2 ViT-S/14 encoder, {side}² depth resized to {size}² ({} tokens), backend {backend}, medians of {iters} (ms):",
-                        (size / 14) * (size / 14)
-                    );
-                    for (b, ms) in rows {
-                        println!("  batch {b:2}  {ms:9.1}  ({:.1} per frame)", ms / b as f64);
-                    }
-                }
-                return Ok(());
-            }
-            let networks = if train_model {
-                let h = &cfg.env.humans;
-                Some(cfg.train.learner().networks(navthinker_learner::ObsShape {
-                    side: cfg.env.depth.resolution,
-                    humans: h.max_count,
-                    horizon: h.future_steps,
-                })?)
-            } else {
-                None
-            };
-            let opts = navthinker_model::bench::BenchOptions {
-                backend,
-                iters,
-                warmup,
-                networks,
-                train_envs,
-                wm_batch,
-            };
-            let r = navthinker_model::bench::bench_model(&opts)?;
-            if json {
-                println!("{}", serde_json::to_string(&r)?);
-            } else {
-                println!(
-                    "backend {} ({} threads), {}² depth, medians of {} (ms):",
-                    r.backend, r.threads, r.resolution, r.iters
-                );
-                for (name, v) in [
-                    ("policy inference, batch 8", r.policy_infer_ms_b8),
-                    ("policy inference, batch 32", r.policy_infer_ms_b32),
-                    (
-                        &format!("policy PPO step, batch {}", r.policy_train_batch),
-                        r.policy_train_ms,
-                    ),
-                    ("imagine 4 actions, batch 8", r.wm_imagine_ms_b8),
-                    ("world-model step", r.wm_train_ms),
-                    ("patch encoder, batch 8", r.encoder_ms_b8),
-                    ("reference PPO step, batch 256", r.ref_train_ms_b256),
-                    ("reference inference, batch 256", r.ref_infer_ms_b256),
-                ] {
-                    println!("  {name:32} {v:9.2}");
+            match dav2 {
+                Some(size) => bench_dav2(cfg, backend, warmup, iters, size, json),
+                None => {
+                    let sizes = (train_model, train_envs, wm_batch);
+                    bench_networks(cfg, backend, iters, warmup, sizes, json)
                 }
             }
-            Ok(())
         }
-        BenchCmd::OrcaCircle { agents, max_steps, json } => {
-            if agents == 0 {
-                bail!("--agents must be >= 1");
-            }
-            let r = orca::circle_benchmark(agents, max_steps);
-            if json {
-                println!(
-                    "{}",
-                    json!({"agents": r.agents, "steps_to_finish": r.steps_to_finish, "agent_steps_per_s": r.agent_steps_per_s, "min_center_distance": r.min_center_distance})
-                );
-            } else {
-                let steps = r
-                    .steps_to_finish
-                    .map_or("did not finish".to_string(), |s| format!("{s} steps"));
-                println!(
-                    "circle of {} agents: {steps}, {:.0} agent-steps/s, min centre distance {:.3}",
-                    r.agents, r.agent_steps_per_s, r.min_center_distance
-                );
-            }
-            Ok(())
+        BenchCmd::OrcaCircle { agents, max_steps, json } => bench_orca(agents, max_steps, json),
+    }
+}
+
+/// `bench train`: the training step of `cfg` (or another method and backend), timed.
+fn bench_train(
+    cfg: &AppConfig,
+    method: Option<String>,
+    updates: u64,
+    backend: Option<String>,
+    cold_caches: bool,
+    json: bool,
+) -> Result<()> {
+    let mut cfg = cfg.clone();
+    if let Some(m) = method {
+        cfg.train.method = m.parse().map_err(|e| anyhow!("--method: {e}"))?;
+    }
+    if let Some(b) = backend {
+        cfg.train.backend = b;
+    }
+    let r = navthinker_train::bench_train(&cfg, updates, !cold_caches)?;
+    if json {
+        println!("{}", serde_json::to_string(&r)?);
+    } else {
+        println!(
+            "{} on {}: {:.0} robot-steps/s, bound {:.0} ({:.0} %) ({} updates after a {:.1} s warm-up, {:.0} robot-steps each, {} threads, caches {}); medians per update:",
+            r.method,
+            r.backend,
+            r.sps,
+            r.bound_sps,
+            100.0 * r.sps / r.bound_sps.max(1e-9),
+            r.updates,
+            r.warmup_s,
+            r.robot_steps_per_update,
+            r.threads,
+            if r.warm_caches { "warm" } else { "cold" }
+        );
+        for (k, v) in &r.breakdown {
+            println!("  {k:<20} {v:>8.3} s");
+        }
+        println!("each piece alone (the bound):");
+        for (k, v) in &r.bound {
+            println!("  {k:<20} {v:>8.3} s");
+        }
+        println!("parameter hash {}", r.param_hash);
+    }
+    Ok(())
+}
+
+/// `bench env`: the simulator's robot-steps per second.
+fn bench_env(
+    cfg: &AppConfig,
+    threads: usize,
+    humans: usize,
+    envs: Option<usize>,
+    steps: usize,
+    repeats: usize,
+    json: bool,
+) -> Result<()> {
+    if threads == 0 || steps == 0 || repeats == 0 {
+        bail!("--threads, --steps and --repeats must be >= 1");
+    }
+    let envs = envs.unwrap_or(4 * threads);
+    let r = navthinker_env::bench::bench_env(&cfg.env, threads, envs, humans, steps, repeats)?;
+    if json {
+        println!(
+            "{}",
+            json!({"robot_steps_per_s": r.robot_steps_per_s, "threads": r.threads, "humans": r.humans, "resolution": r.resolution, "envs": r.envs, "cold_reset_ms": r.cold_reset_ms})
+        );
+    } else {
+        println!(
+            "{:.0} robot-steps/s ({} thread(s), {} envs, {} humans, {}² depth; median of {}); a reset into a new episode costs {:.1} ms",
+            r.robot_steps_per_s,
+            r.threads,
+            r.envs,
+            r.humans,
+            r.resolution,
+            r.repeats,
+            r.cold_reset_ms
+        );
+    }
+    Ok(())
+}
+
+/// `bench render`: depth frames per second on a mesh.
+fn bench_render(
+    cfg: &AppConfig,
+    scene: &std::path::Path,
+    opts: &navthinker_env::mesh::MeshOptions,
+    resolutions: &[usize],
+    poses: usize,
+    repeats: usize,
+    json: bool,
+) -> Result<()> {
+    if resolutions.is_empty()
+        || resolutions.iter().any(|&n| n == 0 || n > 4096)
+        || poses == 0
+        || repeats == 0
+    {
+        bail!("--resolutions must be in 1..=4096, --poses and --repeats >= 1");
+    }
+    let m = navthinker_env::mesh::load(scene, opts)?;
+    let r = navthinker_env::bench::bench_render_mesh(
+        &m.mesh,
+        resolutions,
+        poses,
+        repeats,
+        cfg.env.depth.height,
+    )?;
+    if json {
+        println!("{}", serde_json::to_string(&r)?);
+    } else {
+        println!("{}", m.describe());
+        println!(
+            "BVH built in {:.0} ms; {} poses, {:.0} % of pixels hit within 10 m; one thread, medians of {}:",
+            r.bvh_build_ms,
+            r.poses,
+            100.0 * r.hit_fraction,
+            r.repeats
+        );
+        for row in &r.rows {
+            println!(
+                "  {:>4}²: {:>8.0} frames/s  {:>6.2} M rays/s",
+                row.resolution,
+                row.frames_per_s,
+                row.rays_per_s / 1e6
+            );
         }
     }
+    Ok(())
+}
+
+/// `bench model --dav2 SIZE`: Depth-Anything-V2's encoder at input side `size`.
+fn bench_dav2(
+    cfg: &AppConfig,
+    backend: navthinker_model::Backend,
+    warmup: usize,
+    iters: usize,
+    size: usize,
+    json: bool,
+) -> Result<()> {
+    if size == 0 || !size.is_multiple_of(14) || size > 1036 {
+        bail!(
+            "--dav2 {size}: give the input side, a multiple of 14 up to 1036 (518: the paper's, 224)"
+        );
+    }
+    let side = cfg.env.depth.resolution;
+    let rows =
+        navthinker_model::bench::bench_dav2_encoder(backend, warmup, iters, side, size, &[1, 8])?;
+    if json {
+        let r: Vec<_> = rows
+            .iter()
+            .map(
+                |&(b, ms)| serde_json::json!({"batch": b, "ms": ms, "ms_per_frame": ms / b as f64}),
+            )
+            .collect();
+        println!(
+            "{}",
+            serde_json::json!({"backend": backend.to_string(), "encoder": "dav2-vits", "depth_side": side, "input_size": size, "tokens": (size / 14) * (size / 14), "iters": iters, "results": r})
+        );
+    } else {
+        println!(
+            "Depth-Anything-V2 ViT-S/14 encoder, {side}² depth resized to {size}² ({} tokens), backend {backend}, medians of {iters} (ms):",
+            (size / 14) * (size / 14)
+        );
+        for (b, ms) in rows {
+            println!("  batch {b:2}  {ms:9.1}  ({:.1} per frame)", ms / b as f64);
+        }
+    }
+    Ok(())
+}
+
+/// `bench model`: the networks' steps; `(train_model, train_envs, wm_batch)`:
+/// the configured networks instead of the bench's, the PPO batch's
+/// environments, the world model's batch.
+fn bench_networks(
+    cfg: &AppConfig,
+    backend: navthinker_model::Backend,
+    iters: usize,
+    warmup: usize,
+    (train_model, train_envs, wm_batch): (bool, usize, usize),
+    json: bool,
+) -> Result<()> {
+    let networks = if train_model {
+        let h = &cfg.env.humans;
+        Some(cfg.train.learner().networks(navthinker_learner::ObsShape {
+            side: cfg.env.depth.resolution,
+            humans: h.max_count,
+            horizon: h.future_steps,
+        })?)
+    } else {
+        None
+    };
+    let opts = navthinker_model::bench::BenchOptions {
+        backend,
+        iters,
+        warmup,
+        networks,
+        train_envs,
+        wm_batch,
+    };
+    let r = navthinker_model::bench::bench_model(&opts)?;
+    if json {
+        println!("{}", serde_json::to_string(&r)?);
+    } else {
+        println!(
+            "backend {} ({} threads), {}² depth, medians of {} (ms):",
+            r.backend, r.threads, r.resolution, r.iters
+        );
+        for (name, v) in [
+            ("policy inference, batch 8", r.policy_infer_ms_b8),
+            ("policy inference, batch 32", r.policy_infer_ms_b32),
+            (&format!("policy PPO step, batch {}", r.policy_train_batch), r.policy_train_ms),
+            ("imagine 4 actions, batch 8", r.wm_imagine_ms_b8),
+            ("world-model step", r.wm_train_ms),
+            ("patch encoder, batch 8", r.encoder_ms_b8),
+            ("reference PPO step, batch 256", r.ref_train_ms_b256),
+            ("reference inference, batch 256", r.ref_infer_ms_b256),
+        ] {
+            println!("  {name:32} {v:9.2}");
+        }
+    }
+    Ok(())
+}
+
+/// `bench orca-circle`: ORCA agents crossing a circle.
+fn bench_orca(agents: usize, max_steps: usize, json: bool) -> Result<()> {
+    if agents == 0 {
+        bail!("--agents must be >= 1");
+    }
+    let r = orca::circle_benchmark(agents, max_steps);
+    if json {
+        println!(
+            "{}",
+            json!({"agents": r.agents, "steps_to_finish": r.steps_to_finish, "agent_steps_per_s": r.agent_steps_per_s, "min_center_distance": r.min_center_distance})
+        );
+    } else {
+        let steps =
+            r.steps_to_finish.map_or("did not finish".to_string(), |s| format!("{s} steps"));
+        println!(
+            "circle of {} agents: {steps}, {:.0} agent-steps/s, min centre distance {:.3}",
+            r.agents, r.agent_steps_per_s, r.min_center_distance
+        );
+    }
+    Ok(())
 }
 
 /// `navthinker bench allreduce`: `workers` processes on loopback form a ring and all-reduce `floats` floats.
