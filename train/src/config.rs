@@ -413,6 +413,28 @@ mod tests {
         assert_eq!(cfg, AppConfig::default());
     }
 
+    /// The defaults are the Rust structs' (`impl Default`); the embedded
+    /// `configs/default.toml` is their one document: every value the code
+    /// defaults is written there (and, above, equal to the code's), so no
+    /// default is known only to the code.
+    #[test]
+    fn every_default_is_written_in_default_toml() {
+        fn leaves(t: &toml::Table, at: &str, out: &mut Vec<String>) {
+            for (k, v) in t {
+                let key = if at.is_empty() { k.clone() } else { format!("{at}.{k}") };
+                match v {
+                    toml::Value::Table(sub) => leaves(sub, &key, out),
+                    _ => out.push(key),
+                }
+            }
+        }
+        let (mut code, mut file) = (Vec::new(), Vec::new());
+        leaves(&AppConfig::default().to_toml().unwrap().parse().unwrap(), "", &mut code);
+        leaves(&DEFAULT_TOML.parse().unwrap(), "", &mut file);
+        let missing: Vec<&String> = code.iter().filter(|k| !file.contains(k)).collect();
+        assert!(missing.is_empty(), "defaults configs/default.toml does not state: {missing:?}");
+    }
+
     #[test]
     fn default_scene_settings_stay_out_of_the_written_config() {
         // Runs are named by the hash of their written configuration: the
