@@ -8,12 +8,8 @@ use indicatif::{ProgressBar, ProgressStyle};
 use navthinker_env::baselines::Baseline;
 use navthinker_env::eval::{StepWatch, evaluate, evaluate_watched};
 use navthinker_env::{AssetCache, Dataset, EpisodeRecord, Summary, export};
-use navthinker_learner::ActionChoice;
-use navthinker_train::foxglove::{self, BaselineReplay, PolicyReplays};
-use navthinker_train::{
-    AppConfig, ConfigLayers, load_checkpoint_agent, load_dataset, run_episodes,
-    run_episodes_watched,
-};
+use navthinker_train::foxglove::{self, BaselineReplay};
+use navthinker_train::{AppConfig, CheckpointEval, ConfigLayers, load_dataset};
 
 use crate::summary;
 
@@ -429,94 +425,14 @@ impl EvalRun<'_> {
         match (a.workers, replay_dir) {
             (Some(n), _) if n >= 1 => crate::launcher::eval_local(p, layers, data, a.greedy, n),
             (Some(_), _) => bail!("--workers must be >= 1"),
-            (None, Some(dir)) => eval_checkpoint_replayed(
-                p,
-                layers,
-                data,
-                a.greedy,
-                self.max_steps,
-                dir,
-                name,
-                replayed,
-                tick,
-            ),
-            (None, None) => {
-                eval_checkpoint_with(p, layers, data, a.greedy, Some(self.max_steps), tick)
+            (None, dir) => {
+                let max_steps = Some(self.max_steps);
+                let ev = CheckpointEval { path: p, layers, greedy: a.greedy, max_steps };
+                Ok(match dir {
+                    Some(dir) => ev.run_replayed(data, dir, name, replayed, tick)?,
+                    None => ev.run(data, tick)?,
+                })
             }
         }
     }
-}
-
-/// Evaluate a checkpoint on `data`: the networks and environment settings come from the checkpoint's own configuration.
-pub fn eval_checkpoint(
-    path: &Path,
-    layers: &ConfigLayers,
-    data: &Dataset,
-    greedy: bool,
-    progress: &(dyn Fn() + Sync),
-) -> Result<Vec<EpisodeRecord>> {
-    eval_checkpoint_with(path, layers, data, greedy, None, progress)
-}
-
-/// [`eval_checkpoint_with`], writing the Foxglove replays of the first
-/// `replayed` episodes into `dir` (the same records).
-#[allow(clippy::too_many_arguments)]
-fn eval_checkpoint_replayed(
-    path: &Path,
-    layers: &ConfigLayers,
-    data: &Dataset,
-    greedy: bool,
-    max_steps: u32,
-    dir: &Path,
-    agent: &str,
-    replayed: usize,
-    progress: &(dyn Fn() + Sync),
-) -> Result<Vec<EpisodeRecord>> {
-    let (nets, mut cfg) = load_checkpoint_agent(path, layers)?;
-    cfg.env.robot.max_steps = max_steps;
-    let assets = AssetCache::new(cfg.env.clone());
-    let choice = if greedy { ActionChoice::Greedy } else { ActionChoice::Sample };
-    let threshold = cfg.train.traj_reward.presence_threshold;
-    let ids = data.episodes.iter().take(replayed).map(|e| e.episode_id.clone()).collect();
-    let mut watch = PolicyReplays::new(dir, agent, ids, threshold);
-    let all: Vec<usize> = (0..data.episodes.len()).collect();
-    let recs = run_episodes_watched(
-        &nets,
-        &assets,
-        data,
-        &all,
-        cfg.train.num_envs.max(8),
-        choice,
-        cfg.train.seed,
-        progress,
-        &mut watch,
-        threshold,
-    )?;
-    Ok(recs.into_iter().map(|(_, r)| r).collect())
-}
-
-/// [`eval_checkpoint`] with another step budget than the checkpoint's own.
-pub fn eval_checkpoint_with(
-    path: &Path,
-    layers: &ConfigLayers,
-    data: &Dataset,
-    greedy: bool,
-    max_steps: Option<u32>,
-    progress: &(dyn Fn() + Sync),
-) -> Result<Vec<EpisodeRecord>> {
-    let (nets, mut cfg) = load_checkpoint_agent(path, layers)?;
-    if let Some(m) = max_steps {
-        cfg.env.robot.max_steps = m;
-    }
-    let assets = AssetCache::new(cfg.env.clone());
-    let choice = if greedy { ActionChoice::Greedy } else { ActionChoice::Sample };
-    Ok(run_episodes(
-        &nets,
-        &assets,
-        data,
-        cfg.train.num_envs.max(8),
-        choice,
-        cfg.train.seed,
-        progress,
-    )?)
 }

@@ -14,7 +14,7 @@ use navthinker_env::eval::evaluate;
 use navthinker_env::{AssetCache, Dataset, Summary};
 use navthinker_learner::ActionChoice;
 use navthinker_runfiles::{BuildInfo, write_atomic};
-use navthinker_train::{AppConfig, ConfigLayers, load_checkpoint_agent, wm_eval};
+use navthinker_train::{AppConfig, CheckpointEval, ConfigLayers, load_checkpoint_agent, wm_eval};
 use serde_json::{Value, json};
 
 use super::builds::Builds;
@@ -562,8 +562,8 @@ fn evaluate_checkpoint(
             let records = if workers > 1 {
                 crate::launcher::eval_local(ck, &NO_LAYERS, data, greedy, workers)?
             } else {
-                let progress = || check_stop(stop);
-                crate::cmd::eval::eval_checkpoint(ck, &NO_LAYERS, data, greedy, &progress)?
+                let ev = CheckpointEval { path: ck, layers: &NO_LAYERS, greedy, max_steps: None };
+                ev.run(data, &|| check_stop(stop))?
             };
             Ok(Outcome::Navigation { records })
         }

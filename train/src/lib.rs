@@ -17,6 +17,7 @@
 mod error;
 
 pub mod bench;
+pub mod checkpoint_eval;
 pub mod collector;
 pub mod config;
 pub mod dataset;
@@ -35,6 +36,7 @@ pub mod wm_eval;
 pub mod wm_fit;
 
 pub use bench::{TrainBench, bench_train};
+pub use checkpoint_eval::CheckpointEval;
 pub use collector::{Collector, Control, RolloutReport};
 pub use config::{AppConfig, ClusterConfig, TrainConfig};
 pub use dataset::{
