@@ -13,7 +13,9 @@ use navthinker_learner::ActionChoice;
 use navthinker_learner::config::{DecoderInput, TrajectoryTargets, TransitionKind};
 use navthinker_learner::wm_score::{WmMetrics, WmReport};
 use navthinker_train::imagine::{GAP, imagine_at};
-use navthinker_train::wm_fit::{FitInit, FitPoint, FitSettings, collect_fit_data, wm_fit};
+use navthinker_train::wm_fit::{
+    FitInit, FitPoint, FitReport, FitSettings, collect_fit_data, wm_fit,
+};
 use navthinker_train::{AppConfig, ConfigLayers, load_checkpoint_agent, load_dataset, wm_eval};
 use serde_json::json;
 
@@ -143,8 +145,100 @@ fn paper_table5() -> Result<Vec<(String, [f32; 4])>> {
 pub fn wm_fit_cmd(layers: &ConfigLayers, a: WmFitArgs) -> Result<()> {
     let (nets, mut cfg) = load_checkpoint_agent(&a.checkpoint, layers)
         .with_context(|| format!("loading {}", a.checkpoint.display()))?;
-    let init = a.init;
-    let w = &mut cfg.train.world_model;
+    fit_overrides(&mut cfg.train.world_model, &a)?;
+    if a.eval_every == 0 {
+        bail!("--eval-every must be >= 1");
+    }
+    let assets = AssetCache::new(cfg.env.clone());
+    let e = &cfg.train.episodes;
+    let train = load_dataset(&assets, &cfg.episodes, &e.train, e.max_geodesic, a.train_episodes)
+        .with_context(|| format!("loading `{}`", e.train))?;
+    let (what, val) = episodes(&cfg, None, a.eval_episodes)?;
+    let settings = FitSettings {
+        init: a.init,
+        steps: a.steps,
+        eval_every: a.eval_every,
+        eval_windows: 4096,
+        batch_episodes: cfg.train.num_envs.max(8),
+    };
+    let bar = if a.json {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new((train.episodes.len() + 2 * val.episodes.len()) as u64)
+    };
+    bar.set_style(
+        ProgressStyle::with_template("rollouts [{bar:30}] {pos}/{len} episodes {elapsed_precise}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    if !a.json {
+        println!("{}", fit_header(&a, &cfg, train.episodes.len(), &what));
+    }
+    let quiet = a.json;
+    let mut on_point = |p: &FitPoint| {
+        if !quiet {
+            bar.suspend(|| print_fit_point(p));
+        }
+    };
+    let mut nets = nets;
+    let data =
+        collect_fit_data(&nets, &a.checkpoint, &cfg, &assets, &train, &val, &settings, &|| {
+            bar.inc(1)
+        })?;
+    let mut fit = |c: &AppConfig| {
+        let tick = || bar.inc(1);
+        wm_fit(&mut nets, &data, &a.checkpoint, c, &assets, &val, &settings, &tick, &mut on_point)
+    };
+    if a.table5 {
+        // Table V's rows: the decoders on the encoder's features, then coupled to the predicted ones.
+        let (dw, tw) = (cfg.train.world_model.depth_weight, cfg.train.world_model.traj_weight);
+        let mut rows = Vec::new();
+        for (i, (name, paper)) in paper_table5()?.into_iter().enumerate() {
+            let mut c = cfg.clone();
+            c.train.world_model.coupling_depth_weight = if i >= 1 { dw } else { 0.0 };
+            c.train.world_model.coupling_traj_weight = if i >= 2 { tw } else { 0.0 };
+            if !quiet {
+                let wm = &c.train.world_model;
+                let (d, t) = (wm.coupling_depth_weight, wm.coupling_traj_weight);
+                bar.suspend(|| {
+                    println!("row {}: {name} (coupling weights depth {d} traj {t})", i + 1)
+                });
+            }
+            rows.push((name, paper, fit(&c)?));
+        }
+        bar.finish_and_clear();
+        if a.json {
+            let v: Vec<serde_json::Value> = rows.iter().map(|(n, p, r)| json!({"row": n, "paper": {"cos_sim": p[0], "depth_rmse": p[1], "ade": p[2], "fde": p[3]}, "fit": r})).collect();
+            println!("{}", serde_json::Value::Array(v));
+        } else {
+            print_table5(&rows, data.replay.all_targets(usize::MAX).len(), &what);
+        }
+        return Ok(());
+    }
+    let r = fit(&cfg)?;
+    bar.finish_and_clear();
+    if a.json {
+        println!("{}", serde_json::to_string(&r)?);
+        return Ok(());
+    }
+    println!(
+        "{} training windows, {} held-out; rollouts {:.0} s, {} world-model steps {:.0} s ({:.3} s/step)",
+        r.train_windows,
+        r.eval_windows,
+        r.collect_seconds,
+        a.steps,
+        r.fit_seconds,
+        r.fit_seconds / a.steps.max(1) as f64
+    );
+    println!("after the fit, on the validation episodes' rollouts:");
+    print!("{}", table(&r.report));
+    Ok(())
+}
+
+/// `wm-fit`'s options over the checkpoint's `train.world_model`.
+fn fit_overrides(
+    w: &mut navthinker_learner::config::WorldModelConfig,
+    a: &WmFitArgs,
+) -> Result<()> {
     if let Some(b) = a.batch {
         if b == 0 {
             bail!("--batch must be >= 1");
@@ -177,163 +271,83 @@ pub fn wm_fit_cmd(layers: &ConfigLayers, a: WmFitArgs) -> Result<()> {
     if let Some(x) = a.traj_weight {
         w.traj_weight = x;
     }
-    if a.eval_every == 0 {
-        bail!("--eval-every must be >= 1");
-    }
-    let assets = AssetCache::new(cfg.env.clone());
-    let e = &cfg.train.episodes;
-    let train = load_dataset(&assets, &cfg.episodes, &e.train, e.max_geodesic, a.train_episodes)
-        .with_context(|| format!("loading `{}`", e.train))?;
-    let (what, val) = episodes(&cfg, None, a.eval_episodes)?;
-    let settings = FitSettings {
-        init,
-        steps: a.steps,
-        eval_every: a.eval_every,
-        eval_windows: 4096,
-        batch_episodes: cfg.train.num_envs.max(8),
-    };
-    let bar = if a.json {
-        ProgressBar::hidden()
-    } else {
-        ProgressBar::new((train.episodes.len() + 2 * val.episodes.len()) as u64)
-    };
-    bar.set_style(
-        ProgressStyle::with_template("rollouts [{bar:30}] {pos}/{len} episodes {elapsed_precise}")
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
-    );
+    Ok(())
+}
+
+/// The line that says what is fitted, on what, how.
+fn fit_header(a: &WmFitArgs, cfg: &AppConfig, train_episodes: usize, what: &str) -> String {
     let w = &cfg.train.world_model;
-    if !a.json {
+    format!(
+        "wm-fit of {}: {train_episodes} training episodes, held-out {what}; init {}, batch {}, lr {}, transition {:?}, decoders on {:?}, targets {:?}, weights depth {} traj {}",
+        a.checkpoint.display(),
+        a.init.to_possible_value().map(|v| v.get_name().to_string()).unwrap_or_default(),
+        w.batch,
+        w.lr,
+        w.transition,
+        w.decoder_input,
+        w.trajectory_targets,
+        w.depth_weight,
+        w.traj_weight
+    )
+}
+
+/// One point of the fit's curve (a header before the first).
+fn print_fit_point(p: &FitPoint) {
+    if p.step == 0 {
         println!(
-            "wm-fit of {}: {} training episodes, held-out {what}; init {}, batch {}, lr {}, transition {:?}, decoders on {:?}, targets {:?}, weights depth {} traj {}",
-            a.checkpoint.display(),
-            train.episodes.len(),
-            a.init.to_possible_value().map(|v| v.get_name().to_string()).unwrap_or_default(),
-            w.batch,
-            w.lr,
-            w.transition,
-            w.decoder_input,
-            w.trajectory_targets,
-            w.depth_weight,
-            w.traj_weight
+            "{:>6} {:>8} {:>15} {:>7} {:>15} {:>15} {:>7} {:>7}",
+            "step", "seconds", "CosSim/copy", "dCos", "latent/copy", "RMSE/copy", "AE", "ADE"
         );
     }
-    let quiet = a.json;
-    let mut on_point = |p: &FitPoint| {
-        if quiet {
-            return;
-        }
-        bar.suspend(|| {
-            if p.step == 0 {
-                println!("{:>6} {:>8} {:>15} {:>7} {:>15} {:>15} {:>7} {:>7}", "step", "seconds", "CosSim/copy", "dCos", "latent/copy", "RMSE/copy", "AE", "ADE");
-            }
-            let v = &p.eval;
-            println!(
-                "{:>6} {:>8.1} {:>7.4}/{:<7.4} {:>7.3} {:>7.3}/{:<7.3} {:>7.4}/{:<7.4} {:>7.4} {:>7.3}",
-                p.step, p.seconds, v.cos_sim, v.cos_sim_copy, v.cos_sim_delta, v.latent, v.latent_copy, v.depth_rmse, v.depth_rmse_copy, v.depth_rmse_autoencode, v.ade
-            );
-        });
-    };
-    let mut nets = nets;
-    let data =
-        collect_fit_data(&nets, &a.checkpoint, &cfg, &assets, &train, &val, &settings, &|| {
-            bar.inc(1)
-        })?;
-    if a.table5 {
-        let (dw, tw) = (cfg.train.world_model.depth_weight, cfg.train.world_model.traj_weight);
-        let mut rows = Vec::new();
-        for (i, (name, paper)) in paper_table5()?.into_iter().enumerate() {
-            let mut c = cfg.clone();
-            c.train.world_model.coupling_depth_weight = if i >= 1 { dw } else { 0.0 };
-            c.train.world_model.coupling_traj_weight = if i >= 2 { tw } else { 0.0 };
-            if !quiet {
-                bar.suspend(|| {
-                    println!(
-                        "row {}: {name} (coupling weights depth {} traj {})",
-                        i + 1,
-                        c.train.world_model.coupling_depth_weight,
-                        c.train.world_model.coupling_traj_weight
-                    )
-                });
-            }
-            let r = wm_fit(
-                &mut nets,
-                &data,
-                &a.checkpoint,
-                &c,
-                &assets,
-                &val,
-                &settings,
-                &|| bar.inc(1),
-                &mut on_point,
-            )?;
-            rows.push((name, paper, r));
-        }
-        bar.finish_and_clear();
-        if a.json {
-            let v: Vec<serde_json::Value> = rows.iter().map(|(n, p, r)| json!({"row": n, "paper": {"cos_sim": p[0], "depth_rmse": p[1], "ade": p[2], "fde": p[3]}, "fit": r})).collect();
-            println!("{}", serde_json::Value::Array(v));
-            return Ok(());
-        }
-        let f = |x: f32, d: usize| if x.is_finite() { format!("{x:.d$}") } else { "-".into() };
+    let v = &p.eval;
+    println!(
+        "{:>6} {:>8.1} {:>7.4}/{:<7.4} {:>7.3} {:>7.3}/{:<7.3} {:>7.4}/{:<7.4} {:>7.4} {:>7.3}",
+        p.step,
+        p.seconds,
+        v.cos_sim,
+        v.cos_sim_copy,
+        v.cos_sim_delta,
+        v.latent,
+        v.latent_copy,
+        v.depth_rmse,
+        v.depth_rmse_copy,
+        v.depth_rmse_autoencode,
+        v.ade
+    );
+}
+
+/// Table V: each row's fit beside the paper's figures.
+fn print_table5(rows: &[(String, [f32; 4], FitReport)], windows: usize, what: &str) {
+    let f = |x: f32, d: usize| if x.is_finite() { format!("{x:.d$}") } else { "-".into() };
+    println!(
+        "Table V on {} training windows, judged on the validation rollouts ({what}); ours | paper",
+        windows
+    );
+    println!(
+        "{:<27} {:>17} {:>17} {:>15} {:>13} {:>13} {:>13}",
+        "row", "CosSim", "depth RMSE", "RMSE copy/AE", "latent/copy", "ADE", "FDE"
+    );
+    for (n, p, r) in rows {
+        let m = &r.report.all;
         println!(
-            "Table V on {} training windows, judged on the validation rollouts ({what}); ours | paper",
-            data.replay.all_targets(usize::MAX).len()
+            "{n:<27} {:>8}|{:<8} {:>8}|{:<8} {:>7}/{:<7} {:>6}/{:<6} {:>6}|{:<6} {:>6}|{:<6}",
+            f(m.cos_sim, 4),
+            f(p[0], 4),
+            f(m.depth_rmse, 4),
+            f(p[1], 4),
+            f(m.depth_rmse_copy, 4),
+            f(m.depth_rmse_autoencode, 4),
+            f(m.latent, 3),
+            f(m.latent_copy, 3),
+            f(m.ade, 2),
+            f(p[2], 2),
+            f(m.fde, 2),
+            f(p[3], 2)
         );
-        println!(
-            "{:<27} {:>17} {:>17} {:>15} {:>13} {:>13} {:>13}",
-            "row", "CosSim", "depth RMSE", "RMSE copy/AE", "latent/copy", "ADE", "FDE"
-        );
-        for (n, p, r) in &rows {
-            let m = &r.report.all;
-            println!(
-                "{n:<27} {:>8}|{:<8} {:>8}|{:<8} {:>7}/{:<7} {:>6}/{:<6} {:>6}|{:<6} {:>6}|{:<6}",
-                f(m.cos_sim, 4),
-                f(p[0], 4),
-                f(m.depth_rmse, 4),
-                f(p[1], 4),
-                f(m.depth_rmse_copy, 4),
-                f(m.depth_rmse_autoencode, 4),
-                f(m.latent, 3),
-                f(m.latent_copy, 3),
-                f(m.ade, 2),
-                f(p[2], 2),
-                f(m.fde, 2),
-                f(p[3], 2)
-            );
-        }
-        println!(
-            "copy: the current frame as the guess of the next; AE: depth decoded from the true next features; the paper's CosSim is on its own encoder's features"
-        );
-        return Ok(());
-    }
-    let r = wm_fit(
-        &mut nets,
-        &data,
-        &a.checkpoint,
-        &cfg,
-        &assets,
-        &val,
-        &settings,
-        &|| bar.inc(1),
-        &mut on_point,
-    )?;
-    bar.finish_and_clear();
-    if a.json {
-        println!("{}", serde_json::to_string(&r)?);
-        return Ok(());
     }
     println!(
-        "{} training windows, {} held-out; rollouts {:.0} s, {} world-model steps {:.0} s ({:.3} s/step)",
-        r.train_windows,
-        r.eval_windows,
-        r.collect_seconds,
-        a.steps,
-        r.fit_seconds,
-        r.fit_seconds / a.steps.max(1) as f64
+        "copy: the current frame as the guess of the next; AE: depth decoded from the true next features; the paper's CosSim is on its own encoder's features"
     );
-    println!("after the fit, on the validation episodes' rollouts:");
-    print!("{}", table(&r.report));
-    Ok(())
 }
 
 fn episodes(cfg: &AppConfig, spec: Option<&str>, count: usize) -> Result<(String, Dataset)> {
