@@ -177,33 +177,9 @@ pub fn robot(cfg: &AppConfig, a: RobotArgs) -> Result<()> {
         .with_context(|| format!("loading episodes `{}`", a.episodes))?;
     let Some(first) = data.episodes.first() else { bail!("{}: no episodes to run", a.episodes) };
     let k = first.robots.len();
-    let n = info.side;
-    let sensor = pb::Sensor {
-        width: n,
-        height: n,
-        hfov_degrees: info.hfov_degrees,
-        unit: if a.uint16 { pb::DepthUnit::MillimetresU16 } else { pb::DepthUnit::MetresF32 }
-            as i32,
-        ..Default::default()
-    };
-    let mut sessions = Vec::with_capacity(k);
-    for j in 0..k {
-        let open = pb::OpenRequest {
-            sensor: Some(sensor),
-            greedy: a.greedy,
-            seed: a.seed.wrapping_add(j as u64),
-            control_period_s: 0.0,
-            robot: format!("simulated robot {j}"),
-            lookahead_summary: a.lookahead_summary,
-        };
-        let r = rt.block_on(client.open(open)).context("opening a session")?.into_inner();
-        for w in &r.warnings {
-            eprintln!("server: {w}");
-        }
-        sessions.push(r.session_id);
-    }
+    let sessions = open_sessions(&rt, &mut client, k, (info.side, info.hfov_degrees), &a)?;
     // One stream for the whole run (the lowest-latency form), or one call per act.
-    let mut stream = if a.stream {
+    let stream = if a.stream {
         let (tx, rx) = tokio::sync::mpsc::channel::<pb::ActRequest>(64);
         let mut c = client.clone();
         let inbound = rt
@@ -215,78 +191,30 @@ pub fn robot(cfg: &AppConfig, a: RobotArgs) -> Result<()> {
         None
     };
     let cfg_arc = Arc::new(env_cfg.clone());
-    let px = (n * n) as usize;
+    let mut drive = Drive {
+        rt: &rt,
+        client,
+        stream,
+        sessions,
+        a: &a,
+        px: (info.side * info.side) as usize,
+        acts: 0,
+        rtt: Vec::new(),
+    };
     let mut records: Vec<EpisodeRecord> = Vec::with_capacity(data.episodes.len());
-    let (mut acts, mut rtt) = (0u64, Vec::new());
     let started = Instant::now();
     for ep in &data.episodes {
         if ep.robots.len() != k {
             bail!("episode {} has {} robots, the first has {k}", ep.episode_id, ep.robots.len());
         }
-        let mut env = Env::new(cfg_arc.clone(), assets.get(&ep.scene)?, ep.clone())?;
-        for s in &sessions {
-            rt.block_on(client.reset(pb::ResetRequest { session_id: s.clone() }))
-                .context("resetting a session")?;
-        }
-        let (mut scratch, mut depth, mut out) =
-            (RenderScratch::new(), vec![0.0f32; px], vec![StepResult::default(); k]);
-        while !env.done() {
-            let mut reqs = Vec::with_capacity(k);
-            for (j, s) in sessions.iter().enumerate() {
-                env.render_depth(j, &mut scratch, &mut depth);
-                let bytes: Vec<u8> = if a.uint16 {
-                    depth
-                        .iter()
-                        .flat_map(|d| {
-                            ((d * 1000.0).round().clamp(0.0, 65535.0) as u16).to_le_bytes()
-                        })
-                        .collect()
-                } else {
-                    depth.iter().flat_map(|d| d.to_le_bytes()).collect()
-                };
-                let [rho, phi] = env.gps_compass(j);
-                reqs.push(pb::ActRequest {
-                    session_id: s.clone(),
-                    depth: bytes,
-                    goal: Some(pb::act_request::Goal::Polar(pb::PolarGoal { rho, phi })),
-                    seq: acts,
-                });
-            }
-            if a.latency_ms > 0.0 {
-                std::thread::sleep(Duration::from_secs_f32(a.latency_ms / 1000.0));
-            }
-            let t = Instant::now();
-            let replies = match stream.as_mut() {
-                Some((tx, inbound)) => rt.block_on(act_streamed(tx, inbound, reqs))?,
-                None => rt.block_on(act_all(&client, reqs))?,
-            };
-            rtt.push(t.elapsed().as_secs_f64() * 1000.0);
-            if a.humans_walk {
-                env.humans_walk(t.elapsed().as_secs_f32() + a.latency_ms / 1000.0);
-                if env.done() {
-                    break;
-                }
-            }
-            acts += k as u64;
-            let actions: Vec<Action> = replies
-                .iter()
-                .enumerate()
-                .map(|(j, r)| {
-                    if env.robots()[j].active {
-                        Action::from_index(r.action as usize).unwrap_or(Action::Stop)
-                    } else {
-                        Action::Stop
-                    }
-                })
-                .collect();
-            env.step(&actions, None, &mut out);
-        }
-        records.push(env.record());
+        let env = Env::new(cfg_arc.clone(), assets.get(&ep.scene)?, ep.clone())?;
+        records.push(drive.episode(env)?);
     }
-    for s in sessions {
-        let _ = rt.block_on(client.close(pb::CloseRequest { session_id: s }));
+    for s in std::mem::take(&mut drive.sessions) {
+        let _ = rt.block_on(drive.client.close(pb::CloseRequest { session_id: s }));
     }
     let wall = started.elapsed().as_secs_f64();
+    let (acts, mut rtt) = (drive.acts, drive.rtt);
     rtt.sort_by(f64::total_cmp);
     let pct =
         |q: f64| rtt.get(((rtt.len() as f64 - 1.0) * q).round() as usize).copied().unwrap_or(0.0);
@@ -330,6 +258,122 @@ pub fn robot(cfg: &AppConfig, a: RobotArgs) -> Result<()> {
         print!("{}", summary::table(&[("robot".to_string(), s)], k > 1));
     }
     Ok(())
+}
+
+/// One session per robot of an episode, with the simulator's camera as its sensor.
+fn open_sessions(
+    rt: &tokio::runtime::Runtime,
+    client: &mut navthinker_proto::PolicyClient,
+    robots: usize,
+    (side, hfov_degrees): (u32, f32),
+    a: &RobotArgs,
+) -> Result<Vec<String>> {
+    let sensor = pb::Sensor {
+        width: side,
+        height: side,
+        hfov_degrees,
+        unit: if a.uint16 { pb::DepthUnit::MillimetresU16 } else { pb::DepthUnit::MetresF32 }
+            as i32,
+        ..Default::default()
+    };
+    let mut sessions = Vec::with_capacity(robots);
+    for j in 0..robots {
+        let open = pb::OpenRequest {
+            sensor: Some(sensor),
+            greedy: a.greedy,
+            seed: a.seed.wrapping_add(j as u64),
+            control_period_s: 0.0,
+            robot: format!("simulated robot {j}"),
+            lookahead_summary: a.lookahead_summary,
+        };
+        let r = rt.block_on(client.open(open)).context("opening a session")?.into_inner();
+        for w in &r.warnings {
+            eprintln!("server: {w}");
+        }
+        sessions.push(r.session_id);
+    }
+    Ok(sessions)
+}
+
+/// The simulated robots of one run, each driven through its session.
+struct Drive<'a> {
+    rt: &'a tokio::runtime::Runtime,
+    client: navthinker_proto::PolicyClient,
+    stream: Option<(tokio::sync::mpsc::Sender<pb::ActRequest>, tonic::Streaming<pb::ActReply>)>,
+    sessions: Vec<String>,
+    a: &'a RobotArgs,
+    px: usize,
+    /// Acts so far, and each round trip's milliseconds.
+    acts: u64,
+    rtt: Vec<f64>,
+}
+
+impl Drive<'_> {
+    /// One episode to its end, every step's actions asked of the server.
+    fn episode(&mut self, mut env: Env) -> Result<EpisodeRecord> {
+        let (rt, a) = (self.rt, self.a);
+        let k = self.sessions.len();
+        for s in &self.sessions {
+            rt.block_on(self.client.reset(pb::ResetRequest { session_id: s.clone() }))
+                .context("resetting a session")?;
+        }
+        let (mut scratch, mut depth, mut out) =
+            (RenderScratch::new(), vec![0.0f32; self.px], vec![StepResult::default(); k]);
+        while !env.done() {
+            let mut reqs = Vec::with_capacity(k);
+            for (j, s) in self.sessions.iter().enumerate() {
+                env.render_depth(j, &mut scratch, &mut depth);
+                let [rho, phi] = env.gps_compass(j);
+                reqs.push(pb::ActRequest {
+                    session_id: s.clone(),
+                    depth: depth_bytes(&depth, a.uint16),
+                    goal: Some(pb::act_request::Goal::Polar(pb::PolarGoal { rho, phi })),
+                    seq: self.acts,
+                });
+            }
+            if a.latency_ms > 0.0 {
+                std::thread::sleep(Duration::from_secs_f32(a.latency_ms / 1000.0));
+            }
+            let t = Instant::now();
+            let replies = match self.stream.as_mut() {
+                Some((tx, inbound)) => rt.block_on(act_streamed(tx, inbound, reqs))?,
+                None => rt.block_on(act_all(&self.client, reqs))?,
+            };
+            self.rtt.push(t.elapsed().as_secs_f64() * 1000.0);
+            if a.humans_walk {
+                env.humans_walk(t.elapsed().as_secs_f32() + a.latency_ms / 1000.0);
+                if env.done() {
+                    break;
+                }
+            }
+            self.acts += k as u64;
+            let actions: Vec<Action> = replies
+                .iter()
+                .enumerate()
+                .map(|(j, r)| {
+                    if env.robots()[j].active {
+                        Action::from_index(r.action as usize).unwrap_or(Action::Stop)
+                    } else {
+                        Action::Stop
+                    }
+                })
+                .collect();
+            env.step(&actions, None, &mut out);
+        }
+        Ok(env.record())
+    }
+}
+
+/// A depth frame as the wire carries it: metres as f32, or millimetres as u16.
+fn depth_bytes(depth: &[f32], uint16: bool) -> Vec<u8> {
+    if uint16 {
+        depth
+            .iter()
+            .flat_map(|d| ((d * 1000.0).round().clamp(0.0, 65535.0) as u16).to_le_bytes())
+            .collect()
+    } else {
+        depth.iter().flat_map(|d| d.to_le_bytes()).collect()
+    }
 }
 
 /// The requests sent on the run's stream, and their replies (in order).
