@@ -213,17 +213,15 @@ impl ModelConfig {
         self.networks_for(resolution, max_humans, horizon, &EncoderConfig::default())
     }
 
-    /// [`ModelConfig::networks`] with the patch encoder `encoder` chooses:
-    /// Depth-Anything-V2's sets the world model's `P` and `D`.
-    pub fn networks_for(
+    /// The patch encoder's configuration, its grid side and its `D`: our
+    /// own trained ViT over `resolution`² depth, or Depth-Anything-V2's.
+    fn patch_encoder(
         &self,
         resolution: usize,
-        max_humans: usize,
-        horizon: usize,
         encoder: &EncoderConfig,
-    ) -> Result<NetworksConfig, LearnerError> {
+    ) -> Result<(PatchEncoderConfig, usize, usize), LearnerError> {
         let bad = |f: &str, m: String| Err(LearnerError::config(format!("train.model.{f}"), m));
-        let (patch_enc, grid, d) = match encoder.kind {
+        Ok(match encoder.kind {
             EncoderKind::Trained => {
                 if self.patch_size == 0 || !resolution.is_multiple_of(self.patch_size) {
                     return bad(
@@ -274,7 +272,20 @@ impl ModelConfig {
                 let d = pe.d_model;
                 (pe, size / 14, d)
             }
-        };
+        })
+    }
+
+    /// [`ModelConfig::networks`] with the patch encoder `encoder` chooses:
+    /// Depth-Anything-V2's sets the world model's `P` and `D`.
+    pub fn networks_for(
+        &self,
+        resolution: usize,
+        max_humans: usize,
+        horizon: usize,
+        encoder: &EncoderConfig,
+    ) -> Result<NetworksConfig, LearnerError> {
+        let bad = |f: &str, m: String| Err(LearnerError::config(format!("train.model.{f}"), m));
+        let (patch_enc, grid, d) = self.patch_encoder(resolution, encoder)?;
         if self.heads == 0 || !d.is_multiple_of(self.heads) {
             return bad(
                 "heads",

@@ -181,6 +181,25 @@ impl Env {
 
     /// Starts `episode` (which must be in the same scene).
     pub fn reset(&mut self, episode: Episode) -> Result<(), EnvError> {
+        self.check_episode(&episode)?;
+        self.robots = self.robots_of(&episode);
+        self.humans = self.humans_of(&episode);
+        self.fill_crowd();
+        for i in 0..self.humans.len() {
+            self.plan_leg(i);
+        }
+        self.step = 0;
+        self.episode = episode;
+        for k in 0..self.robots.len() {
+            let d = self.nearest_human(self.robots[k].position);
+            self.robots[k].min_human_distance = d;
+        }
+        Ok(())
+    }
+
+    /// An episode this environment can run: its scene, at most
+    /// `env.humans.max_count` humans, every start, goal and waypoint free.
+    fn check_episode(&self, episode: &Episode) -> Result<(), EnvError> {
         if episode.scene != self.assets.scene.id {
             return Err(EnvError::config(
                 "episode.scene_id",
@@ -224,7 +243,13 @@ impl Env {
                 )?;
             }
         }
-        self.robots = episode
+        Ok(())
+    }
+
+    /// The episode's robots at their starts, each with its goal's distance field.
+    fn robots_of(&self, episode: &Episode) -> Vec<Robot> {
+        let a = &self.assets;
+        episode
             .robots
             .iter()
             .map(|t| {
@@ -248,9 +273,13 @@ impl Env {
                     min_human_distance: f32::INFINITY,
                 }
             })
-            .collect();
+            .collect()
+    }
+
+    /// The episode's humans at the starts of their routes.
+    fn humans_of(&self, episode: &Episode) -> Vec<Human> {
         let base = self.cfg.human_speed();
-        self.humans = episode
+        episode
             .humans
             .iter()
             .map(|h| Human {
@@ -265,7 +294,11 @@ impl Env {
                 anchor: h.route[0],
                 anchor_step: 0,
             })
-            .collect();
+            .collect()
+    }
+
+    /// The ORCA crowd of the humans (and of the robots, when humans react to them).
+    fn fill_crowd(&mut self) {
         self.crowd.clear();
         let hc = &self.cfg.humans;
         for h in &self.humans {
@@ -284,16 +317,6 @@ impl Env {
                 self.robot_agents.push(i);
             }
         }
-        for i in 0..self.humans.len() {
-            self.plan_leg(i);
-        }
-        self.step = 0;
-        self.episode = episode;
-        for k in 0..self.robots.len() {
-            let d = self.nearest_human(self.robots[k].position);
-            self.robots[k].min_human_distance = d;
-        }
-        Ok(())
     }
 
     pub fn config(&self) -> &EnvConfig {
@@ -386,9 +409,6 @@ impl Env {
     /// robots already done); `extra[k]`, when given, is added to robot k's
     /// reward (the outside hook, e.g. a predicted-trajectory cost).
     pub fn step(&mut self, actions: &[Action], extra: Option<&[f32]>, out: &mut [StepResult]) {
-        let rc = self.cfg.robot.clone();
-        let w = self.cfg.reward.clone();
-        let dt = self.cfg.step_seconds;
         let mut stopped = std::mem::take(&mut self.stopped);
         let mut bumped = std::mem::take(&mut self.bumped);
         stopped.clear();
@@ -396,6 +416,27 @@ impl Env {
         bumped.clear();
         bumped.resize(self.robots.len(), false);
         // 1. Robots act.
+        self.act_robots(actions, &mut stopped, &mut bumped);
+        // 2. Humans walk.
+        self.walk_humans();
+        // 3. Contacts, rewards, metrics.
+        for k in 0..self.robots.len() {
+            out[k] = if self.robots[k].active {
+                let extra_k = extra.and_then(|e| e.get(k)).copied().unwrap_or(0.0);
+                self.score_robot(k, stopped[k], bumped[k], extra_k)
+            } else {
+                StepResult { inactive: true, ..StepResult::default() }
+            };
+        }
+        self.stopped = stopped;
+        self.bumped = bumped;
+    }
+
+    /// Every active robot takes its action (STOP marks it stopped, a
+    /// FORWARD that slid along a wall marks it bumped).
+    fn act_robots(&mut self, actions: &[Action], stopped: &mut [bool], bumped: &mut [bool]) {
+        let rc = self.cfg.robot.clone();
+        let dt = self.cfg.step_seconds;
         for k in 0..self.robots.len() {
             if !self.robots[k].active {
                 self.robots[k].velocity = Vec2::ZERO;
@@ -424,7 +465,11 @@ impl Env {
             r.velocity = (r.position - before) / dt;
             r.path_length += (r.position - before).length();
         }
-        // 2. Humans walk.
+    }
+
+    /// The humans walk one step (the robots, where humans react to them, as ORCA agents moved by their policy).
+    fn walk_humans(&mut self) {
+        let dt = self.cfg.step_seconds;
         for (k, &i) in self.robot_agents.iter().enumerate() {
             self.crowd.set_position(i, self.robots[k].position);
             self.crowd.set_velocity(i, self.robots[k].velocity);
@@ -432,87 +477,86 @@ impl Env {
         self.steer_humans();
         self.crowd.step(dt);
         self.step += 1;
-        // 3. Contacts, rewards, metrics.
+    }
+
+    /// Robot `k`'s reward terms and metrics after the step, and whether its episode ended.
+    fn score_robot(&mut self, k: usize, stopped: bool, bumped: bool, extra_k: f32) -> StepResult {
+        let rc = &self.cfg.robot;
+        let w = &self.cfg.reward;
         let contact = rc.radius + self.cfg.humans.radius;
-        for k in 0..self.robots.len() {
-            let res = &mut out[k];
-            *res = StepResult::default();
-            if !self.robots[k].active {
-                res.inactive = true;
-                continue;
-            }
-            let pos = self.robots[k].position;
-            let near = self.nearest_human(pos);
-            let extra_k = extra.and_then(|e| e.get(k)).copied().unwrap_or(0.0);
-            let geo = self.robots[k].field.distance(pos);
-            // PSC: every human at least psc_distance away (geodesic where a path exists).
-            let m = &self.cfg.metrics;
-            let compliant = near >= m.psc_distance
-                || (0..self.humans.len()).all(|i| {
-                    self.social_distance(pos, i, m.psc_distance, m.psc_geodesic).is_none()
-                });
-            // Falcon's social terms, only while the goal is farther than social_goal_distance.
-            let (mut proximity, mut cover) = (0.0, 0.0);
-            if geo > w.social_goal_distance || geo.is_nan() {
-                if w.proximity > 0.0 && near < w.proximity_distance {
-                    let ds = (0..self.humans.len()).filter_map(|i| {
-                        self.social_distance(pos, i, w.proximity_distance, w.proximity_geodesic)
-                    });
-                    proximity = match w.proximity_shape {
-                        ProximityShape::Exponential => {
-                            ds.map(|d| -w.proximity * (-d / w.proximity_distance).exp()).sum()
-                        }
-                        ProximityShape::Nearest => ds.fold(0.0, |_, _| -w.proximity),
-                    };
-                }
-                if w.trajectory_cover > 0.0 {
-                    cover = self.cover_penalty(pos);
-                }
-            }
-            let r = &mut self.robots[k];
-            let mut t = RewardTerms {
-                slack: w.slack,
-                extra: extra_k,
-                proximity,
-                cover,
-                ..Default::default()
-            };
-            if geo.is_finite() && r.geo.is_finite() {
-                t.progress = w.progress * (r.geo - geo);
-            }
-            r.geo = geo;
-            r.steps += 1;
-            r.min_human_distance = r.min_human_distance.min(near);
-            if compliant {
-                r.compliant_steps += 1;
-            }
-            if bumped[k] {
-                r.scene_collisions += 1;
-                t.scene = -w.scene_collision;
-            }
-            if near < contact {
-                r.human_contact = true;
-                t.contact = -w.contact;
-                r.outcome = Some(Outcome::HumanCollision);
-            } else if stopped[k] {
-                if geo < rc.success_distance {
-                    t.success = w.success;
-                    r.outcome = Some(Outcome::Success);
-                } else {
-                    r.outcome = Some(Outcome::StoppedEarly);
-                }
-            } else if self.step >= rc.max_steps {
-                r.outcome = Some(Outcome::Timeout);
-            }
-            if r.outcome.is_some() {
-                r.active = false;
-                res.done = true;
-            }
-            res.terms = t;
-            res.reward = t.total();
+        let pos = self.robots[k].position;
+        let near = self.nearest_human(pos);
+        let geo = self.robots[k].field.distance(pos);
+        // PSC: every human at least psc_distance away (geodesic where a path exists).
+        let m = &self.cfg.metrics;
+        let compliant = near >= m.psc_distance
+            || (0..self.humans.len())
+                .all(|i| self.social_distance(pos, i, m.psc_distance, m.psc_geodesic).is_none());
+        let (proximity, cover) = self.social_terms(pos, geo, near);
+        let r = &mut self.robots[k];
+        let mut t =
+            RewardTerms { slack: w.slack, extra: extra_k, proximity, cover, ..Default::default() };
+        if geo.is_finite() && r.geo.is_finite() {
+            t.progress = w.progress * (r.geo - geo);
         }
-        self.stopped = stopped;
-        self.bumped = bumped;
+        r.geo = geo;
+        r.steps += 1;
+        r.min_human_distance = r.min_human_distance.min(near);
+        if compliant {
+            r.compliant_steps += 1;
+        }
+        if bumped {
+            r.scene_collisions += 1;
+            t.scene = -w.scene_collision;
+        }
+        if near < contact {
+            r.human_contact = true;
+            t.contact = -w.contact;
+            r.outcome = Some(Outcome::HumanCollision);
+        } else if stopped {
+            if geo < rc.success_distance {
+                t.success = w.success;
+                r.outcome = Some(Outcome::Success);
+            } else {
+                r.outcome = Some(Outcome::StoppedEarly);
+            }
+        } else if self.step >= rc.max_steps {
+            r.outcome = Some(Outcome::Timeout);
+        }
+        if r.outcome.is_some() {
+            r.active = false;
+        }
+        StepResult {
+            done: r.outcome.is_some(),
+            terms: t,
+            reward: t.total(),
+            ..StepResult::default()
+        }
+    }
+
+    /// Falcon's social terms at `pos` (goal `geo` away, nearest human `near`):
+    /// the proximity penalty and the trajectory-cover penalty, only while
+    /// the goal is farther than `env.reward.social_goal_distance`.
+    fn social_terms(&self, pos: Vec2, geo: f32, near: f32) -> (f32, f32) {
+        let w = &self.cfg.reward;
+        let (mut proximity, mut cover) = (0.0, 0.0);
+        if geo > w.social_goal_distance || geo.is_nan() {
+            if w.proximity > 0.0 && near < w.proximity_distance {
+                let ds = (0..self.humans.len()).filter_map(|i| {
+                    self.social_distance(pos, i, w.proximity_distance, w.proximity_geodesic)
+                });
+                proximity = match w.proximity_shape {
+                    ProximityShape::Exponential => {
+                        ds.map(|d| -w.proximity * (-d / w.proximity_distance).exp()).sum()
+                    }
+                    ProximityShape::Nearest => ds.fold(0.0, |_, _| -w.proximity),
+                };
+            }
+            if w.trajectory_cover > 0.0 {
+                cover = self.cover_penalty(pos);
+            }
+        }
+        (proximity, cover)
     }
 
     /// The humans walk on for `seconds` while every robot stands still (a
