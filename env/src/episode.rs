@@ -157,7 +157,7 @@ fn falcon_humans(
             let Some(v) = info.get(&k) else { break };
             let p: [f32; 3] = serde_json::from_value(v.clone())
                 .map_err(|_| (field(&k), format!("{v} is not [x, y, z]")))?;
-            route.push(finite3(p, &k).map_err(|m| (field(&k), m))?);
+            route.push(finite3(p, &k).map_err(|m| (field(&k), m.0))?);
         }
         if route.is_empty() {
             return Err((
@@ -259,14 +259,22 @@ pub fn yaw_to_habitat(yaw: f32) -> [f32; 4] {
     [0.0, s as f32, 0.0, c as f32]
 }
 
+/// A value of an episode file that cannot be used, and why (the caller
+/// names the field).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{0}")]
+pub struct BadValue(pub String);
+
 /// Habitat quaternion → world yaw, or why it is not a rotation about +y.
-pub fn yaw_from_habitat(q: [f32; 4]) -> Result<f32, String> {
+pub fn yaw_from_habitat(q: [f32; 4]) -> Result<f32, BadValue> {
     let n = q.iter().map(|v| v * v).sum::<f32>().sqrt();
     if !(0.99..=1.01).contains(&n) {
-        return Err(format!("quaternion {q:?} is not unit length (norm {n:.4})"));
+        return Err(BadValue(format!("quaternion {q:?} is not unit length (norm {n:.4})")));
     }
     if q[0].abs() > 1e-3 * n.max(1.0) + 1e-3 || q[2].abs() > 1e-3 * n.max(1.0) + 1e-3 {
-        return Err(format!("quaternion {q:?} is not a rotation about the vertical (+y) axis"));
+        return Err(BadValue(format!(
+            "quaternion {q:?} is not a rotation about the vertical (+y) axis"
+        )));
     }
     let theta = 2.0 * (q[1] as f64).atan2(q[3] as f64);
     Ok(wrap_angle((theta + std::f64::consts::FRAC_PI_2) as f32))
@@ -284,11 +292,11 @@ pub fn wrap_angle(a: f32) -> f32 {
     a
 }
 
-fn finite3(p: [f32; 3], field: &str) -> Result<Vec2, String> {
+fn finite3(p: [f32; 3], field: &str) -> Result<Vec2, BadValue> {
     if p.iter().all(|v| v.is_finite()) {
         Ok(from_habitat(p))
     } else {
-        Err(format!("{field}: non-finite coordinate in {p:?}"))
+        Err(BadValue(format!("{field}: non-finite coordinate in {p:?}")))
     }
 }
 
@@ -310,10 +318,10 @@ fn robot_from_raw(
     at: &str,
 ) -> Result<RobotTask, RawError> {
     let e = |f: &str, m: String| RawError::Field(format!("{at}.{f}"), m);
-    let startv = finite3(start, "start_position").map_err(|m| e("start_position", m))?;
-    let yaw = yaw_from_habitat(rot).map_err(|m| e("start_rotation", m))?;
+    let startv = finite3(start, "start_position").map_err(|m| e("start_position", m.0))?;
+    let yaw = yaw_from_habitat(rot).map_err(|m| e("start_rotation", m.0))?;
     let goal = goals.first().ok_or_else(|| e("goals", "at least one goal is required".into()))?;
-    let goalv = finite3(goal.position, "position").map_err(|m| e("goals[0].position", m))?;
+    let goalv = finite3(goal.position, "position").map_err(|m| e("goals[0].position", m.0))?;
     // Unknown (absent, null, NaN) reads as 0: the simulator measures it on the scene at reset.
     let g = info.geodesic_distance.filter(|g| !g.is_nan()).unwrap_or(0.0);
     if g == f32::INFINITY {
@@ -405,7 +413,7 @@ impl Dataset {
                     .iter()
                     .enumerate()
                     .map(|(j, p)| {
-                        finite3(*p, "route").map_err(|m| err(format!("{at}.route[{j}]"), m))
+                        finite3(*p, "route").map_err(|m| err(format!("{at}.route[{j}]"), m.0))
                     })
                     .collect::<Result<Vec<_>, _>>()?;
                 if !(h.speed_scale.is_finite() && h.speed_scale > 0.0 && h.speed_scale < 10.0) {
