@@ -313,127 +313,15 @@ impl Experiment {
             if Path::new(p).is_absolute() { PathBuf::from(p) } else { tidy(&base.join(p)) }
         };
         let h = f.experiment;
-        if slug(&h.name) != h.name || h.name.is_empty() {
-            bail!(
-                "experiment.name `{}`: use lowercase letters, digits and `-` (it names the output files)",
-                h.name
-            );
-        }
-        if h.budget_steps == 0 {
-            bail!("experiment.budget_steps must be > 0");
-        }
-        if h.seeds == 0 {
-            bail!("experiment.seeds must be >= 1");
-        }
-        if h.workers == Some(0) {
-            bail!("experiment.workers must be >= 1");
-        }
-        if h.bootstrap < 100 {
-            bail!("experiment.bootstrap must be >= 100 resamples (it is {})", h.bootstrap);
-        }
-        let metrics = h
-            .metrics
-            .iter()
-            .map(|k| {
-                metric(k).with_context(|| {
-                    format!(
-                        "experiment.metrics: unknown metric `{k}` (known: {})",
-                        METRICS.iter().map(|m| m.key).collect::<Vec<_>>().join(", ")
-                    )
-                })
-            })
-            .collect::<Result<Vec<_>>>()?;
-        if metrics.is_empty() {
-            bail!("experiment.metrics: name at least one metric");
-        }
+        let metrics = check_header(&h)?;
         if f.sets.is_empty() {
             bail!("no [[set]]: an experiment needs at least one evaluation set");
         }
         if f.rows.is_empty() {
             bail!("no [[row]]: an experiment needs at least one row");
         }
-        let mut sets = Vec::new();
-        for (i, s) in f.sets.into_iter().enumerate() {
-            if s.name.trim().is_empty() {
-                bail!("set[{i}].name is empty");
-            }
-            if sets.iter().any(|o: &SetSpec| slug(&o.name) == slug(&s.name)) {
-                bail!("set[{i}]: the name `{}` is used twice", s.name);
-            }
-            if s.count == 0 {
-                bail!("set[{i}] `{}`: count must be >= 1", s.name);
-            }
-            if s.kind == SetKind::Navigation && s.episodes.is_none() {
-                bail!(
-                    "set[{i}] `{}`: a navigation set needs `episodes` (default:NAME or a file)",
-                    s.name
-                );
-            }
-            if s.max_geodesic.is_some_and(|g| !(g >= 0.0 && g.is_finite())) {
-                bail!("set[{i}] `{}`: max_geodesic must be a distance >= 0", s.name);
-            }
-            if !metrics.iter().any(|m| m.kind == s.kind) {
-                bail!(
-                    "set[{i}] `{}`: none of experiment.metrics applies to a {:?} set",
-                    s.name,
-                    s.kind
-                );
-            }
-            let episodes = s.episodes.map(|e| {
-                if e.starts_with("default:") { e } else { resolve(&e).display().to_string() }
-            });
-            sets.push(SetSpec { episodes, ..s });
-        }
-        let mut rows: Vec<Row> = Vec::new();
-        for (i, r) in f.rows.into_iter().enumerate() {
-            if r.name.trim().is_empty() || slug(&r.name).is_empty() {
-                bail!("row[{i}]: a row needs a name with a letter or digit");
-            }
-            if rows.iter().any(|o| slug(&o.name) == slug(&r.name)) {
-                bail!("row[{i}]: the name `{}` is used twice", r.name);
-            }
-            let agent = match &r.agent {
-                Some(a) => {
-                    if !r.configs.is_empty() || r.overrides.is_some() {
-                        bail!(
-                            "row[{i}] `{}`: a rule-based row (`agent`) takes no `configs` or `override`",
-                            r.name
-                        );
-                    }
-                    Some(
-                        a.parse::<Baseline>()
-                            .map_err(|e| anyhow::anyhow!("row[{i}] `{}`: {e}", r.name))?,
-                    )
-                }
-                None => None,
-            };
-            for (set, values) in &r.paper {
-                if !sets.iter().any(|s| &s.name == set) {
-                    bail!(
-                        "row[{i}] `{}`: paper values for `{set}`, which is not a [[set]] of this experiment",
-                        r.name
-                    );
-                }
-                for k in values.keys() {
-                    if metric(k).is_none() {
-                        bail!("row[{i}] `{}`: paper.{set}: unknown metric `{k}`", r.name);
-                    }
-                }
-            }
-            let overrides = r
-                .overrides
-                .as_ref()
-                .map(toml::to_string)
-                .transpose()
-                .with_context(|| format!("row[{i}] `{}`: override", r.name))?;
-            rows.push(Row {
-                name: r.name,
-                agent,
-                configs: r.configs.iter().map(resolve).collect(),
-                overrides,
-                paper: r.paper,
-            });
-        }
+        let sets = check_sets(f.sets, &metrics, &resolve)?;
+        let rows = check_rows(f.rows, &sets, &resolve)?;
         let configs = h.configs.iter().map(resolve).collect();
         Ok(Experiment { file: path.to_path_buf(), header: h, configs, sets, rows, metrics })
     }
@@ -447,6 +335,146 @@ impl Experiment {
     pub fn seeds(&self) -> Vec<u64> {
         (0..self.header.seeds).map(|i| self.header.first_seed + i).collect()
     }
+}
+
+/// `[experiment]`'s values, and its metrics.
+fn check_header(h: &Header) -> Result<Vec<Metric>> {
+    if slug(&h.name) != h.name || h.name.is_empty() {
+        bail!(
+            "experiment.name `{}`: use lowercase letters, digits and `-` (it names the output files)",
+            h.name
+        );
+    }
+    if h.budget_steps == 0 {
+        bail!("experiment.budget_steps must be > 0");
+    }
+    if h.seeds == 0 {
+        bail!("experiment.seeds must be >= 1");
+    }
+    if h.workers == Some(0) {
+        bail!("experiment.workers must be >= 1");
+    }
+    if h.bootstrap < 100 {
+        bail!("experiment.bootstrap must be >= 100 resamples (it is {})", h.bootstrap);
+    }
+    let metrics = h
+        .metrics
+        .iter()
+        .map(|k| {
+            metric(k).with_context(|| {
+                format!(
+                    "experiment.metrics: unknown metric `{k}` (known: {})",
+                    METRICS.iter().map(|m| m.key).collect::<Vec<_>>().join(", ")
+                )
+            })
+        })
+        .collect::<Result<Vec<_>>>()?;
+    if metrics.is_empty() {
+        bail!("experiment.metrics: name at least one metric");
+    }
+    Ok(metrics)
+}
+
+/// The `[[set]]`s: named once each, with what their kind needs; episode
+/// files resolved against the experiment file.
+fn check_sets(
+    specs: Vec<SetSpec>,
+    metrics: &[Metric],
+    resolve: &dyn Fn(&String) -> PathBuf,
+) -> Result<Vec<SetSpec>> {
+    let mut sets = Vec::new();
+    for (i, s) in specs.into_iter().enumerate() {
+        if s.name.trim().is_empty() {
+            bail!("set[{i}].name is empty");
+        }
+        if sets.iter().any(|o: &SetSpec| slug(&o.name) == slug(&s.name)) {
+            bail!("set[{i}]: the name `{}` is used twice", s.name);
+        }
+        if s.count == 0 {
+            bail!("set[{i}] `{}`: count must be >= 1", s.name);
+        }
+        if s.kind == SetKind::Navigation && s.episodes.is_none() {
+            bail!(
+                "set[{i}] `{}`: a navigation set needs `episodes` (default:NAME or a file)",
+                s.name
+            );
+        }
+        if s.max_geodesic.is_some_and(|g| !(g >= 0.0 && g.is_finite())) {
+            bail!("set[{i}] `{}`: max_geodesic must be a distance >= 0", s.name);
+        }
+        if !metrics.iter().any(|m| m.kind == s.kind) {
+            bail!(
+                "set[{i}] `{}`: none of experiment.metrics applies to a {:?} set",
+                s.name,
+                s.kind
+            );
+        }
+        let episodes = s
+            .episodes
+            .map(|e| if e.starts_with("default:") { e } else { resolve(&e).display().to_string() });
+        sets.push(SetSpec { episodes, ..s });
+    }
+    Ok(sets)
+}
+
+/// The `[[row]]`s: named once each, rule-based or trained, paper values
+/// only for this experiment's sets and metrics.
+fn check_rows(
+    specs: Vec<RowSpec>,
+    sets: &[SetSpec],
+    resolve: &dyn Fn(&String) -> PathBuf,
+) -> Result<Vec<Row>> {
+    let mut rows: Vec<Row> = Vec::new();
+    for (i, r) in specs.into_iter().enumerate() {
+        if r.name.trim().is_empty() || slug(&r.name).is_empty() {
+            bail!("row[{i}]: a row needs a name with a letter or digit");
+        }
+        if rows.iter().any(|o| slug(&o.name) == slug(&r.name)) {
+            bail!("row[{i}]: the name `{}` is used twice", r.name);
+        }
+        let agent = match &r.agent {
+            Some(a) => {
+                if !r.configs.is_empty() || r.overrides.is_some() {
+                    bail!(
+                        "row[{i}] `{}`: a rule-based row (`agent`) takes no `configs` or `override`",
+                        r.name
+                    );
+                }
+                Some(
+                    a.parse::<Baseline>()
+                        .map_err(|e| anyhow::anyhow!("row[{i}] `{}`: {e}", r.name))?,
+                )
+            }
+            None => None,
+        };
+        for (set, values) in &r.paper {
+            if !sets.iter().any(|s| &s.name == set) {
+                bail!(
+                    "row[{i}] `{}`: paper values for `{set}`, which is not a [[set]] of this experiment",
+                    r.name
+                );
+            }
+            for k in values.keys() {
+                if metric(k).is_none() {
+                    bail!("row[{i}] `{}`: paper.{set}: unknown metric `{k}`", r.name);
+                }
+            }
+        }
+        let overrides = r
+            .overrides
+            .as_ref()
+            .map(toml::to_string)
+            .transpose()
+            .with_context(|| format!("row[{i}] `{}`: override", r.name))?;
+        rows.push(Row {
+            name: r.name,
+            agent,
+            configs: r.configs.iter().map(resolve).collect(),
+            overrides,
+            paper: r.paper,
+        });
+    }
+    Ok(rows)
 }
 
 #[cfg(test)]
