@@ -1,14 +1,10 @@
 //! A run's curves from its `metrics.mcap` (the messages of a topic, the
-//! points of one field with redone updates dropped, the run's label) and the
-//! embedded font every chart draws with: what `plot`, `report` and
-//! `experiment`'s bar charts share.
+//! points of one field with redone updates dropped, the run's label): what
+//! `plot` and `report` share. Their charts draw with the experiment crate's
+//! embedded font (re-exported here).
 
 use anyhow::{Context, Result};
-use plotters::style::FontStyle;
 use serde_json::Value;
-
-/// DejaVu Sans (Bitstream Vera licence, `assets/fonts/LICENSE-DejaVu.txt`), so text renders without system fonts.
-static FONT: &[u8] = include_bytes!("../assets/fonts/DejaVuSans.ttf");
 
 /// `(env_step, value)` points of `field` on `topic` in a run's metrics. A
 /// message of a newer `cluster/timeline`, or of an update before one
@@ -94,8 +90,4 @@ pub fn label(run: &std::path::Path) -> String {
     }
 }
 
-/// Make the embedded font plotters' `sans-serif`.
-pub fn register_font() -> Result<()> {
-    plotters::style::register_font("sans-serif", FontStyle::Normal, FONT)
-        .map_err(|_| anyhow::anyhow!("the embedded font does not load"))
-}
+pub use navthinker_experiment::chart::register_font;

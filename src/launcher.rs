@@ -249,3 +249,40 @@ pub fn eval_local(
     let _ = std::fs::remove_file(&out);
     res
 }
+
+/// The cluster an experiment runs on: this binary's coordinator and workers on loopback.
+pub struct Loopback;
+
+impl navthinker_experiment::Cluster for Loopback {
+    fn build(&self) -> navthinker_runfiles::BuildInfo {
+        crate::build_info::current()
+    }
+
+    fn train(&self, run: navthinker_experiment::TrainRun<'_>) -> Result<()> {
+        let navthinker_experiment::TrainRun { layers, run_dir, resume, workers } = run;
+        train_local(&LocalTrain {
+            layers,
+            run_dir,
+            resume,
+            workers: Some(workers),
+            ..Default::default()
+        })
+    }
+
+    fn evaluate(
+        &self,
+        checkpoint: &Path,
+        layers: &ConfigLayers,
+        data: &Dataset,
+        choice: navthinker_learner::ActionChoice,
+        workers: usize,
+    ) -> Result<Vec<EpisodeRecord>> {
+        eval_local(
+            checkpoint,
+            layers,
+            data,
+            choice == navthinker_learner::ActionChoice::Greedy,
+            workers,
+        )
+    }
+}

@@ -7,7 +7,6 @@ mod async_rt;
 mod build_info;
 mod cmd;
 mod curves;
-mod experiment;
 mod launcher;
 mod run_dir;
 mod scene_args;

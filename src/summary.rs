@@ -6,14 +6,9 @@ use std::fmt::Write;
 use navthinker_env::Summary;
 use serde_json::{Value, json};
 
-/// A summary as JSON: every rate in [0, 1], and the number of episodes.
-pub fn summary_json(s: &Summary) -> Value {
-    json!({"sr": s.sr, "spl": s.spl, "psc": s.psc, "h_coll": s.h_coll, "t_sr": s.t_sr, "t_spl": s.t_spl, "episodes": s.episodes})
-}
-
 /// An agent's summary as JSON (`navthinker eval --json`).
 pub fn agent_json(agent: &str, s: &Summary) -> Value {
-    let mut v = summary_json(s);
+    let mut v = s.rates_json();
     if let Value::Object(o) = &mut v {
         o.insert("agent".into(), json!(agent));
     }
@@ -91,7 +86,7 @@ impl TrainOutcome {
                 "env_steps": self.env_steps,
                 "interrupted": self.interrupted,
                 "checkpoint": self.checkpoint,
-                "eval": self.eval.as_ref().map(summary_json),
+                "eval": self.eval.as_ref().map(Summary::rates_json),
             });
             if let Value::Object(o) = &mut v {
                 if let Some(m) = &self.method {

@@ -228,101 +228,14 @@ impl Ring {
             return Err(err("ring not formed"));
         };
         let (txm, rxm) = (&mut self.tx_mac, &mut self.rx_mac);
-        let len = buf.len();
-        let per_seg = len.div_ceil(n);
-        let m = per_seg.div_ceil(self.opts.chunk_floats.max(1)).max(1);
-        let total = n * m;
-        let bounds: Vec<usize> = (0..=total).map(|c| c * len / total).collect();
-        let mut chunks: Vec<Mutex<&mut [f32]>> = Vec::with_capacity(total);
-        let mut rest = buf;
-        for c in 0..total {
-            let (a, b) = std::mem::take(&mut rest).split_at_mut(bounds[c + 1] - bounds[c]);
-            chunks.push(Mutex::new(a));
-            rest = b;
-        }
-        let steps = 2 * (n - 1);
-        let items = steps * m;
-        let r = self.rank;
-        // Segment sent / received at step s.
-        let send_seg =
-            |s: usize| if s < n - 1 { (r + n - s) % n } else { (r + 1 + n - (s - (n - 1))) % n };
-        let recv_seg = |s: usize| {
-            if s < n - 1 { (r + 2 * n - s - 1) % n } else { (r + n - (s - (n - 1))) % n }
-        };
-        let progress = (Mutex::new(0usize), Condvar::new());
-        let failed = AtomicBool::new(false);
-        let base = self.seq;
+        let plan = AllReduce::new(buf, n, self.rank, self.opts.chunk_floats, self.seq);
+        let (base, items) = (plan.base, plan.items);
         let result = std::thread::scope(|scope| {
-            let sender = scope.spawn(|| -> Result<(), CollectiveError> {
-                let mut w = out;
-                for i in 0..items {
-                    let (s, c) = (i / m, i % m);
-                    if s > 0 {
-                        // The segment sent at step s is the one received at step s − 1.
-                        let (lock, cv) = &progress;
-                        let mut done = lock.lock().map_err(|_| err("poisoned"))?;
-                        while *done <= i - m {
-                            if failed.load(Ordering::SeqCst) {
-                                return Err(err("receiver failed"));
-                            }
-                            done = cv
-                                .wait_timeout(done, Duration::from_millis(200))
-                                .map_err(|_| err("poisoned"))?
-                                .0;
-                        }
-                    }
-                    let chunk = chunks[send_seg(s) * m + c].lock().map_err(|_| err("poisoned"))?;
-                    let bytes: &[u8] = bytemuck::cast_slice(&chunk[..]);
-                    let mut head = [0u8; 8];
-                    head[..4].copy_from_slice(&base.wrapping_add(i as u32).to_le_bytes());
-                    head[4..].copy_from_slice(&(bytes.len() as u32).to_le_bytes());
-                    txm.send(&mut w, &[&head, bytes])
-                        .map_err(|e| io_err("sending to the next rank", e))?;
-                }
-                w.flush().map_err(|e| io_err("sending to the next rank", e))
-            });
-            let recv = (|| -> Result<(), CollectiveError> {
-                let mut rd = inp;
-                let mut tmp: Vec<f32> = Vec::new();
-                for i in 0..items {
-                    let (s, c) = (i / m, i % m);
-                    let mut head = [0u8; 8];
-                    rd.read_exact(&mut head)
-                        .map_err(|e| io_err("receiving from the previous rank", e))?;
-                    let seq = u32::from_le_bytes([head[0], head[1], head[2], head[3]]);
-                    let nbytes = u32::from_le_bytes([head[4], head[5], head[6], head[7]]) as usize;
-                    let idx = recv_seg(s) * m + c;
-                    let want = (bounds[idx + 1] - bounds[idx]) * 4;
-                    if seq != base.wrapping_add(i as u32) || nbytes != want {
-                        return Err(err(format!(
-                            "previous rank sent frame {seq} of {nbytes} bytes, expected frame {} of {want} bytes (different gradient layouts?)",
-                            base.wrapping_add(i as u32)
-                        )));
-                    }
-                    tmp.resize(want / 4, 0.0);
-                    rd.read_exact(bytemuck::cast_slice_mut(&mut tmp[..]))
-                        .map_err(|e| io_err("receiving from the previous rank", e))?;
-                    rxm.check(&mut rd, &[&head, bytemuck::cast_slice(&tmp[..])])
-                        .map_err(frame_err)?;
-                    {
-                        let mut chunk = chunks[idx].lock().map_err(|_| err("poisoned"))?;
-                        if s < n - 1 {
-                            for (d, x) in chunk.iter_mut().zip(&tmp) {
-                                *d += *x;
-                            }
-                        } else {
-                            chunk.copy_from_slice(&tmp);
-                        }
-                    }
-                    let (lock, cv) = &progress;
-                    *lock.lock().map_err(|_| err("poisoned"))? = i + 1;
-                    cv.notify_all();
-                }
-                Ok(())
-            })();
+            let sender = scope.spawn(|| plan.send_all(out, txm));
+            let recv = plan.recv_all(inp, rxm);
             if recv.is_err() {
-                failed.store(true, Ordering::SeqCst);
-                progress.1.notify_all();
+                plan.failed.store(true, Ordering::SeqCst);
+                plan.progress.1.notify_all();
                 let _ = out.shutdown(Shutdown::Both);
             }
             let send = sender.join().unwrap_or_else(|_| Err(err("the sending thread panicked")));
@@ -447,6 +360,149 @@ fn frame_err(e: FrameError) -> CollectiveError {
         FrameError::Forged(c) => err(format!(
             "frame {c} from the previous rank failed its MAC: altered, replayed, or not from a holder of the job's token"
         )),
+    }
+}
+/// One [`Ring::all_reduce_sum`]: the buffer cut into chunks, the schedule,
+/// and what the sending and receiving threads share.
+struct AllReduce<'b> {
+    /// World size, chunks per segment, this rank.
+    n: usize,
+    m: usize,
+    r: usize,
+    /// Frames each way (`2 (n − 1)` steps of `m` chunks), the first one's number.
+    items: usize,
+    base: u32,
+    /// Chunk `c` is `buf[bounds[c]..bounds[c + 1]]`.
+    bounds: Vec<usize>,
+    chunks: Vec<Mutex<&'b mut [f32]>>,
+    /// Items the receiver has finished, and its wake-up for the sender.
+    progress: (Mutex<usize>, Condvar),
+    failed: AtomicBool,
+}
+
+impl<'b> AllReduce<'b> {
+    /// Cut `buf` into `n · m` chunks of at most `chunk_floats` floats for rank `r` of `n`.
+    fn new(buf: &'b mut [f32], n: usize, r: usize, chunk_floats: usize, base: u32) -> Self {
+        let len = buf.len();
+        let per_seg = len.div_ceil(n);
+        let m = per_seg.div_ceil(chunk_floats.max(1)).max(1);
+        let total = n * m;
+        let bounds: Vec<usize> = (0..=total).map(|c| c * len / total).collect();
+        let mut chunks: Vec<Mutex<&mut [f32]>> = Vec::with_capacity(total);
+        let mut rest = buf;
+        for c in 0..total {
+            let (a, b) = std::mem::take(&mut rest).split_at_mut(bounds[c + 1] - bounds[c]);
+            chunks.push(Mutex::new(a));
+            rest = b;
+        }
+        let steps = 2 * (n - 1);
+        let items = steps * m;
+        let progress = (Mutex::new(0usize), Condvar::new());
+        let failed = AtomicBool::new(false);
+        AllReduce { n, m, r, items, base, bounds, chunks, progress, failed }
+    }
+
+    /// Segment sent at step `s`.
+    fn send_seg(&self, s: usize) -> usize {
+        let (n, r) = (self.n, self.r);
+        if s < n - 1 { (r + n - s) % n } else { (r + 1 + n - (s - (n - 1))) % n }
+    }
+
+    /// Segment received at step `s`.
+    fn recv_seg(&self, s: usize) -> usize {
+        let (n, r) = (self.n, self.r);
+        if s < n - 1 { (r + 2 * n - s - 1) % n } else { (r + n - (s - (n - 1))) % n }
+    }
+
+    /// The sending thread: every item's chunk to the next rank, each once
+    /// the receiver has finished the chunk it forwards.
+    fn send_all(&self, out: &TcpStream, txm: &mut FrameMac) -> Result<(), CollectiveError> {
+        let m = self.m;
+        let mut w = out;
+        for i in 0..self.items {
+            let (s, c) = (i / m, i % m);
+            if s > 0 {
+                // The segment sent at step s is the one received at step s − 1.
+                self.wait_received(i)?;
+            }
+            let chunk =
+                self.chunks[self.send_seg(s) * m + c].lock().map_err(|_| err("poisoned"))?;
+            let bytes: &[u8] = bytemuck::cast_slice(&chunk[..]);
+            let mut head = [0u8; 8];
+            head[..4].copy_from_slice(&self.base.wrapping_add(i as u32).to_le_bytes());
+            head[4..].copy_from_slice(&(bytes.len() as u32).to_le_bytes());
+            txm.send(&mut w, &[&head, bytes]).map_err(|e| io_err("sending to the next rank", e))?;
+        }
+        w.flush().map_err(|e| io_err("sending to the next rank", e))
+    }
+
+    /// Block until the receiver has finished item `i − m`, or failed.
+    fn wait_received(&self, i: usize) -> Result<(), CollectiveError> {
+        let (lock, cv) = &self.progress;
+        let mut done = lock.lock().map_err(|_| err("poisoned"))?;
+        while *done <= i - self.m {
+            if self.failed.load(Ordering::SeqCst) {
+                return Err(err("receiver failed"));
+            }
+            done =
+                cv.wait_timeout(done, Duration::from_millis(200)).map_err(|_| err("poisoned"))?.0;
+        }
+        Ok(())
+    }
+
+    /// The receiving side: every item's chunk from the previous rank, added
+    /// (reduce-scatter) or copied (all-gather), the sender told of each.
+    fn recv_all(&self, inp: &TcpStream, rxm: &mut FrameMac) -> Result<(), CollectiveError> {
+        let (n, m) = (self.n, self.m);
+        let mut tmp: Vec<f32> = Vec::new();
+        for i in 0..self.items {
+            let (s, c) = (i / m, i % m);
+            let idx = self.recv_seg(s) * m + c;
+            self.recv_frame(inp, rxm, i, idx, &mut tmp)?;
+            {
+                let mut chunk = self.chunks[idx].lock().map_err(|_| err("poisoned"))?;
+                if s < n - 1 {
+                    for (d, x) in chunk.iter_mut().zip(&tmp) {
+                        *d += *x;
+                    }
+                } else {
+                    chunk.copy_from_slice(&tmp);
+                }
+            }
+            let (lock, cv) = &self.progress;
+            *lock.lock().map_err(|_| err("poisoned"))? = i + 1;
+            cv.notify_all();
+        }
+        Ok(())
+    }
+
+    /// Read item `i`'s frame (chunk `idx`) into `tmp`: the header checked
+    /// against the schedule, then the payload and its MAC.
+    fn recv_frame(
+        &self,
+        inp: &TcpStream,
+        rxm: &mut FrameMac,
+        i: usize,
+        idx: usize,
+        tmp: &mut Vec<f32>,
+    ) -> Result<(), CollectiveError> {
+        let mut rd = inp;
+        let mut head = [0u8; 8];
+        rd.read_exact(&mut head).map_err(|e| io_err("receiving from the previous rank", e))?;
+        let seq = u32::from_le_bytes([head[0], head[1], head[2], head[3]]);
+        let nbytes = u32::from_le_bytes([head[4], head[5], head[6], head[7]]) as usize;
+        let want = (self.bounds[idx + 1] - self.bounds[idx]) * 4;
+        if seq != self.base.wrapping_add(i as u32) || nbytes != want {
+            return Err(err(format!(
+                "previous rank sent frame {seq} of {nbytes} bytes, expected frame {} of {want} bytes (different gradient layouts?)",
+                self.base.wrapping_add(i as u32)
+            )));
+        }
+        tmp.resize(want / 4, 0.0);
+        rd.read_exact(bytemuck::cast_slice_mut(&mut tmp[..]))
+            .map_err(|e| io_err("receiving from the previous rank", e))?;
+        rxm.check(&mut rd, &[&head, bytemuck::cast_slice(&tmp[..])]).map_err(frame_err)?;
+        Ok(())
     }
 }
 

@@ -50,33 +50,13 @@ impl Shared {
         let peers: Vec<String> =
             members.iter().map(|id| st.workers[id].ring_addr.clone()).collect();
         let shards = deal_scenes(&self.spec.scenes, world);
-        let eval_shares: Vec<Option<pb::EvalTask>> = match &self.spec.job {
-            Job::Train { .. } => vec![None; world],
-            Job::Eval { task, episodes } => {
-                let todo: Vec<u32> =
-                    (0..*episodes as u32).filter(|i| !st.eval_results.contains_key(i)).collect();
-                (0..world)
-                    .map(|r| {
-                        let mut t = task.clone();
-                        t.indices = todo.iter().copied().skip(r).step_by(world).collect();
-                        Some(t)
-                    })
-                    .collect()
-            }
-        };
+        let eval_shares = self.eval_shares(st, world);
         st.eval_assigned = members
             .iter()
             .zip(&eval_shares)
             .map(|(&id, t)| (id, t.iter().flat_map(|t| t.indices.iter().copied()).collect()))
             .collect();
-        let gen_msg = json!({
-            "generation": st.generation,
-            "update": st.update,
-            "world": world,
-            "why": why,
-            "resume_checkpoint": resume,
-            "members": members.iter().enumerate().map(|(r, id)| json!({"rank": r, "worker_id": id, "name": st.workers[id].name, "ring": st.workers[id].ring_addr, "scenes": shards[r].len(), "state_update": st.workers[id].state_update})).collect::<Vec<_>>(),
-        });
+        let gen_msg = generation_record(st, why, &resume, &members, &shards);
         tracing::info!(
             "generation {} ({why}): {world} workers, update {}",
             st.generation,
@@ -96,4 +76,41 @@ impl Shared {
             self.send(st, id, pb::event::Kind::Assignment(a));
         }
     }
+    /// Each of the `world` ranks' share of an eval job's episodes still to
+    /// run (dealt round-robin); `None` for every rank of a training job.
+    fn eval_shares(&self, st: &State, world: usize) -> Vec<Option<pb::EvalTask>> {
+        match &self.spec.job {
+            Job::Train { .. } => vec![None; world],
+            Job::Eval { task, episodes } => {
+                let todo: Vec<u32> =
+                    (0..*episodes as u32).filter(|i| !st.eval_results.contains_key(i)).collect();
+                (0..world)
+                    .map(|r| {
+                        let mut t = task.clone();
+                        t.indices = todo.iter().copied().skip(r).step_by(world).collect();
+                        Some(t)
+                    })
+                    .collect()
+            }
+        }
+    }
+}
+
+/// The `/cluster/generations` record of the generation `st` has just started.
+fn generation_record(
+    st: &State,
+    why: &str,
+    resume: &Option<String>,
+    members: &[u64],
+    shards: &[Vec<String>],
+) -> serde_json::Value {
+    let world = members.len();
+    json!({
+        "generation": st.generation,
+        "update": st.update,
+        "world": world,
+        "why": why,
+        "resume_checkpoint": resume,
+        "members": members.iter().enumerate().map(|(r, id)| json!({"rank": r, "worker_id": id, "name": st.workers[id].name, "ring": st.workers[id].ring_addr, "scenes": shards[r].len(), "state_update": st.workers[id].state_update})).collect::<Vec<_>>(),
+    })
 }

@@ -13,33 +13,48 @@ mod merge;
 mod reports;
 mod service;
 mod shards;
+mod spec;
 mod state;
 
 use std::net::SocketAddr;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use navthinker_env::{EpisodeRecord, Summary};
 use navthinker_proto::pb::coordinator_server::CoordinatorServer;
 use navthinker_proto::{JobKind, MAX_MESSAGE_BYTES, TokenCheck, pb};
-use navthinker_runfiles::{MetricsWriter, ResumeRecord, newest_checkpoint, read_checkpoint};
+use navthinker_runfiles::{MetricsWriter, ResumeRecord, read_checkpoint};
 use tokio::sync::Notify;
 use tonic::service::interceptor::InterceptedService;
 
 use service::Service;
 pub use shards::deal_scenes;
+pub use spec::{CoordinatorSpec, EvalRequest, Timing, resume_point, start_point};
 use state::{Phase, Shared, State, lock};
 
 /// Errors of the coordinator's own inputs and files.
 #[derive(Debug, thiserror::Error)]
 pub enum CoordinatorError {
-    #[error("{0}")]
-    Config(String),
+    #[error("listening on {0} (not loopback) needs a token: --token-file FILE or NAVTHINKER_TOKEN")]
+    TokenNeeded(SocketAddr),
+    #[error("the job needs at least one worker")]
+    NoWorkers,
+    #[error("the run is already at update {update} of {updates}: raise --updates to continue it")]
+    AlreadyDone { update: u64, updates: u64 },
+    #[error("{}: no readable checkpoint to resume from", .0.display())]
+    NothingToResume(PathBuf),
+    #[error(
+        "{}: the run directory already has checkpoints: use --resume to continue it, or another --run-dir",
+        .0.display()
+    )]
+    HasCheckpoints(PathBuf),
+    #[error("the TLS certificate or key: {0}")]
+    Tls(#[source] tonic::transport::Error),
     #[error(transparent)]
     Runs(#[from] navthinker_runfiles::RunsError),
     #[error("gRPC server: {0}")]
-    Serve(String),
+    Serve(#[source] std::io::Error),
 }
 
 /// What the job is.
@@ -58,28 +73,6 @@ impl Job {
             Job::Eval { .. } => JobKind::Eval,
         }
     }
-}
-
-/// Everything a coordinator needs.
-#[derive(Debug, Clone)]
-pub struct CoordinatorSpec {
-    pub config_toml: String,
-    pub run_dir: PathBuf,
-    pub job: Job,
-    /// The first generation starts when this many workers are connected.
-    pub expected_workers: usize,
-    pub heartbeat_timeout: Duration,
-    pub heartbeat_interval: Duration,
-    /// Training scenes and their episode counts (dealt into shards).
-    pub scenes: Vec<(String, usize)>,
-    /// Required on every call when set.
-    pub token: Option<String>,
-    /// Serve over TLS with this identity.
-    pub tls: Option<navthinker_proto::ServerTls>,
-    /// A resumed job: the checkpoint every worker loads first, and its update.
-    pub resume: Option<(PathBuf, u64)>,
-    /// Give up when no worker is connected for this long after the first generation.
-    pub idle_timeout: Duration,
 }
 
 /// How a job ended.
@@ -117,7 +110,7 @@ pub async fn serve(
     stop: Arc<Notify>,
     requeue: Arc<std::sync::atomic::AtomicBool>,
 ) -> Result<Outcome, CoordinatorError> {
-    let addr = listener.local_addr().map_err(|e| CoordinatorError::Serve(e.to_string()))?;
+    let addr = listener.local_addr().map_err(CoordinatorError::Serve)?;
     let state = initial_state(&spec, &addr)?;
     let shared = Arc::new(Shared { state: Mutex::new(state), spec, done: Notify::new() });
     let (server, server_done) = start_server(&shared, listener)?;
@@ -153,12 +146,10 @@ pub async fn serve(
 /// where a resumed job is. A spec that cannot run is refused here.
 fn initial_state(spec: &CoordinatorSpec, addr: &SocketAddr) -> Result<State, CoordinatorError> {
     if spec.token.is_none() && !is_loopback(addr) {
-        return Err(CoordinatorError::Config(format!(
-            "listening on {addr} (not loopback) needs a token: --token-file FILE or NAVTHINKER_TOKEN"
-        )));
+        return Err(CoordinatorError::TokenNeeded(*addr));
     }
     if spec.expected_workers == 0 {
-        return Err(CoordinatorError::Config("the job needs at least one worker".into()));
+        return Err(CoordinatorError::NoWorkers);
     }
     let (update, env_steps) = match &spec.resume {
         Some((p, u)) => (*u, ResumeRecord::of(&read_checkpoint(p)?, p)?.env_steps),
@@ -167,9 +158,7 @@ fn initial_state(spec: &CoordinatorSpec, addr: &SocketAddr) -> Result<State, Coo
     if let Job::Train { updates, .. } = spec.job
         && update >= updates
     {
-        return Err(CoordinatorError::Config(format!(
-            "the run is already at update {update} of {updates}: raise --updates to continue it"
-        )));
+        return Err(CoordinatorError::AlreadyDone { update, updates });
     }
     let metrics = match &spec.job {
         Job::Train { .. } => {
@@ -213,9 +202,7 @@ fn start_server(
     let d2 = done.clone();
     let mut builder = tonic::transport::Server::builder();
     if let Some(t) = &shared.spec.tls {
-        builder = builder
-            .tls_config(t.config())
-            .map_err(|e| CoordinatorError::Config(format!("the TLS certificate or key: {e}")))?;
+        builder = builder.tls_config(t.config()).map_err(CoordinatorError::Tls)?;
     }
     let server = tokio::spawn(async move {
         builder
@@ -300,17 +287,6 @@ impl State {
             merged_updates: self.merged_updates,
             traj_reward_nonzero: self.traj_reward_nonzero,
         }
-    }
-}
-
-/// The newest checkpoint of a run directory, as the coordinator resumes it.
-pub fn resume_point(run_dir: &Path) -> Result<Option<(PathBuf, u64)>, CoordinatorError> {
-    match newest_checkpoint(&run_dir.join("checkpoints"))? {
-        Some((p, ck, _)) => {
-            let u = ResumeRecord::of(&ck, &p)?.update;
-            Ok(Some((p, u)))
-        }
-        None => Ok(None),
     }
 }
 

@@ -119,37 +119,62 @@ impl SceneAssets {
         let path = resolve_scene_file(&f.name, &sc.dir, &aliases)?;
         let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
         if ext == "yaml" || ext == "yml" {
-            let map = RosMap::read(&path)?;
-            let (prisms, (min, max)) = map.prisms(sc.wall_height);
-            let blocked = map.blocked();
-            let obstacles =
-                obstacle_loops(&map.grid, &blocked, CONTOUR_TOLERANCE_CELLS * map.grid.resolution);
-            let scene = Scene {
-                id: id.clone(),
-                min,
-                max,
-                ceiling_height: sc.wall_height,
-                prisms,
-                rooms: vec![Room { min, max }],
-                doors: vec![],
-            };
-            let renderer = SceneRenderer::Prisms(DepthRenderer::new(&scene, camera));
-            let source = format!(
-                "ROS map {} ({} × {} cells of {} m), walls {} m high",
-                path.display(),
-                map.grid.width,
-                map.grid.height,
-                map.grid.resolution,
-                sc.wall_height
-            );
-            // The map's own cells: its resolution decides what is free.
-            let grid = map.grid;
-            return Ok(Self::assemble(
-                scene,
-                cfg,
-                Parts { renderer, obstacles, grid, floor_height: 0.0, source },
-            ));
+            return Self::of_ros_map(id, &path, cfg, camera);
         }
+        Self::of_mesh(id, f, &path, cfg, camera)
+    }
+
+    /// The assets of a ROS map (`path`, its `.yaml`): walls of
+    /// `scenes.wall_height` on its occupied cells, on the map's own grid.
+    fn of_ros_map(
+        id: &SceneId,
+        path: &std::path::Path,
+        cfg: &EnvConfig,
+        camera: Camera,
+    ) -> Result<SceneAssets, EnvError> {
+        let sc = &cfg.scenes;
+        let map = RosMap::read(path)?;
+        let (prisms, (min, max)) = map.prisms(sc.wall_height);
+        let blocked = map.blocked();
+        let obstacles =
+            obstacle_loops(&map.grid, &blocked, CONTOUR_TOLERANCE_CELLS * map.grid.resolution);
+        let scene = Scene {
+            id: id.clone(),
+            min,
+            max,
+            ceiling_height: sc.wall_height,
+            prisms,
+            rooms: vec![Room { min, max }],
+            doors: vec![],
+        };
+        let renderer = SceneRenderer::Prisms(DepthRenderer::new(&scene, camera));
+        let source = format!(
+            "ROS map {} ({} × {} cells of {} m), walls {} m high",
+            path.display(),
+            map.grid.width,
+            map.grid.height,
+            map.grid.resolution,
+            sc.wall_height
+        );
+        // The map's own cells: its resolution decides what is free.
+        let grid = map.grid;
+        Ok(Self::assemble(
+            scene,
+            cfg,
+            Parts { renderer, obstacles, grid, floor_height: 0.0, source },
+        ))
+    }
+
+    /// The assets of a mesh file or an imported scene directory (`path`):
+    /// the floor level `f` asks for, rendered from the mesh.
+    fn of_mesh(
+        id: &SceneId,
+        f: &FileScene,
+        path: &std::path::Path,
+        cfg: &EnvConfig,
+        camera: Camera,
+    ) -> Result<SceneAssets, EnvError> {
+        let sc = &cfg.scenes;
         let (mesh, how) = if path.is_dir() {
             let m = crate::mesh::load(
                 &path.join("mesh.ply"),
@@ -157,13 +182,13 @@ impl SceneAssets {
             )?;
             (m.mesh, format!("imported scene {}", path.display()))
         } else {
-            let m = crate::mesh::load(&path, &sc.mesh_options()?)?;
+            let m = crate::mesh::load(path, &sc.mesh_options()?)?;
             let how = m.describe();
             (m.mesh, how)
         };
         let bvh = Arc::new(Bvh::new(&mesh));
         let floor =
-            FloorMap::new(&path, &mesh, &bvh, &sc.nav_options(cfg.grid_resolution, f.floor()))?;
+            FloorMap::new(path, &mesh, &bvh, &sc.nav_options(cfg.grid_resolution, f.floor()))?;
         let (min, max) = floor.grid.bounds();
         let top = bvh.bounds().1.z;
         let obstacles = obstacle_loops(

@@ -8,6 +8,7 @@
 //! look along their −z. The conversion happens here and nowhere else.
 
 mod generate;
+mod read;
 
 pub use generate::{
     DEFAULT_SETS, DefaultSet, GenerateConfig, generate, generate_on, generate_on_where,
@@ -355,99 +356,20 @@ impl Dataset {
         let mut episodes = Vec::with_capacity(raw.episodes.len());
         let mut heights = Vec::with_capacity(raw.episodes.len());
         let mut skipped = Vec::new();
-        for (i, mut r) in raw.episodes.into_iter().enumerate() {
-            let at = format!("episodes[{i}]");
-            let scene: SceneId = r
-                .scene_id
-                .parse()
-                .map_err(|e: EnvError| err(format!("{at}.scene_id"), e.to_string()))?;
-            // Our additions: in `info` (the files we write), or beside it (files of earlier versions).
-            let (humans_raw, robots_raw) = if r.info.humans.is_empty() && r.info.robots.is_empty() {
-                (std::mem::take(&mut r.humans), std::mem::take(&mut r.robots))
-            } else {
-                (std::mem::take(&mut r.info.humans), std::mem::take(&mut r.info.robots))
-            };
-            let mut robots = Vec::with_capacity(1 + robots_raw.len());
-            let mut skip = None;
-            let tasks = std::iter::once((
-                at.clone(),
-                r.start_position,
-                r.start_rotation,
-                &r.goals,
-                &r.info,
-            ))
-            .chain(robots_raw.iter().enumerate().map(|(k, rr)| {
-                (
-                    format!("{at}.robots[{k}]"),
-                    rr.start_position,
-                    rr.start_rotation,
-                    &rr.goals,
-                    &rr.info,
-                )
-            }));
-            for (where_, start, rot, goals, info) in tasks {
-                match robot_from_raw(start, rot, goals, info, &where_) {
-                    Ok(t) => robots.push(t),
-                    Err(RawError::Field(f, m)) => return Err(err(f, m)),
-                    Err(RawError::Skip(why)) => {
-                        skip.get_or_insert(why);
-                    }
+        for (i, r) in raw.episodes.into_iter().enumerate() {
+            let one = read::episode_from_raw(r, i).map_err(|(f, m)| err(f, m))?;
+            match one.skip {
+                Some(reason) => {
+                    skipped.push(Skipped { episode_id: one.episode.episode_id, reason })
                 }
-            }
-            let falcon = if humans_raw.is_empty() {
-                falcon_humans(&r.info.extra, &at).map_err(|(f, m)| err(f, m))?
-            } else {
-                None
-            };
-            let mut humans = falcon.unwrap_or_default();
-            for (k, h) in humans_raw.iter().enumerate() {
-                let at = format!("{at}.humans[{k}]");
-                if h.route.is_empty() {
-                    return Err(err(
-                        format!("{at}.route"),
-                        "a route needs at least one waypoint".into(),
-                    ));
-                }
-                let route = h
-                    .route
-                    .iter()
-                    .enumerate()
-                    .map(|(j, p)| {
-                        finite3(*p, "route").map_err(|m| err(format!("{at}.route[{j}]"), m.0))
-                    })
-                    .collect::<Result<Vec<_>, _>>()?;
-                if !(h.speed_scale.is_finite() && h.speed_scale > 0.0 && h.speed_scale < 10.0) {
-                    return Err(err(
-                        format!("{at}.speed_scale"),
-                        format!("{} must be in (0, 10)", h.speed_scale),
-                    ));
-                }
-                humans.push(HumanTask { route, speed_scale: h.speed_scale });
-            }
-            if r.goals.len() > 1 {
-                skip.get_or_insert(format!("{at}: {} goals; PointNav episodes here have one (the file's geodesic is to the nearest of them)", r.goals.len()));
-            }
-            match skip {
-                Some(reason) => skipped.push(Skipped { episode_id: r.episode_id, reason }),
                 None => {
-                    heights.push(r.start_position[1]);
-                    episodes.push(Episode { episode_id: r.episode_id, scene, robots, humans });
+                    heights.push(one.height);
+                    episodes.push(one.episode);
                 }
             }
         }
         // A scene file's episodes run on the level of their start height (Habitat's y).
-        let mut by_file: std::collections::HashMap<String, Vec<usize>> = Default::default();
-        for (k, e) in episodes.iter().enumerate() {
-            if let SceneId::File(f) = &e.scene {
-                by_file.entry(f.name.clone()).or_default().push(k);
-            }
-        }
-        for (name, idx) in by_file {
-            let keys = level_keys(&idx.iter().map(|&k| heights[k]).collect::<Vec<_>>());
-            for (&k, h) in idx.iter().zip(keys) {
-                episodes[k].scene = SceneId::file(name.clone(), Some(h));
-            }
-        }
+        read::assign_levels(&mut episodes, &heights);
         Ok(Dataset { episodes, skipped })
     }
 

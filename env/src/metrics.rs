@@ -27,6 +27,11 @@ pub struct Summary {
 }
 
 impl Summary {
+    /// The summary as JSON: every rate in [0, 1], and the number of episodes.
+    pub fn rates_json(&self) -> serde_json::Value {
+        serde_json::json!({"sr": self.sr, "spl": self.spl, "psc": self.psc, "h_coll": self.h_coll, "t_sr": self.t_sr, "t_spl": self.t_spl, "episodes": self.episodes})
+    }
+
     pub fn of(records: &[EpisodeRecord]) -> Summary {
         let robots: Vec<&RobotRecord> = records.iter().flat_map(|e| &e.robots).collect();
         let mean = |f: &dyn Fn(&RobotRecord) -> f64| {

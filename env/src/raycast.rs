@@ -11,6 +11,8 @@
 //! (u, v) is `forward + x_u·right + y_v·up`, so its parameter *is* the
 //! z-depth.
 
+mod build;
+
 use glam::{Vec2, Vec3};
 
 use crate::mesh::TriMesh;
@@ -51,122 +53,7 @@ pub struct Bvh {
 impl Bvh {
     /// Builds the hierarchy over every triangle of `mesh`.
     pub fn new(mesh: &TriMesh) -> Bvh {
-        let n = mesh.triangles.len();
-        let corners: Vec<[Vec3; 3]> = (0..n).map(|t| mesh.triangle(t)).collect();
-        let centroid: Vec<Vec3> = corners.iter().map(|c| (c[0] + c[1] + c[2]) / 3.0).collect();
-        let (tlo, thi): (Vec<Vec3>, Vec<Vec3>) =
-            corners.iter().map(|c| (c[0].min(c[1]).min(c[2]), c[0].max(c[1]).max(c[2]))).unzip();
-        let mut order: Vec<u32> = (0..n as u32).collect();
-        let mut nodes = Vec::with_capacity(2 * n.max(1));
-        nodes.push(Node { lo: Vec3::ZERO, first: 0, hi: Vec3::ZERO, count: n as u32 });
-        let mut stack = vec![0usize];
-        while let Some(ni) = stack.pop() {
-            let (first, count) = (nodes[ni].first as usize, nodes[ni].count as usize);
-            let items = &mut order[first..first + count];
-            let (mut lo, mut hi) = (Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY));
-            let (mut clo, mut chi) = (lo, hi);
-            for &t in items.iter() {
-                lo = lo.min(tlo[t as usize]);
-                hi = hi.max(thi[t as usize]);
-                clo = clo.min(centroid[t as usize]);
-                chi = chi.max(centroid[t as usize]);
-            }
-            nodes[ni].lo = lo;
-            nodes[ni].hi = hi;
-            if count <= LEAF {
-                continue;
-            }
-            // Binned SAH over the centroid bounds, every axis.
-            let mut best = (f32::INFINITY, 0usize, 0usize);
-            let extent = chi - clo;
-            for axis in 0..3 {
-                if extent[axis] <= 0.0 {
-                    continue;
-                }
-                let mut bins =
-                    [(0u32, Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY)); BINS];
-                let k = BINS as f32 / extent[axis];
-                for &t in items.iter() {
-                    let b = (((centroid[t as usize][axis] - clo[axis]) * k) as usize).min(BINS - 1);
-                    bins[b].0 += 1;
-                    bins[b].1 = bins[b].1.min(tlo[t as usize]);
-                    bins[b].2 = bins[b].2.max(thi[t as usize]);
-                }
-                let area = |lo: Vec3, hi: Vec3| {
-                    let e = (hi - lo).max(Vec3::ZERO);
-                    e.x * e.y + e.y * e.z + e.z * e.x
-                };
-                let mut left = [(0u32, 0.0f32); BINS];
-                let (mut c, mut l, mut h) =
-                    (0u32, Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY));
-                for b in 0..BINS {
-                    c += bins[b].0;
-                    l = l.min(bins[b].1);
-                    h = h.max(bins[b].2);
-                    left[b] = (c, if c > 0 { area(l, h) } else { 0.0 });
-                }
-                let (mut c, mut l, mut h) =
-                    (0u32, Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY));
-                for b in (1..BINS).rev() {
-                    c += bins[b].0;
-                    l = l.min(bins[b].1);
-                    h = h.max(bins[b].2);
-                    let (lc, la) = left[b - 1];
-                    if lc == 0 || c == 0 {
-                        continue;
-                    }
-                    let cost = lc as f32 * la + c as f32 * area(l, h);
-                    if cost < best.0 {
-                        best = (cost, axis, b);
-                    }
-                }
-            }
-            let mid = if best.0.is_finite() {
-                let (axis, split) = (best.1, best.2);
-                let k = BINS as f32 / extent[axis];
-                let mut i = 0;
-                for j in 0..count {
-                    let t = items[j] as usize;
-                    let b = (((centroid[t][axis] - clo[axis]) * k) as usize).min(BINS - 1);
-                    if b < split {
-                        items.swap(i, j);
-                        i += 1;
-                    }
-                }
-                i
-            } else {
-                // All centroids coincide: split the list in half.
-                count / 2
-            };
-            if mid == 0 || mid == count {
-                continue;
-            }
-            let left = nodes.len();
-            nodes.push(Node {
-                lo: Vec3::ZERO,
-                first: first as u32,
-                hi: Vec3::ZERO,
-                count: mid as u32,
-            });
-            nodes.push(Node {
-                lo: Vec3::ZERO,
-                first: (first + mid) as u32,
-                hi: Vec3::ZERO,
-                count: (count - mid) as u32,
-            });
-            nodes[ni].first = left as u32;
-            nodes[ni].count = 0;
-            stack.push(left);
-            stack.push(left + 1);
-        }
-        let tris = order
-            .iter()
-            .map(|&t| {
-                let [a, b, c] = corners[t as usize];
-                Tri { v0: a, e1: b - a, e2: c - a }
-            })
-            .collect();
-        Bvh { nodes, tris, order }
+        build::build(mesh)
     }
 
     /// Number of triangles.

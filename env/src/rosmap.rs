@@ -41,6 +41,57 @@ impl RosMap {
     /// Reads `yaml` and the image it names (relative to the YAML's directory).
     pub fn read(yaml: &Path) -> Result<RosMap, EnvError> {
         let text = std::fs::read_to_string(yaml).map_err(|e| EnvError::io(yaml, e))?;
+        let desc = MapYaml::parse(yaml, &text)?;
+        desc.validate(yaml)?;
+        let image_path = yaml.parent().unwrap_or(Path::new(".")).join(&desc.image);
+        let (w, h, max, px) = read_image(&image_path)
+            .map_err(|m| EnvError::mesh(yaml, format!("image `{}`: {m}", image_path.display())))?;
+        let grid = Grid {
+            origin: Vec2::new(desc.origin[0] as f32, desc.origin[1] as f32),
+            resolution: desc.resolution as f32,
+            width: w,
+            height: h,
+        };
+        let cells = desc.classify(w, h, max, &px);
+        Ok(RosMap { yaml: yaml.to_path_buf(), image: image_path, grid, cells })
+    }
+
+    /// Blocked cells for navigation: occupied or unknown (a robot does not
+    /// drive where the map has never seen).
+    pub fn blocked(&self) -> Vec<bool> {
+        self.cells.iter().map(|&c| c != Cell::Free).collect()
+    }
+}
+
+impl RosMap {
+    /// The blocked cells as prisms of `wall_height` (walls extruded from the
+    /// map: a 2.5-D scene's static geometry), and the map's bounds.
+    pub fn prisms(&self, wall_height: f32) -> (Vec<Prism>, (Vec2, Vec2)) {
+        let g = &self.grid;
+        let rects = crate::grid::cell_rectangles(g, &self.blocked());
+        let prisms = rects
+            .into_iter()
+            .map(|(lo, hi)| Prism::aabb(lo, hi, wall_height, PrismKind::Wall))
+            .collect();
+        (prisms, g.bounds())
+    }
+}
+
+/// The keys of a `map_server` YAML that matter here, with `map_server`'s defaults.
+struct MapYaml {
+    image: String,
+    resolution: f64,
+    origin: [f64; 3],
+    negate: i64,
+    occ_t: f64,
+    free_t: f64,
+    mode: String,
+}
+
+impl MapYaml {
+    /// Parses the flat `key: value` text of `yaml`; errors on a malformed line or value, or a
+    /// missing `image`, `resolution` or `origin`.
+    fn parse(yaml: &Path, text: &str) -> Result<MapYaml, EnvError> {
         let bad = |m: String| EnvError::mesh(yaml, m);
         let mut image = None;
         let (mut resolution, mut origin) = (None, None);
@@ -86,6 +137,14 @@ impl RosMap {
         let image = image.ok_or_else(|| bad("no `image` key".into()))?;
         let resolution = resolution.ok_or_else(|| bad("no `resolution` key".into()))?;
         let origin = origin.ok_or_else(|| bad("no `origin` key".into()))?;
+        Ok(MapYaml { image, resolution, origin, negate, occ_t, free_t, mode })
+    }
+
+    /// Errors (naming `yaml`) on a resolution, origin, threshold, mode or negate out of range.
+    fn validate(&self, yaml: &Path) -> Result<(), EnvError> {
+        let bad = |m: String| EnvError::mesh(yaml, m);
+        let MapYaml { resolution, origin, negate, occ_t, free_t, .. } = *self;
+        let mode = self.mode.as_str();
         if !(resolution > 0.0 && resolution.is_finite() && resolution < 10.0) {
             return Err(bad(format!(
                 "resolution {resolution} must be in (0, 10) metres per pixel"
@@ -111,20 +170,18 @@ impl RosMap {
         if negate != 0 && negate != 1 {
             return Err(bad(format!("negate {negate} must be 0 or 1")));
         }
-        let image_path = yaml.parent().unwrap_or(Path::new(".")).join(&image);
-        let (w, h, max, px) = read_image(&image_path)
-            .map_err(|m| EnvError::mesh(yaml, format!("image `{}`: {m}", image_path.display())))?;
-        let grid = Grid {
-            origin: Vec2::new(origin[0] as f32, origin[1] as f32),
-            resolution: resolution as f32,
-            width: w,
-            height: h,
-        };
+        Ok(())
+    }
+
+    /// The cells of a `w × h` image `px` (row 0 on top, values of `max`), y flipped so that
+    /// row 0 of the cells is the bottom.
+    fn classify(&self, w: usize, h: usize, max: f64, px: &[u16]) -> Vec<Cell> {
+        let (negate, occ_t, free_t) = (self.negate, self.occ_t, self.free_t);
         let mut cells = vec![Cell::Unknown; w * h];
         for row in 0..h {
             for ix in 0..w {
                 let x = px[row * w + ix] as f64;
-                let cell = if mode == "raw" {
+                let cell = if self.mode == "raw" {
                     // Raw values: 0 free, 100 occupied (as map_server's raw mode keeps them), others unknown.
                     match px[row * w + ix] {
                         0 => Cell::Free,
@@ -144,27 +201,7 @@ impl RosMap {
                 cells[(h - 1 - row) * w + ix] = cell;
             }
         }
-        Ok(RosMap { yaml: yaml.to_path_buf(), image: image_path, grid, cells })
-    }
-
-    /// Blocked cells for navigation: occupied or unknown (a robot does not
-    /// drive where the map has never seen).
-    pub fn blocked(&self) -> Vec<bool> {
-        self.cells.iter().map(|&c| c != Cell::Free).collect()
-    }
-}
-
-impl RosMap {
-    /// The blocked cells as prisms of `wall_height` (walls extruded from the
-    /// map: a 2.5-D scene's static geometry), and the map's bounds.
-    pub fn prisms(&self, wall_height: f32) -> (Vec<Prism>, (Vec2, Vec2)) {
-        let g = &self.grid;
-        let rects = crate::grid::cell_rectangles(g, &self.blocked());
-        let prisms = rects
-            .into_iter()
-            .map(|(lo, hi)| Prism::aabb(lo, hi, wall_height, PrismKind::Wall))
-            .collect();
-        (prisms, g.bounds())
+        cells
     }
 }
 

@@ -290,6 +290,32 @@ impl ActingNets {
         let side = ((obs.depth.len() / n.max(1)) as f64).sqrt() as usize;
         let depth = tensor(obs.depth.to_vec(), [n, 1, side, side], dev);
         let mut out = Acted::default();
+        let (lookahead, imagined) = self.encode_and_imagine(obs, &depth, ctx, traj, &mut out);
+        out.world_seconds = t0.elapsed().as_secs_f64();
+        let t1 = Instant::now();
+        let probs = self.run_policy(obs, hidden, depth, lookahead, &mut out);
+        choose_actions(&mut out, &probs, n, choice, uniforms);
+        out.policy_seconds = t1.elapsed().as_secs_f64();
+        out.social = vec![0.0; n];
+        let t2 = Instant::now();
+        self.add_social_cost(obs, traj, imagined.clone(), &mut out);
+        out.world_seconds += t2.elapsed().as_secs_f64();
+        (out, imagined)
+    }
+
+    /// Encode the frame (`out.z`) into `ctx` and, where the lookahead or
+    /// TrajR needs them, imagine every action (`out.pooled`): the policy's
+    /// lookahead input and the imagined frames `[n, |A|, P, D]`.
+    fn encode_and_imagine(
+        &self,
+        obs: &Observation<'_>,
+        depth: &Tensor<4>,
+        ctx: Option<&mut Context>,
+        traj: Option<&TrajRewardConfig>,
+        out: &mut Acted,
+    ) -> (Option<Tensor<2>>, Option<Tensor<4>>) {
+        let dev = &self.device;
+        let n = obs.keep.len();
         let mut imagined = None;
         let lookahead = match (&self.encoder, &self.world, ctx) {
             (Some(enc), Some(wm), Some(ctx)) => {
@@ -314,8 +340,21 @@ impl ActingNets {
             }
             _ => None,
         };
-        out.world_seconds = t0.elapsed().as_secs_f64();
-        let t1 = Instant::now();
+        (lookahead, imagined)
+    }
+
+    /// The policy's step for every row (`out.probs`, `out.values`,
+    /// `out.hidden`); returns the probabilities `[n, |A|]`.
+    fn run_policy(
+        &self,
+        obs: &Observation<'_>,
+        hidden: &[f32],
+        depth: Tensor<4>,
+        lookahead: Option<Tensor<2>>,
+        out: &mut Acted,
+    ) -> Vec<f32> {
+        let dev = &self.device;
+        let n = obs.keep.len();
         let input = PolicyInput {
             depth,
             goal: tensor(goal_features(obs.gps), [n, 3], dev),
@@ -329,26 +368,24 @@ impl ActingNets {
             tensor(obs.keep.to_vec(), [n], dev),
         );
         let probs = to_vec(softmax(o.logits, 1));
-        let na = probs.len() / n.max(1);
         out.probs = probs.clone();
         out.values = to_vec(o.value);
         out.hidden = to_vec(o.state);
-        out.actions = Vec::with_capacity(n);
-        out.log_probs = Vec::with_capacity(n);
-        for (row, &u) in probs.chunks_exact(na).zip(uniforms) {
-            let a = match choice {
-                ActionChoice::Greedy => {
-                    row.iter().enumerate().fold(0, |b, (i, &p)| if p > row[b] { i } else { b })
-                }
-                ActionChoice::Sample => sample(row, u),
-            };
-            out.actions.push(a as i64);
-            out.log_probs.push(row[a].max(1e-30).ln());
-        }
-        out.policy_seconds = t1.elapsed().as_secs_f64();
-        out.social = vec![0.0; n];
-        let t2 = Instant::now();
-        if let (Some(cfg), Some(im), Some(wm)) = (traj, imagined.clone(), &self.world) {
+        probs
+    }
+
+    /// TrajR: `out.social` from the trajectories predicted after each row's
+    /// executed action (left as it is without TrajR or a prediction).
+    fn add_social_cost(
+        &self,
+        obs: &Observation<'_>,
+        traj: Option<&TrajRewardConfig>,
+        imagined: Option<Tensor<4>>,
+        out: &mut Acted,
+    ) {
+        let dev = &self.device;
+        let n = obs.keep.len();
+        if let (Some(cfg), Some(im), Some(wm)) = (traj, imagined, &self.world) {
             let [_, na, p, d] = im.dims();
             // ẑ^{(a_t)}_{t+1} of the executed action, per row.
             let idx: Vec<i64> =
@@ -360,8 +397,30 @@ impl ActingNets {
                 out.social = social_cost(&pos, &pres, n, cfg);
             }
         }
-        out.world_seconds += t2.elapsed().as_secs_f64();
-        (out, imagined)
+    }
+}
+
+/// Each row's action from its probabilities (`probs`, `[n, |A|]`) by
+/// `choice`, and its log-probability (`out.actions`, `out.log_probs`).
+fn choose_actions(
+    out: &mut Acted,
+    probs: &[f32],
+    n: usize,
+    choice: ActionChoice,
+    uniforms: &[f32],
+) {
+    let na = probs.len() / n.max(1);
+    out.actions = Vec::with_capacity(n);
+    out.log_probs = Vec::with_capacity(n);
+    for (row, &u) in probs.chunks_exact(na).zip(uniforms) {
+        let a = match choice {
+            ActionChoice::Greedy => {
+                row.iter().enumerate().fold(0, |b, (i, &p)| if p > row[b] { i } else { b })
+            }
+            ActionChoice::Sample => sample(row, u),
+        };
+        out.actions.push(a as i64);
+        out.log_probs.push(row[a].max(1e-30).ln());
     }
 }
 

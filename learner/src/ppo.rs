@@ -9,8 +9,8 @@ use burn::module::Module;
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::tensor::activation::sigmoid;
 use burn::tensor::{Device, Tensor};
-use navthinker_model::PolicyInput;
 use navthinker_model::losses::{PpoCoefficients, cross_entropy, ppo_losses, scalar, trajectory_l2};
+use navthinker_model::{FalconOutput, PolicyInput, PolicyOutput};
 use rand::Rng;
 use rand::seq::SliceRandom;
 use serde::Serialize;
@@ -243,27 +243,9 @@ impl PpoTrainer {
         let (t_len, m, dev) = (rollout.len, rows.len(), self.device.clone());
         let n = t_len * m;
         let Minibatch { depth, goal, prev, keep, acts, logp, adv, ret, val, look, active } = mb;
-        let hs = rollout.hidden_size;
-        let h0: Vec<f32> = rows
-            .iter()
-            .flat_map(|&r| rollout.hidden[r * hs..(r + 1) * hs].iter().copied())
-            .collect();
         let ac = self.ac.take().expect("the actor-critic is present between updates");
-        let lookahead = match (&ac.lookahead, rollout.lookahead_dim) {
-            (Some(l), dim) if dim > 0 => {
-                let d = dim / ac.policy.num_actions();
-                Some(l.forward_pooled(tensor(look, [n, ac.policy.num_actions(), d], &dev)))
-            }
-            _ => None,
-        };
-        let obs = PolicyInput {
-            depth: tensor(depth, [n, 1, rollout.side, rollout.side], &dev),
-            goal: tensor(goal, [n, 3], &dev),
-            prev_action: int_tensor(prev, [n], &dev),
-            lookahead,
-        };
-        let (out, _) =
-            ac.policy.forward_seq(&obs, tensor(h0, [m, hs], &dev), tensor(keep, [t_len, m], &dev));
+        let obs = ReplayObs { depth, goal, prev, keep, look };
+        let out = replay_policy(&ac, rollout, rows, obs, &dev);
         let na = active.len();
         let idx = int_tensor(active.clone(), [na], &dev);
         let pick = |v: Vec<f32>| tensor(v, [n], &dev).select(0, idx.clone());
@@ -293,40 +275,8 @@ impl PpoTrainer {
         };
         let mut total = l.total;
         if let Some(heads) = &ac.falcon {
-            let (nh, hz) = (rollout.humans, rollout.horizon);
             let fo = heads.forward(out.hidden.select(0, idx.clone()));
-            let (mut pos, mut fut, mut mask, mut cnt) =
-                (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-            for &a in &active {
-                let (t, k) = (a as usize / m, a as usize % m);
-                let j = t * rollout.rows + rows[k];
-                let hf = &rollout.human_future[j * nh * (hz + 1) * 2..(j + 1) * nh * (hz + 1) * 2];
-                let hm = &rollout.human_mask[j * nh..(j + 1) * nh];
-                for h in 0..nh {
-                    let o = h * (hz + 1) * 2;
-                    pos.extend_from_slice(&hf[o..o + 2]);
-                    fut.extend_from_slice(&hf[o + 2..o + (hz + 1) * 2]);
-                }
-                mask.extend_from_slice(hm);
-                cnt.push(hm.iter().filter(|&&x| x > 0.5).count() as i64);
-            }
-            let mk = tensor(mask, [na, nh], &dev);
-            let count = cross_entropy(fo.count_logits, int_tensor(cnt, [na], &dev));
-            let position = trajectory_l2(
-                fo.positions.reshape([na, nh, 1, 2]),
-                tensor(pos, [na, nh, 1, 2], &dev),
-                mk.clone().reshape([na, nh, 1]),
-            );
-            let future = trajectory_l2(
-                fo.futures,
-                tensor(fut, [na, nh, hz, 2], &dev),
-                mk.unsqueeze_dim::<3>(2).expand([na, nh, hz]),
-            );
-            s.aux_count = scalar(count.clone());
-            s.aux_position = scalar(position.clone());
-            s.aux_future = scalar(future.clone());
-            // Falcon: each auxiliary loss enters as aux_coef · sigmoid(loss).
-            let aux: Tensor<1> = sigmoid(count) + sigmoid(position) + sigmoid(future);
+            let aux = falcon_aux_losses(fo, rollout, rows, &active, &dev, &mut s);
             total = total + aux.mul_scalar(self.aux_coef);
         }
         let grads = GradientsParams::from_grads(total.backward(), &ac);
@@ -345,6 +295,93 @@ impl PpoTrainer {
         s.skipped_steps = u32::from(info.skipped);
         Ok(s)
     }
+}
+
+/// A minibatch's observation buffers, as [`Minibatch::gather`] made them.
+struct ReplayObs {
+    depth: Vec<f32>,
+    goal: Vec<f32>,
+    prev: Vec<i64>,
+    keep: Vec<f32>,
+    look: Vec<f32>,
+}
+
+/// Replay the minibatch rows' whole rollout through the GRU from their
+/// stored initial state (every row's output, time-major).
+fn replay_policy(
+    ac: &ActorCritic,
+    rollout: &RolloutStorage,
+    rows: &[usize],
+    obs: ReplayObs,
+    dev: &Device,
+) -> PolicyOutput {
+    let (t_len, m) = (rollout.len, rows.len());
+    let n = t_len * m;
+    let ReplayObs { depth, goal, prev, keep, look } = obs;
+    let hs = rollout.hidden_size;
+    let h0: Vec<f32> =
+        rows.iter().flat_map(|&r| rollout.hidden[r * hs..(r + 1) * hs].iter().copied()).collect();
+    let lookahead = match (&ac.lookahead, rollout.lookahead_dim) {
+        (Some(l), dim) if dim > 0 => {
+            let d = dim / ac.policy.num_actions();
+            Some(l.forward_pooled(tensor(look, [n, ac.policy.num_actions(), d], dev)))
+        }
+        _ => None,
+    };
+    let obs = PolicyInput {
+        depth: tensor(depth, [n, 1, rollout.side, rollout.side], dev),
+        goal: tensor(goal, [n, 3], dev),
+        prev_action: int_tensor(prev, [n], dev),
+        lookahead,
+    };
+    let (out, _) =
+        ac.policy.forward_seq(&obs, tensor(h0, [m, hs], dev), tensor(keep, [t_len, m], dev));
+    out
+}
+
+/// Falcon's auxiliary losses (human count, current positions, futures) of
+/// the active rows, recorded unweighted in `s`: `Σ sigmoid(loss)`.
+fn falcon_aux_losses(
+    fo: FalconOutput,
+    rollout: &RolloutStorage,
+    rows: &[usize],
+    active: &[i64],
+    dev: &Device,
+    s: &mut PpoStats,
+) -> Tensor<1> {
+    let (m, na) = (rows.len(), active.len());
+    let (nh, hz) = (rollout.humans, rollout.horizon);
+    let (mut pos, mut fut, mut mask, mut cnt) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for &a in active {
+        let (t, k) = (a as usize / m, a as usize % m);
+        let j = t * rollout.rows + rows[k];
+        let hf = &rollout.human_future[j * nh * (hz + 1) * 2..(j + 1) * nh * (hz + 1) * 2];
+        let hm = &rollout.human_mask[j * nh..(j + 1) * nh];
+        for h in 0..nh {
+            let o = h * (hz + 1) * 2;
+            pos.extend_from_slice(&hf[o..o + 2]);
+            fut.extend_from_slice(&hf[o + 2..o + (hz + 1) * 2]);
+        }
+        mask.extend_from_slice(hm);
+        cnt.push(hm.iter().filter(|&&x| x > 0.5).count() as i64);
+    }
+    let mk = tensor(mask, [na, nh], dev);
+    let count = cross_entropy(fo.count_logits, int_tensor(cnt, [na], dev));
+    let position = trajectory_l2(
+        fo.positions.reshape([na, nh, 1, 2]),
+        tensor(pos, [na, nh, 1, 2], dev),
+        mk.clone().reshape([na, nh, 1]),
+    );
+    let future = trajectory_l2(
+        fo.futures,
+        tensor(fut, [na, nh, hz, 2], dev),
+        mk.unsqueeze_dim::<3>(2).expand([na, nh, hz]),
+    );
+    s.aux_count = scalar(count.clone());
+    s.aux_position = scalar(position.clone());
+    s.aux_future = scalar(future.clone());
+    // Falcon: each auxiliary loss enters as aux_coef · sigmoid(loss).
+    sigmoid(count) + sigmoid(position) + sigmoid(future)
 }
 
 /// One minibatch's rows of a rollout, gathered time-major on the host.

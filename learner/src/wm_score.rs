@@ -224,6 +224,23 @@ pub fn to_world(pose: &[f32], p: [f32; 2]) -> [f32; 2] {
     [pose[0] + c * p[0] - s * p[1], pose[1] + s * p[0] + c * p[1]]
 }
 
+/// Latent figures of one row, patch by patch: the imagination of the action
+/// taken and the copied last frame against the observed `target`.
+fn add_latent_figures(a: &mut Acc, p: &Prev, target: &[f32], f: usize, patches: usize, d: usize) {
+    let pred = &p.imagined[p.action * f..(p.action + 1) * f];
+    for k in 0..patches {
+        let tok = k * d..(k + 1) * d;
+        let (pz, tz, cz) = (&pred[tok.clone()], &target[tok.clone()], &p.z[tok]);
+        a.cos += cos(pz, tz);
+        a.cos_copy += cos(cz, tz);
+        let dp: Vec<f32> = pz.iter().zip(cz).map(|(x, y)| x - y).collect();
+        let dt: Vec<f32> = tz.iter().zip(cz).map(|(x, y)| x - y).collect();
+        a.cos_delta += cos(&dp, &dt);
+        a.latent += sq(pz, tz);
+        a.latent_copy += sq(cz, tz);
+    }
+}
+
 impl WmScorer {
     /// A probe for `rows` rows of frames of `P·D = frame` floats, `S·S = pixels` depth, `humans × horizon` targets.
     pub fn new(
@@ -250,115 +267,174 @@ impl WmScorer {
 
     /// Score the rows whose previous frame imagined this one, then remember this frame.
     pub fn observe(&mut self, wm: &WorldModel, s: &ScoredStep<'_>, patches: usize) {
-        let (f, px, na) = (self.frame, self.pixels, self.num_actions);
-        let d = f / patches.max(1);
         let scored: Vec<usize> = (0..self.rows)
             .filter(|&r| s.live[r] && s.keep[r] != 0.0 && self.prev[r].is_some())
             .collect();
         if !scored.is_empty() {
-            let m = scored.len();
-            // One decoder pass: [copy z_t, target z_{t+1}, the |A| imaginations] per scored row.
-            let per = 2 + na;
-            let mut zs = Vec::with_capacity(m * per * f);
-            for &r in &scored {
-                let p = self.prev[r].as_ref().expect("scored rows have a previous frame");
-                zs.extend_from_slice(&p.z);
-                zs.extend_from_slice(&s.z[r * f..(r + 1) * f]);
-                zs.extend_from_slice(&p.imagined);
-            }
-            let dec = to_vec(wm.depth.forward(tensor(zs, [m * per, patches, d], &self.device))); // [m·per, 1, S, S]
-            let mut chosen = Vec::with_capacity(m * f);
-            for &r in &scored {
-                let p = self.prev[r].as_ref().expect("scored rows have a previous frame");
-                chosen.extend_from_slice(&p.imagined[p.action * f..(p.action + 1) * f]);
-            }
-            let zc = tensor(chosen, [m, patches, d], &self.device);
-            let traj = if s.state.is_empty() {
-                wm.trajectory.forward(zc)
-            } else {
-                let dim = crate::HUMAN_STATE_DIM;
-                let per = self.humans * dim;
-                let st: Vec<f32> = scored
-                    .iter()
-                    .flat_map(|&r| s.state[r * per..(r + 1) * per].iter().copied())
-                    .collect();
-                wm.trajectory
-                    .forward_conditioned(zc, tensor(st, [m, self.humans, dim], &self.device))
-            };
-            let positions = to_vec(traj.positions); // [m, N, T, 2]
-            let (nh, t) = (self.humans, self.horizon);
-            for (i, &r) in scored.iter().enumerate() {
-                let p = self.prev[r].as_ref().expect("scored rows have a previous frame");
-                let mut a =
-                    Acc { windows: 1, tokens: patches as f64, pixels: px as f64, ..Acc::default() };
-                let target = &s.z[r * f..(r + 1) * f];
-                let pred = &p.imagined[p.action * f..(p.action + 1) * f];
-                for k in 0..patches {
-                    let tok = k * d..(k + 1) * d;
-                    let (pz, tz, cz) = (&pred[tok.clone()], &target[tok.clone()], &p.z[tok]);
-                    a.cos += cos(pz, tz);
-                    a.cos_copy += cos(cz, tz);
-                    let dp: Vec<f32> = pz.iter().zip(cz).map(|(x, y)| x - y).collect();
-                    let dt: Vec<f32> = tz.iter().zip(cz).map(|(x, y)| x - y).collect();
-                    a.cos_delta += cos(&dp, &dt);
-                    a.latent += sq(pz, tz);
-                    a.latent_copy += sq(cz, tz);
-                }
-                let dec_of = |j: usize| &dec[(i * per + j) * px..(i * per + j + 1) * px];
-                let true_next = &s.depth[r * px..(r + 1) * px];
-                a.depth_sq = sq(dec_of(2 + p.action), true_next);
-                a.depth_sq_copy = sq(&p.depth, true_next);
-                a.depth_sq_copy_decoded = sq(dec_of(0), true_next);
-                a.depth_sq_auto = sq(dec_of(1), true_next);
-                // Moving actions (forward, left, right) against each other.
-                let moving: Vec<usize> = (1..na.min(4)).collect();
-                for (x, &u) in moving.iter().enumerate() {
-                    for &v in &moving[x + 1..] {
-                        a.pairs += 1.0;
-                        a.spread_latent +=
-                            sq(&p.imagined[u * f..(u + 1) * f], &p.imagined[v * f..(v + 1) * f])
-                                / patches as f64;
-                        a.spread_depth_sq += sq(dec_of(2 + u), dec_of(2 + v));
-                        a.spread_pixels += px as f64;
-                    }
-                }
-                // Trajectories: target slot j holds human `source[j]`; positions in the robot frame at t+1.
-                let pose = &s.pose[r * 3..r * 3 + 3];
-                for j in 0..nh {
-                    let slot = r * nh + j;
-                    if s.targets.mask[slot] == 0.0 {
-                        continue;
-                    }
-                    let src = s.targets.source[slot].max(0) as usize;
-                    let now = [
-                        s.humans_world[(r * nh + src) * 2],
-                        s.humans_world[(r * nh + src) * 2 + 1],
-                    ];
-                    let before = [p.humans_world[src * 2], p.humans_world[src * 2 + 1]];
-                    let vel = [now[0] - before[0], now[1] - before[1]];
-                    for k in 0..t {
-                        let q = (slot * t + k) * 2;
-                        let truth = [s.targets.future[q], s.targets.future[q + 1]];
-                        let o = ((i * nh + j) * t + k) * 2;
-                        let e =
-                            f64::from((positions[o] - truth[0]).hypot(positions[o + 1] - truth[1]));
-                        let tw = to_world(pose, truth);
-                        let cv =
-                            [now[0] + (k + 1) as f32 * vel[0], now[1] + (k + 1) as f32 * vel[1]];
-                        let e_cv = f64::from((cv[0] - tw[0]).hypot(cv[1] - tw[1]));
-                        a.points += 1.0;
-                        a.ade += e;
-                        a.ade_cv += e_cv;
-                        if k + 1 == t {
-                            a.finals += 1.0;
-                            a.fde += e;
-                            a.fde_cv += e_cv;
-                        }
-                    }
-                }
-                self.acc[p.action.min(na - 1)].add(&a);
+            self.score_rows(wm, s, patches, &scored);
+        }
+        self.remember(s);
+    }
+
+    /// Score the `scored` rows' imaginations of this frame into the action taken's accumulator.
+    fn score_rows(
+        &mut self,
+        wm: &WorldModel,
+        s: &ScoredStep<'_>,
+        patches: usize,
+        scored: &[usize],
+    ) {
+        let (f, px, na) = (self.frame, self.pixels, self.num_actions);
+        let d = f / patches.max(1);
+        // One decoder pass: [copy z_t, target z_{t+1}, the |A| imaginations] per scored row.
+        let per = 2 + na;
+        let dec = self.decode_depths(wm, s, patches, d, scored); // [m·per, 1, S, S]
+        let positions = self.decode_trajectories(wm, s, patches, d, scored); // [m, N, T, 2]
+        for (i, &r) in scored.iter().enumerate() {
+            let p = self.prev[r].as_ref().expect("scored rows have a previous frame");
+            let mut a =
+                Acc { windows: 1, tokens: patches as f64, pixels: px as f64, ..Acc::default() };
+            let target = &s.z[r * f..(r + 1) * f];
+            add_latent_figures(&mut a, p, target, f, patches, d);
+            let row_dec = &dec[i * per * px..(i + 1) * per * px];
+            self.add_depth_figures(&mut a, p, row_dec, &s.depth[r * px..(r + 1) * px], patches);
+            self.add_trajectory_figures(&mut a, s, p, r, &positions, i);
+            self.acc[p.action.min(na - 1)].add(&a);
+        }
+    }
+
+    /// Depths decoded from `[copy z_t, target z_{t+1}, the |A| imaginations]`
+    /// of every scored row, in one pass: `[m·(2 + |A|), 1, S, S]` flat.
+    fn decode_depths(
+        &self,
+        wm: &WorldModel,
+        s: &ScoredStep<'_>,
+        patches: usize,
+        d: usize,
+        scored: &[usize],
+    ) -> Vec<f32> {
+        let f = self.frame;
+        let m = scored.len();
+        let per = 2 + self.num_actions;
+        let mut zs = Vec::with_capacity(m * per * f);
+        for &r in scored {
+            let p = self.prev[r].as_ref().expect("scored rows have a previous frame");
+            zs.extend_from_slice(&p.z);
+            zs.extend_from_slice(&s.z[r * f..(r + 1) * f]);
+            zs.extend_from_slice(&p.imagined);
+        }
+        to_vec(wm.depth.forward(tensor(zs, [m * per, patches, d], &self.device))) // [m·per, 1, S, S]
+    }
+
+    /// Trajectories decoded from every scored row's imagination of the
+    /// action taken: `[m, N, T, 2]` flat.
+    fn decode_trajectories(
+        &self,
+        wm: &WorldModel,
+        s: &ScoredStep<'_>,
+        patches: usize,
+        d: usize,
+        scored: &[usize],
+    ) -> Vec<f32> {
+        let f = self.frame;
+        let m = scored.len();
+        let mut chosen = Vec::with_capacity(m * f);
+        for &r in scored {
+            let p = self.prev[r].as_ref().expect("scored rows have a previous frame");
+            chosen.extend_from_slice(&p.imagined[p.action * f..(p.action + 1) * f]);
+        }
+        let zc = tensor(chosen, [m, patches, d], &self.device);
+        let traj = if s.state.is_empty() {
+            wm.trajectory.forward(zc)
+        } else {
+            let dim = crate::HUMAN_STATE_DIM;
+            let per = self.humans * dim;
+            let st: Vec<f32> = scored
+                .iter()
+                .flat_map(|&r| s.state[r * per..(r + 1) * per].iter().copied())
+                .collect();
+            wm.trajectory.forward_conditioned(zc, tensor(st, [m, self.humans, dim], &self.device))
+        };
+        to_vec(traj.positions) // [m, N, T, 2]
+    }
+
+    /// Depth figures of one row from its decoded depths `row_dec`
+    /// (`[2 + |A|, S·S]`) against the true next depth, and the spread
+    /// between the moving actions' imaginations.
+    fn add_depth_figures(
+        &self,
+        a: &mut Acc,
+        p: &Prev,
+        row_dec: &[f32],
+        true_next: &[f32],
+        patches: usize,
+    ) {
+        let (f, px, na) = (self.frame, self.pixels, self.num_actions);
+        let dec_of = |j: usize| &row_dec[j * px..(j + 1) * px];
+        a.depth_sq = sq(dec_of(2 + p.action), true_next);
+        a.depth_sq_copy = sq(&p.depth, true_next);
+        a.depth_sq_copy_decoded = sq(dec_of(0), true_next);
+        a.depth_sq_auto = sq(dec_of(1), true_next);
+        // Moving actions (forward, left, right) against each other.
+        let moving: Vec<usize> = (1..na.min(4)).collect();
+        for (x, &u) in moving.iter().enumerate() {
+            for &v in &moving[x + 1..] {
+                a.pairs += 1.0;
+                a.spread_latent +=
+                    sq(&p.imagined[u * f..(u + 1) * f], &p.imagined[v * f..(v + 1) * f])
+                        / patches as f64;
+                a.spread_depth_sq += sq(dec_of(2 + u), dec_of(2 + v));
+                a.spread_pixels += px as f64;
             }
         }
+    }
+
+    /// Trajectory errors of scored row `i` (rollout row `r`), decoded and
+    /// constant-velocity, against the targets at `t + 1`.
+    fn add_trajectory_figures(
+        &self,
+        a: &mut Acc,
+        s: &ScoredStep<'_>,
+        p: &Prev,
+        r: usize,
+        positions: &[f32],
+        i: usize,
+    ) {
+        let (nh, t) = (self.humans, self.horizon);
+        // Trajectories: target slot j holds human `source[j]`; positions in the robot frame at t+1.
+        let pose = &s.pose[r * 3..r * 3 + 3];
+        for j in 0..nh {
+            let slot = r * nh + j;
+            if s.targets.mask[slot] == 0.0 {
+                continue;
+            }
+            let src = s.targets.source[slot].max(0) as usize;
+            let now = [s.humans_world[(r * nh + src) * 2], s.humans_world[(r * nh + src) * 2 + 1]];
+            let before = [p.humans_world[src * 2], p.humans_world[src * 2 + 1]];
+            let vel = [now[0] - before[0], now[1] - before[1]];
+            for k in 0..t {
+                let q = (slot * t + k) * 2;
+                let truth = [s.targets.future[q], s.targets.future[q + 1]];
+                let o = ((i * nh + j) * t + k) * 2;
+                let e = f64::from((positions[o] - truth[0]).hypot(positions[o + 1] - truth[1]));
+                let tw = to_world(pose, truth);
+                let cv = [now[0] + (k + 1) as f32 * vel[0], now[1] + (k + 1) as f32 * vel[1]];
+                let e_cv = f64::from((cv[0] - tw[0]).hypot(cv[1] - tw[1]));
+                a.points += 1.0;
+                a.ade += e;
+                a.ade_cv += e_cv;
+                if k + 1 == t {
+                    a.finals += 1.0;
+                    a.fde += e;
+                    a.fde_cv += e_cv;
+                }
+            }
+        }
+    }
+
+    /// Remember this frame of every live row for scoring at the next.
+    fn remember(&mut self, s: &ScoredStep<'_>) {
+        let (f, px, na) = (self.frame, self.pixels, self.num_actions);
         let hw = self.humans * 2;
         for r in 0..self.rows {
             self.prev[r] = s.live[r].then(|| Prev {

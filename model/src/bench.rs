@@ -16,9 +16,9 @@ use crate::losses::{
     PpoCoefficients, depth_l1, latent_consistency, ppo_losses, presence_bce, reward_mse,
     trajectory_l2,
 };
-use crate::policy::PolicyInput;
+use crate::policy::{Policy, PolicyConfig, PolicyInput};
 use crate::reference::{ReferenceBatch, ReferenceNetConfig, ReferenceTrainer};
-use crate::{Backend, BackendError, NetworksConfig};
+use crate::{Backend, BackendError, NetworksConfig, PatchEncoder, WorldModel};
 
 /// What to run.
 #[derive(Debug, Clone)]
@@ -130,138 +130,53 @@ fn policy_input(n: usize, side: usize, lookahead: usize, device: &Device) -> Pol
     }
 }
 
+/// The device and repetition counts every figure is timed with.
+#[derive(Clone, Copy)]
+struct Timer<'a> {
+    dev: &'a Device,
+    warmup: usize,
+    iters: usize,
+}
+
+impl Timer<'_> {
+    /// [`median_ms`] of `f` with this timer's device and counts.
+    fn median_ms(&self, f: impl FnMut()) -> f64 {
+        median_ms(self.dev, self.warmup, self.iters, f)
+    }
+}
+
 /// Run every measurement on `opts.backend`.
 pub fn bench_model(opts: &BenchOptions) -> Result<ModelBench, BackendError> {
     let dev = opts.backend.device()?;
     let ad = dev.clone().autodiff();
     let (w, it) = (opts.warmup, opts.iters);
+    let timer = Timer { dev: &dev, warmup: w, iters: it };
     dev.seed(0);
     let cfg = opts.networks.clone().unwrap_or_else(NetworksConfig::new);
     let pcfg = cfg.lookahead_policy();
-    let la = pcfg.lookahead_dim;
     let side = pcfg.encoder.input_size;
-    // An encoder with Depth-Anything's input rule takes the depth frames as they are.
-    let eside =
-        if cfg.encoder.depth_input { cfg.depth.output_size } else { cfg.encoder.image_size };
-    let dside = cfg.depth.output_size;
 
     // Policy inference.
     let policy = pcfg.init(&ad);
     let policy_inf = policy.valid();
-    let infer = |n: usize| {
-        let obs = policy_input(n, side, la, &dev);
-        let h = Tensor::<2>::zeros([n, pcfg.state_size()], &dev);
-        let keep = Tensor::<1>::ones([n], &dev);
-        median_ms(&dev, w, it, || {
-            let out = policy_inf.step(&obs, h.clone(), keep.clone());
-            let _ = out.logits.into_data();
-        })
-    };
-    let policy_infer_ms_b8 = infer(8);
-    let policy_infer_ms_b32 = infer(32);
+    let policy_infer_ms_b8 = time_policy_infer(timer, &policy_inf, &pcfg, 8);
+    let policy_infer_ms_b32 = time_policy_infer(timer, &policy_inf, &pcfg, 32);
 
     // Policy PPO step at 32 × train_envs.
-    let (steps, envs) = (32, opts.train_envs.max(1));
-    let n = steps * envs;
-    let obs = policy_input(n, side, la, &ad);
-    let h0 = Tensor::<2>::zeros([envs, pcfg.state_size()], &ad);
-    let keep: Vec<f32> = (0..n).map(|i| if i % 37 == 0 { 0.0 } else { 1.0 }).collect();
-    let keep = Tensor::<2>::from_data(TensorData::new(keep, [steps, envs]), &ad);
-    let actions = ints((0..n as i64).map(|i| (i * 7 + 3) % 4).collect(), [n], &ad);
-    let adv = Tensor::<1>::random([n], Distribution::Normal(0.0, 1.0), &ad);
-    let ret = Tensor::<1>::random([n], Distribution::Normal(0.0, 1.0), &ad);
-    let old_v = Tensor::<1>::random([n], Distribution::Normal(0.0, 1.0), &ad);
-    let old_lp = Tensor::<1>::full([n], -1.386, &ad);
-    let coefs =
-        PpoCoefficients { clip: 0.2, value_clip: Some(0.2), value_coef: 0.5, entropy_coef: 0.01 };
-    let mut optim = AdamConfig::new().with_epsilon(1e-5).init();
-    let mut policy_opt = Some(policy.clone());
-    let policy_train_ms = median_ms(&dev, w, it, || {
-        let Some(p) = policy_opt.take() else { return };
-        let (out, _) = p.forward_seq(&obs, h0.clone(), keep.clone());
-        let l = ppo_losses(
-            out.logits,
-            out.value,
-            actions.clone(),
-            old_lp.clone(),
-            adv.clone(),
-            ret.clone(),
-            Some(old_v.clone()),
-            coefs,
-        );
-        let grads = GradientsParams::from_grads(l.total.backward(), &p);
-        let mut flat = flatten_grads(&p, &grads);
-        clip_global_norm(&mut flat, 0.2);
-        let grads = unflatten_grads(&p, &flat, &dev);
-        policy_opt = Some(optim.step(2.5e-4, p, grads));
-    });
+    let (policy_train_ms, n) = time_policy_train(timer, &ad, &policy, &pcfg, opts.train_envs);
 
     // Encoder and imagination (inference device).
-    let encoder = cfg.encoder.init(&dev);
-    let depth8 = Tensor::<4>::random([8, 1, eside, eside], Distribution::Uniform(0.0, 1.0), &dev);
-    let encoder_ms_b8 = median_ms(&dev, w, it, || {
-        let _ = encoder.forward(depth8.clone()).into_data();
-    });
+    let (encoder, encoder_ms_b8) = time_encoder(timer, &cfg);
     let wm = cfg.init_world_model(&ad);
     let wm_inf = wm.valid();
-    let (hist, p, d) = (cfg.transition.history, cfg.encoder.num_patches(), cfg.encoder.d_model);
-    let z_ctx = Tensor::<4>::random([8, hist, p, d], Distribution::Normal(0.0, 1.0), &dev);
-    let a_ctx = Tensor::<2, Int>::from_data(
-        TensorData::new(vec![1i64; 8 * (hist - 1)], [8, hist - 1]),
-        &dev,
-    );
-    let wm_imagine_ms_b8 = median_ms(&dev, w, it, || {
-        let _ = wm_inf.transition.imagine(z_ctx.clone(), Some(a_ctx.clone()), None).into_data();
-    });
+    let wm_imagine_ms_b8 = time_wm_imagine(timer, &wm_inf, &cfg);
 
     // World-model step on windows of H frames and the frame after.
     let b = opts.wm_batch;
-    let z = Tensor::<4>::random([b, hist + 1, p, d], Distribution::Normal(0.0, 1.0), &ad);
-    let acts = Tensor::<2, Int>::from_data(
-        TensorData::new((0..(b * hist) as i64).map(|i| i % 4).collect::<Vec<_>>(), [b, hist]),
-        &ad,
-    );
-    let m = b;
-    let depth_t = Tensor::<4>::random([m, 1, dside, dside], Distribution::Uniform(0.0, 1.0), &ad);
-    let valid_px = Tensor::<4>::ones([m, 1, dside, dside], &ad);
-    let (nh, hz) = (cfg.trajectory.humans, cfg.trajectory.horizon);
-    let traj_t = Tensor::<4>::random([m, nh, hz, 2], Distribution::Normal(0.0, 1.0), &ad);
-    let traj_m = Tensor::<3>::ones([m, nh, hz], &ad);
-    let pres_t = Tensor::<2>::ones([m, nh], &ad);
-    let rew_t = Tensor::<1>::random([m], Distribution::Normal(0.0, 1.0), &ad);
-    let mut wm_optim = AdamConfig::new().with_epsilon(1e-5).init();
-    let mut wm_opt = Some(wm);
-    let wm_train_ms = median_ms(&dev, w, it, || {
-        let Some(wmm) = wm_opt.take() else { return };
-        let inp = z.clone().slice_dim(1, 0..hist);
-        let zt = z.clone().slice_dim(1, hist..hist + 1).reshape([m, p, d]);
-        let pred = wmm.transition.predict(inp, acts.clone(), None::<Tensor<2, Bool>>);
-        let lat = latent_consistency(pred, zt.clone());
-        let dl = depth_l1(wmm.depth.forward(zt.clone()), depth_t.clone(), valid_px.clone());
-        let tp = wmm.trajectory.forward(zt.clone());
-        let tl = trajectory_l2(tp.positions, traj_t.clone(), traj_m.clone())
-            + presence_bce(tp.presence, pres_t.clone());
-        let rl = reward_mse(wmm.reward.forward(zt), rew_t.clone());
-        let total = lat + dl + tl + rl;
-        let grads = GradientsParams::from_grads(total.backward(), &wmm);
-        let mut flat = flatten_grads(&wmm, &grads);
-        clip_global_norm(&mut flat, 1.0);
-        let grads = unflatten_grads(&wmm, &flat, &dev);
-        wm_opt = Some(wm_optim.step(1e-4, wmm, grads));
-    });
+    let wm_train_ms = time_wm_train(timer, &ad, wm, &cfg, b);
 
     // Reference net.
-    let mut trainer = ReferenceTrainer::new(&dev);
-    let batch = ReferenceBatch::random(256, &ad);
-    let ref_train_ms_b256 = median_ms(&dev, w, it, || {
-        trainer.step(&batch);
-    });
-    let ref_inf = trainer.net().valid();
-    let depth256 = Tensor::<4>::random([256, 1, 64, 64], Distribution::Uniform(0.0, 1.0), &dev);
-    let h256 = Tensor::<2>::zeros([256, 512], &dev);
-    let ref_infer_ms_b256 = median_ms(&dev, w, it, || {
-        let _ = ref_inf.forward(depth256.clone(), h256.clone()).0.into_data();
-    });
+    let (ref_train_ms_b256, ref_infer_ms_b256) = time_reference(timer, &ad);
 
     Ok(ModelBench {
         policy_infer_ms_b8,
@@ -285,6 +200,149 @@ pub fn bench_model(opts: &BenchOptions) -> Result<ModelBench, BackendError> {
             reference: ReferenceNetConfig::new().init(&dev).num_params(),
         },
     })
+}
+
+/// Policy step (inference device) at batch `n`.
+fn time_policy_infer(t: Timer<'_>, policy_inf: &Policy, pcfg: &PolicyConfig, n: usize) -> f64 {
+    let (dev, la, side) = (t.dev, pcfg.lookahead_dim, pcfg.encoder.input_size);
+    let obs = policy_input(n, side, la, dev);
+    let h = Tensor::<2>::zeros([n, pcfg.state_size()], dev);
+    let keep = Tensor::<1>::ones([n], dev);
+    t.median_ms(|| {
+        let out = policy_inf.step(&obs, h.clone(), keep.clone());
+        let _ = out.logits.into_data();
+    })
+}
+
+/// Policy PPO step (recurrent) at 32 steps × `train_envs`: `(ms, batch)`.
+fn time_policy_train(
+    t: Timer<'_>,
+    ad: &Device,
+    policy: &Policy,
+    pcfg: &PolicyConfig,
+    train_envs: usize,
+) -> (f64, usize) {
+    let (la, side) = (pcfg.lookahead_dim, pcfg.encoder.input_size);
+    let (steps, envs) = (32, train_envs.max(1));
+    let n = steps * envs;
+    let obs = policy_input(n, side, la, ad);
+    let h0 = Tensor::<2>::zeros([envs, pcfg.state_size()], ad);
+    let keep: Vec<f32> = (0..n).map(|i| if i % 37 == 0 { 0.0 } else { 1.0 }).collect();
+    let keep = Tensor::<2>::from_data(TensorData::new(keep, [steps, envs]), ad);
+    let actions = ints((0..n as i64).map(|i| (i * 7 + 3) % 4).collect(), [n], ad);
+    let adv = Tensor::<1>::random([n], Distribution::Normal(0.0, 1.0), ad);
+    let ret = Tensor::<1>::random([n], Distribution::Normal(0.0, 1.0), ad);
+    let old_v = Tensor::<1>::random([n], Distribution::Normal(0.0, 1.0), ad);
+    let old_lp = Tensor::<1>::full([n], -1.386, ad);
+    let coefs =
+        PpoCoefficients { clip: 0.2, value_clip: Some(0.2), value_coef: 0.5, entropy_coef: 0.01 };
+    let mut optim = AdamConfig::new().with_epsilon(1e-5).init();
+    let mut policy_opt = Some(policy.clone());
+    let policy_train_ms = t.median_ms(|| {
+        let Some(p) = policy_opt.take() else { return };
+        let (out, _) = p.forward_seq(&obs, h0.clone(), keep.clone());
+        let l = ppo_losses(
+            out.logits,
+            out.value,
+            actions.clone(),
+            old_lp.clone(),
+            adv.clone(),
+            ret.clone(),
+            Some(old_v.clone()),
+            coefs,
+        );
+        let grads = GradientsParams::from_grads(l.total.backward(), &p);
+        let mut flat = flatten_grads(&p, &grads);
+        clip_global_norm(&mut flat, 0.2);
+        let grads = unflatten_grads(&p, &flat, t.dev);
+        policy_opt = Some(optim.step(2.5e-4, p, grads));
+    });
+    (policy_train_ms, n)
+}
+
+/// Patch encoder (inference device) at batch 8: the encoder and its ms.
+fn time_encoder(t: Timer<'_>, cfg: &NetworksConfig) -> (PatchEncoder, f64) {
+    let dev = t.dev;
+    // An encoder with Depth-Anything's input rule takes the depth frames as they are.
+    let eside =
+        if cfg.encoder.depth_input { cfg.depth.output_size } else { cfg.encoder.image_size };
+    let encoder = cfg.encoder.init(dev);
+    let depth8 = Tensor::<4>::random([8, 1, eside, eside], Distribution::Uniform(0.0, 1.0), dev);
+    let encoder_ms_b8 = t.median_ms(|| {
+        let _ = encoder.forward(depth8.clone()).into_data();
+    });
+    (encoder, encoder_ms_b8)
+}
+
+/// Imagination of all 4 actions from an `H`-frame context, batch 8.
+fn time_wm_imagine(t: Timer<'_>, wm_inf: &WorldModel, cfg: &NetworksConfig) -> f64 {
+    let dev = t.dev;
+    let (hist, p, d) = (cfg.transition.history, cfg.encoder.num_patches(), cfg.encoder.d_model);
+    let z_ctx = Tensor::<4>::random([8, hist, p, d], Distribution::Normal(0.0, 1.0), dev);
+    let a_ctx = Tensor::<2, Int>::from_data(
+        TensorData::new(vec![1i64; 8 * (hist - 1)], [8, hist - 1]),
+        dev,
+    );
+    t.median_ms(|| {
+        let _ = wm_inf.transition.imagine(z_ctx.clone(), Some(a_ctx.clone()), None).into_data();
+    })
+}
+
+/// World-model step (latent loss + decoders) on `b` windows of `H` frames
+/// and the frame after.
+fn time_wm_train(t: Timer<'_>, ad: &Device, wm: WorldModel, cfg: &NetworksConfig, b: usize) -> f64 {
+    let (hist, p, d) = (cfg.transition.history, cfg.encoder.num_patches(), cfg.encoder.d_model);
+    let dside = cfg.depth.output_size;
+    let z = Tensor::<4>::random([b, hist + 1, p, d], Distribution::Normal(0.0, 1.0), ad);
+    let acts = Tensor::<2, Int>::from_data(
+        TensorData::new((0..(b * hist) as i64).map(|i| i % 4).collect::<Vec<_>>(), [b, hist]),
+        ad,
+    );
+    let m = b;
+    let depth_t = Tensor::<4>::random([m, 1, dside, dside], Distribution::Uniform(0.0, 1.0), ad);
+    let valid_px = Tensor::<4>::ones([m, 1, dside, dside], ad);
+    let (nh, hz) = (cfg.trajectory.humans, cfg.trajectory.horizon);
+    let traj_t = Tensor::<4>::random([m, nh, hz, 2], Distribution::Normal(0.0, 1.0), ad);
+    let traj_m = Tensor::<3>::ones([m, nh, hz], ad);
+    let pres_t = Tensor::<2>::ones([m, nh], ad);
+    let rew_t = Tensor::<1>::random([m], Distribution::Normal(0.0, 1.0), ad);
+    let mut wm_optim = AdamConfig::new().with_epsilon(1e-5).init();
+    let mut wm_opt = Some(wm);
+    t.median_ms(|| {
+        let Some(wmm) = wm_opt.take() else { return };
+        let inp = z.clone().slice_dim(1, 0..hist);
+        let zt = z.clone().slice_dim(1, hist..hist + 1).reshape([m, p, d]);
+        let pred = wmm.transition.predict(inp, acts.clone(), None::<Tensor<2, Bool>>);
+        let lat = latent_consistency(pred, zt.clone());
+        let dl = depth_l1(wmm.depth.forward(zt.clone()), depth_t.clone(), valid_px.clone());
+        let tp = wmm.trajectory.forward(zt.clone());
+        let tl = trajectory_l2(tp.positions, traj_t.clone(), traj_m.clone())
+            + presence_bce(tp.presence, pres_t.clone());
+        let rl = reward_mse(wmm.reward.forward(zt), rew_t.clone());
+        let total = lat + dl + tl + rl;
+        let grads = GradientsParams::from_grads(total.backward(), &wmm);
+        let mut flat = flatten_grads(&wmm, &grads);
+        clip_global_norm(&mut flat, 1.0);
+        let grads = unflatten_grads(&wmm, &flat, t.dev);
+        wm_opt = Some(wm_optim.step(1e-4, wmm, grads));
+    })
+}
+
+/// Reference net PPO step and forward (no autodiff), both at batch 256.
+fn time_reference(t: Timer<'_>, ad: &Device) -> (f64, f64) {
+    let dev = t.dev;
+    let mut trainer = ReferenceTrainer::new(dev);
+    let batch = ReferenceBatch::random(256, ad);
+    let ref_train_ms_b256 = t.median_ms(|| {
+        trainer.step(&batch);
+    });
+    let ref_inf = trainer.net().valid();
+    let depth256 = Tensor::<4>::random([256, 1, 64, 64], Distribution::Uniform(0.0, 1.0), dev);
+    let h256 = Tensor::<2>::zeros([256, 512], dev);
+    let ref_infer_ms_b256 = t.median_ms(|| {
+        let _ = ref_inf.forward(depth256.clone(), h256.clone()).0.into_data();
+    });
+    (ref_train_ms_b256, ref_infer_ms_b256)
 }
 
 fn rayon_threads() -> usize {

@@ -50,43 +50,7 @@ pub const MAX_SIDE: u32 = 4096;
 impl CameraPlan {
     /// Checks `s` (every field named in the error) and plans the mapping into `policy`.
     pub fn new(s: &Sensor, policy: &PolicyCamera) -> Result<CameraPlan, ServeError> {
-        let bad = |field: &str, m: String| ServeError::Invalid(format!("sensor.{field}: {m}"));
-        if s.width == 0 || s.height == 0 || s.width > MAX_SIDE || s.height > MAX_SIDE {
-            return Err(bad(
-                "width",
-                format!("{} × {} must be 1..={MAX_SIDE} pixels each way", s.width, s.height),
-            ));
-        }
-        if !(s.hfov_degrees > 1.0 && s.hfov_degrees < 179.0) {
-            return Err(bad("hfov_degrees", format!("{} must be in (1, 179)", s.hfov_degrees)));
-        }
-        let unit = DepthUnit::try_from(s.unit).unwrap_or(DepthUnit::Unspecified);
-        if unit == DepthUnit::Unspecified {
-            return Err(bad(
-                "unit",
-                format!("{} is not METRES_F32 (1) or MILLIMETRES_U16 (2)", s.unit),
-            ));
-        }
-        for (f, v) in [
-            ("max_range_m", s.max_range_m),
-            ("min_range_m", s.min_range_m),
-            ("height_m", s.height_m),
-        ] {
-            if !(v.is_finite() && v >= 0.0) {
-                return Err(bad(f, format!("{v} must be a finite distance >= 0 (0: the default)")));
-            }
-        }
-        let max_range = if s.max_range_m > 0.0 {
-            s.max_range_m.min(policy.max_depth_m)
-        } else {
-            policy.max_depth_m
-        };
-        if s.min_range_m >= max_range {
-            return Err(bad(
-                "min_range_m",
-                format!("{} must be below the maximum range {max_range}", s.min_range_m),
-            ));
-        }
+        let (unit, max_range) = check_sensor(s, policy)?;
         let cam_h = if s.height_m > 0.0 { s.height_m } else { policy.height_m };
         let mut warnings = Vec::new();
         if (cam_h - policy.height_m).abs() > 0.1 {
@@ -94,26 +58,7 @@ impl CameraPlan {
         }
         let (w, h, n) = (s.width as usize, s.height as usize, policy.side);
         let f_src = w as f32 * 0.5 / (s.hfov_degrees.to_radians() * 0.5).tan();
-        let f_dst = n as f32 * 0.5 / (policy.hfov_degrees.to_radians() * 0.5).tan();
-        let mut source = vec![u32::MAX; n * n];
-        let mut fill = vec![policy.max_depth_m; n * n];
-        let mut covered = 0usize;
-        for v in 0..n {
-            let y = (n as f32 * 0.5 - v as f32 - 0.5) / f_dst; // upward slope
-            if y < 0.0 {
-                fill[v * n..(v + 1) * n]
-                    .iter_mut()
-                    .for_each(|x| *x = (cam_h / -y).min(policy.max_depth_m));
-            }
-            for u in 0..n {
-                let x = (u as f32 + 0.5 - n as f32 * 0.5) / f_dst;
-                let (us, vs) = (w as f32 * 0.5 + x * f_src, h as f32 * 0.5 - y * f_src);
-                if us >= 0.0 && vs >= 0.0 && (us as usize) < w && (vs as usize) < h {
-                    source[v * n + u] = (vs as usize * w + us as usize) as u32;
-                    covered += 1;
-                }
-            }
-        }
+        let (source, fill, covered) = reproject(w, h, f_src, policy, cam_h);
         let vfov = 2.0 * ((h as f32 * 0.5) / f_src).atan().to_degrees();
         let rule = format!(
             "{w} × {h} frame ({:.1}° × {vfov:.1}°) reprojected into the policy's {n} × {n} view ({:.1}° square), nearest pixel; {:.1} % of the view is seen, the rest and missing readings show an empty room (floor at {cam_h:.2} m below the horizon, {:.1} m above); readings clipped to [{:.2}, {max_range:.2}] m",
@@ -181,6 +126,82 @@ impl CameraPlan {
         }
         Ok(())
     }
+}
+
+/// The sensor's fields checked, each error naming its field: its depth unit
+/// and its maximum range (capped at the policy's maximum depth).
+fn check_sensor(s: &Sensor, policy: &PolicyCamera) -> Result<(DepthUnit, f32), ServeError> {
+    let bad = |field: &str, m: String| ServeError::Invalid(format!("sensor.{field}: {m}"));
+    if s.width == 0 || s.height == 0 || s.width > MAX_SIDE || s.height > MAX_SIDE {
+        return Err(bad(
+            "width",
+            format!("{} × {} must be 1..={MAX_SIDE} pixels each way", s.width, s.height),
+        ));
+    }
+    if !(s.hfov_degrees > 1.0 && s.hfov_degrees < 179.0) {
+        return Err(bad("hfov_degrees", format!("{} must be in (1, 179)", s.hfov_degrees)));
+    }
+    let unit = DepthUnit::try_from(s.unit).unwrap_or(DepthUnit::Unspecified);
+    if unit == DepthUnit::Unspecified {
+        return Err(bad(
+            "unit",
+            format!("{} is not METRES_F32 (1) or MILLIMETRES_U16 (2)", s.unit),
+        ));
+    }
+    for (f, v) in
+        [("max_range_m", s.max_range_m), ("min_range_m", s.min_range_m), ("height_m", s.height_m)]
+    {
+        if !(v.is_finite() && v >= 0.0) {
+            return Err(bad(f, format!("{v} must be a finite distance >= 0 (0: the default)")));
+        }
+    }
+    let max_range = if s.max_range_m > 0.0 {
+        s.max_range_m.min(policy.max_depth_m)
+    } else {
+        policy.max_depth_m
+    };
+    if s.min_range_m >= max_range {
+        return Err(bad(
+            "min_range_m",
+            format!("{} must be below the maximum range {max_range}", s.min_range_m),
+        ));
+    }
+    Ok((unit, max_range))
+}
+
+/// Each policy pixel's ray into the `w × h` robot frame (focal length
+/// `f_src` pixels) for a camera `cam_h` above the floor: the robot pixel it
+/// shows (`u32::MAX` outside the frame), its empty-room fill, and how many
+/// pixels the frame covers.
+fn reproject(
+    w: usize,
+    h: usize,
+    f_src: f32,
+    policy: &PolicyCamera,
+    cam_h: f32,
+) -> (Vec<u32>, Vec<f32>, usize) {
+    let n = policy.side;
+    let f_dst = n as f32 * 0.5 / (policy.hfov_degrees.to_radians() * 0.5).tan();
+    let mut source = vec![u32::MAX; n * n];
+    let mut fill = vec![policy.max_depth_m; n * n];
+    let mut covered = 0usize;
+    for v in 0..n {
+        let y = (n as f32 * 0.5 - v as f32 - 0.5) / f_dst; // upward slope
+        if y < 0.0 {
+            fill[v * n..(v + 1) * n]
+                .iter_mut()
+                .for_each(|x| *x = (cam_h / -y).min(policy.max_depth_m));
+        }
+        for u in 0..n {
+            let x = (u as f32 + 0.5 - n as f32 * 0.5) / f_dst;
+            let (us, vs) = (w as f32 * 0.5 + x * f_src, h as f32 * 0.5 - y * f_src);
+            if us >= 0.0 && vs >= 0.0 && (us as usize) < w && (vs as usize) < h {
+                source[v * n + u] = (vs as usize * w + us as usize) as u32;
+                covered += 1;
+            }
+        }
+    }
+    (source, fill, covered)
 }
 
 #[cfg(test)]

@@ -7,6 +7,7 @@ use std::collections::HashMap;
 use std::sync::mpsc::{Receiver, RecvTimeoutError};
 use std::time::{Duration, Instant};
 
+use navthinker_learner::acting::Acted;
 use navthinker_learner::{ActingNets, ActionChoice, Context, Observation};
 use navthinker_proto::policy::{self as pb, act_request::Goal};
 use rand::{Rng, SeedableRng};
@@ -349,6 +350,19 @@ impl Engine {
         }
         let t0 = Instant::now();
         let hs = self.nets.ac.policy.state_size();
+        let mut input = self.gather(&batch);
+        let acted = self.act_batch(&mut input);
+        let compute_ms = t0.elapsed().as_secs_f32() * 1000.0;
+        let na = acted.probs.len() / n;
+        let pass = Pass { input, acted, t0, compute_ms, n, na, hs };
+        for (i, p) in batch.into_iter().enumerate() {
+            self.answer(&pass, i, p);
+        }
+    }
+
+    /// The batch's rows from their sessions (state, context, one uniform each).
+    fn gather(&mut self, batch: &[Pending]) -> BatchInput {
+        let n = batch.len();
         let (mut depth, mut gps, mut prev, mut keep, mut hidden, mut u) =
             (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
         let mut ctx =
@@ -368,90 +382,82 @@ impl Engine {
                 copy_row(sc, 0, c, i);
             }
         }
+        BatchInput { depth, gps, prev, keep, hidden, u, ctx, summary }
+    }
+
+    /// The networks' step for every row of `input` (its context moves on).
+    fn act_batch(&self, input: &mut BatchInput) -> Acted {
         let obs = Observation {
-            depth: &depth,
-            gps: &gps,
-            prev_action: &prev,
-            keep: &keep,
+            depth: &input.depth,
+            gps: &input.gps,
+            prev_action: &input.prev,
+            keep: &input.keep,
             human_state: None,
         };
         // Greedy and sampled sessions share the pass: each session's action is picked below from its row's probabilities.
-        let acted = if summary {
+        if input.summary {
             self.nets.act_summarized(
                 &obs,
-                &hidden,
-                ctx.as_mut(),
+                &input.hidden,
+                input.ctx.as_mut(),
                 ActionChoice::Greedy,
-                &u,
+                &input.u,
                 self.desc.presence_threshold,
             )
         } else {
-            self.nets.act(&obs, &hidden, ctx.as_mut(), ActionChoice::Greedy, None, &u)
-        };
-        let compute_ms = t0.elapsed().as_secs_f32() * 1000.0;
-        let na = acted.probs.len() / n;
-        for (i, p) in batch.into_iter().enumerate() {
-            let s = self.sessions.get_mut(&p.id).expect("checked when admitted");
-            let probs = &acted.probs[i * na..(i + 1) * na];
-            let a = match s.choice {
-                ActionChoice::Greedy => acted.actions[i] as usize,
-                ActionChoice::Sample => navthinker_learner::acting::sample(probs, u[i]),
-            };
-            s.hidden.copy_from_slice(&acted.hidden[i * hs..(i + 1) * hs]);
-            if let (Some(c), Some(sc)) = (ctx.as_ref(), s.ctx.as_mut()) {
-                copy_row(c, i, sc, 0);
-            }
-            s.prev = a as i64;
-            s.keep = 1.0;
-            let step = s.step;
-            s.step += 1;
-            s.last = Instant::now();
-            let lookahead = if s.summary && acted.nearest.len() == n * na {
-                (0..na)
-                    .map(|k| pb::Lookahead {
-                        action: k as i32,
-                        nearest_human_m: acted.nearest[i * na + k].min(1.0e6),
-                        change: acted.change[i * na + k],
-                    })
-                    .collect()
-            } else {
-                Vec::new()
-            };
-            let reply = pb::ActReply {
-                session_id: p.id,
-                seq: p.seq,
-                action: a as i32,
-                probs: probs.to_vec(),
-                value: acted.values[i],
-                lookahead,
-                command: Some(command(a, &self.desc.info, s.period)),
-                step,
-                compute_ms,
-                queue_ms: t0.saturating_duration_since(p.received).as_secs_f32() * 1000.0,
-                batch: n as u32,
-            };
-            let lookahead = match (
-                row_of(&acted.predicted, i, n),
-                row_of(&acted.presence, i, n),
-                row_of(&acted.nearest, i, n),
-            ) {
-                (Some(predicted), Some(presence), Some(nearest)) => Some(Lookahead {
-                    predicted,
-                    presence,
-                    nearest,
-                    threshold: self.desc.presence_threshold,
-                }),
-                _ => None,
-            };
-            let scene = ActScene { pose: p.pose, goal: p.gps, lookahead };
-            if let Some(log) = s.log.as_mut()
-                && let Err(e) = log.act(&reply, &p.depth, &scene)
-            {
-                tracing::warn!("session {}: logging stopped: {e}", reply.session_id);
-                s.log = None;
-            }
-            let _ = p.reply.send(Ok(reply));
+            self.nets.act(
+                &obs,
+                &input.hidden,
+                input.ctx.as_mut(),
+                ActionChoice::Greedy,
+                None,
+                &input.u,
+            )
         }
+    }
+
+    /// Row `i` of `pass` to its session: pick its action, move the session
+    /// on, log the act and send the reply.
+    fn answer(&mut self, pass: &Pass, i: usize, p: Pending) {
+        let (acted, n, na, hs) = (&pass.acted, pass.n, pass.na, pass.hs);
+        let s = self.sessions.get_mut(&p.id).expect("checked when admitted");
+        let probs = &acted.probs[i * na..(i + 1) * na];
+        let a = match s.choice {
+            ActionChoice::Greedy => acted.actions[i] as usize,
+            ActionChoice::Sample => navthinker_learner::acting::sample(probs, pass.input.u[i]),
+        };
+        s.hidden.copy_from_slice(&acted.hidden[i * hs..(i + 1) * hs]);
+        if let (Some(c), Some(sc)) = (pass.input.ctx.as_ref(), s.ctx.as_mut()) {
+            copy_row(c, i, sc, 0);
+        }
+        s.prev = a as i64;
+        s.keep = 1.0;
+        let step = s.step;
+        s.step += 1;
+        s.last = Instant::now();
+        let lookahead = reply_lookahead(acted, i, n, na, s.summary);
+        let reply = pb::ActReply {
+            session_id: p.id,
+            seq: p.seq,
+            action: a as i32,
+            probs: probs.to_vec(),
+            value: acted.values[i],
+            lookahead,
+            command: Some(command(a, &self.desc.info, s.period)),
+            step,
+            compute_ms: pass.compute_ms,
+            queue_ms: pass.t0.saturating_duration_since(p.received).as_secs_f32() * 1000.0,
+            batch: n as u32,
+        };
+        let lookahead = log_lookahead(acted, i, n, self.desc.presence_threshold);
+        let scene = ActScene { pose: p.pose, goal: p.gps, lookahead };
+        if let Some(log) = s.log.as_mut()
+            && let Err(e) = log.act(&reply, &p.depth, &scene)
+        {
+            tracing::warn!("session {}: logging stopped: {e}", reply.session_id);
+            s.log = None;
+        }
+        let _ = p.reply.send(Ok(reply));
     }
 
     /// Closes idle sessions (at most every half second).
@@ -473,6 +479,67 @@ impl Engine {
                 finish_log(&id, s);
             }
         }
+    }
+}
+
+/// A batch's rows as the networks take them, gathered from the sessions.
+struct BatchInput {
+    depth: Vec<f32>,
+    gps: Vec<f32>,
+    prev: Vec<i64>,
+    keep: Vec<f32>,
+    hidden: Vec<f32>,
+    /// One uniform per row, from its session's generator.
+    u: Vec<f32>,
+    ctx: Option<Context>,
+    /// Some session wants the imagination's summary (or logs it).
+    summary: bool,
+}
+
+/// One forward pass: its input, what it produced, and its timing.
+struct Pass {
+    input: BatchInput,
+    acted: Acted,
+    t0: Instant,
+    compute_ms: f32,
+    /// Rows, actions, recurrent state size.
+    n: usize,
+    na: usize,
+    hs: usize,
+}
+
+/// Row `i`'s per-action summary for its reply (sessions that asked, on lookahead methods).
+fn reply_lookahead(
+    acted: &Acted,
+    i: usize,
+    n: usize,
+    na: usize,
+    summary: bool,
+) -> Vec<pb::Lookahead> {
+    if summary && acted.nearest.len() == n * na {
+        (0..na)
+            .map(|k| pb::Lookahead {
+                action: k as i32,
+                nearest_human_m: acted.nearest[i * na + k].min(1.0e6),
+                change: acted.change[i * na + k],
+            })
+            .collect()
+    } else {
+        Vec::new()
+    }
+}
+
+/// Row `i`'s predicted humans after each imagined action, for its log (lookahead methods).
+fn log_lookahead(acted: &Acted, i: usize, n: usize, threshold: f32) -> Option<Lookahead<'_>> {
+    match (
+        row_of(&acted.predicted, i, n),
+        row_of(&acted.presence, i, n),
+        row_of(&acted.nearest, i, n),
+    ) {
+        (Some(predicted), Some(presence), Some(nearest)) => {
+            Some(Lookahead { predicted, presence, nearest, threshold })
+        }
+        _ => None,
     }
 }
 

@@ -8,16 +8,16 @@ use std::time::Duration;
 
 use anyhow::{Context, Result, anyhow, bail};
 use clap::Args;
-use navthinker_coordinator::{CoordinatorSpec, Job, resume_point};
+use navthinker_coordinator::{CoordinatorSpec, EvalRequest, Job, Outcome, Timing, start_point};
 use navthinker_env::{AssetCache, Dataset};
-use navthinker_proto::{job_token, pb, read_pem};
-use navthinker_runfiles::{list_checkpoints, read_checkpoint, write_atomic};
-use navthinker_train::{ConfigLayers, episode_counts};
+use navthinker_proto::{job_token, read_pem};
+use navthinker_runfiles::{read_checkpoint, write_atomic};
+use navthinker_train::{ClusterConfig, ConfigLayers, episode_counts};
 use serde_json::json;
 
 use crate::launcher::ADDR_LINE;
 use crate::run_dir::resolve_run;
-use crate::summary::{TrainOutcome, summary_json, table};
+use crate::summary::{TrainOutcome, table};
 
 #[derive(Debug, Args)]
 pub struct CoordinatorArgs {
@@ -69,27 +69,9 @@ pub struct CoordinatorArgs {
 
 /// `navthinker coordinator`.
 pub fn coordinator(layers: &ConfigLayers, a: CoordinatorArgs) -> Result<()> {
-    let loopback = a.listen.parse::<std::net::SocketAddr>().is_ok_and(|s| s.ip().is_loopback())
-        || a.listen.starts_with("localhost:");
-    let token = job_token(
-        a.token_file.as_deref(),
-        a.insecure_loopback,
-        loopback,
-        &format!("listening on {}", a.listen),
-    )?;
-    let spec = if let Some(ck_path) = &a.eval {
-        eval_spec(layers, ck_path, &a)?
-    } else {
-        train_spec(layers, &a)?
-    };
-    let tls = match (&a.tls_cert, &a.tls_key) {
-        (Some(c), Some(k)) => Some(navthinker_proto::ServerTls {
-            cert_pem: read_pem(c, "--tls-cert")?,
-            key_pem: read_pem(k, "--tls-key")?,
-        }),
-        _ => None,
-    };
-    let spec = CoordinatorSpec { token, tls, ..spec };
+    // The token and TLS files first: a refused job writes nothing.
+    let (token, tls) = security(&a)?;
+    let spec = CoordinatorSpec { token, tls, ..job_spec(layers, &a)? };
     let rt = crate::async_rt::runtime()?;
     let listener = rt
         .block_on(tokio::net::TcpListener::bind(&a.listen))
@@ -102,25 +84,7 @@ pub fn coordinator(layers: &ConfigLayers, a: CoordinatorArgs) -> Result<()> {
     }
     let stop = Arc::new(tokio::sync::Notify::new());
     let requeue = Arc::new(AtomicBool::new(false));
-    let (s2, r2) = (stop.clone(), requeue.clone());
-    rt.spawn(async move {
-        use tokio::signal::unix::{SignalKind, signal};
-        let (Ok(mut int), Ok(mut term), Ok(mut usr1)) = (
-            signal(SignalKind::interrupt()),
-            signal(SignalKind::terminate()),
-            signal(SignalKind::user_defined1()),
-        ) else {
-            return;
-        };
-        loop {
-            tokio::select! {
-                _ = int.recv() => {}
-                _ = term.recv() => {}
-                _ = usr1.recv() => r2.store(true, Ordering::SeqCst),
-            }
-            s2.notify_one();
-        }
-    });
+    rt.spawn(stop_on_signals(stop.clone(), requeue.clone()));
     let eval_job = matches!(spec.job, Job::Eval { .. });
     let traj_reward = !eval_job
         && navthinker_train::AppConfig::from_toml(&spec.config_toml, "the job's configuration")
@@ -132,22 +96,84 @@ pub fn coordinator(layers: &ConfigLayers, a: CoordinatorArgs) -> Result<()> {
         bail!("the job failed: {f}");
     }
     if eval_job {
-        if let Some(p) = &a.records {
-            write_atomic(p, serde_json::to_string_pretty(&out.records)?.as_bytes())?;
-        }
-        let s = navthinker_env::Summary::of(&out.records);
-        if a.json {
-            println!(
-                "{}",
-                serde_json::to_string(
-                    &json!({"summary": summary_json(&s), "records": out.records})
-                )?
-            );
-        } else {
-            println!("{}", table(&[("checkpoint".to_string(), s)], s.robot_episodes > s.episodes));
-        }
-        return Ok(());
+        return print_eval(&out, &a);
     }
+    print_train(&out, &run_dir, traj_reward, a.json);
+    if out.requeue {
+        // Stopped by SIGUSR1 (Slurm's warning before the time limit): the checkpoint is written, requeue the job.
+        std::io::stdout().flush()?;
+        std::process::exit(REQUEUE_EXIT);
+    }
+    Ok(())
+}
+
+/// The job the arguments ask for: an evaluation (`--eval`) or a training run.
+fn job_spec(layers: &ConfigLayers, a: &CoordinatorArgs) -> Result<CoordinatorSpec> {
+    match &a.eval {
+        Some(ck_path) => eval_spec(layers, ck_path, a),
+        None => train_spec(layers, a),
+    }
+}
+
+/// The job's token (required off loopback) and TLS identity.
+fn security(a: &CoordinatorArgs) -> Result<(Option<String>, Option<navthinker_proto::ServerTls>)> {
+    let loopback = a.listen.parse::<std::net::SocketAddr>().is_ok_and(|s| s.ip().is_loopback())
+        || a.listen.starts_with("localhost:");
+    let token = job_token(
+        a.token_file.as_deref(),
+        a.insecure_loopback,
+        loopback,
+        &format!("listening on {}", a.listen),
+    )?;
+    let tls = match (&a.tls_cert, &a.tls_key) {
+        (Some(c), Some(k)) => Some(navthinker_proto::ServerTls {
+            cert_pem: read_pem(c, "--tls-cert")?,
+            key_pem: read_pem(k, "--tls-key")?,
+        }),
+        _ => None,
+    };
+    Ok((token, tls))
+}
+
+/// SIGINT and SIGTERM stop the job; SIGUSR1 stops it for a requeue.
+async fn stop_on_signals(stop: Arc<tokio::sync::Notify>, requeue: Arc<AtomicBool>) {
+    use tokio::signal::unix::{SignalKind, signal};
+    let (Ok(mut int), Ok(mut term), Ok(mut usr1)) = (
+        signal(SignalKind::interrupt()),
+        signal(SignalKind::terminate()),
+        signal(SignalKind::user_defined1()),
+    ) else {
+        return;
+    };
+    loop {
+        tokio::select! {
+            _ = int.recv() => {}
+            _ = term.recv() => {}
+            _ = usr1.recv() => requeue.store(true, Ordering::SeqCst),
+        }
+        stop.notify_one();
+    }
+}
+
+/// An eval job's records (to `--records`) and their summary.
+fn print_eval(out: &Outcome, a: &CoordinatorArgs) -> Result<()> {
+    if let Some(p) = &a.records {
+        write_atomic(p, serde_json::to_string_pretty(&out.records)?.as_bytes())?;
+    }
+    let s = navthinker_env::Summary::of(&out.records);
+    if a.json {
+        println!(
+            "{}",
+            serde_json::to_string(&json!({"summary": s.rates_json(), "records": out.records}))?
+        );
+    } else {
+        println!("{}", table(&[("checkpoint".to_string(), s)], s.robot_episodes > s.episodes));
+    }
+    Ok(())
+}
+
+/// A training job's outcome.
+fn print_train(out: &Outcome, run_dir: &Path, traj_reward: bool, json: bool) {
     // Updates per second: the median interval between merged updates (the first interval, after warm-up, counts too).
     let mut dts = out.update_seconds.clone();
     dts.sort_by(f64::total_cmp);
@@ -163,13 +189,7 @@ pub fn coordinator(layers: &ConfigLayers, a: CoordinatorArgs) -> Result<()> {
         updates_per_s_median: dts.get(dts.len() / 2).map(|d| 1.0 / d.max(1e-9)),
         traj_reward: traj_reward.then_some((out.traj_reward_nonzero, out.merged_updates)),
     }
-    .print(a.json);
-    if out.requeue {
-        // Stopped by SIGUSR1 (Slurm's warning before the time limit): the checkpoint is written, requeue the job.
-        std::io::stdout().flush()?;
-        std::process::exit(REQUEUE_EXIT);
-    }
-    Ok(())
+    .print(json);
 }
 
 /// Exit status of a coordinator stopped by SIGUSR1 (the job should be requeued).
@@ -185,22 +205,8 @@ fn train_spec(layers: &ConfigLayers, a: &CoordinatorArgs) -> Result<CoordinatorS
         cfg.train.cluster.workers = w;
     }
     cfg.train.validate()?;
-    let resume_at = if resume {
-        Some(resume_point(&run_dir)?.ok_or_else(|| {
-            anyhow!(
-                "{}: no readable checkpoint to resume from",
-                run_dir.join("checkpoints").display()
-            )
-        })?)
-    } else {
-        if !list_checkpoints(&run_dir.join("checkpoints"))?.is_empty() {
-            bail!(
-                "{}: the run directory already has checkpoints: use --resume to continue it, or another --run-dir",
-                run_dir.display()
-            );
-        }
-        None
-    };
+    // Refused before anything is written: a new run in a directory with checkpoints.
+    let resume = start_point(&run_dir, resume)?;
     let text = cfg.to_toml()?;
     std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
     let header = crate::build_info::current().config_header(&cfg.train.backend);
@@ -208,20 +214,10 @@ fn train_spec(layers: &ConfigLayers, a: &CoordinatorArgs) -> Result<CoordinatorS
     // What to deal: the episodes per scene (counted, not drawn, for a default set).
     let assets = AssetCache::new(cfg.env.clone());
     let (scenes, val_episodes) = episode_counts(&cfg, &assets)?;
+    let job = Job::Train { updates: cfg.train.updates, val_episodes };
     let c = &cfg.train.cluster;
-    Ok(CoordinatorSpec {
-        config_toml: text,
-        run_dir: std::path::absolute(&run_dir).unwrap_or(run_dir),
-        job: Job::Train { updates: cfg.train.updates, val_episodes },
-        expected_workers: c.workers,
-        heartbeat_timeout: Duration::from_secs_f32(c.heartbeat_timeout_s),
-        heartbeat_interval: Duration::from_millis(u64::from(c.heartbeat_interval_ms)),
-        scenes,
-        token: None,
-        tls: None,
-        resume: resume_at,
-        idle_timeout: Duration::from_secs_f32(c.reconnect_s),
-    })
+    let spec = CoordinatorSpec::new(text, run_dir, job, c.workers, timing(c));
+    Ok(CoordinatorSpec { scenes, resume, ..spec })
 }
 
 fn eval_spec(
@@ -241,30 +237,30 @@ fn eval_spec(
     if data.episodes.is_empty() {
         bail!("{}: no episodes", episodes.display());
     }
-    let task = pb::EvalTask {
-        checkpoint: std::path::absolute(ck_path)
-            .unwrap_or(ck_path.to_path_buf())
-            .display()
-            .to_string(),
-        episodes: std::path::absolute(&episodes).unwrap_or(episodes.clone()).display().to_string(),
-        indices: Vec::new(),
+    let job = Job::eval(EvalRequest {
+        checkpoint: ck_path,
+        episodes: &episodes,
+        count: data.episodes.len(),
         greedy: a.greedy,
         seed: cfg.train.seed,
-        batch: cfg.train.num_envs.max(8) as u32,
-        count: 0,
-    };
+        batch: cfg.train.num_envs.max(8),
+    });
     let c = &cfg.train.cluster;
-    Ok(CoordinatorSpec {
-        config_toml: text,
-        run_dir: std::env::temp_dir(),
-        job: Job::Eval { task, episodes: data.episodes.len() },
-        expected_workers: a.workers.unwrap_or(c.workers),
+    // An evaluation writes no run files.
+    Ok(CoordinatorSpec::new(
+        text,
+        std::env::temp_dir(),
+        job,
+        a.workers.unwrap_or(c.workers),
+        timing(c),
+    ))
+}
+
+/// The job's heartbeat and reconnect times, from `train.cluster`.
+fn timing(c: &ClusterConfig) -> Timing {
+    Timing {
         heartbeat_timeout: Duration::from_secs_f32(c.heartbeat_timeout_s),
         heartbeat_interval: Duration::from_millis(u64::from(c.heartbeat_interval_ms)),
-        scenes: Vec::new(),
-        token: None,
-        tls: None,
-        resume: None,
         idle_timeout: Duration::from_secs_f32(c.reconnect_s),
-    })
+    }
 }

@@ -6,7 +6,7 @@ use anyhow::{Result, bail};
 use clap::Args;
 use navthinker_train::ConfigLayers;
 
-use crate::experiment::{Options, run};
+use navthinker_experiment::{Options, run};
 
 #[derive(Debug, Args)]
 pub struct ExperimentArgs {
@@ -90,5 +90,5 @@ pub fn experiment(layers: &ConfigLayers, a: ExperimentArgs) -> Result<()> {
         report_only: a.report,
         require_one_build: a.require_one_build,
     };
-    run(&file, &o)
+    run(&file, &o, &crate::launcher::Loopback)
 }

@@ -80,7 +80,7 @@ fn load(dir: &Path) -> Result<Run> {
                 text,
                 &dir.join("config.toml").display().to_string(),
             ) {
-                Ok(cfg) => crate::experiment::config_hash(&cfg)?,
+                Ok(cfg) => navthinker_experiment::config_hash(&cfg)?,
                 Err(_) => navthinker_runfiles::config_hash(text),
             },
         ),
@@ -243,8 +243,43 @@ fn chart(title: &str, series: &[(usize, Vec<(f64, f64)>)]) -> String {
     }
     let pad = (y1 - y0) * 0.05;
     let (y0, y1) = (y0 - pad, y1 + pad);
-    let px = |x: f64| l + (x - x0) / (x1 - x0) * (w - l - r);
-    let py = |y: f64| h - b - (y - y0) / (y1 - y0) * (h - t - b);
+    let f = Frame { w, h, l, r, t, b, x0, x1, y0, y1 };
+    push_axes(&mut s, &f);
+    push_lines(&mut s, &f, series);
+    s.push_str("</svg>");
+    s
+}
+
+/// A chart's size, margins (left, right, top, bottom) and the data range it shows.
+#[derive(Debug, Clone, Copy)]
+struct Frame {
+    w: f64,
+    h: f64,
+    l: f64,
+    r: f64,
+    t: f64,
+    b: f64,
+    x0: f64,
+    x1: f64,
+    y0: f64,
+    y1: f64,
+}
+
+impl Frame {
+    /// Where data `x` is drawn.
+    fn px(&self, x: f64) -> f64 {
+        self.l + (x - self.x0) / (self.x1 - self.x0) * (self.w - self.l - self.r)
+    }
+
+    /// Where data `y` is drawn.
+    fn py(&self, y: f64) -> f64 {
+        self.h - self.b - (y - self.y0) / (self.y1 - self.y0) * (self.h - self.t - self.b)
+    }
+}
+
+/// A chart's frame, grid, ticks and x label.
+fn push_axes(s: &mut String, f: &Frame) {
+    let Frame { w, h, l, r, t, b, x0, x1, y0, y1 } = *f;
     let _ = write!(
         s,
         "<rect x=\"{l}\" y=\"{t}\" width=\"{}\" height=\"{}\" class=\"frame\"/>",
@@ -257,16 +292,16 @@ fn chart(title: &str, series: &[(usize, Vec<(f64, f64)>)]) -> String {
             "<line x1=\"{l}\" x2=\"{}\" y1=\"{y:.1}\" y2=\"{y:.1}\" class=\"grid\"/><text x=\"{}\" y=\"{:.1}\" class=\"ytick\">{}</text>",
             w - r,
             l - 4.0,
-            py(fy) + 4.0,
+            f.py(fy) + 4.0,
             num(fy),
-            y = py(fy)
+            y = f.py(fy)
         );
     }
     for fx in ticks(x0, x1) {
         let _ = write!(
             s,
             "<text x=\"{:.1}\" y=\"{}\" class=\"xtick\">{}</text>",
-            px(fx),
+            f.px(fx),
             h - b + 14.0,
             steps_label(fx)
         );
@@ -277,10 +312,14 @@ fn chart(title: &str, series: &[(usize, Vec<(f64, f64)>)]) -> String {
         (l + w - r) / 2.0,
         h - 4.0
     );
+}
+
+/// Every run's points as a line (and dots, when there are few).
+fn push_lines(s: &mut String, f: &Frame, series: &[(usize, Vec<(f64, f64)>)]) {
     for (i, p) in series {
         let c = COLORS[i % COLORS.len()];
         let coords: Vec<String> =
-            p.iter().map(|&(x, y)| format!("{:.1},{:.1}", px(x), py(y))).collect();
+            p.iter().map(|&(x, y)| format!("{:.1},{:.1}", f.px(x), f.py(y))).collect();
         let _ = write!(
             s,
             "<polyline fill=\"none\" stroke=\"{c}\" stroke-width=\"1.6\" points=\"{}\"/>",
@@ -291,14 +330,12 @@ fn chart(title: &str, series: &[(usize, Vec<(f64, f64)>)]) -> String {
                 let _ = write!(
                     s,
                     "<circle cx=\"{:.1}\" cy=\"{:.1}\" r=\"2.2\" fill=\"{c}\"/>",
-                    px(x),
-                    py(y)
+                    f.px(x),
+                    f.py(y)
                 );
             }
         }
     }
-    s.push_str("</svg>");
-    s
 }
 
 /// The newest image of `topic` (a `foxglove.RawImage` in JSON, 32FC1) as an inline PNG, scaled ×`zoom`.
@@ -339,6 +376,18 @@ fn image(msgs: Option<&Vec<Value>>, zoom: u32) -> Option<(String, Value)> {
 
 fn page(runs: &[Run]) -> String {
     let mut s = String::new();
+    push_head(&mut s, runs);
+    push_runs_table(&mut s, runs);
+    push_curves(&mut s, runs);
+    push_evals(&mut s, runs);
+    push_world_model(&mut s, runs);
+    push_configs(&mut s, runs);
+    s.push_str("</body></html>\n");
+    s
+}
+
+/// The page's head and style, and its title.
+fn push_head(s: &mut String, runs: &[Run]) {
     s.push_str("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><title>NavThinker-RS report</title><style>\n");
     s.push_str("body{font-family:system-ui,-apple-system,'Segoe UI',sans-serif;margin:24px;color:#222;max-width:1400px}h1{font-size:22px}h2{font-size:18px;margin-top:28px;border-bottom:1px solid #ddd}\n");
     s.push_str("table{border-collapse:collapse;font-size:13px}td,th{border:1px solid #ccc;padding:3px 8px;text-align:right}th{background:#f4f4f4}td.l,th.l{text-align:left}\n");
@@ -352,6 +401,10 @@ fn page(runs: &[Run]) -> String {
         runs.len(),
         if runs.len() == 1 { "" } else { "s" }
     );
+}
+
+/// The table of runs: colour, directory, config hash, last update and robot-steps.
+fn push_runs_table(s: &mut String, runs: &[Run]) {
     s.push_str("<table><tr><th class=\"l\">run</th><th class=\"l\">directory</th><th class=\"l\">config hash</th><th>updates</th><th>robot-steps</th></tr>\n");
     for (i, r) in runs.iter().enumerate() {
         let stats = r.topics.get("/train/stats");
@@ -367,7 +420,12 @@ fn page(runs: &[Run]) -> String {
             last.and_then(|m| m.get("env_step")).map_or("-".into(), |v| v.to_string()),
         );
     }
-    s.push_str("</table>\n<h2>Learning curves</h2><div class=\"charts\">\n");
+    s.push_str("</table>\n");
+}
+
+/// The learning curves, one chart each of [`CURVES`].
+fn push_curves(s: &mut String, runs: &[Run]) {
+    s.push_str("<h2>Learning curves</h2><div class=\"charts\">\n");
     for (title, topic, field) in CURVES {
         let series: Vec<(usize, Vec<(f64, f64)>)> = runs
             .iter()
@@ -377,7 +435,12 @@ fn page(runs: &[Run]) -> String {
         s.push_str(&chart(title, &series));
         s.push('\n');
     }
-    s.push_str("</div>\n<h2>Held-out evaluations</h2>\n");
+    s.push_str("</div>\n");
+}
+
+/// The held-out evaluations: each run's last and best SR.
+fn push_evals(s: &mut String, runs: &[Run]) {
+    s.push_str("<h2>Held-out evaluations</h2>\n");
     s.push_str("<table><tr><th class=\"l\">run</th><th>update</th><th>robot-steps</th><th>episodes</th><th>SR</th><th>SPL</th><th>PSC</th><th>H-Coll</th><th>T-SR</th><th>T-SPL</th></tr>\n");
     for r in runs {
         let evals = r.topics.get("/eval/val").map(Vec::as_slice).unwrap_or_default();
@@ -412,7 +475,12 @@ fn page(runs: &[Run]) -> String {
             );
         }
     }
-    s.push_str("</table><p>Percent; SR, SPL, PSC higher is better, H-Coll lower is better.</p>\n<h2>World model</h2>\n");
+    s.push_str("</table><p>Percent; SR, SPL, PSC higher is better, H-Coll lower is better.</p>\n");
+}
+
+/// Each run's last world-model evaluation and its newest images.
+fn push_world_model(s: &mut String, runs: &[Run]) {
+    s.push_str("<h2>World model</h2>\n");
     for r in runs {
         let wm = r.topics.get("/worldmodel/eval").map(Vec::as_slice).unwrap_or_default();
         let Some(last) = wm.iter().rev().find(|m| m.get("held_out").is_some()).or(wm.last()) else {
@@ -446,6 +514,10 @@ fn page(runs: &[Run]) -> String {
         }
         s.push_str("</div>\n");
     }
+}
+
+/// Each run's configuration, folded.
+fn push_configs(s: &mut String, runs: &[Run]) {
     s.push_str("<h2>Configurations</h2>\n");
     for r in runs {
         match &r.config {
@@ -463,6 +535,4 @@ fn page(runs: &[Run]) -> String {
             }
         }
     }
-    s.push_str("</body></html>\n");
-    s
 }

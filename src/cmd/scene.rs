@@ -82,28 +82,7 @@ pub enum SceneCmd {
 pub fn scene(cfg: &AppConfig, c: SceneCmd) -> Result<()> {
     match c {
         SceneCmd::Export { scene, obj, map, resolution } => {
-            if obj.is_none() && map.is_none() {
-                bail!("give --obj FILE and/or --map FILE.yaml");
-            }
-            if !(resolution > 0.0 && resolution <= 1.0) {
-                bail!("--resolution {resolution} must be in (0, 1] m");
-            }
-            let id = scene.id()?;
-            let assets = SceneAssets::build(&id, &cfg.env)?;
-            let s = &assets.scene;
-            if let Some(p) = obj {
-                match &assets.renderer {
-                    // A mesh scene's OBJ is its mesh, in the world frame.
-                    SceneRenderer::Mesh(m) => {
-                        export::write_mesh_obj(m.mesh(), &p, &format!("{id}: {}", assets.source))?
-                    }
-                    SceneRenderer::Prisms(_) => export::write_obj(s, &p)?,
-                }
-            }
-            if let Some(p) = map {
-                export::write_ros_map(s, &p, resolution)?;
-            }
-            Ok(())
+            export_scene(cfg, &scene, obj, map, resolution)
         }
         SceneCmd::Import {
             mesh,
@@ -117,11 +96,6 @@ pub fn scene(cfg: &AppConfig, c: SceneCmd) -> Result<()> {
             floor_height,
             json,
         } => {
-            use navthinker_env::mesh::{MeshOptions, import::import};
-            let opts = MeshOptions {
-                up: up.map(|s| s.parse()).transpose()?,
-                unit: unit.map(|s| s.parse()).transpose()?,
-            };
             let nav = NavOptions {
                 resolution,
                 agent_height,
@@ -129,32 +103,7 @@ pub fn scene(cfg: &AppConfig, c: SceneCmd) -> Result<()> {
                 max_slope_degrees: max_slope,
                 floor_height,
             };
-            let (info, loaded, floor) = import(&mesh, &opts, &nav, &out)?;
-            if json {
-                println!("{}", serde_json::to_string(&info)?);
-            } else {
-                println!("{}", loaded.describe());
-                println!(
-                    "floor at {:.3} m: {:.1} m² free of {:.1} m² on its level ({} × {} cells of {} m); {} level(s) found:",
-                    floor.floor,
-                    info.free_area_m2,
-                    floor.levels[floor.chosen].area_m2,
-                    floor.grid.width,
-                    floor.grid.height,
-                    nav.resolution,
-                    floor.levels.len()
-                );
-                for (k, l) in floor.levels.iter().take(8).enumerate() {
-                    println!(
-                        "  {:.2} m, {:.1} m²{}",
-                        l.height,
-                        l.area_m2,
-                        if k == floor.chosen { "  (chosen)" } else { "" }
-                    );
-                }
-                println!("wrote {}/scene.json, mesh.ply, floor.yaml, floor.pgm", out.display());
-            }
-            Ok(())
+            import_scene(&mesh, (up, unit), &nav, &out, json)
         }
         SceneCmd::Stats { scene: Some(name), json, .. } => {
             one_scene_stats(cfg, &name.parse()?, json)
@@ -164,6 +113,80 @@ pub fn scene(cfg: &AppConfig, c: SceneCmd) -> Result<()> {
             scene_stats(cfg, family.parse()?, split.parse()?, count, json)
         }
     }
+}
+
+/// `scene export`: the scene as an OBJ mesh and/or a ROS map.
+fn export_scene(
+    cfg: &AppConfig,
+    scene: &SceneArgs,
+    obj: Option<PathBuf>,
+    map: Option<PathBuf>,
+    resolution: f32,
+) -> Result<()> {
+    if obj.is_none() && map.is_none() {
+        bail!("give --obj FILE and/or --map FILE.yaml");
+    }
+    if !(resolution > 0.0 && resolution <= 1.0) {
+        bail!("--resolution {resolution} must be in (0, 1] m");
+    }
+    let id = scene.id()?;
+    let assets = SceneAssets::build(&id, &cfg.env)?;
+    let s = &assets.scene;
+    if let Some(p) = obj {
+        match &assets.renderer {
+            // A mesh scene's OBJ is its mesh, in the world frame.
+            SceneRenderer::Mesh(m) => {
+                export::write_mesh_obj(m.mesh(), &p, &format!("{id}: {}", assets.source))?
+            }
+            SceneRenderer::Prisms(_) => export::write_obj(s, &p)?,
+        }
+    }
+    if let Some(p) = map {
+        export::write_ros_map(s, &p, resolution)?;
+    }
+    Ok(())
+}
+
+/// `scene import`: `mesh` (its `(up, unit)` as given) converted into `out`
+/// with its floor found by `nav`, and what was found printed.
+fn import_scene(
+    mesh: &std::path::Path,
+    (up, unit): (Option<String>, Option<String>),
+    nav: &NavOptions,
+    out: &std::path::Path,
+    json: bool,
+) -> Result<()> {
+    use navthinker_env::mesh::{MeshOptions, import::import};
+    let opts = MeshOptions {
+        up: up.map(|s| s.parse()).transpose()?,
+        unit: unit.map(|s| s.parse()).transpose()?,
+    };
+    let (info, loaded, floor) = import(mesh, &opts, nav, out)?;
+    if json {
+        println!("{}", serde_json::to_string(&info)?);
+    } else {
+        println!("{}", loaded.describe());
+        println!(
+            "floor at {:.3} m: {:.1} m² free of {:.1} m² on its level ({} × {} cells of {} m); {} level(s) found:",
+            floor.floor,
+            info.free_area_m2,
+            floor.levels[floor.chosen].area_m2,
+            floor.grid.width,
+            floor.grid.height,
+            nav.resolution,
+            floor.levels.len()
+        );
+        for (k, l) in floor.levels.iter().take(8).enumerate() {
+            println!(
+                "  {:.2} m, {:.1} m²{}",
+                l.height,
+                l.area_m2,
+                if k == floor.chosen { "  (chosen)" } else { "" }
+            );
+        }
+        println!("wrote {}/scene.json, mesh.ply, floor.yaml, floor.pgm", out.display());
+    }
+    Ok(())
 }
 
 fn scene_stats(
@@ -190,25 +213,7 @@ fn scene_stats(
     .collect();
     for i in 0..count {
         let s = Scene::generate(ProceduralId { family, split, index: i });
-        let e = s.extent();
-        let area = (e.x * e.y) as f64;
-        let furn: Vec<_> = s.prisms.iter().filter(|p| p.kind == PrismKind::Furniture).collect();
-        let cover: f64 = furn.iter().map(|p| poly_area(&p.footprint)).sum();
-        let low = furn.iter().filter(|p| p.height < cfg.env.depth.height).count() as f64
-            / furn.len().max(1) as f64;
-        let free = navigable_area(&s, cfg);
-        let vals = [
-            e.x as f64,
-            e.y as f64,
-            area,
-            s.rooms.len() as f64,
-            f64::NAN,
-            furn.len() as f64 / area,
-            cover / area,
-            low,
-            s.ceiling_height as f64,
-            free,
-        ];
+        let vals = scene_values(&s, cfg);
         for (c, v) in cols.iter_mut().zip(vals) {
             if !v.is_nan() {
                 c.1.push(v);
@@ -216,22 +221,60 @@ fn scene_stats(
         }
         cols[4].1.extend(s.doors.iter().map(|&d| d as f64));
     }
-    let stat = |v: &Vec<f64>| {
-        let mut s = v.clone();
-        s.sort_by(f64::total_cmp);
-        let mean = s.iter().sum::<f64>() / s.len().max(1) as f64;
-        (
-            mean,
-            s.first().copied().unwrap_or(0.0),
-            s.get(s.len() / 2).copied().unwrap_or(0.0),
-            s.last().copied().unwrap_or(0.0),
-        )
-    };
+    print_scene_stats(family, split, count, &cols, as_json);
+    Ok(())
+}
+
+/// One generated scene's numbers in `scene stats`'s column order (NaN for
+/// the door widths, which are many per scene).
+fn scene_values(s: &Scene, cfg: &AppConfig) -> [f64; 10] {
+    let e = s.extent();
+    let area = (e.x * e.y) as f64;
+    let furn: Vec<_> = s.prisms.iter().filter(|p| p.kind == PrismKind::Furniture).collect();
+    let cover: f64 = furn.iter().map(|p| poly_area(&p.footprint)).sum();
+    let low = furn.iter().filter(|p| p.height < cfg.env.depth.height).count() as f64
+        / furn.len().max(1) as f64;
+    let free = navigable_area(s, cfg);
+    [
+        e.x as f64,
+        e.y as f64,
+        area,
+        s.rooms.len() as f64,
+        f64::NAN,
+        furn.len() as f64 / area,
+        cover / area,
+        low,
+        s.ceiling_height as f64,
+        free,
+    ]
+}
+
+/// Mean, min, median and max of `v`.
+fn column_stat(v: &[f64]) -> (f64, f64, f64, f64) {
+    let mut s = v.to_vec();
+    s.sort_by(f64::total_cmp);
+    let mean = s.iter().sum::<f64>() / s.len().max(1) as f64;
+    (
+        mean,
+        s.first().copied().unwrap_or(0.0),
+        s.get(s.len() / 2).copied().unwrap_or(0.0),
+        s.last().copied().unwrap_or(0.0),
+    )
+}
+
+/// `scene stats --family`'s columns, as JSON or a markdown table.
+fn print_scene_stats(
+    family: Family,
+    split: Split,
+    count: u32,
+    cols: &[(&str, Vec<f64>)],
+    as_json: bool,
+) {
     if as_json {
         let m: serde_json::Map<_, _> = cols
             .iter()
             .map(|(n, v)| {
-                let (mean, min, med, max) = stat(v);
+                let (mean, min, med, max) = column_stat(v);
                 (n.to_string(), json!({"mean": mean, "min": min, "median": med, "max": max}))
             })
             .collect();
@@ -242,12 +285,11 @@ fn scene_stats(
     } else {
         println!("{family} / {split}, {count} scenes");
         println!("| quantity | mean | min | median | max |\n|---|---|---|---|---|");
-        for (n, v) in &cols {
-            let (mean, min, med, max) = stat(v);
+        for (n, v) in cols {
+            let (mean, min, med, max) = column_stat(v);
             println!("| {n} | {mean:.2} | {min:.2} | {med:.2} | {max:.2} |");
         }
     }
-    Ok(())
 }
 
 fn poly_area(p: &[Vec2]) -> f64 {

@@ -162,34 +162,14 @@ pub fn robot(cfg: &AppConfig, a: RobotArgs) -> Result<()> {
         .block_on(client.describe(pb::DescribeRequest {}))
         .with_context(|| format!("asking {} for its policy", a.server))?
         .into_inner();
-    // The robot's world is this configuration's, its camera the policy's own.
-    let mut env_cfg = cfg.env.clone();
-    env_cfg.depth.resolution = info.side as usize;
-    env_cfg.depth.hfov_degrees = info.hfov_degrees;
-    env_cfg.depth.height = info.camera_height_m;
-    env_cfg.depth.max_depth = info.max_depth_m;
-    if let Some(m) = a.max_steps {
-        env_cfg.robot.max_steps = m;
-    }
-    env_cfg.validate()?;
+    let env_cfg = robot_env_config(cfg, &info, &a)?;
     let assets = AssetCache::new(env_cfg.clone());
     let data = load_dataset(&assets, &cfg.episodes, &a.episodes, 0.0, 0)
         .with_context(|| format!("loading episodes `{}`", a.episodes))?;
     let Some(first) = data.episodes.first() else { bail!("{}: no episodes to run", a.episodes) };
     let k = first.robots.len();
     let sessions = open_sessions(&rt, &mut client, k, (info.side, info.hfov_degrees), &a)?;
-    // One stream for the whole run (the lowest-latency form), or one call per act.
-    let stream = if a.stream {
-        let (tx, rx) = tokio::sync::mpsc::channel::<pb::ActRequest>(64);
-        let mut c = client.clone();
-        let inbound = rt
-            .block_on(c.act_stream(tokio_stream::wrappers::ReceiverStream::new(rx)))
-            .context("opening the act stream")?
-            .into_inner();
-        Some((tx, inbound))
-    } else {
-        None
-    };
+    let stream = open_stream(&rt, &client, a.stream)?;
     let cfg_arc = Arc::new(env_cfg.clone());
     let mut drive = Drive {
         rt: &rt,
@@ -216,13 +196,66 @@ pub fn robot(cfg: &AppConfig, a: RobotArgs) -> Result<()> {
     let wall = started.elapsed().as_secs_f64();
     let (acts, mut rtt) = (drive.acts, drive.rtt);
     rtt.sort_by(f64::total_cmp);
+    report_robot(&a, &info, &records, k, (acts, &rtt[..], wall))
+}
+
+/// The environment configuration the robot runs in (`--max-steps` applied).
+fn robot_env_config(
+    cfg: &AppConfig,
+    info: &pb::PolicyInfo,
+    a: &RobotArgs,
+) -> Result<navthinker_env::EnvConfig> {
+    // The robot's world is this configuration's, its camera the policy's own.
+    let mut env_cfg = cfg.env.clone();
+    env_cfg.depth.resolution = info.side as usize;
+    env_cfg.depth.hfov_degrees = info.hfov_degrees;
+    env_cfg.depth.height = info.camera_height_m;
+    env_cfg.depth.max_depth = info.max_depth_m;
+    if let Some(m) = a.max_steps {
+        env_cfg.robot.max_steps = m;
+    }
+    env_cfg.validate()?;
+    Ok(env_cfg)
+}
+
+/// The act stream of the whole run, when `on` (`--stream`).
+fn open_stream(
+    rt: &tokio::runtime::Runtime,
+    client: &navthinker_proto::PolicyClient,
+    on: bool,
+) -> Result<Option<(tokio::sync::mpsc::Sender<pb::ActRequest>, tonic::Streaming<pb::ActReply>)>> {
+    // One stream for the whole run (the lowest-latency form), or one call per act.
+    let stream = if on {
+        let (tx, rx) = tokio::sync::mpsc::channel::<pb::ActRequest>(64);
+        let mut c = client.clone();
+        let inbound = rt
+            .block_on(c.act_stream(tokio_stream::wrappers::ReceiverStream::new(rx)))
+            .context("opening the act stream")?
+            .into_inner();
+        Some((tx, inbound))
+    } else {
+        None
+    };
+    Ok(stream)
+}
+
+/// Writes `--records` and prints the run's summary (JSON with `--json`, else
+/// a line and a table); `(acts, rtt, wall)`: acts sent, their sorted round
+/// trips (ms) and the run's seconds.
+fn report_robot(
+    a: &RobotArgs,
+    info: &pb::PolicyInfo,
+    records: &[EpisodeRecord],
+    k: usize,
+    (acts, rtt, wall): (u64, &[f64], f64),
+) -> Result<()> {
     let pct =
         |q: f64| rtt.get(((rtt.len() as f64 - 1.0) * q).round() as usize).copied().unwrap_or(0.0);
     if let Some(p) = &a.records {
         let text = serde_json::to_string_pretty(&serde_json::json!({ "robot": records }))?;
         export::write_atomic(p, |w| std::io::Write::write_all(w, text.as_bytes()))?;
     }
-    let s = Summary::of(&records);
+    let s = Summary::of(records);
     let clock =
         if a.humans_walk { "humans walk during each round trip" } else { "waits for the action" };
     let net = serde_json::json!({"server": a.server, "acts": acts, "round_trip_ms_p50": pct(0.5), "round_trip_ms_p99": pct(0.99), "latency_ms": a.latency_ms, "clock": clock, "stream": a.stream, "wall_s": wall});

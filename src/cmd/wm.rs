@@ -14,7 +14,7 @@ use navthinker_learner::config::{DecoderInput, TrajectoryTargets, TransitionKind
 use navthinker_learner::wm_score::{WmMetrics, WmReport};
 use navthinker_train::imagine::{GAP, imagine_at};
 use navthinker_train::wm_fit::{
-    FitInit, FitPoint, FitReport, FitSettings, collect_fit_data, wm_fit,
+    FitData, FitInit, FitPoint, FitReport, FitSettings, collect_fit_data, wm_fit,
 };
 use navthinker_train::{AppConfig, ConfigLayers, load_checkpoint_agent, load_dataset, wm_eval};
 use serde_json::json;
@@ -127,7 +127,7 @@ pub struct WmFitArgs {
 /// NaN where the paper gives none.
 fn paper_table5() -> Result<Vec<(String, [f32; 4])>> {
     let path = std::path::Path::new("configs/experiments/table5.toml");
-    let e = crate::experiment::spec::Experiment::parse(
+    let e = navthinker_experiment::spec::Experiment::parse(
         include_str!("../../configs/experiments/table5.toml"),
         path,
     )?;
@@ -161,15 +161,7 @@ pub fn wm_fit_cmd(layers: &ConfigLayers, a: WmFitArgs) -> Result<()> {
         eval_windows: 4096,
         batch_episodes: cfg.train.num_envs.max(8),
     };
-    let bar = if a.json {
-        ProgressBar::hidden()
-    } else {
-        ProgressBar::new((train.episodes.len() + 2 * val.episodes.len()) as u64)
-    };
-    bar.set_style(
-        ProgressStyle::with_template("rollouts [{bar:30}] {pos}/{len} episodes {elapsed_precise}")
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
-    );
+    let bar = rollout_bar(a.json, train.episodes.len(), val.episodes.len());
     if !a.json {
         println!("{}", fit_header(&a, &cfg, train.episodes.len(), &what));
     }
@@ -189,30 +181,7 @@ pub fn wm_fit_cmd(layers: &ConfigLayers, a: WmFitArgs) -> Result<()> {
         wm_fit(&mut nets, &data, &a.checkpoint, c, &assets, &val, &settings, &tick, &mut on_point)
     };
     if a.table5 {
-        // Table V's rows: the decoders on the encoder's features, then coupled to the predicted ones.
-        let (dw, tw) = (cfg.train.world_model.depth_weight, cfg.train.world_model.traj_weight);
-        let mut rows = Vec::new();
-        for (i, (name, paper)) in paper_table5()?.into_iter().enumerate() {
-            let mut c = cfg.clone();
-            c.train.world_model.coupling_depth_weight = if i >= 1 { dw } else { 0.0 };
-            c.train.world_model.coupling_traj_weight = if i >= 2 { tw } else { 0.0 };
-            if !quiet {
-                let wm = &c.train.world_model;
-                let (d, t) = (wm.coupling_depth_weight, wm.coupling_traj_weight);
-                bar.suspend(|| {
-                    println!("row {}: {name} (coupling weights depth {d} traj {t})", i + 1)
-                });
-            }
-            rows.push((name, paper, fit(&c)?));
-        }
-        bar.finish_and_clear();
-        if a.json {
-            let v: Vec<serde_json::Value> = rows.iter().map(|(n, p, r)| json!({"row": n, "paper": {"cos_sim": p[0], "depth_rmse": p[1], "ade": p[2], "fde": p[3]}, "fit": r})).collect();
-            println!("{}", serde_json::Value::Array(v));
-        } else {
-            print_table5(&rows, data.replay.all_targets(usize::MAX).len(), &what);
-        }
-        return Ok(());
+        return fit_table5(&cfg, &a, &bar, &data, &what, &mut fit);
     }
     let r = fit(&cfg)?;
     bar.finish_and_clear();
@@ -231,6 +200,56 @@ pub fn wm_fit_cmd(layers: &ConfigLayers, a: WmFitArgs) -> Result<()> {
     );
     println!("after the fit, on the validation episodes' rollouts:");
     print!("{}", table(&r.report));
+    Ok(())
+}
+
+/// The rollouts' progress bar (hidden with `--json`): every training
+/// episode once, every validation episode twice.
+fn rollout_bar(json: bool, train_episodes: usize, val_episodes: usize) -> ProgressBar {
+    let bar = if json {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new((train_episodes + 2 * val_episodes) as u64)
+    };
+    bar.set_style(
+        ProgressStyle::with_template("rollouts [{bar:30}] {pos}/{len} episodes {elapsed_precise}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    bar
+}
+
+/// `--table5`: each of Table V's rows fitted with `fit` on `data`, then
+/// printed beside the paper's numbers.
+fn fit_table5(
+    cfg: &AppConfig,
+    a: &WmFitArgs,
+    bar: &ProgressBar,
+    data: &FitData,
+    what: &str,
+    fit: &mut dyn FnMut(&AppConfig) -> Result<FitReport, navthinker_train::TrainError>,
+) -> Result<()> {
+    let quiet = a.json;
+    // Table V's rows: the decoders on the encoder's features, then coupled to the predicted ones.
+    let (dw, tw) = (cfg.train.world_model.depth_weight, cfg.train.world_model.traj_weight);
+    let mut rows = Vec::new();
+    for (i, (name, paper)) in paper_table5()?.into_iter().enumerate() {
+        let mut c = cfg.clone();
+        c.train.world_model.coupling_depth_weight = if i >= 1 { dw } else { 0.0 };
+        c.train.world_model.coupling_traj_weight = if i >= 2 { tw } else { 0.0 };
+        if !quiet {
+            let wm = &c.train.world_model;
+            let (d, t) = (wm.coupling_depth_weight, wm.coupling_traj_weight);
+            bar.suspend(|| println!("row {}: {name} (coupling weights depth {d} traj {t})", i + 1));
+        }
+        rows.push((name, paper, fit(&c)?));
+    }
+    bar.finish_and_clear();
+    if a.json {
+        let v: Vec<serde_json::Value> = rows.iter().map(|(n, p, r)| json!({"row": n, "paper": {"cos_sim": p[0], "depth_rmse": p[1], "ade": p[2], "fde": p[3]}, "fit": r})).collect();
+        println!("{}", serde_json::Value::Array(v));
+    } else {
+        print_table5(&rows, data.replay.all_targets(usize::MAX).len(), what);
+    }
     Ok(())
 }
 

@@ -86,22 +86,7 @@ pub fn worker(layers: &ConfigLayers, a: WorkerArgs) -> Result<()> {
         local: ConfigLayers { scene_dir: layers.scene_dir.clone(), ..ConfigLayers::default() },
         faults: Faults {
             slowdown: a.slowdown,
-            die_at: match a.die_at.as_deref() {
-                None => None,
-                Some(s) => {
-                    let (u, w) = s.split_once(':').ok_or_else(|| {
-                        anyhow!("--die-at takes UPDATE:rollout or UPDATE:allreduce")
-                    })?;
-                    let u: u64 =
-                        u.parse().with_context(|| format!("--die-at: bad update `{u}`"))?;
-                    let w = match w {
-                        "rollout" => navthinker_worker::DieAt::Rollout,
-                        "allreduce" => navthinker_worker::DieAt::AllReduce,
-                        other => bail!("--die-at: `{other}` is not rollout or allreduce"),
-                    };
-                    Some((u, w))
-                }
-            },
+            die_at: parse_die_at(a.die_at.as_deref())?,
             nan_from: a.nan_from,
             no_ring: a.no_ring,
         },
@@ -116,6 +101,38 @@ pub fn worker(layers: &ConfigLayers, a: WorkerArgs) -> Result<()> {
             "--slowdown, --die-at, --nan-from and --no-ring are fault-test knobs: build with `--features faults` (the test build has it)"
         );
     }
+    let (signals, usr1) = install_signals()?;
+    let out = run_worker(opts, signals, usr1)?;
+    tracing::info!(
+        "worker done at update {} ({} env steps): {}",
+        out.update,
+        out.env_steps,
+        out.reason
+    );
+    Ok(())
+}
+
+/// `--die-at UPDATE:rollout|allreduce`, parsed.
+fn parse_die_at(die_at: Option<&str>) -> Result<Option<(u64, navthinker_worker::DieAt)>> {
+    Ok(match die_at {
+        None => None,
+        Some(s) => {
+            let (u, w) = s
+                .split_once(':')
+                .ok_or_else(|| anyhow!("--die-at takes UPDATE:rollout or UPDATE:allreduce"))?;
+            let u: u64 = u.parse().with_context(|| format!("--die-at: bad update `{u}`"))?;
+            let w = match w {
+                "rollout" => navthinker_worker::DieAt::Rollout,
+                "allreduce" => navthinker_worker::DieAt::AllReduce,
+                other => bail!("--die-at: `{other}` is not rollout or allreduce"),
+            };
+            Some((u, w))
+        }
+    })
+}
+
+/// The signal flags: any of SIGINT/SIGTERM/SIGUSR1 seen, and SIGUSR1 seen.
+fn install_signals() -> Result<(Arc<AtomicBool>, Arc<AtomicBool>)> {
     // The first SIGINT/SIGTERM/SIGUSR1 asks the coordinator to stop the job (it checkpoints;
     // USR1 also asks for a requeue); a second one exits at once.
     let signals = Arc::new(AtomicBool::new(false));
@@ -129,12 +146,5 @@ pub fn worker(layers: &ConfigLayers, a: WorkerArgs) -> Result<()> {
     }
     signal_hook::flag::register(signal_hook::consts::SIGUSR1, usr1.clone())
         .context("installing signal handlers")?;
-    let out = run_worker(opts, signals, usr1)?;
-    tracing::info!(
-        "worker done at update {} ({} env steps): {}",
-        out.update,
-        out.env_steps,
-        out.reason
-    );
-    Ok(())
+    Ok((signals, usr1))
 }

@@ -96,24 +96,7 @@ pub fn bench_train(
     // Enough updates in the schedule for the learning-rate decay to stay where a run is.
     cfg.train.updates = cfg.train.updates.max(updates);
     cfg.validate()?;
-    let assets = Arc::new(AssetCache::new(cfg.env.clone()));
-    let (train_data, val) = load_splits(&cfg, &assets)?;
-    let tc0 = Instant::now();
-    if warm_caches {
-        assets.warm(&train_data)?;
-    }
-    let cache_warm_s = tc0.elapsed().as_secs_f64();
-    let toml = cfg.to_toml()?;
-    let dir = std::env::temp_dir();
-    let mut t = Trainer::new(
-        Arc::new(cfg.clone()),
-        toml.as_str().into(),
-        &dir,
-        assets,
-        Arc::new(train_data),
-        Arc::new(val),
-        0,
-    )?;
+    let (mut t, cache_warm_s) = bench_trainer(&cfg, warm_caches)?;
     let mut collective = Local::single();
     let tw = Instant::now();
     // Nothing asks it to stop: it runs to its end.
@@ -123,51 +106,10 @@ pub fn bench_train(
         return Err(TrainError::field("bench train", format!("stopped during {during}")));
     }
     let warmup_s = tw.elapsed().as_secs_f64();
-    let mut rows: BTreeMap<&'static str, Vec<f64>> = BTreeMap::new();
-    let (mut steps, t0) = (0.0f64, Instant::now());
-    for _ in 0..updates {
-        let tu = Instant::now();
-        let done = t
-            .step(&mut collective, &mut |_| Control::Continue, &mut |_| {})?
-            .ok_or_else(|| TrainError::field("bench train", "the rollout was aborted"))?;
-        let wall = tu.elapsed().as_secs_f64();
-        let s = &done.stats;
-        steps += done.collected.robot_steps as f64;
-        for (k, v) in [
-            ("update", wall),
-            ("collect", s.collect_s),
-            ("env", s.env_s),
-            ("policy_acting", s.policy_acting_s),
-            ("world_model_acting", s.world_model_acting_s),
-            ("ppo_update", s.ppo_update_s),
-            ("world_model_update", s.wm_update_s),
-            ("other", (wall - s.collect_s - s.ppo_update_s - s.wm_update_s).max(0.0)),
-        ] {
-            rows.entry(k).or_default().push(v);
-        }
-    }
-    let total = t0.elapsed().as_secs_f64().max(1e-9);
+    let Timed { rows, steps, total } = timed_updates(&mut t, &mut collective, updates)?;
     let param_hash = format!("{:016x}", t.learner.param_hash());
     let (ac, wm, enc) = t.learner.param_counts();
-    // The bound: each piece alone (this changes the weights; the run is over).
-    let robots = t.collector.robots();
-    let (mut acting, mut ppo, mut world) = (Vec::new(), Vec::new(), Vec::new());
-    for _ in 0..3 {
-        acting.push(t.collector.time_acting(&t.learner));
-        let (p, w) = t.learner.time_learn(&t.collector.storage, robots, &mut collective)?;
-        ppo.push(p);
-        world.push(w);
-    }
-    let env_s = median(rows.get("env").cloned().unwrap_or_default());
-    let bound: BTreeMap<String, f64> = [
-        ("env", env_s),
-        ("acting", median(acting)),
-        ("ppo_update", median(ppo)),
-        ("world_model_update", median(world)),
-    ]
-    .into_iter()
-    .map(|(k, v)| (k.to_string(), v))
-    .collect();
+    let bound = time_pieces(&mut t, &mut collective, &rows)?;
     let bound_s: f64 = bound.values().sum();
     let tc = &cfg.train;
     let envs = tc.num_envs;
@@ -201,4 +143,99 @@ pub fn bench_train(
         threads: rayon::current_num_threads(),
         warmup_s,
     })
+}
+
+/// The one-rank trainer of the validated `cfg`, with the seconds spent
+/// filling its scene caches first (`warm_caches`).
+fn bench_trainer(cfg: &AppConfig, warm_caches: bool) -> Result<(Trainer, f64), TrainError> {
+    let assets = Arc::new(AssetCache::new(cfg.env.clone()));
+    let (train_data, val) = load_splits(cfg, &assets)?;
+    let tc0 = Instant::now();
+    if warm_caches {
+        assets.warm(&train_data)?;
+    }
+    let cache_warm_s = tc0.elapsed().as_secs_f64();
+    let toml = cfg.to_toml()?;
+    let dir = std::env::temp_dir();
+    let t = Trainer::new(
+        Arc::new(cfg.clone()),
+        toml.as_str().into(),
+        &dir,
+        assets,
+        Arc::new(train_data),
+        Arc::new(val),
+        0,
+    )?;
+    Ok((t, cache_warm_s))
+}
+
+/// What the timed updates measured.
+struct Timed {
+    /// Each update's wall time and `time/*` pieces, by name.
+    rows: BTreeMap<&'static str, Vec<f64>>,
+    /// Robot-steps collected.
+    steps: f64,
+    /// Seconds they all took.
+    total: f64,
+}
+
+/// Runs `updates` timed updates.
+fn timed_updates(
+    t: &mut Trainer,
+    collective: &mut Local,
+    updates: u64,
+) -> Result<Timed, TrainError> {
+    let mut rows: BTreeMap<&'static str, Vec<f64>> = BTreeMap::new();
+    let (mut steps, t0) = (0.0f64, Instant::now());
+    for _ in 0..updates {
+        let tu = Instant::now();
+        let done = t
+            .step(collective, &mut |_| Control::Continue, &mut |_| {})?
+            .ok_or_else(|| TrainError::field("bench train", "the rollout was aborted"))?;
+        let wall = tu.elapsed().as_secs_f64();
+        let s = &done.stats;
+        steps += done.collected.robot_steps as f64;
+        for (k, v) in [
+            ("update", wall),
+            ("collect", s.collect_s),
+            ("env", s.env_s),
+            ("policy_acting", s.policy_acting_s),
+            ("world_model_acting", s.world_model_acting_s),
+            ("ppo_update", s.ppo_update_s),
+            ("world_model_update", s.wm_update_s),
+            ("other", (wall - s.collect_s - s.ppo_update_s - s.wm_update_s).max(0.0)),
+        ] {
+            rows.entry(k).or_default().push(v);
+        }
+    }
+    let total = t0.elapsed().as_secs_f64().max(1e-9);
+    Ok(Timed { rows, steps, total })
+}
+
+/// The bound's pieces, each alone: the median simulator time of the timed
+/// `rows`, and the medians of three runs of acting and of learning.
+fn time_pieces(
+    t: &mut Trainer,
+    collective: &mut Local,
+    rows: &BTreeMap<&'static str, Vec<f64>>,
+) -> Result<BTreeMap<String, f64>, TrainError> {
+    // The bound: each piece alone (this changes the weights; the run is over).
+    let robots = t.collector.robots();
+    let (mut acting, mut ppo, mut world) = (Vec::new(), Vec::new(), Vec::new());
+    for _ in 0..3 {
+        acting.push(t.collector.time_acting(&t.learner));
+        let (p, w) = t.learner.time_learn(&t.collector.storage, robots, collective)?;
+        ppo.push(p);
+        world.push(w);
+    }
+    let env_s = median(rows.get("env").cloned().unwrap_or_default());
+    Ok([
+        ("env", env_s),
+        ("acting", median(acting)),
+        ("ppo_update", median(ppo)),
+        ("world_model_update", median(world)),
+    ]
+    .into_iter()
+    .map(|(k, v)| (k.to_string(), v))
+    .collect())
 }

@@ -130,6 +130,24 @@ fn ticking<'a>(
     }
 }
 
+/// The warm-up's progress reports and the job's `stop`, shared by its stages.
+struct Stages<'a, 'b> {
+    on_stage: std::cell::RefCell<&'a mut dyn FnMut(&WarmupProgress)>,
+    stop: &'b dyn Fn() -> bool,
+}
+
+impl Stages<'_, '_> {
+    /// A `stop` for stage `p` that reports each unit first (see [`ticking`]).
+    fn ticking(&self, p: WarmupProgress, per_call: u64) -> impl Fn() -> bool + '_ {
+        ticking(p, per_call, &self.on_stage, self.stop)
+    }
+
+    /// Reports stage `p` done.
+    fn finished(&self, p: WarmupProgress) {
+        (self.on_stage.borrow_mut())(&WarmupProgress { done: p.total, ..p })
+    }
+}
+
 /// The warm-up, when the learner still needs it (world-model methods
 /// before their first update). `encoder_file`: where to save the frozen
 /// encoder (rank 0 of a run: the run's `encoder.bpk`). The environments
@@ -151,74 +169,19 @@ pub fn warmup(
     if !learner.needs_warmup() {
         return Ok(Ran::Done(()));
     }
-    let on_stage = std::cell::RefCell::new(on_stage);
-    let finished =
-        |p: WarmupProgress| (on_stage.borrow_mut())(&WarmupProgress { done: p.total, ..p });
+    let stages = Stages { on_stage: std::cell::RefCell::new(on_stage), stop };
     let t0 = Instant::now();
     let tc = &cfg.train;
-    let shape = learner.shape();
     let ranks = collective.world_size().max(1);
     let dav2 = tc.encoder.kind == navthinker_learner::config::EncoderKind::Dav2Vits;
     let pretrain = tc.encoder.file.is_empty() && !dav2;
     let want = tc.world_model.warmup_steps.max(if pretrain { tc.encoder.frames } else { 0 });
-    let rows = collector.venv_mut().num_envs() * collector.venv_mut().robots_per_env();
-    let data = WarmupProgress {
-        stage: "data collection",
-        done: 0,
-        total: (want.div_ceil(ranks).div_ceil(rows.max(1)) * rows) as u64,
-        unit: "robot-steps",
-    };
-    let steps = done_or_return!(collect_warmup(
-        collector.venv_mut(),
-        want.div_ceil(ranks),
-        tc.encoder.astar_noise,
-        &mut learner.rng,
-        shape.humans,
-        shape.horizon,
-        tc.world_model.trajectory_targets,
-        &ticking(data, rows as u64, &on_stage, stop),
-    )?);
-    finished(data);
+    let steps =
+        done_or_return!(warmup_data(cfg, learner, collector, want.div_ceil(ranks), &stages)?);
     if dav2 {
-        let report = learner.load_dav2(Path::new(&tc.encoder.weights))?;
-        let grid = match report.resampled_from {
-            Some(m) => format!(
-                "; its {m} x {m} position grid resampled to this input size, bicubic as DINOv2"
-            ),
-            None => String::new(),
-        };
-        tracing::info!(
-            "encoder: Depth-Anything-V2 ViT-S from {} ({} tensors; {} of the file's unused: its depth head{grid})",
-            tc.encoder.weights,
-            report.applied,
-            report.unused.len()
-        );
+        load_dav2_encoder(learner, &tc.encoder.weights)?;
     } else if pretrain {
-        let px = shape.side * shape.side;
-        let frames: Vec<f32> = steps
-            .iter()
-            .flat_map(|s| s.depth.iter().copied())
-            .take(tc.encoder.frames.div_ceil(ranks) * px)
-            .collect();
-        let p = WarmupProgress {
-            stage: "encoder pre-training",
-            done: 0,
-            total: tc.encoder.steps as u64,
-            unit: "steps",
-        };
-        let loss = done_or_return!(learner.pretrain_encoder(
-            &frames,
-            collective,
-            &ticking(p, 1, &on_stage, stop)
-        )?);
-        finished(p);
-        tracing::info!("encoder pre-trained: depth L1 {loss:.4}");
-        sink.write(Metric::Warmup(WarmupMetrics {
-            stage: "encoder_pretrain".into(),
-            depth_l1: Some(f64::from(loss)),
-            frames: Some((frames.len() / px) as u64),
-            ..Default::default()
-        }))?;
+        done_or_return!(pretrain_encoder(cfg, learner, collective, sink, &steps, ranks, &stages)?);
     } else {
         learner.load_encoder(Path::new(&tc.encoder.file))?;
     }
@@ -232,9 +195,8 @@ pub fn warmup(
         total: tc.world_model.warmup_updates as u64,
         unit: "updates",
     };
-    let wm =
-        done_or_return!(learner.warmup_world_model(collective, &ticking(p, 1, &on_stage, stop))?);
-    finished(p);
+    let wm = done_or_return!(learner.warmup_world_model(collective, &stages.ticking(p, 1))?);
+    stages.finished(p);
     if let Some(s) = wm {
         sink.write(Metric::Warmup(WarmupMetrics {
             stage: "warmup_train".into(),
@@ -248,5 +210,94 @@ pub fn warmup(
     collector.start_clock(learner.env_steps);
     let rank = collector.rank();
     collector.reset(learner, None, rank)?;
+    Ok(Ran::Done(()))
+}
+
+/// Step 1: this rank's `robot_steps` of warm-up data ([`collect_warmup`]),
+/// reported as the `data collection` stage.
+fn warmup_data(
+    cfg: &AppConfig,
+    learner: &mut Learner,
+    collector: &mut Collector,
+    robot_steps: usize,
+    stages: &Stages<'_, '_>,
+) -> Result<Ran<Vec<StepRows>>, TrainError> {
+    let tc = &cfg.train;
+    let shape = learner.shape();
+    let rows = collector.venv_mut().num_envs() * collector.venv_mut().robots_per_env();
+    let data = WarmupProgress {
+        stage: "data collection",
+        done: 0,
+        total: (robot_steps.div_ceil(rows.max(1)) * rows) as u64,
+        unit: "robot-steps",
+    };
+    let steps = done_or_return!(collect_warmup(
+        collector.venv_mut(),
+        robot_steps,
+        tc.encoder.astar_noise,
+        &mut learner.rng,
+        shape.humans,
+        shape.horizon,
+        tc.world_model.trajectory_targets,
+        &stages.ticking(data, rows as u64),
+    )?);
+    stages.finished(data);
+    Ok(Ran::Done(steps))
+}
+
+/// The frozen encoder from Depth-Anything-V2 ViT-S weights at `weights`, logged.
+fn load_dav2_encoder(learner: &mut Learner, weights: &str) -> Result<(), TrainError> {
+    let report = learner.load_dav2(Path::new(weights))?;
+    let grid = match report.resampled_from {
+        Some(m) => {
+            format!("; its {m} x {m} position grid resampled to this input size, bicubic as DINOv2")
+        }
+        None => String::new(),
+    };
+    tracing::info!(
+        "encoder: Depth-Anything-V2 ViT-S from {} ({} tensors; {} of the file's unused: its depth head{grid})",
+        weights,
+        report.applied,
+        report.unused.len()
+    );
+    Ok(())
+}
+
+/// Step 2: the encoder pre-trained on this rank's share of the warm-up
+/// frames in `steps`, reported as the `encoder pre-training` stage, logged
+/// and written to `sink`.
+fn pretrain_encoder(
+    cfg: &AppConfig,
+    learner: &mut Learner,
+    collective: &mut dyn Collective,
+    sink: &mut dyn MetricsSink,
+    steps: &[StepRows],
+    ranks: usize,
+    stages: &Stages<'_, '_>,
+) -> Result<Ran<()>, TrainError> {
+    let tc = &cfg.train;
+    let shape = learner.shape();
+    let px = shape.side * shape.side;
+    let frames: Vec<f32> = steps
+        .iter()
+        .flat_map(|s| s.depth.iter().copied())
+        .take(tc.encoder.frames.div_ceil(ranks) * px)
+        .collect();
+    let p = WarmupProgress {
+        stage: "encoder pre-training",
+        done: 0,
+        total: tc.encoder.steps as u64,
+        unit: "steps",
+    };
+    let loss =
+        done_or_return!(learner.pretrain_encoder(&frames, collective, &stages.ticking(p, 1))?);
+    stages.finished(p);
+    tracing::info!("encoder pre-trained: depth L1 {loss:.4}");
+    sink.write(Metric::Warmup(WarmupMetrics {
+        stage: "encoder_pretrain".into(),
+        depth_l1: Some(f64::from(loss)),
+        frames: Some((frames.len() / px) as u64),
+        ..Default::default()
+    }))?;
     Ok(Ran::Done(()))
 }

@@ -67,7 +67,7 @@ impl WorkerJob<'_> {
             Ok(v) => Arc::new(v),
             Err(e) => return Err(self.fail_job(format!("the validation episodes: {e}"))),
         };
-        let mut shard: Option<(Vec<String>, Arc<Dataset>)> = None;
+        let mut loaded: Option<(Vec<String>, Arc<Dataset>)> = None;
         let mut seen = 0u64;
         loop {
             let (key, a) = match self.next(seen)? {
@@ -77,32 +77,8 @@ impl WorkerJob<'_> {
             seen = key;
             let rank = a.rank as usize;
             let world = a.world as usize;
-            if shard.as_ref().is_none_or(|(scenes, _)| *scenes != a.scenes) {
-                let t0 = std::time::Instant::now();
-                let d = shard_of(&cfg, &assets, &a).map_err(|e| self.fail_job(e.to_string()))?;
-                shard = Some((a.scenes.clone(), Arc::new(d)));
-                tracing::info!(
-                    "generation {}: the shard's episodes loaded in {:.1} s",
-                    a.generation,
-                    t0.elapsed().as_secs_f64()
-                );
-            }
-            let shard = shard.as_ref().map(|(_, d)| d.clone()).unwrap_or_default();
-            if self.trainer.is_none() {
-                self.trainer = Some(
-                    Trainer::new(
-                        cfg.clone(),
-                        self.config_toml.clone(),
-                        &self.run_dir,
-                        assets.clone(),
-                        shard.clone(),
-                        val.clone(),
-                        rank as u64,
-                    )?
-                    .with_build(self.opts.build.clone()),
-                );
-                self.usable = false;
-            }
+            let shard = self.load_shard(&cfg, &assets, &mut loaded, &a)?;
+            self.ensure_trainer(&cfg, &assets, &shard, &val, rank)?;
             let mut ring = match self.form_ring(key, &a) {
                 Ok(r) => r,
                 Err(e) => {
@@ -119,25 +95,8 @@ impl WorkerJob<'_> {
                     continue;
                 }
             };
-            let Some(t) = self.trainer.as_ref() else { continue };
-            let (at, hash, env_steps) =
-                (t.learner.update, t.learner.param_hash(), t.learner.env_steps);
-            self.shared.state_update.store(at as i64, Ordering::SeqCst);
-            tracing::info!(
-                "generation {}: at update {at} ({env_steps} env steps, from {source}), parameter hash {hash:016x}",
-                a.generation
-            );
-            if rank == 0 {
-                let sync = GenerationSync {
-                    generation: a.generation,
-                    world: world as u32,
-                    synced_update: at,
-                    env_steps,
-                    source: source.to_string(),
-                    param_hash: format!("{hash:016x}"),
-                };
-                let sink = BufferedSink { messages: vec![Metric::Synced(sync)] };
-                self.report(&a, at, Intent::Synced(pb::StateSynced { param_hash: hash }), sink);
+            if !self.report_synced(&a, &source, rank, world) {
+                continue;
             }
             if !self.warm_up(key, &a, &mut ring)? {
                 continue;
@@ -148,6 +107,87 @@ impl WorkerJob<'_> {
                 Err(e) => return Err(e),
             }
         }
+    }
+
+    /// The training episodes of generation `a`'s scenes: those in `loaded`,
+    /// read anew (and kept there) when the scenes changed.
+    fn load_shard(
+        &mut self,
+        cfg: &navthinker_train::AppConfig,
+        assets: &AssetCache,
+        loaded: &mut Option<(Vec<String>, Arc<Dataset>)>,
+        a: &pb::Assignment,
+    ) -> Result<Arc<Dataset>> {
+        if loaded.as_ref().is_none_or(|(scenes, _)| *scenes != a.scenes) {
+            let t0 = std::time::Instant::now();
+            let d = shard_of(cfg, assets, a).map_err(|e| self.fail_job(e.to_string()))?;
+            *loaded = Some((a.scenes.clone(), Arc::new(d)));
+            tracing::info!(
+                "generation {}: the shard's episodes loaded in {:.1} s",
+                a.generation,
+                t0.elapsed().as_secs_f64()
+            );
+        }
+        Ok(loaded.as_ref().map(|(_, d)| d.clone()).unwrap_or_default())
+    }
+
+    /// A fresh trainer of rank `rank` on `shard` when there is none (not
+    /// usable until a state is synced into it).
+    fn ensure_trainer(
+        &mut self,
+        cfg: &Arc<navthinker_train::AppConfig>,
+        assets: &Arc<AssetCache>,
+        shard: &Arc<Dataset>,
+        val: &Arc<Dataset>,
+        rank: usize,
+    ) -> Result<()> {
+        if self.trainer.is_none() {
+            self.trainer = Some(
+                Trainer::new(
+                    cfg.clone(),
+                    self.config_toml.clone(),
+                    &self.run_dir,
+                    assets.clone(),
+                    shard.clone(),
+                    val.clone(),
+                    rank as u64,
+                )?
+                .with_build(self.opts.build.clone()),
+            );
+            self.usable = false;
+        }
+        Ok(())
+    }
+
+    /// Logs the state generation `a` starts from (synced from `source`) and,
+    /// on rank 0, reports it: `false` when there is no trainer.
+    fn report_synced(
+        &mut self,
+        a: &pb::Assignment,
+        source: &str,
+        rank: usize,
+        world: usize,
+    ) -> bool {
+        let Some(t) = self.trainer.as_ref() else { return false };
+        let (at, hash, env_steps) = (t.learner.update, t.learner.param_hash(), t.learner.env_steps);
+        self.shared.state_update.store(at as i64, Ordering::SeqCst);
+        tracing::info!(
+            "generation {}: at update {at} ({env_steps} env steps, from {source}), parameter hash {hash:016x}",
+            a.generation
+        );
+        if rank == 0 {
+            let sync = GenerationSync {
+                generation: a.generation,
+                world: world as u32,
+                synced_update: at,
+                env_steps,
+                source: source.to_string(),
+                param_hash: format!("{hash:016x}"),
+            };
+            let sink = BufferedSink { messages: vec![Metric::Synced(sync)] };
+            self.report(a, at, Intent::Synced(pb::StateSynced { param_hash: hash }), sink);
+        }
+        true
     }
 
     /// The world model's warm-up and the encoder's pre-training, if still

@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 
 use super::{Dataset, Episode, HumanTask, RobotTask};
 use crate::EnvError;
-use crate::assets::AssetCache;
+use crate::assets::{AssetCache, SceneAssets};
 use crate::geodesic::DistanceField;
 use crate::grid::NavMask;
 use crate::scene::{Family, SceneId, Split};
@@ -143,6 +143,33 @@ pub fn generate_on_where(
     cfg: &GenerateConfig,
     keep: &dyn Fn(&SceneId) -> bool,
 ) -> Result<Dataset, EnvError> {
+    check_request(assets, scenes, robots, cfg)?;
+    let speed = assets.config().humans.speed_scale;
+    let mut episodes = Vec::with_capacity(count);
+    for k in 0..count {
+        let id = &scenes[k % scenes.len()];
+        if !keep(id) {
+            continue;
+        }
+        let a = assets.get(id)?;
+        // One stream per episode: episodes do not depend on each other.
+        let mut rng =
+            ChaCha8Rng::seed_from_u64(seed ^ (k as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15));
+        let (tasks, humans) = draw_tasks(&mut rng, id, &a, robots, speed, cfg)?;
+        let scene = recorded_scene(id, &a);
+        episodes.push(Episode { episode_id: k.to_string(), scene, robots: tasks, humans });
+    }
+    Ok(Dataset { episodes, skipped: Vec::new() })
+}
+
+/// Refuses a request that cannot be drawn: a bad `cfg`, no scenes, no
+/// robots, or more humans than the environment holds.
+fn check_request(
+    assets: &AssetCache,
+    scenes: &[SceneId],
+    robots: usize,
+    cfg: &GenerateConfig,
+) -> Result<(), EnvError> {
     cfg.validate()?;
     if scenes.is_empty() {
         return Err(EnvError::config("scenes", "at least one scene is needed"));
@@ -157,110 +184,150 @@ pub fn generate_on_where(
             format!("at most env.humans.max_count = {max_h}"),
         ));
     }
-    let speed = assets.config().humans.speed_scale;
-    let mut episodes = Vec::with_capacity(count);
-    for k in 0..count {
-        let id = &scenes[k % scenes.len()];
-        if !keep(id) {
-            continue;
-        }
-        let a = assets.get(id)?;
-        // One stream per episode: episodes do not depend on each other.
-        let mut rng =
-            ChaCha8Rng::seed_from_u64(seed ^ (k as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15));
-        let rcells: Vec<usize> =
-            (0..a.robot_nav.nav.len()).filter(|&i| a.robot_nav.nav[i]).collect();
-        let hcells: Vec<usize> =
-            (0..a.human_nav.nav.len()).filter(|&i| a.human_nav.nav[i]).collect();
-        if rcells.is_empty() || hcells.is_empty() {
+    Ok(())
+}
+
+/// The navigable cells of one mask, the floor that positions are drawn on.
+struct Floor<'a> {
+    nav: &'a NavMask,
+    cells: &'a [usize],
+}
+
+/// Draws one episode's robot tasks and humans on scene `id` from `rng`.
+fn draw_tasks(
+    rng: &mut ChaCha8Rng,
+    id: &SceneId,
+    a: &SceneAssets,
+    robots: usize,
+    speed: [f32; 2],
+    cfg: &GenerateConfig,
+) -> Result<(Vec<RobotTask>, Vec<HumanTask>), EnvError> {
+    let rcells: Vec<usize> = (0..a.robot_nav.nav.len()).filter(|&i| a.robot_nav.nav[i]).collect();
+    let hcells: Vec<usize> = (0..a.human_nav.nav.len()).filter(|&i| a.human_nav.nav[i]).collect();
+    if rcells.is_empty() || hcells.is_empty() {
+        return Err(EnvError::config(
+            "episodes.scenes",
+            format!("scene {id} has no navigable floor"),
+        ));
+    }
+    let robot_floor = Floor { nav: &a.robot_nav, cells: &rcells };
+    let human_floor = Floor { nav: &a.human_nav, cells: &hcells };
+    let tasks = draw_robots(rng, id, &robot_floor, robots, cfg)?;
+    let n_humans = human_count(rng, &a.human_nav, robots, cfg);
+    let humans = draw_humans(rng, &human_floor, &tasks, n_humans, speed, cfg);
+    Ok((tasks, humans))
+}
+
+/// Draws `robots` start–goal pairs: starts and goals 1 m apart, the
+/// geodesic in range, trivial pairs mostly rejected.
+fn draw_robots(
+    rng: &mut ChaCha8Rng,
+    id: &SceneId,
+    floor: &Floor<'_>,
+    robots: usize,
+    cfg: &GenerateConfig,
+) -> Result<Vec<RobotTask>, EnvError> {
+    let mut tasks: Vec<RobotTask> = Vec::with_capacity(robots);
+    let mut tries = 0;
+    while tasks.len() < robots {
+        tries += 1;
+        if tries > 200 * robots {
             return Err(EnvError::config(
-                "episodes.scenes",
-                format!("scene {id} has no navigable floor"),
+                "episodes.max_geodesic",
+                format!("no start/goal pair found in {id} for the geodesic range"),
             ));
         }
-        let mut tasks: Vec<RobotTask> = Vec::with_capacity(robots);
-        let mut tries = 0;
-        while tasks.len() < robots {
-            tries += 1;
-            if tries > 200 * robots {
-                return Err(EnvError::config(
-                    "episodes.max_geodesic",
-                    format!("no start/goal pair found in {id} for the geodesic range"),
-                ));
-            }
-            let start = random_cell(&mut rng, &a.robot_nav, &rcells);
-            if tasks.iter().any(|t| (t.start - start).length() < 1.0) {
+        let start = random_cell(rng, floor.nav, floor.cells);
+        if tasks.iter().any(|t| (t.start - start).length() < 1.0) {
+            continue;
+        }
+        let field = DistanceField::new(floor.nav, start);
+        let mut found = None;
+        for _ in 0..40 {
+            let goal = random_cell(rng, floor.nav, floor.cells);
+            let geo = field.distance(goal);
+            let euc = (goal - start).length();
+            if !(geo >= cfg.min_geodesic && geo <= cfg.max_geodesic) {
                 continue;
             }
-            let field = DistanceField::new(&a.robot_nav, start);
-            let mut found = None;
-            for _ in 0..40 {
-                let goal = random_cell(&mut rng, &a.robot_nav, &rcells);
-                let geo = field.distance(goal);
-                let euc = (goal - start).length();
-                if !(geo >= cfg.min_geodesic && geo <= cfg.max_geodesic) {
-                    continue;
-                }
-                if geo / euc.max(1e-6) < cfg.min_ratio && !rng.random_bool(cfg.trivial_keep) {
-                    continue;
-                }
-                if tasks.iter().any(|t| (t.goal - goal).length() < 1.0) {
-                    continue;
-                }
-                found = Some((goal, geo));
-                break;
-            }
-            if let Some((goal, geodesic)) = found {
-                let yaw = rng.random_range(-std::f32::consts::PI..std::f32::consts::PI);
-                tasks.push(RobotTask { start, yaw, goal, geodesic });
-            }
-        }
-        let n_humans = if cfg.human_area > 0.0 {
-            let area = a.human_nav.count() as f32
-                * a.human_nav.grid.resolution
-                * a.human_nav.grid.resolution;
-            let x = area / cfg.human_area;
-            let n = x.floor() as usize + usize::from(rng.random_bool(f64::from(x.fract())));
-            n.clamp(cfg.humans[0], cfg.humans[1])
-        } else {
-            rng.random_range(cfg.humans[0]..=cfg.humans[1])
-        };
-        let n_humans = if cfg.agent_slots > 0 {
-            n_humans.min(cfg.agent_slots.saturating_sub(robots))
-        } else {
-            n_humans
-        };
-        let mut humans: Vec<HumanTask> = Vec::with_capacity(n_humans);
-        let mut tries = 0;
-        while humans.len() < n_humans && tries < 500 {
-            tries += 1;
-            let start = random_cell(&mut rng, &a.human_nav, &hcells);
-            if tasks.iter().any(|t| (t.start - start).length() < cfg.human_clearance)
-                || humans.iter().any(|h| (h.route[0] - start).length() < 1.0)
-            {
+            if geo / euc.max(1e-6) < cfg.min_ratio && !rng.random_bool(cfg.trivial_keep) {
                 continue;
             }
-            let mut route = vec![start];
-            let mut draws = 0;
-            while route.len() <= cfg.waypoints {
-                let w = random_cell(&mut rng, &a.human_nav, &hcells);
-                draws += 1;
-                // Consecutive waypoints at least 2 m apart (any, in a floor too small for that).
-                if draws > 1000 || route.last().is_some_and(|&l| (w - l).length() >= 2.0) {
-                    route.push(w);
-                }
+            if tasks.iter().any(|t| (t.goal - goal).length() < 1.0) {
+                continue;
             }
-            humans.push(HumanTask { route, speed_scale: rng.random_range(speed[0]..=speed[1]) });
+            found = Some((goal, geo));
+            break;
         }
-        let scene = match id {
-            SceneId::File(f) if f.floor_mm.is_none() => {
-                SceneId::file(f.name.clone(), Some(a.floor_height))
-            }
-            _ => id.clone(),
-        };
-        episodes.push(Episode { episode_id: k.to_string(), scene, robots: tasks, humans });
+        if let Some((goal, geodesic)) = found {
+            let yaw = rng.random_range(-std::f32::consts::PI..std::f32::consts::PI);
+            tasks.push(RobotTask { start, yaw, goal, geodesic });
+        }
     }
-    Ok(Dataset { episodes, skipped: Vec::new() })
+    Ok(tasks)
+}
+
+/// How many humans an episode gets: by the humans' floor area (or uniform),
+/// within `cfg.humans` and the agent slots the robots leave.
+fn human_count(rng: &mut ChaCha8Rng, nav: &NavMask, robots: usize, cfg: &GenerateConfig) -> usize {
+    let n_humans = if cfg.human_area > 0.0 {
+        let area = nav.count() as f32 * nav.grid.resolution * nav.grid.resolution;
+        let x = area / cfg.human_area;
+        let n = x.floor() as usize + usize::from(rng.random_bool(f64::from(x.fract())));
+        n.clamp(cfg.humans[0], cfg.humans[1])
+    } else {
+        rng.random_range(cfg.humans[0]..=cfg.humans[1])
+    };
+    if cfg.agent_slots > 0 {
+        n_humans.min(cfg.agent_slots.saturating_sub(robots))
+    } else {
+        n_humans
+    }
+}
+
+/// Draws up to `n_humans` human routes, starts clear of the robots' starts
+/// and of each other.
+fn draw_humans(
+    rng: &mut ChaCha8Rng,
+    floor: &Floor<'_>,
+    tasks: &[RobotTask],
+    n_humans: usize,
+    speed: [f32; 2],
+    cfg: &GenerateConfig,
+) -> Vec<HumanTask> {
+    let mut humans: Vec<HumanTask> = Vec::with_capacity(n_humans);
+    let mut tries = 0;
+    while humans.len() < n_humans && tries < 500 {
+        tries += 1;
+        let start = random_cell(rng, floor.nav, floor.cells);
+        if tasks.iter().any(|t| (t.start - start).length() < cfg.human_clearance)
+            || humans.iter().any(|h| (h.route[0] - start).length() < 1.0)
+        {
+            continue;
+        }
+        let mut route = vec![start];
+        let mut draws = 0;
+        while route.len() <= cfg.waypoints {
+            let w = random_cell(rng, floor.nav, floor.cells);
+            draws += 1;
+            // Consecutive waypoints at least 2 m apart (any, in a floor too small for that).
+            if draws > 1000 || route.last().is_some_and(|&l| (w - l).length() >= 2.0) {
+                route.push(w);
+            }
+        }
+        humans.push(HumanTask { route, speed_scale: rng.random_range(speed[0]..=speed[1]) });
+    }
+    humans
+}
+
+/// The scene an episode names: a file scene with the level it was drawn on.
+fn recorded_scene(id: &SceneId, a: &SceneAssets) -> SceneId {
+    match id {
+        SceneId::File(f) if f.floor_mm.is_none() => {
+            SceneId::file(f.name.clone(), Some(a.floor_height))
+        }
+        _ => id.clone(),
+    }
 }
 
 /// A fixed default episode set, regenerated bit-identically from its seed.

@@ -134,77 +134,10 @@ impl FloorMap {
                 ),
             ));
         }
-        let cos_slope = opts.max_slope_degrees.to_radians().cos();
-        let normals: Vec<Vec3> = (0..mesh.triangles.len())
-            .map(|t| {
-                let [a, b, c] = mesh.triangle(t);
-                (b - a).cross(c - a).normalize_or_zero()
-            })
-            .collect();
         // 1. Standing places per cell: (height), from the top down.
-        let top = hi.z + 1.0;
-        let span = hi.z - lo.z + 2.0;
-        let mut stands: Vec<Vec<f32>> = vec![Vec::new(); grid.len()];
-        let mut hits = Vec::new();
-        for (i, s) in stands.iter_mut().enumerate() {
-            let c = grid.center_of(i);
-            hits.clear();
-            bvh.cast_all(Vec3::new(c.x, c.y, top), Vec3::NEG_Z, span, &mut hits);
-            hits.sort_by(|a, b| a.0.total_cmp(&b.0));
-            let mut above = f32::INFINITY; // height of the nearest crossing above
-            let mut k = 0;
-            while k < hits.len() {
-                let z = top - hits[k].0;
-                // Coincident crossings (shared edges, doubled faces) count once; any flat one makes the place flat.
-                let mut flat = false;
-                while k < hits.len() && top - hits[k].0 > z - 1e-3 {
-                    flat |= normals[hits[k].1 as usize].z >= cos_slope;
-                    k += 1;
-                }
-                if flat && above - z >= opts.agent_height {
-                    s.push(z);
-                }
-                above = z;
-            }
-        }
+        let stands = standing_places(mesh, bvh, &grid, opts, lo, hi);
         // 2. Levels: connected standing places.
-        let mut offset = Vec::with_capacity(grid.len() + 1);
-        let mut total = 0usize;
-        for s in &stands {
-            offset.push(total);
-            total += s.len();
-        }
-        offset.push(total);
-        let mut label = vec![u32::MAX; total];
-        let mut levels: Vec<(Vec<usize>, Vec<f32>)> = Vec::new();
-        let mut queue = Vec::new();
-        for i in 0..grid.len() {
-            for k in 0..stands[i].len() {
-                if label[offset[i] + k] != u32::MAX {
-                    continue;
-                }
-                let id = levels.len() as u32;
-                label[offset[i] + k] = id;
-                queue.clear();
-                queue.push((i, k));
-                let (mut cells, mut heights) = (Vec::new(), Vec::new());
-                while let Some((ci, ck)) = queue.pop() {
-                    let z = stands[ci][ck];
-                    cells.push(ci);
-                    heights.push(z);
-                    for (j, _) in grid.neighbours8(ci) {
-                        for (jk, &zj) in stands[j].iter().enumerate() {
-                            if (zj - z).abs() <= opts.max_climb && label[offset[j] + jk] == u32::MAX
-                            {
-                                label[offset[j] + jk] = id;
-                                queue.push((j, jk));
-                            }
-                        }
-                    }
-                }
-                levels.push((cells, heights));
-            }
-        }
+        let levels = connected_levels(&grid, &stands, opts);
         if levels.is_empty() {
             return Err(EnvError::mesh(
                 path,
@@ -214,96 +147,15 @@ impl FloorMap {
                 ),
             ));
         }
-        let mut summary: Vec<(Level, usize)> = levels
-            .iter()
-            .enumerate()
-            .map(|(id, (cells, h))| {
-                let mut h = h.clone();
-                h.sort_by(f32::total_cmp);
-                (
-                    Level {
-                        cells: cells.len(),
-                        area_m2: cells.len() as f32 * opts.resolution * opts.resolution,
-                        height: h[h.len() / 2],
-                    },
-                    id,
-                )
-            })
-            .collect();
-        summary.sort_by(|a, b| b.0.cells.cmp(&a.0.cells).then(a.0.height.total_cmp(&b.0.height)));
-        let chosen = match opts.floor_height {
-            // The largest level within a step of the height (rooms behind closed doors are levels
-            // of their own at the same height); else the nearest within LEVEL_MATCH: a navmesh's
-            // points sit above the surface they stand on (habitat-sim's by about 0.18 m on van-gogh-room).
-            Some(f) => summary
-                .iter()
-                .position(|(l, _)| (l.height - f).abs() <= opts.max_climb)
-                .or_else(|| {
-                    summary
-                        .iter()
-                        .enumerate()
-                        .filter(|(_, (l, _))| (l.height - f).abs() <= LEVEL_MATCH)
-                        .min_by(|a, b| {
-                            (a.1.0.height - f).abs().total_cmp(&(b.1.0.height - f).abs())
-                        })
-                        .map(|(k, _)| k)
-                })
-                .ok_or_else(|| EnvError::NoLevel {
-                    path: path.to_path_buf(),
-                    height: f,
-                    levels: heights_list(&summary),
-                })?,
-            None => {
-                let big = summary[0].0.cells / 4;
-                summary
-                    .iter()
-                    .enumerate()
-                    .filter(|(_, (l, _))| l.cells >= big)
-                    .min_by(|a, b| a.1.0.height.total_cmp(&b.1.0.height))
-                    .map(|(k, _)| k)
-                    .unwrap_or(0)
-            }
-        };
+        let summary = summarize_levels(&levels, opts);
+        let chosen = choose_level(path, &summary, opts)?;
         let (cells, heights) = &levels[summary[chosen].1];
         let mut height = vec![f32::NAN; grid.len()];
         for (&c, &z) in cells.iter().zip(heights) {
             height[c] = z;
         }
         // 3. Obstacles in the body's band.
-        let mut blocked: Vec<bool> = height.iter().map(|h| h.is_nan()).collect();
-        let mut poly = Vec::with_capacity(16);
-        let mut tmp = Vec::with_capacity(16);
-        for t in 0..mesh.triangles.len() {
-            let tri = mesh.triangle(t);
-            let (tlo, thi) = (tri[0].min(tri[1]).min(tri[2]), tri[0].max(tri[1]).max(tri[2]));
-            let Some((x0, y0)) = cell_clamped(&grid, Vec2::new(tlo.x, tlo.y)) else { continue };
-            let Some((x1, y1)) = cell_clamped(&grid, Vec2::new(thi.x, thi.y)) else { continue };
-            for y in y0..=y1 {
-                for x in x0..=x1 {
-                    let i = grid.index(x, y);
-                    if blocked[i] {
-                        continue;
-                    }
-                    let h = height[i];
-                    let (band_lo, band_hi) = (h + opts.max_climb, h + opts.agent_height);
-                    if thi.z <= band_lo || tlo.z >= band_hi {
-                        continue;
-                    }
-                    let c0 = grid.origin + Vec2::new(x as f32, y as f32) * grid.resolution;
-                    if let Some((zmin, zmax)) = clip_z_range(
-                        &tri,
-                        c0,
-                        c0 + Vec2::splat(grid.resolution),
-                        &mut poly,
-                        &mut tmp,
-                    ) && zmax > band_lo
-                        && zmin < band_hi
-                    {
-                        blocked[i] = true;
-                    }
-                }
-            }
-        }
+        let blocked = blocked_cells(mesh, &grid, &height, opts);
         let floor = summary[chosen].0.height;
         Ok(FloorMap {
             grid,
@@ -357,6 +209,191 @@ fn heights_list(levels: &[(Level, usize)]) -> String {
         .map(|(l, _)| format!("{:.2} m ({:.1} m²)", l.height, l.area_m2))
         .collect::<Vec<_>>()
         .join(", ")
+}
+
+/// A connected level's cells and the floor height of each.
+type LevelCells = (Vec<usize>, Vec<f32>);
+
+/// Standing heights per cell of `grid`: flat, upward crossings of a vertical line through the
+/// cell centre with `agent_height` of free space above, from the top down.
+fn standing_places(
+    mesh: &TriMesh,
+    bvh: &Bvh,
+    grid: &Grid,
+    opts: &NavOptions,
+    lo: Vec3,
+    hi: Vec3,
+) -> Vec<Vec<f32>> {
+    let cos_slope = opts.max_slope_degrees.to_radians().cos();
+    let normals: Vec<Vec3> = (0..mesh.triangles.len())
+        .map(|t| {
+            let [a, b, c] = mesh.triangle(t);
+            (b - a).cross(c - a).normalize_or_zero()
+        })
+        .collect();
+    let top = hi.z + 1.0;
+    let span = hi.z - lo.z + 2.0;
+    let mut stands: Vec<Vec<f32>> = vec![Vec::new(); grid.len()];
+    let mut hits = Vec::new();
+    for (i, s) in stands.iter_mut().enumerate() {
+        let c = grid.center_of(i);
+        hits.clear();
+        bvh.cast_all(Vec3::new(c.x, c.y, top), Vec3::NEG_Z, span, &mut hits);
+        hits.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let mut above = f32::INFINITY; // height of the nearest crossing above
+        let mut k = 0;
+        while k < hits.len() {
+            let z = top - hits[k].0;
+            // Coincident crossings (shared edges, doubled faces) count once; any flat one makes the place flat.
+            let mut flat = false;
+            while k < hits.len() && top - hits[k].0 > z - 1e-3 {
+                flat |= normals[hits[k].1 as usize].z >= cos_slope;
+                k += 1;
+            }
+            if flat && above - z >= opts.agent_height {
+                s.push(z);
+            }
+            above = z;
+        }
+    }
+    stands
+}
+
+/// The connected sets of standing places (8-neighbours within `max_climb`), in order of discovery.
+fn connected_levels(grid: &Grid, stands: &[Vec<f32>], opts: &NavOptions) -> Vec<LevelCells> {
+    let mut offset = Vec::with_capacity(grid.len() + 1);
+    let mut total = 0usize;
+    for s in stands {
+        offset.push(total);
+        total += s.len();
+    }
+    offset.push(total);
+    let mut label = vec![u32::MAX; total];
+    let mut levels: Vec<LevelCells> = Vec::new();
+    let mut queue = Vec::new();
+    for i in 0..grid.len() {
+        for k in 0..stands[i].len() {
+            if label[offset[i] + k] != u32::MAX {
+                continue;
+            }
+            let id = levels.len() as u32;
+            label[offset[i] + k] = id;
+            queue.clear();
+            queue.push((i, k));
+            let (mut cells, mut heights) = (Vec::new(), Vec::new());
+            while let Some((ci, ck)) = queue.pop() {
+                let z = stands[ci][ck];
+                cells.push(ci);
+                heights.push(z);
+                for (j, _) in grid.neighbours8(ci) {
+                    for (jk, &zj) in stands[j].iter().enumerate() {
+                        if (zj - z).abs() <= opts.max_climb && label[offset[j] + jk] == u32::MAX {
+                            label[offset[j] + jk] = id;
+                            queue.push((j, jk));
+                        }
+                    }
+                }
+            }
+            levels.push((cells, heights));
+        }
+    }
+    levels
+}
+
+/// Each level's size and median height with its index in `levels`, largest first (then lowest).
+fn summarize_levels(levels: &[LevelCells], opts: &NavOptions) -> Vec<(Level, usize)> {
+    let mut summary: Vec<(Level, usize)> = levels
+        .iter()
+        .enumerate()
+        .map(|(id, (cells, h))| {
+            let mut h = h.clone();
+            h.sort_by(f32::total_cmp);
+            (
+                Level {
+                    cells: cells.len(),
+                    area_m2: cells.len() as f32 * opts.resolution * opts.resolution,
+                    height: h[h.len() / 2],
+                },
+                id,
+            )
+        })
+        .collect();
+    summary.sort_by(|a, b| b.0.cells.cmp(&a.0.cells).then(a.0.height.total_cmp(&b.0.height)));
+    summary
+}
+
+/// The index in `summary` of the level to map: at `opts.floor_height`, else the lowest large one.
+fn choose_level(
+    path: &Path,
+    summary: &[(Level, usize)],
+    opts: &NavOptions,
+) -> Result<usize, EnvError> {
+    Ok(match opts.floor_height {
+        // The largest level within a step of the height (rooms behind closed doors are levels
+        // of their own at the same height); else the nearest within LEVEL_MATCH: a navmesh's
+        // points sit above the surface they stand on (habitat-sim's by about 0.18 m on van-gogh-room).
+        Some(f) => summary
+            .iter()
+            .position(|(l, _)| (l.height - f).abs() <= opts.max_climb)
+            .or_else(|| {
+                summary
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, (l, _))| (l.height - f).abs() <= LEVEL_MATCH)
+                    .min_by(|a, b| (a.1.0.height - f).abs().total_cmp(&(b.1.0.height - f).abs()))
+                    .map(|(k, _)| k)
+            })
+            .ok_or_else(|| EnvError::NoLevel {
+                path: path.to_path_buf(),
+                height: f,
+                levels: heights_list(summary),
+            })?,
+        None => {
+            let big = summary[0].0.cells / 4;
+            summary
+                .iter()
+                .enumerate()
+                .filter(|(_, (l, _))| l.cells >= big)
+                .min_by(|a, b| a.1.0.height.total_cmp(&b.1.0.height))
+                .map(|(k, _)| k)
+                .unwrap_or(0)
+        }
+    })
+}
+
+/// Cells off the level (NaN `height`) or with some triangle part in the body's band above them.
+fn blocked_cells(mesh: &TriMesh, grid: &Grid, height: &[f32], opts: &NavOptions) -> Vec<bool> {
+    let mut blocked: Vec<bool> = height.iter().map(|h| h.is_nan()).collect();
+    let mut poly = Vec::with_capacity(16);
+    let mut tmp = Vec::with_capacity(16);
+    for t in 0..mesh.triangles.len() {
+        let tri = mesh.triangle(t);
+        let (tlo, thi) = (tri[0].min(tri[1]).min(tri[2]), tri[0].max(tri[1]).max(tri[2]));
+        let Some((x0, y0)) = cell_clamped(grid, Vec2::new(tlo.x, tlo.y)) else { continue };
+        let Some((x1, y1)) = cell_clamped(grid, Vec2::new(thi.x, thi.y)) else { continue };
+        for y in y0..=y1 {
+            for x in x0..=x1 {
+                let i = grid.index(x, y);
+                if blocked[i] {
+                    continue;
+                }
+                let h = height[i];
+                let (band_lo, band_hi) = (h + opts.max_climb, h + opts.agent_height);
+                if thi.z <= band_lo || tlo.z >= band_hi {
+                    continue;
+                }
+                let c0 = grid.origin + Vec2::new(x as f32, y as f32) * grid.resolution;
+                if let Some((zmin, zmax)) =
+                    clip_z_range(&tri, c0, c0 + Vec2::splat(grid.resolution), &mut poly, &mut tmp)
+                    && zmax > band_lo
+                    && zmin < band_hi
+                {
+                    blocked[i] = true;
+                }
+            }
+        }
+    }
+    blocked
 }
 
 fn cell_clamped(g: &Grid, p: Vec2) -> Option<(usize, usize)> {

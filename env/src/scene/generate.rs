@@ -401,83 +401,12 @@ pub fn generate(id: ProceduralId) -> Scene {
     // Outer walls: centre lines half a thickness inside the bounds.
     let h = thickness * 0.5;
     let (lo, hi) = (Vec2::splat(h), size - h);
-    for (vertical, at, from, to) in [
-        (false, lo.y, lo.x, hi.x),
-        (false, hi.y, lo.x, hi.x),
-        (true, lo.x, lo.y, hi.y),
-        (true, hi.x, lo.y, hi.y),
-    ] {
-        b.walls.push(WallLine { vertical, at, from, to, openings: vec![] });
-    }
+    b.outer_walls(lo, hi);
     let whole = Rect { min: lo, max: hi };
-    let mut rooms: Vec<(Rect, bool)> = Vec::new();
-    match p.corridor {
-        None => {
-            let target = b.rng.random_range(p.rooms.0..=p.rooms.1);
-            rooms.extend(b.partition(vec![whole], target).into_iter().map(|r| (r, false)));
-        }
-        Some(cw) => {
-            // A corridor along the long axis, rooms on both sides, each room with a door on it.
-            let width = b.range(cw);
-            let y0 = b
-                .rng
-                .random_range(lo.y + 0.35 * (hi.y - lo.y)..lo.y + 0.65 * (hi.y - lo.y) - width);
-            let y1 = y0 + width;
-            b.walls.push(WallLine {
-                vertical: false,
-                at: y0,
-                from: lo.x,
-                to: hi.x,
-                openings: vec![],
-            });
-            b.walls.push(WallLine {
-                vertical: false,
-                at: y1,
-                from: lo.x,
-                to: hi.x,
-                openings: vec![],
-            });
-            let (south_wall, north_wall) = (b.walls.len() - 2, b.walls.len() - 1);
-            rooms.push((Rect { min: Vec2::new(lo.x, y0), max: Vec2::new(hi.x, y1) }, true));
-            for (block, wall) in [
-                (Rect { min: lo, max: Vec2::new(hi.x, y0) }, south_wall),
-                (Rect { min: Vec2::new(lo.x, y1), max: hi }, north_wall),
-            ] {
-                // Cut the block into strips along the corridor, then partition some strips further.
-                let strips = ((block.size().x / b.range((4.0, 6.5))).round() as usize).max(2);
-                let mut cuts = vec![block.min.x];
-                for k in 1..strips {
-                    cuts.push(
-                        block.min.x
-                            + block.size().x * k as f32 / strips as f32
-                            + b.range((-0.4, 0.4)),
-                    );
-                }
-                cuts.push(block.max.x);
-                for w in cuts.windows(2) {
-                    let strip = Rect {
-                        min: Vec2::new(w[0], block.min.y),
-                        max: Vec2::new(w[1], block.max.y),
-                    };
-                    if w[0] > block.min.x {
-                        b.walls.push(WallLine {
-                            vertical: true,
-                            at: w[0],
-                            from: block.min.y,
-                            to: block.max.y,
-                            openings: vec![],
-                        });
-                    }
-                    // Door from the strip to the corridor; partition splits then keep it connected.
-                    b.add_door(wall, w[0], w[1]);
-                    let target = b.rng.random_range(1..=p.rooms.1.min(3));
-                    for r in b.partition(vec![strip], target) {
-                        rooms.push((r, false));
-                    }
-                }
-            }
-        }
-    }
+    let rooms = match p.corridor {
+        None => b.apartment_rooms(whole),
+        Some(cw) => b.building_rooms(whole, cw),
+    };
     // Interior rectangles (walls removed), then furniture.
     let interiors: Vec<(Rect, bool)> =
         rooms.iter().map(|(r, c)| (Rect { min: r.min + h, max: r.max - h }, *c)).collect();
@@ -494,6 +423,94 @@ pub fn generate(id: ProceduralId) -> Scene {
         prisms,
         rooms: interiors.iter().map(|(r, _)| Room { min: r.min, max: r.max }).collect(),
         doors: b.door_widths,
+    }
+}
+
+impl Builder {
+    /// The four outer wall lines of the rectangle `lo`–`hi`.
+    fn outer_walls(&mut self, lo: Vec2, hi: Vec2) {
+        for (vertical, at, from, to) in [
+            (false, lo.y, lo.x, hi.x),
+            (false, hi.y, lo.x, hi.x),
+            (true, lo.x, lo.y, hi.y),
+            (true, hi.x, lo.y, hi.y),
+        ] {
+            self.walls.push(WallLine { vertical, at, from, to, openings: vec![] });
+        }
+    }
+
+    /// An apartment's rooms: `whole` split by binary partition.
+    fn apartment_rooms(&mut self, whole: Rect) -> Vec<(Rect, bool)> {
+        let target = self.rng.random_range(self.p.rooms.0..=self.p.rooms.1);
+        self.partition(vec![whole], target).into_iter().map(|r| (r, false)).collect()
+    }
+
+    /// A building's rooms: a corridor of width in `cw` (flagged `true`) and
+    /// the rooms of the blocks on both sides of it.
+    fn building_rooms(&mut self, whole: Rect, cw: (f32, f32)) -> Vec<(Rect, bool)> {
+        let (lo, hi) = (whole.min, whole.max);
+        let mut rooms: Vec<(Rect, bool)> = Vec::new();
+        // A corridor along the long axis, rooms on both sides, each room with a door on it.
+        let width = self.range(cw);
+        let y0 =
+            self.rng.random_range(lo.y + 0.35 * (hi.y - lo.y)..lo.y + 0.65 * (hi.y - lo.y) - width);
+        let y1 = y0 + width;
+        self.walls.push(WallLine {
+            vertical: false,
+            at: y0,
+            from: lo.x,
+            to: hi.x,
+            openings: vec![],
+        });
+        self.walls.push(WallLine {
+            vertical: false,
+            at: y1,
+            from: lo.x,
+            to: hi.x,
+            openings: vec![],
+        });
+        let (south_wall, north_wall) = (self.walls.len() - 2, self.walls.len() - 1);
+        rooms.push((Rect { min: Vec2::new(lo.x, y0), max: Vec2::new(hi.x, y1) }, true));
+        for (block, wall) in [
+            (Rect { min: lo, max: Vec2::new(hi.x, y0) }, south_wall),
+            (Rect { min: Vec2::new(lo.x, y1), max: hi }, north_wall),
+        ] {
+            self.block_rooms(block, wall, &mut rooms);
+        }
+        rooms
+    }
+
+    /// Adds to `rooms` the rooms of one block beside the corridor: strips,
+    /// each with a door on the corridor wall `wall`, some partitioned further.
+    fn block_rooms(&mut self, block: Rect, wall: usize, rooms: &mut Vec<(Rect, bool)>) {
+        // Cut the block into strips along the corridor, then partition some strips further.
+        let strips = ((block.size().x / self.range((4.0, 6.5))).round() as usize).max(2);
+        let mut cuts = vec![block.min.x];
+        for k in 1..strips {
+            cuts.push(
+                block.min.x + block.size().x * k as f32 / strips as f32 + self.range((-0.4, 0.4)),
+            );
+        }
+        cuts.push(block.max.x);
+        for w in cuts.windows(2) {
+            let strip =
+                Rect { min: Vec2::new(w[0], block.min.y), max: Vec2::new(w[1], block.max.y) };
+            if w[0] > block.min.x {
+                self.walls.push(WallLine {
+                    vertical: true,
+                    at: w[0],
+                    from: block.min.y,
+                    to: block.max.y,
+                    openings: vec![],
+                });
+            }
+            // Door from the strip to the corridor; partition splits then keep it connected.
+            self.add_door(wall, w[0], w[1]);
+            let target = self.rng.random_range(1..=self.p.rooms.1.min(3));
+            for r in self.partition(vec![strip], target) {
+                rooms.push((r, false));
+            }
+        }
     }
 }
 

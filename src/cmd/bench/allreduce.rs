@@ -18,6 +18,40 @@ pub fn bench_allreduce(
     if workers < 2 || floats == 0 || iters == 0 {
         bail!("--workers must be >= 2, --floats and --iters >= 1");
     }
+    let mut kids = spawn_peers(workers, floats, iters, macs)?;
+    let (readers, ports) = peer_ports(&mut kids)?;
+    let peers = ports.iter().map(|p| format!("127.0.0.1:{p}")).collect::<Vec<_>>().join(",");
+    for k in &mut kids {
+        let mut i = k.stdin.take().ok_or_else(|| anyhow!("no peer stdin"))?;
+        writeln!(i, "{peers}")?;
+    }
+    let results = peer_results(kids, readers)?;
+    // Each all-reduce ends when the slowest rank has all the data: take the slowest rank's median.
+    let secs = results.iter().filter_map(|v| v["median_s"].as_f64()).fold(0.0, f64::max);
+    let alg = floats as f64 * 4.0 / secs / 1e9;
+    let bus = alg * 2.0 * (workers as f64 - 1.0) / workers as f64;
+    if json {
+        println!(
+            "{}",
+            json!({"workers": workers, "floats": floats, "alg_gbps": alg, "bus_gbps": bus, "median_ms": secs * 1e3, "iters": iters, "frame_macs": macs})
+        );
+    } else {
+        let mac = if macs { "frame MACs" } else { "no frame MACs" };
+        println!(
+            "{workers} processes, {floats} floats, {mac}: {:.2} ms per all-reduce (median of {iters}), algorithm {alg:.2} GB/s, bus {bus:.2} GB/s",
+            secs * 1e3
+        );
+    }
+    Ok(())
+}
+
+/// Starts the `workers` peer processes (`bench allreduce-peer`), stdin and stdout piped.
+fn spawn_peers(
+    workers: usize,
+    floats: usize,
+    iters: usize,
+    macs: bool,
+) -> Result<Vec<std::process::Child>> {
     let exe = std::env::current_exe()?;
     let mut kids = Vec::new();
     for r in 0..workers {
@@ -44,9 +78,16 @@ pub fn bench_allreduce(
             .context("starting a bench peer")?;
         kids.push(c);
     }
+    Ok(kids)
+}
+
+/// Each peer's first line, `port P`: the readers of their stdout, and their ports.
+fn peer_ports(
+    kids: &mut [std::process::Child],
+) -> Result<(Vec<BufReader<std::process::ChildStdout>>, Vec<String>)> {
     let mut readers = Vec::new();
     let mut ports = Vec::new();
-    for k in &mut kids {
+    for k in kids {
         let mut rd = BufReader::new(k.stdout.take().ok_or_else(|| anyhow!("no peer stdout"))?);
         let mut line = String::new();
         rd.read_line(&mut line)?;
@@ -58,11 +99,14 @@ pub fn bench_allreduce(
         );
         readers.push(rd);
     }
-    let peers = ports.iter().map(|p| format!("127.0.0.1:{p}")).collect::<Vec<_>>().join(",");
-    for k in &mut kids {
-        let mut i = k.stdin.take().ok_or_else(|| anyhow!("no peer stdin"))?;
-        writeln!(i, "{peers}")?;
-    }
+    Ok((readers, ports))
+}
+
+/// Each peer's result line (JSON), once the peer has exited successfully.
+fn peer_results(
+    kids: Vec<std::process::Child>,
+    readers: Vec<BufReader<std::process::ChildStdout>>,
+) -> Result<Vec<serde_json::Value>> {
     let mut results = Vec::new();
     for (k, mut rd) in kids.into_iter().zip(readers) {
         let mut line = String::new();
@@ -76,23 +120,7 @@ pub fn bench_allreduce(
             .with_context(|| format!("a bench peer said `{}`", line.trim()))?;
         results.push(v);
     }
-    // Each all-reduce ends when the slowest rank has all the data: take the slowest rank's median.
-    let secs = results.iter().filter_map(|v| v["median_s"].as_f64()).fold(0.0, f64::max);
-    let alg = floats as f64 * 4.0 / secs / 1e9;
-    let bus = alg * 2.0 * (workers as f64 - 1.0) / workers as f64;
-    if json {
-        println!(
-            "{}",
-            json!({"workers": workers, "floats": floats, "alg_gbps": alg, "bus_gbps": bus, "median_ms": secs * 1e3, "iters": iters, "frame_macs": macs})
-        );
-    } else {
-        let mac = if macs { "frame MACs" } else { "no frame MACs" };
-        println!(
-            "{workers} processes, {floats} floats, {mac}: {:.2} ms per all-reduce (median of {iters}), algorithm {alg:.2} GB/s, bus {bus:.2} GB/s",
-            secs * 1e3
-        );
-    }
-    Ok(())
+    Ok(results)
 }
 
 /// One peer of the all-reduce benchmark (started by `bench allreduce`).

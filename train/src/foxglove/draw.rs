@@ -295,19 +295,8 @@ pub fn imagination(
         let c = ACTION_COLORS[a];
         let p = d.probs.and_then(|p| p.get(a)).copied().unwrap_or(0.0);
         let (x, y, yaw) = after(act, x0, y0, yaw0, m.forward, m.turn);
-        // The move: a segment forward, an arc for a turn, a ring for STOP.
         let h = z + 0.1;
-        let pts: Vec<Point3> = match act {
-            Action::Forward => vec![p3(x0, y0, h), p3(x, y, h)],
-            Action::TurnLeft | Action::TurnRight => (0..=8)
-                .map(|i| yaw0 + (yaw - yaw0) * i as f32 / 8.0)
-                .map(|th| p3(x0 + 0.45 * th.cos(), y0 + 0.45 * th.sin(), h))
-                .collect(),
-            Action::Stop => (0..=12)
-                .map(|i| i as f32 / 12.0 * std::f32::consts::TAU)
-                .map(|th| p3(x0 + 0.12 * th.cos(), y0 + 0.12 * th.sin(), h))
-                .collect(),
-        };
+        let pts = move_points(act, (x0, y0, yaw0), (x, y, yaw), h);
         let width = 0.02 + 0.08 * p as f64;
         look.lines.push(line(
             pts,
@@ -328,6 +317,28 @@ pub fn imagination(
         ));
     }
     Some((predicted, look))
+}
+
+/// How `act` moves a robot from `(x0, y0, yaw0)` to `(x, y, yaw)`, drawn at
+/// height `h`.
+fn move_points(
+    act: Action,
+    (x0, y0, yaw0): (f32, f32, f32),
+    (x, y, yaw): (f32, f32, f32),
+    h: f32,
+) -> Vec<Point3> {
+    // The move: a segment forward, an arc for a turn, a ring for STOP.
+    match act {
+        Action::Forward => vec![p3(x0, y0, h), p3(x, y, h)],
+        Action::TurnLeft | Action::TurnRight => (0..=8)
+            .map(|i| yaw0 + (yaw - yaw0) * i as f32 / 8.0)
+            .map(|th| p3(x0 + 0.45 * th.cos(), y0 + 0.45 * th.sin(), h))
+            .collect(),
+        Action::Stop => (0..=12)
+            .map(|i| i as f32 / 12.0 * std::f32::consts::TAU)
+            .map(|th| p3(x0 + 0.12 * th.cos(), y0 + 0.12 * th.sin(), h))
+            .collect(),
+    }
 }
 
 /// A scene update of one entity.

@@ -28,7 +28,7 @@ mod out;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use foxglove::messages::{Point3, SceneUpdate, line_primitive};
+use foxglove::messages::{Point3, SceneEntity, SceneUpdate, line_primitive};
 use navthinker_env::{Action, Env, EpisodeRecord, Vec2};
 use navthinker_runfiles::RunsError;
 use serde_json::json;
@@ -146,6 +146,22 @@ impl EpisodeReplay {
     }
 
     fn state(&mut self, env: &Env, t: u64) -> Result<(), RunsError> {
+        self.frames(env, t)?;
+        // Robots: body, heading, goal, track.
+        let robots = self.robots_update(env, t);
+        self.out.proto("/robots", t, &robots)?;
+        // Humans: body, heading, track, true plan ahead (in the first robot's privileged view).
+        let humans = self.humans_entity(env, t);
+        self.out.proto(
+            "/humans",
+            t,
+            &SceneUpdate { deletions: Vec::new(), entities: vec![humans] },
+        )?;
+        Ok(())
+    }
+
+    /// Publishes every robot's `world → robotK` and `robotK → robotK/camera` frames.
+    fn frames(&mut self, env: &Env, t: u64) -> Result<(), RunsError> {
         let cfg = env.config();
         let z = self.floor;
         for (k, r) in env.robots().iter().enumerate() {
@@ -161,7 +177,13 @@ impl EpisodeReplay {
                 &camera_transform(&base, &format!("{base}/camera"), cfg.depth.height, t),
             )?;
         }
-        // Robots: body, heading, goal, track.
+        Ok(())
+    }
+
+    /// Extends every robot's track and draws its body, heading, goal and track.
+    fn robots_update(&mut self, env: &Env, t: u64) -> SceneUpdate {
+        let cfg = env.config();
+        let z = self.floor;
         let mut robots = SceneUpdate::default();
         for (k, r) in env.robots().iter().enumerate() {
             self.robot_tracks[k].push(r.position);
@@ -205,8 +227,14 @@ impl EpisodeReplay {
             }
             robots.entities.push(e);
         }
-        self.out.proto("/robots", t, &robots)?;
-        // Humans: body, heading, track, true plan ahead (in the first robot's privileged view).
+        robots
+    }
+
+    /// Extends every human's track and draws its body, heading, track and
+    /// true plan ahead (in the first robot's privileged view), as one entity.
+    fn humans_entity(&mut self, env: &Env, t: u64) -> SceneEntity {
+        let cfg = env.config();
+        let z = self.floor;
         let hc = &cfg.humans;
         let nh = hc.max_count;
         let tt = hc.future_steps + 1;
@@ -221,15 +249,7 @@ impl EpisodeReplay {
             }
             let c = [0.95, 0.45, 0.1];
             e.cylinders.push(cylinder(p.x, p.y, z, hc.radius, hc.height, color(c, 0.85)));
-            let v = env.human_velocity(i);
-            let heading = env.humans()[i].heading;
-            let heading = if heading.is_finite() {
-                heading
-            } else if v.length() > 1e-4 {
-                v.y.atan2(v.x)
-            } else {
-                0.0
-            };
+            let heading = human_heading(env, i);
             e.arrows.push(arrow(p.x, p.y, z + hc.height + 0.05, heading, 0.4, color(c, 1.0)));
             if let Some(tr) = self.human_tracks.get(i).filter(|tr| tr.len() >= 2) {
                 e.lines.push(line(
@@ -239,21 +259,8 @@ impl EpisodeReplay {
                     line_primitive::Type::LineStrip,
                 ));
             }
-            if i < nh && mask[i] > 0.0 {
-                // Dashes: every other segment of the plan.
-                let pts: Vec<Point3> = (0..tt)
-                    .map(|j| {
-                        to_world(
-                            r0.position.x,
-                            r0.position.y,
-                            r0.yaw,
-                            [future[(i * tt + j) * 2], future[(i * tt + j) * 2 + 1]],
-                        )
-                    })
-                    .map(|q| p3(q.x, q.y, z + 0.05))
-                    .collect();
-                let dashes: Vec<Point3> =
-                    pts.windows(2).step_by(2).flat_map(|w| [w[0], w[1]]).collect();
+            if mask.get(i).is_some_and(|&m| m > 0.0) {
+                let dashes = plan_dashes(&future, i, tt, (r0.position.x, r0.position.y, r0.yaw), z);
                 if !dashes.is_empty() {
                     e.lines.push(line(
                         dashes,
@@ -264,8 +271,7 @@ impl EpisodeReplay {
                 }
             }
         }
-        self.out.proto("/humans", t, &SceneUpdate { deletions: Vec::new(), entities: vec![e] })?;
-        Ok(())
+        e
     }
 
     fn decisions(
@@ -331,6 +337,37 @@ impl EpisodeReplay {
         );
         self.out.finish(Some(("episode", meta)))
     }
+}
+
+/// Human `i`'s heading: its own once it has one, else the direction it
+/// walks (0 standing still).
+fn human_heading(env: &Env, i: usize) -> f32 {
+    let v = env.human_velocity(i);
+    let heading = env.humans()[i].heading;
+    if heading.is_finite() {
+        heading
+    } else if v.length() > 1e-4 {
+        v.y.atan2(v.x)
+    } else {
+        0.0
+    }
+}
+
+/// Human `i`'s true plan ahead (`future`, `[N, T, 2]` in the frame of a
+/// robot at `(x, y, yaw)`) as world points at height `z`, dashed.
+fn plan_dashes(
+    future: &[f32],
+    i: usize,
+    tt: usize,
+    (x, y, yaw): (f32, f32, f32),
+    z: f32,
+) -> Vec<Point3> {
+    // Dashes: every other segment of the plan.
+    let pts: Vec<Point3> = (0..tt)
+        .map(|j| to_world(x, y, yaw, [future[(i * tt + j) * 2], future[(i * tt + j) * 2 + 1]]))
+        .map(|q| p3(q.x, q.y, z + 0.05))
+        .collect();
+    pts.windows(2).step_by(2).flat_map(|w| [w[0], w[1]]).collect()
 }
 
 /// A file name from an episode id or an agent name.

@@ -21,8 +21,8 @@ use super::builds::Builds;
 use super::report::Outcome;
 use super::spec::{Experiment, SetKind};
 use super::{
-    EvalSet, Options, Planned, RunState, cached, eval_set, hms, plan, record_path, run_order,
-    short_hash, store, write_report,
+    Cluster, EvalSet, Options, Planned, RunState, TrainRun, cached, eval_set, hms, plan,
+    record_path, run_order, short_hash, store, write_report,
 };
 
 /// An evaluation's record file and the key it must hold.
@@ -31,6 +31,7 @@ type Record = (PathBuf, Value);
 /// Everything one run of the command works on.
 struct Job<'o> {
     o: &'o Options,
+    cluster: &'o dyn Cluster,
     e: Experiment,
     /// The experiment's shared configuration (what the rule-based rows run under).
     base: AppConfig,
@@ -52,9 +53,9 @@ struct Job<'o> {
     row_builds: Vec<BTreeSet<String>>,
 }
 
-/// Runs `navthinker experiment`.
-pub fn run(file: &Path, o: &Options) -> Result<()> {
-    let mut job = Job::plan(file, o)?;
+/// Runs the experiment `file`: trains its learned rows and evaluates its checkpoints on `cluster`.
+pub fn run(file: &Path, o: &Options, cluster: &dyn Cluster) -> Result<()> {
+    let mut job = Job::plan(file, o, cluster)?;
     job.print_plan()?;
     if o.require_one_build {
         job.require_one_build()?;
@@ -126,7 +127,7 @@ fn check_stop(stop: &AtomicBool) {
 }
 
 impl<'o> Job<'o> {
-    fn plan(file: &Path, o: &'o Options) -> Result<Job<'o>> {
+    fn plan(file: &Path, o: &'o Options, cluster: &'o dyn Cluster) -> Result<Job<'o>> {
         let e = read(file, o)?;
         let base = AppConfig::load(&e.configs)
             .with_context(|| format!("{}: experiment.configs", e.file.display()))?;
@@ -151,6 +152,7 @@ impl<'o> Job<'o> {
         let (rows, n_sets) = (e.rows.len(), e.sets.len());
         Ok(Job {
             o,
+            cluster,
             e,
             base,
             planned,
@@ -160,7 +162,7 @@ impl<'o> Job<'o> {
             states: Vec::new(),
             workers,
             choice,
-            current: crate::build_info::current(),
+            current: cluster.build(),
             known: Builds::default(),
             outcomes: vec![vec![Vec::new(); n_sets]; rows],
             row_builds: vec![BTreeSet::new(); rows],
@@ -404,7 +406,7 @@ impl<'o> Job<'o> {
         );
         let t = Instant::now();
         let done_before = if let RunState::Stopped(u) = state { u } else { 0 };
-        train(p, state, self.workers)?;
+        train(self.cluster, p, state, self.workers)?;
         interrupted(stop)?;
         if !p.final_checkpoint().exists() {
             bail!(
@@ -439,7 +441,8 @@ impl<'o> Job<'o> {
         let row = &self.e.rows[p.row].name;
         println!("[{row}] seed {}: evaluating on {}", p.seed, self.sets[si].describe(s));
         let data = self.sets[si].load(&self.base, assets, s)?;
-        let oc = evaluate_checkpoint(&ck, s.kind, data, self.choice, self.workers, stop)?;
+        let oc =
+            evaluate_checkpoint(self.cluster, &ck, s.kind, data, self.choice, self.workers, stop)?;
         let prov = json!({"run_dir": p.dir.display().to_string(), "checkpoint": ck.display().to_string(), "checkpoint_blake3": ck_hash});
         store(path, key, &self.known.provenance(&self.current, prov, Some(&trained_by)), &oc)?;
         self.row_builds[p.row].extend(ids);
@@ -525,7 +528,7 @@ impl TrainingClock {
     }
 }
 
-fn train(p: &Planned, state: RunState, workers: usize) -> Result<()> {
+fn train(cluster: &dyn Cluster, p: &Planned, state: RunState, workers: usize) -> Result<()> {
     std::fs::create_dir_all(&p.dir).with_context(|| format!("creating {}", p.dir.display()))?;
     let file = p.dir.join("experiment.toml");
     write_atomic(&file, p.toml.as_bytes())?;
@@ -533,14 +536,8 @@ fn train(p: &Planned, state: RunState, workers: usize) -> Result<()> {
         RunState::Stopped(_) => (ConfigLayers::default(), None, Some(p.dir.as_path())),
         _ => (ConfigLayers::files(&[file]), Some(p.dir.as_path()), None),
     };
-    let job = crate::launcher::LocalTrain {
-        layers,
-        run_dir,
-        resume,
-        workers: Some(workers),
-        ..Default::default()
-    };
-    crate::launcher::train_local(&job).with_context(|| format!("training {}", p.dir.display()))
+    let run = TrainRun { layers, run_dir, resume, workers };
+    cluster.train(run).with_context(|| format!("training {}", p.dir.display()))
 }
 
 /// An experiment's checkpoints are evaluated with their own configuration
@@ -549,6 +546,7 @@ const NO_LAYERS: ConfigLayers =
     ConfigLayers { files: Vec::new(), sets: Vec::new(), scene_dir: None };
 
 fn evaluate_checkpoint(
+    cluster: &dyn Cluster,
     ck: &Path,
     kind: SetKind,
     data: &Dataset,
@@ -558,10 +556,10 @@ fn evaluate_checkpoint(
 ) -> Result<Outcome> {
     match kind {
         SetKind::Navigation => {
-            let greedy = choice == ActionChoice::Greedy;
             let records = if workers > 1 {
-                crate::launcher::eval_local(ck, &NO_LAYERS, data, greedy, workers)?
+                cluster.evaluate(ck, &NO_LAYERS, data, choice, workers)?
             } else {
+                let greedy = choice == ActionChoice::Greedy;
                 let ev = CheckpointEval { path: ck, layers: &NO_LAYERS, greedy, max_steps: None };
                 ev.run(data, &|| check_stop(stop))?
             };

@@ -29,14 +29,45 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 use navthinker_env::episode::DefaultSet;
-use navthinker_env::{AssetCache, Dataset, Summary};
-use navthinker_runfiles::{list_checkpoints, write_atomic};
-use navthinker_train::{AppConfig, load_dataset};
+use navthinker_env::{AssetCache, Dataset, EpisodeRecord, Summary};
+use navthinker_learner::ActionChoice;
+use navthinker_runfiles::{BuildInfo, list_checkpoints, write_atomic};
+use navthinker_train::{AppConfig, ConfigLayers, load_dataset};
 use serde_json::{Value, json};
 
 use builds::Builds;
 use report::{Cell, Outcome};
 use spec::{Experiment, SetSpec, slug};
+
+/// What an experiment needs from the program that runs it: training jobs and
+/// checkpoint evaluations on a cluster (the `navthinker` binary starts a
+/// coordinator and workers on loopback), and that program's build, which
+/// every record the experiment writes carries.
+pub trait Cluster {
+    /// The build that trains and evaluates.
+    fn build(&self) -> BuildInfo;
+    /// Train one run to its last update.
+    fn train(&self, run: TrainRun<'_>) -> Result<()>;
+    /// Every episode of `data` run by `checkpoint` on `workers` workers, in file order.
+    fn evaluate(
+        &self,
+        checkpoint: &Path,
+        layers: &ConfigLayers,
+        data: &Dataset,
+        choice: ActionChoice,
+        workers: usize,
+    ) -> Result<Vec<EpisodeRecord>>;
+}
+
+/// One training job: a new run in `run_dir` configured by `layers`, or a
+/// stopped run continued from its own configuration (`resume`).
+#[derive(Debug)]
+pub struct TrainRun<'a> {
+    pub layers: ConfigLayers,
+    pub run_dir: Option<&'a Path>,
+    pub resume: Option<&'a Path>,
+    pub workers: usize,
+}
 
 /// What the command line may change in the file.
 #[derive(Debug, Clone, Default)]
@@ -126,7 +157,7 @@ enum RunState {
 
 /// The hash that names a run: its resolved configuration, less `train.run_name`
 /// (a default directory name, which changes nothing that is trained).
-pub(crate) fn config_hash(cfg: &AppConfig) -> Result<String> {
+pub fn config_hash(cfg: &AppConfig) -> Result<String> {
     let mut c = cfg.clone();
     c.train.run_name = String::new();
     Ok(short_hash(&c.to_toml()?))
@@ -359,8 +390,12 @@ fn row_json(
         let per_seed: Vec<Value> = outcomes[ri][si]
             .iter()
             .map(|(seed, o)| match o {
-                Outcome::Navigation { records } => json!({"seed": seed, "summary": crate::summary::summary_json(&Summary::of(records))}),
-                Outcome::WorldModel { all, sr, episodes } => json!({"seed": seed, "world_model": all, "sr": sr, "episodes": episodes}),
+                Outcome::Navigation { records } => {
+                    json!({"seed": seed, "summary": Summary::of(records).rates_json()})
+                }
+                Outcome::WorldModel { all, sr, episodes } => {
+                    json!({"seed": seed, "world_model": all, "sr": sr, "episodes": episodes})
+                }
                 Outcome::NotApplicable { why } => json!({"seed": seed, "not_applicable": why}),
             })
             .collect();
