@@ -27,8 +27,10 @@ use crate::EnvError;
 use crate::scene::Scene;
 
 mod accel;
+mod mesh_renderer;
 
 use accel::{CellGrid, Hit, ceil, floor, skyline, transpose};
+pub use mesh_renderer::MeshRenderer;
 
 /// The depth camera (DESIGN §3): square image, pinhole, horizontal axis.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -188,71 +190,6 @@ impl SceneRenderer {
             }
             SceneRenderer::Mesh(r) => r.render_scaled(position, yaw, dynamic, out, scale),
         }
-    }
-}
-
-/// Renders a mesh scene's depth for the simulator: the robot's camera
-/// `camera.height` above the level's floor, the same sensor as the
-/// procedural scenes' [`crate::render::DepthRenderer`].
-#[derive(Debug)]
-pub struct MeshRenderer {
-    mesh: std::sync::Arc<crate::mesh::TriMesh>,
-    bvh: std::sync::Arc<crate::raycast::Bvh>,
-    camera: Camera,
-    floor: f32,
-}
-
-impl MeshRenderer {
-    /// # Panics
-    /// When `camera` fails [`Camera::validate`].
-    pub fn new(
-        mesh: std::sync::Arc<crate::mesh::TriMesh>,
-        bvh: std::sync::Arc<crate::raycast::Bvh>,
-        camera: Camera,
-        floor: f32,
-    ) -> MeshRenderer {
-        if let Err(e) = camera.validate() {
-            panic!("MeshRenderer::new: {e}");
-        }
-        MeshRenderer { mesh, bvh, camera, floor }
-    }
-
-    /// The world-frame mesh.
-    pub fn mesh(&self) -> &crate::mesh::TriMesh {
-        &self.mesh
-    }
-
-    pub fn camera(&self) -> &Camera {
-        &self.camera
-    }
-
-    pub fn bvh(&self) -> &crate::raycast::Bvh {
-        &self.bvh
-    }
-
-    /// The frame from `position` on the floor looking along `yaw`, values times `scale`.
-    ///
-    /// # Panics
-    /// When `out.len() != N·N`.
-    pub fn render_scaled(
-        &self,
-        position: Vec2,
-        yaw: f32,
-        dynamic: &[Cylinder],
-        out: &mut [f32],
-        scale: f32,
-    ) {
-        let c = &self.camera;
-        let eye = glam::Vec3::new(position.x, position.y, self.floor + c.height);
-        let view = crate::raycast::View::with_hfov(
-            c.resolution,
-            c.resolution,
-            c.hfov,
-            eye,
-            yaw,
-            c.max_depth,
-        );
-        crate::raycast::render(&self.bvh, &view, self.floor, dynamic, out, scale);
     }
 }
 

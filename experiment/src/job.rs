@@ -10,11 +10,12 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
+use navthinker_analysis::wm_eval;
 use navthinker_env::eval::evaluate;
 use navthinker_env::{AssetCache, Dataset, Summary};
 use navthinker_learner::ActionChoice;
 use navthinker_runfiles::{BuildInfo, write_atomic};
-use navthinker_train::{AppConfig, CheckpointEval, ConfigLayers, load_checkpoint_agent, wm_eval};
+use navthinker_train::{AppConfig, CheckpointEval, ConfigLayers, load_checkpoint_agent};
 use serde_json::{Value, json};
 
 use super::builds::Builds;

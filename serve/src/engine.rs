@@ -20,7 +20,7 @@ use navthinker_env::sim::Action;
 use crate::ServeError;
 use crate::camera::{CameraPlan, PolicyCamera};
 use crate::log::{ActScene, SessionLog};
-use navthinker_train::foxglove::{Lookahead, Motion};
+use navthinker_analysis::foxglove::{Lookahead, Motion};
 
 /// How the server batches, bounds and logs its sessions.
 #[derive(Debug, Clone, PartialEq)]

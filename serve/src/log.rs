@@ -11,10 +11,10 @@
 
 use std::path::{Path, PathBuf};
 
+use navthinker_analysis::foxglove::{self, Decision, Lookahead, McapOut, Motion};
 use navthinker_env::Action;
 use navthinker_proto::policy as pb;
 use navthinker_runfiles::{DepthImage, RunsError, Timestamp, topics};
-use navthinker_train::foxglove::{self, Decision, Lookahead, McapOut, Motion};
 use serde_json::{Value, json};
 
 use crate::camera::PolicyCamera;

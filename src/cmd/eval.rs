@@ -5,10 +5,10 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
+use navthinker_analysis::foxglove::{self, BaselineReplay};
 use navthinker_env::baselines::Baseline;
 use navthinker_env::eval::{StepWatch, evaluate, evaluate_watched};
 use navthinker_env::{AssetCache, Dataset, EpisodeRecord, Summary, export};
-use navthinker_train::foxglove::{self, BaselineReplay};
 use navthinker_train::{AppConfig, CheckpointEval, ConfigLayers, load_dataset};
 
 use crate::summary;
@@ -429,7 +429,9 @@ impl EvalRun<'_> {
                 let max_steps = Some(self.max_steps);
                 let ev = CheckpointEval { path: p, layers, greedy: a.greedy, max_steps };
                 Ok(match dir {
-                    Some(dir) => ev.run_replayed(data, dir, name, replayed, tick)?,
+                    Some(dir) => {
+                        navthinker_analysis::run_replayed(&ev, data, dir, name, replayed, tick)?
+                    }
                     None => ev.run(data, tick)?,
                 })
             }

@@ -8,15 +8,16 @@ use std::path::PathBuf;
 use anyhow::{Context, Result, bail};
 use clap::{Args, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
+use navthinker_analysis::wm_eval;
+use navthinker_analysis::wm_fit::{
+    FitData, FitInit, FitPoint, FitReport, FitSettings, collect_fit_data, wm_fit,
+};
 use navthinker_env::{AssetCache, Dataset, Summary, export};
 use navthinker_learner::ActionChoice;
 use navthinker_learner::config::{DecoderInput, TrajectoryTargets, TransitionKind};
 use navthinker_learner::wm_score::{WmMetrics, WmReport};
 use navthinker_train::imagine::{GAP, imagine_at};
-use navthinker_train::wm_fit::{
-    FitData, FitInit, FitPoint, FitReport, FitSettings, collect_fit_data, wm_fit,
-};
-use navthinker_train::{AppConfig, ConfigLayers, load_checkpoint_agent, load_dataset, wm_eval};
+use navthinker_train::{AppConfig, ConfigLayers, load_checkpoint_agent, load_dataset};
 use serde_json::json;
 
 #[derive(Debug, Args)]

@@ -7,8 +7,7 @@ use std::path::Path;
 use navthinker_env::{AssetCache, Dataset, EpisodeRecord};
 use navthinker_learner::ActionChoice;
 
-use crate::evaluate::{run_episodes, run_episodes_watched};
-use crate::foxglove::PolicyReplays;
+use crate::evaluate::run_episodes;
 use crate::{ConfigLayers, TrainError, load_checkpoint_agent};
 
 /// How a checkpoint is evaluated.
@@ -42,41 +41,14 @@ impl CheckpointEval<'_> {
         )
     }
 
-    /// [`CheckpointEval::run`], writing the Foxglove replays of the first
-    /// `replayed` episodes into `dir` under the agent name `agent` (the same records).
-    pub fn run_replayed(
-        &self,
-        data: &Dataset,
-        dir: &Path,
-        agent: &str,
-        replayed: usize,
-        progress: &(dyn Fn() + Sync),
-    ) -> Result<Vec<EpisodeRecord>, TrainError> {
-        let (nets, cfg, assets) = self.load()?;
-        let threshold = cfg.train.traj_reward.presence_threshold;
-        let ids = data.episodes.iter().take(replayed).map(|e| e.episode_id.clone()).collect();
-        let mut watch = PolicyReplays::new(dir, agent, ids, threshold);
-        let all: Vec<usize> = (0..data.episodes.len()).collect();
-        let recs = run_episodes_watched(
-            &nets,
-            &assets,
-            data,
-            &all,
-            cfg.train.num_envs.max(8),
-            self.choice(),
-            cfg.train.seed,
-            progress,
-            &mut watch,
-            threshold,
-        )?;
-        Ok(recs.into_iter().map(|(_, r)| r).collect())
-    }
-
-    fn choice(&self) -> ActionChoice {
+    /// The action choice `greedy` asks for.
+    pub fn choice(&self) -> ActionChoice {
         if self.greedy { ActionChoice::Greedy } else { ActionChoice::Sample }
     }
 
-    fn load(
+    /// The checkpoint's networks, its configuration (with the step budget
+    /// applied) and the asset cache of its simulator settings.
+    pub fn load(
         &self,
     ) -> Result<(navthinker_learner::ActingNets, crate::AppConfig, AssetCache), TrainError> {
         let (nets, mut cfg) = load_checkpoint_agent(self.path, self.layers)?;

@@ -23,7 +23,6 @@ pub mod config;
 pub mod dataset;
 pub mod driver;
 pub mod evaluate;
-pub mod foxglove;
 pub mod imagine;
 pub mod layers;
 pub mod messages;
@@ -32,8 +31,6 @@ pub mod straggler;
 pub mod trainer;
 pub mod update;
 pub mod warmup;
-pub mod wm_eval;
-pub mod wm_fit;
 
 pub use bench::{TrainBench, bench_train};
 pub use checkpoint_eval::CheckpointEval;
@@ -53,7 +50,6 @@ pub use schedule::Schedule;
 pub use straggler::StragglerPolicy;
 pub use trainer::Trainer;
 pub use update::{StepReport, UpdateError, update};
-pub use wm_eval::{WmEvaluation, wm_eval};
 
 // The environment writes the human state-goal rows the learner's conditioned
 // trajectory head reads: one width for both.

@@ -18,9 +18,11 @@ use crate::episode::{Episode, wrap_angle};
 use crate::geodesic::{DistanceField, geodesic_within};
 use crate::metrics::{EpisodeRecord, RobotRecord};
 use crate::orca::Crowd;
-use crate::render::{Cylinder, RenderScratch};
+use crate::render::Cylinder;
 
 mod humans;
+mod observe;
+mod reset;
 pub use humans::{HUMAN_STATE_DIM, Human};
 
 /// Habitat's discrete actions, in Habitat's order.
@@ -140,19 +142,6 @@ pub struct Env {
     bumped: Vec<bool>,
 }
 
-fn check_point(what: &str, p: Vec2, ok: bool) -> Result<(), EnvError> {
-    if ok {
-        Ok(())
-    } else {
-        Err(EnvError::BadPose {
-            what: what.into(),
-            x: p.x,
-            y: p.y,
-            problem: "not on the navigable floor of its scene".into(),
-        })
-    }
-}
-
 impl Env {
     /// An environment running `episode` in the scene of `assets`. Fails
     /// when a start, goal or waypoint is not navigable.
@@ -195,128 +184,6 @@ impl Env {
             self.robots[k].min_human_distance = d;
         }
         Ok(())
-    }
-
-    /// An episode this environment can run: its scene, at most
-    /// `env.humans.max_count` humans, every start, goal and waypoint free.
-    fn check_episode(&self, episode: &Episode) -> Result<(), EnvError> {
-        if episode.scene != self.assets.scene.id {
-            return Err(EnvError::config(
-                "episode.scene_id",
-                format!(
-                    "{} given to an environment of scene {}",
-                    episode.scene, self.assets.scene.id
-                ),
-            ));
-        }
-        if episode.humans.len() > self.cfg.humans.max_count {
-            // The privileged slots (the auxiliary and world-model targets) hold max_count humans: more would be dropped unseen.
-            return Err(EnvError::config(
-                "env.humans.max_count",
-                format!(
-                    "episode {} has {} humans, more than env.humans.max_count = {}: raise it",
-                    episode.episode_id,
-                    episode.humans.len(),
-                    self.cfg.humans.max_count
-                ),
-            ));
-        }
-        let a = &self.assets;
-        for (k, r) in episode.robots.iter().enumerate() {
-            check_point(
-                &format!("episode {} robot {k} start", episode.episode_id),
-                r.start,
-                a.robot_nav.is_navigable(r.start),
-            )?;
-            check_point(
-                &format!("episode {} robot {k} goal", episode.episode_id),
-                r.goal,
-                a.robot_nav.is_navigable(r.goal),
-            )?;
-        }
-        for (k, h) in episode.humans.iter().enumerate() {
-            for &w in &h.route {
-                check_point(
-                    &format!("episode {} human {k} waypoint", episode.episode_id),
-                    w,
-                    a.human_free.is_free(w),
-                )?;
-            }
-        }
-        Ok(())
-    }
-
-    /// The episode's robots at their starts, each with its goal's distance field.
-    fn robots_of(&self, episode: &Episode) -> Vec<Robot> {
-        let a = &self.assets;
-        episode
-            .robots
-            .iter()
-            .map(|t| {
-                let field = a.goal_field(t.goal);
-                let geo = field.distance(t.start);
-                Robot {
-                    position: t.start,
-                    yaw: wrap_angle(t.yaw),
-                    goal: t.goal,
-                    velocity: Vec2::ZERO,
-                    active: true,
-                    outcome: None,
-                    geodesic_start: if t.geodesic > 0.0 { t.geodesic } else { geo },
-                    geo,
-                    field,
-                    path_length: 0.0,
-                    steps: 0,
-                    compliant_steps: 0,
-                    scene_collisions: 0,
-                    human_contact: false,
-                    min_human_distance: f32::INFINITY,
-                }
-            })
-            .collect()
-    }
-
-    /// The episode's humans at the starts of their routes.
-    fn humans_of(&self, episode: &Episode) -> Vec<Human> {
-        let base = self.cfg.human_speed();
-        episode
-            .humans
-            .iter()
-            .map(|h| Human {
-                route: h.route.clone(),
-                target: 1 % h.route.len(),
-                arrived: h.route.len() < 2 && !self.cfg.humans.loop_routes,
-                path: None,
-                next: 0,
-                later: Vec::new(),
-                speed: base * h.speed_scale,
-                heading: f32::NAN,
-                anchor: h.route[0],
-                anchor_step: 0,
-            })
-            .collect()
-    }
-
-    /// The ORCA crowd of the humans (and of the robots, when humans react to them).
-    fn fill_crowd(&mut self) {
-        self.crowd.clear();
-        let hc = &self.cfg.humans;
-        for h in &self.humans {
-            self.crowd.add_agent(h.route[0], Vec2::ZERO, hc.orca_params(hc.radius, h.speed));
-        }
-        self.robot_agents.clear();
-        if hc.react_to_robot {
-            for r in &self.robots {
-                let params =
-                    hc.orca_params(self.cfg.robot.radius + hc.robot_margin, self.cfg.robot_speed());
-                let i = self.crowd.add_agent(r.position, Vec2::ZERO, params);
-                // The robot is moved by its policy, and does not run ORCA:
-                // humans take the whole avoidance on themselves.
-                self.crowd.set_driven(i, true);
-                self.crowd.set_cooperative(i, false);
-                self.robot_agents.push(i);
-            }
-        }
     }
 
     pub fn config(&self) -> &EnvConfig {
@@ -594,104 +461,6 @@ impl Env {
                 }
             }
             left -= dt;
-        }
-    }
-
-    /// Goal in polar coordinates relative to robot `k`: `[ρ, φ]`, φ
-    /// counter-clockwise from the heading (Habitat's `pointgoal_with_gps_compass`).
-    pub fn gps_compass(&self, k: usize) -> [f32; 2] {
-        let r = &self.robots[k];
-        let d = r.goal - r.position;
-        [d.length(), wrap_angle(d.y.atan2(d.x) - r.yaw)]
-    }
-
-    /// Renders robot `k`'s depth (metres) into `out`; humans and the other
-    /// robots are cylinders in it.
-    pub fn render_depth(&mut self, k: usize, scratch: &mut RenderScratch, out: &mut [f32]) {
-        self.render_depth_scaled(k, scratch, out, 1.0);
-    }
-
-    /// [`Env::render_depth`] times `scale` (`1 / max_depth` gives the
-    /// policy's normalised depth in [0, 1]).
-    pub fn render_depth_scaled(
-        &mut self,
-        k: usize,
-        scratch: &mut RenderScratch,
-        out: &mut [f32],
-        scale: f32,
-    ) {
-        self.cylinders.clear();
-        let hc = &self.cfg.humans;
-        for i in 0..self.humans.len() {
-            self.cylinders.push(Cylinder {
-                center: self.crowd.position(i),
-                radius: hc.radius,
-                height: hc.height,
-            });
-        }
-        for (j, r) in self.robots.iter().enumerate() {
-            if j != k {
-                self.cylinders.push(Cylinder {
-                    center: r.position,
-                    radius: self.cfg.robot.radius,
-                    height: self.cfg.robot.height,
-                });
-            }
-        }
-        let r = &self.robots[k];
-        self.assets.renderer.render_scaled(r.position, r.yaw, &self.cylinders, scratch, out, scale);
-    }
-
-    /// Which humans robot `k`'s camera sees in `depth`, the frame just
-    /// rendered for it by [`Env::render_depth_scaled`] with `scale`:
-    /// `out[i] = 1` when at least one pixel shows human `i`'s cylinder, i.e.
-    /// the pixel's ray enters the cylinder (within its height and
-    /// `max_depth`) and the rendered depth there is not nearer than that
-    /// entry (nothing stands in front). The test follows the renderer's
-    /// geometry exactly, so it agrees with the picture the policy gets.
-    ///
-    /// # Panics
-    /// When `depth` is not the camera's resolution² values.
-    pub fn visible_humans(&self, k: usize, depth: &[f32], scale: f32, out: &mut [f32]) {
-        out.fill(0.0);
-        let cam = *self.assets.renderer.camera();
-        let n = cam.resolution;
-        assert_eq!(depth.len(), n * n, "visible_humans needs the robot's rendered frame");
-        let ceiling = self.assets.scene.ceiling_height;
-        let r = &self.robots[k];
-        let (sin, cos) = r.yaw.sin_cos();
-        let (fwd, right) = (Vec2::new(cos, sin), Vec2::new(sin, -cos));
-        let hc = &self.cfg.humans;
-        let (rad, height) = (hc.radius, hc.height.min(ceiling));
-        let tol = 1e-3 * cam.max_depth.max(1.0);
-        for (i, o) in out.iter_mut().enumerate().take(self.humans.len()) {
-            let q = self.crowd.position(i) - r.position;
-            let (z, x) = (q.dot(fwd), q.dot(right));
-            if z + rad <= 0.0 {
-                continue;
-            }
-            'columns: for u in 0..n {
-                let (sx, _) = cam.pixel_slopes(0, u);
-                // Entry of the 2-D ray s·(1, sx) into the circle |(z, x) − s·(1, sx)| = rad.
-                let a = 1.0 + sx * sx;
-                let b = z + x * sx;
-                let disc = b * b - a * (z * z + x * x - rad * rad);
-                if disc < 0.0 {
-                    continue;
-                }
-                let s_in = ((b - disc.sqrt()) / a).max(0.0);
-                if s_in > cam.max_depth {
-                    continue;
-                }
-                for v in 0..n {
-                    let (_, sy) = cam.pixel_slopes(v, u);
-                    let y = cam.height + s_in * sy;
-                    if (0.0..=height).contains(&y) && depth[v * n + u] / scale >= s_in - tol {
-                        *o = 1.0;
-                        break 'columns;
-                    }
-                }
-            }
         }
     }
 

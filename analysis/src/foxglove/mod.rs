@@ -458,7 +458,7 @@ impl navthinker_env::eval::StepWatch for BaselineReplay {
     }
 }
 
-/// Replays of a learned policy's episodes ([`crate::PolicyWatch`]): what it
+/// Replays of a learned policy's episodes ([`navthinker_train::PolicyWatch`]): what it
 /// saw, chose and imagined.
 #[derive(Debug)]
 pub struct PolicyReplays {
@@ -501,7 +501,7 @@ impl PolicyReplays {
     }
 }
 
-impl crate::PolicyWatch for PolicyReplays {
+impl navthinker_train::PolicyWatch for PolicyReplays {
     fn before_step(
         &mut self,
         episode: usize,
@@ -509,7 +509,7 @@ impl crate::PolicyWatch for PolicyReplays {
         depth: &[f32],
         acted: &navthinker_learner::acting::Acted,
         rows: std::ops::Range<usize>,
-    ) -> Result<(), crate::TrainError> {
+    ) -> Result<(), navthinker_train::TrainError> {
         if episode >= self.ids.len() {
             return Ok(());
         }
@@ -556,7 +556,7 @@ impl crate::PolicyWatch for PolicyReplays {
         episode: usize,
         env: &Env,
         record: &EpisodeRecord,
-    ) -> Result<(), crate::TrainError> {
+    ) -> Result<(), navthinker_train::TrainError> {
         self.replay(episode, env)?;
         if let Some(r) = self.open.remove(&episode) {
             self.written.push(r.finish(env, record)?);

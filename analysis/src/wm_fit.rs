@@ -26,9 +26,9 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
-use crate::evaluate::{ObservedStep, run_episodes_observed};
 use crate::wm_eval::wm_eval;
-use crate::{AppConfig, TrainError};
+use navthinker_train::evaluate::{ObservedStep, run_episodes_observed};
+use navthinker_train::{AppConfig, TrainError};
 
 /// Where the world model starts.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum)]

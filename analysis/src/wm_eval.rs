@@ -9,8 +9,8 @@ use navthinker_learner::targets::select_targets;
 use navthinker_learner::wm_score::{ScoredStep, WmReport, WmScorer, to_world};
 use navthinker_learner::{ActingNets, ActionChoice};
 
-use crate::evaluate::{ObservedStep, run_episodes_observed};
-use crate::{AppConfig, TrainError};
+use navthinker_train::evaluate::{ObservedStep, run_episodes_observed};
+use navthinker_train::{AppConfig, TrainError};
 
 /// What [`wm_eval`] measured.
 #[derive(Debug, Clone)]
