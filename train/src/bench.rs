@@ -31,7 +31,7 @@ use crate::TrainError;
 use crate::collector::Control;
 use crate::config::AppConfig;
 use crate::dataset::load_splits;
-use crate::trainer::Trainer;
+use crate::rank::Rank;
 
 /// What `bench train` measured.
 #[derive(Debug, Clone, serde::Serialize)]
@@ -147,7 +147,7 @@ pub fn bench_train(
 
 /// The one-rank trainer of the validated `cfg`, with the seconds spent
 /// filling its scene caches first (`warm_caches`).
-fn bench_trainer(cfg: &AppConfig, warm_caches: bool) -> Result<(Trainer, f64), TrainError> {
+fn bench_trainer(cfg: &AppConfig, warm_caches: bool) -> Result<(Rank, f64), TrainError> {
     let assets = Arc::new(AssetCache::new(cfg.env.clone()));
     let (train_data, val) = load_splits(cfg, &assets)?;
     let tc0 = Instant::now();
@@ -157,7 +157,7 @@ fn bench_trainer(cfg: &AppConfig, warm_caches: bool) -> Result<(Trainer, f64), T
     let cache_warm_s = tc0.elapsed().as_secs_f64();
     let toml = cfg.to_toml()?;
     let dir = std::env::temp_dir();
-    let t = Trainer::new(
+    let t = Rank::new(
         Arc::new(cfg.clone()),
         toml.as_str().into(),
         &dir,
@@ -180,11 +180,7 @@ struct Timed {
 }
 
 /// Runs `updates` timed updates.
-fn timed_updates(
-    t: &mut Trainer,
-    collective: &mut Local,
-    updates: u64,
-) -> Result<Timed, TrainError> {
+fn timed_updates(t: &mut Rank, collective: &mut Local, updates: u64) -> Result<Timed, TrainError> {
     let mut rows: BTreeMap<&'static str, Vec<f64>> = BTreeMap::new();
     let (mut steps, t0) = (0.0f64, Instant::now());
     for _ in 0..updates {
@@ -215,7 +211,7 @@ fn timed_updates(
 /// The bound's pieces, each alone: the median simulator time of the timed
 /// `rows`, and the medians of three runs of acting and of learning.
 fn time_pieces(
-    t: &mut Trainer,
+    t: &mut Rank,
     collective: &mut Local,
     rows: &BTreeMap<&'static str, Vec<f64>>,
 ) -> Result<BTreeMap<String, f64>, TrainError> {

@@ -1,5 +1,5 @@
 //! The single-process driver: `navthinker train --in-process`. The same
-//! [`Trainer`] and the same training step as a cluster worker, with the
+//! [`Rank`] and the same training step as a cluster worker, with the
 //! one-rank [`Local`] collective and the run's files written here.
 
 use std::path::PathBuf;
@@ -19,7 +19,7 @@ use crate::collector::Control;
 use crate::config::AppConfig;
 use crate::dataset::load_splits;
 use crate::messages::eval_message;
-use crate::trainer::Trainer;
+use crate::rank::Rank;
 use crate::update::StepReport;
 
 /// Everything a run needs.
@@ -162,13 +162,13 @@ fn start(
     spec: &RunSpec,
     resumed: Option<&(PathBuf, Checkpoint)>,
     warnings: &mut Vec<String>,
-) -> Result<(Trainer, MetricsWriter), TrainError> {
+) -> Result<(Rank, MetricsWriter), TrainError> {
     let (cfg, dir) = (&spec.config, &spec.run_dir);
     let header = spec.build.config_header(&cfg.train.backend);
     write_atomic(&dir.join("config.toml"), format!("{header}{}", spec.config_toml).as_bytes())?;
     let assets = Arc::new(AssetCache::new(cfg.env.clone()));
     let (train_data, val_data) = load_splits(cfg, &assets)?;
-    let mut t = Trainer::new(
+    let mut t = Rank::new(
         Arc::new(cfg.clone()),
         spec.config_toml.as_str().into(),
         dir,
@@ -210,7 +210,7 @@ impl Run {
     /// An update's messages and stats.
     fn record(
         &mut self,
-        t: &mut Trainer,
+        t: &mut Rank,
         done: &StepReport,
         metrics: &mut MetricsWriter,
     ) -> Result<(), TrainError> {
@@ -227,12 +227,12 @@ impl Run {
     /// due, the metrics flushed, the progress told.
     fn after_update(
         &mut self,
-        t: &mut Trainer,
+        t: &mut Rank,
         done: &StepReport,
         metrics: &mut MetricsWriter,
         on_progress: &mut dyn FnMut(&Progress),
     ) -> Result<(), TrainError> {
-        let prog = |t: &Trainer, stage| Progress {
+        let prog = |t: &Rank, stage| Progress {
             update: t.learner.update,
             updates: t.config().train.updates,
             env_steps: t.learner.env_steps,
@@ -264,7 +264,7 @@ impl Run {
 
     /// A failed periodic checkpoint (a full disk, a read-only directory) does
     /// not end the run: it is said, and the next one is tried at its time.
-    fn periodic_checkpoint(&mut self, t: &Trainer) {
+    fn periodic_checkpoint(&mut self, t: &Rank) {
         match t.save_checkpoint() {
             Ok(p) => self.last_checkpoint = Some(p),
             Err(e) => {
@@ -280,7 +280,7 @@ impl Run {
     }
 
     /// The last checkpoint (it must be written) and the metrics file closed.
-    fn finish(mut self, t: &Trainer, metrics: MetricsWriter) -> Result<RunOutcome, TrainError> {
+    fn finish(mut self, t: &Rank, metrics: MetricsWriter) -> Result<RunOutcome, TrainError> {
         let u = t.learner.update;
         if u > 0 && (self.interrupted || (u > self.started_at && t.checkpoint_due())) {
             match t.save_checkpoint() {
@@ -299,7 +299,7 @@ impl Run {
         Ok(self.outcome(t))
     }
 
-    fn outcome(self, t: &Trainer) -> RunOutcome {
+    fn outcome(self, t: &Rank) -> RunOutcome {
         RunOutcome {
             updates: t.learner.update,
             env_steps: t.learner.env_steps,

@@ -8,7 +8,7 @@
 //! * the [`Schedule`] of periodic work;
 //! * [`update`], the one training step — collect → counters → GAE + PPO →
 //!   world model → stats — that the single-process driver ([`train`]) and
-//!   the cluster's workers both call, through a [`Trainer`].
+//!   the cluster's workers both call, through a [`Rank`].
 //!
 //! It depends on the simulator (`env`), the algorithms (`learner`), the
 //! collective trait (`collective`) and the run files (`runfiles`); never on
@@ -26,9 +26,9 @@ pub mod evaluate;
 pub mod imagine;
 pub mod layers;
 pub mod messages;
+pub mod rank;
 pub mod schedule;
 pub mod straggler;
-pub mod trainer;
 pub mod update;
 pub mod warmup;
 
@@ -46,9 +46,9 @@ pub use evaluate::{
     run_episodes_watched,
 };
 pub use layers::ConfigLayers;
+pub use rank::Rank;
 pub use schedule::Schedule;
 pub use straggler::StragglerPolicy;
-pub use trainer::Trainer;
 pub use update::{StepReport, UpdateError, update};
 
 // The environment writes the human state-goal rows the learner's conditioned

@@ -81,8 +81,8 @@ impl WorkerJob<'_> {
     ) -> Result<String> {
         let rank = a.rank as u64;
         let usable = self.usable;
-        let Some(t) = self.trainer.as_mut() else {
-            return Err(WorkerError::Job("a state sync without a trainer".into()));
+        let Some(t) = self.rank_state.as_mut() else {
+            return Err(WorkerError::Job("a state sync without a training state".into()));
         };
         let source;
         if !a.resume_checkpoint.is_empty() {

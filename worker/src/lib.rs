@@ -34,7 +34,7 @@ use std::time::Duration;
 
 use navthinker_collective::RingAbort;
 use navthinker_proto::{Client, JobKind, pb, request};
-use navthinker_train::{AppConfig, ClusterConfig, Trainer};
+use navthinker_train::{AppConfig, ClusterConfig, Rank};
 
 use session::{Inbox, Shared, session};
 
@@ -166,7 +166,7 @@ pub fn run(
         listener,
         rt: &rt,
         client: &mut client,
-        trainer: None,
+        rank_state: None,
         usable: false,
         stop_sent: false,
     };
@@ -178,7 +178,7 @@ pub fn run(
 }
 
 /// A worker's part in one job: its session with the coordinator, its ring
-/// listener, and the trainer it holds across generations.
+/// listener, and the training state (`Rank`) it holds across generations.
 pub(crate) struct WorkerJob<'a> {
     shared: Arc<Shared>,
     opts: WorkerOptions,
@@ -188,8 +188,8 @@ pub(crate) struct WorkerJob<'a> {
     listener: TcpListener,
     rt: &'a tokio::runtime::Runtime,
     client: &'a mut Client,
-    trainer: Option<Trainer>,
-    /// Whether `trainer` holds a state the run can continue from (not a fresh
+    rank_state: Option<Rank>,
+    /// Whether `rank_state` holds a state the run can continue from (not a fresh
     /// one, not one a fault hit inside an optimizer step).
     usable: bool,
     stop_sent: bool,
@@ -254,11 +254,11 @@ impl WorkerJob<'_> {
     ) {
         if !usable {
             // Half an optimizer step: this state must come from a peer or a checkpoint.
-            self.trainer = None;
+            self.rank_state = None;
             self.usable = false;
         }
         let state_update = if self.usable {
-            self.trainer.as_ref().map(|t| t.learner.update as i64).unwrap_or(-1)
+            self.rank_state.as_ref().map(|t| t.learner.update as i64).unwrap_or(-1)
         } else {
             -1
         };

@@ -12,7 +12,7 @@ use navthinker_proto::pb::update_report::Intent;
 use navthinker_proto::{pb, request};
 use navthinker_runfiles::{BufferedSink, GenerationSync, Metric};
 use navthinker_train::{
-    Control, RolloutReport, StepReport, StragglerPolicy, Trainer, UpdateError, load_train_where,
+    Control, Rank, RolloutReport, StepReport, StragglerPolicy, UpdateError, load_train_where,
     load_val, scene_filter,
 };
 
@@ -78,7 +78,7 @@ impl WorkerJob<'_> {
             let rank = a.rank as usize;
             let world = a.world as usize;
             let shard = self.load_shard(&cfg, &assets, &mut loaded, &a)?;
-            self.ensure_trainer(&cfg, &assets, &shard, &val, rank)?;
+            self.ensure_rank(&cfg, &assets, &shard, &val, rank)?;
             let mut ring = match self.form_ring(key, &a) {
                 Ok(r) => r,
                 Err(e) => {
@@ -131,9 +131,9 @@ impl WorkerJob<'_> {
         Ok(loaded.as_ref().map(|(_, d)| d.clone()).unwrap_or_default())
     }
 
-    /// A fresh trainer of rank `rank` on `shard` when there is none (not
+    /// A fresh training state of rank `rank` on `shard` when there is none (not
     /// usable until a state is synced into it).
-    fn ensure_trainer(
+    fn ensure_rank(
         &mut self,
         cfg: &Arc<navthinker_train::AppConfig>,
         assets: &Arc<AssetCache>,
@@ -141,9 +141,9 @@ impl WorkerJob<'_> {
         val: &Arc<Dataset>,
         rank: usize,
     ) -> Result<()> {
-        if self.trainer.is_none() {
-            self.trainer = Some(
-                Trainer::new(
+        if self.rank_state.is_none() {
+            self.rank_state = Some(
+                Rank::new(
                     cfg.clone(),
                     self.config_toml.clone(),
                     &self.run_dir,
@@ -160,7 +160,7 @@ impl WorkerJob<'_> {
     }
 
     /// Logs the state generation `a` starts from (synced from `source`) and,
-    /// on rank 0, reports it: `false` when there is no trainer.
+    /// on rank 0, reports it: `false` when there is no training state.
     fn report_synced(
         &mut self,
         a: &pb::Assignment,
@@ -168,7 +168,7 @@ impl WorkerJob<'_> {
         rank: usize,
         world: usize,
     ) -> bool {
-        let Some(t) = self.trainer.as_ref() else { return false };
+        let Some(t) = self.rank_state.as_ref() else { return false };
         let (at, hash, env_steps) = (t.learner.update, t.learner.param_hash(), t.learner.env_steps);
         self.shared.state_update.store(at as i64, Ordering::SeqCst);
         tracing::info!(
@@ -195,7 +195,7 @@ impl WorkerJob<'_> {
     /// generation) or failed (reported as a fault): the generation is over.
     fn warm_up(&mut self, key: u64, a: &pb::Assignment, ring: &mut Ring) -> Result<bool> {
         let rank = a.rank as usize;
-        let Some(t) = self.trainer.as_mut() else { return Ok(false) };
+        let Some(t) = self.rank_state.as_mut() else { return Ok(false) };
         if !t.learner.needs_warmup() {
             return Ok(true);
         }
@@ -225,7 +225,7 @@ impl WorkerJob<'_> {
             Ok(navthinker_learner::Ran::Stopped(during)) => {
                 // Left part-way: the next generation (or none, when the job stops) starts it afresh.
                 tracing::info!("generation {}: stopped during {during}", a.generation);
-                self.trainer = None;
+                self.rank_state = None;
                 self.usable = false;
                 self.shared.state_update.store(-1, Ordering::SeqCst);
                 return Ok(false);
@@ -254,7 +254,9 @@ impl WorkerJob<'_> {
         let policy = StragglerPolicy::from(&tc.cluster);
         let generation = a.generation;
         loop {
-            let Some(at) = self.trainer.as_ref().map(|t| t.learner.update) else { return Ok(None) };
+            let Some(at) = self.rank_state.as_ref().map(|t| t.learner.update) else {
+                return Ok(None);
+            };
             if at >= tc.updates {
                 // Done: wait for the coordinator's stop.
                 return match self.next(u64::MAX)? {
@@ -320,7 +322,7 @@ impl WorkerJob<'_> {
         let faults = self.opts.faults.clone();
         let mut knobs = FaultKnobs::new(&faults, target, num_steps);
         let (dies, poisons) = (knobs.dies_in_allreduce(), knobs.poisons_gradients());
-        let Some(t) = self.trainer.as_mut() else { return Ok(None) };
+        let Some(t) = self.rank_state.as_mut() else { return Ok(None) };
         let id = shared.worker_id.load(Ordering::SeqCst);
         let deadline = shared.call_deadline();
         let (rt, client) = (self.rt, &mut *self.client);
@@ -369,7 +371,7 @@ impl WorkerJob<'_> {
         rank: usize,
         world: usize,
     ) -> Result<Option<(u64, u32)>> {
-        let Some(t) = self.trainer.as_ref() else { return Ok(None) };
+        let Some(t) = self.rank_state.as_ref() else { return Ok(None) };
         let mut sink = BufferedSink::default();
         t.step_messages(&done.collected, rank == 0, &mut sink)?;
         let mut eval = Vec::new();
@@ -442,7 +444,7 @@ impl WorkerJob<'_> {
     /// A report that does not arrive is not retried: the coordinator treats
     /// the missing rank as it treats a dead one.
     fn report(&mut self, a: &pb::Assignment, update: u64, intent: Intent, sink: BufferedSink) {
-        let env_steps = self.trainer.as_ref().map(|t| t.learner.env_steps).unwrap_or(0);
+        let env_steps = self.rank_state.as_ref().map(|t| t.learner.env_steps).unwrap_or(0);
         let r = pb::UpdateReport {
             worker_id: self.id(),
             generation: a.generation,
@@ -463,14 +465,14 @@ impl WorkerJob<'_> {
     pub(crate) fn stopped(&mut self, s: &pb::Stop) -> Result<WorkerOutcome> {
         let a = self.shared.inbox().assignment.clone().map(|(_, a)| a);
         let (update, env_steps) = self
-            .trainer
+            .rank_state
             .as_ref()
             .map(|t| (t.learner.update, t.learner.env_steps))
             .unwrap_or((0, 0));
         if let (true, Some(a)) = (s.checkpoint, a.as_ref())
             && a.rank == 0
         {
-            let (checkpoint, error) = match self.trainer.as_ref() {
+            let (checkpoint, error) = match self.rank_state.as_ref() {
                 Some(t) if t.learner.update > 0 => match t.save_checkpoint() {
                     Ok(p) => (p.display().to_string(), String::new()),
                     Err(e) => {

@@ -205,7 +205,7 @@ impl Learner {
             config: config_toml.to_string(),
             config_hash: config_hash(config_toml),
             param_hash: format!("{:016x}", self.param_hash()),
-            // The driver that owns the learner knows the build: it adds it (`Trainer::snapshot`).
+            // The driver that owns the learner knows the build: it adds it (`Rank::snapshot`).
             builds: Vec::new(),
         };
         Ok(Checkpoint { resume: rec.to_map(), records })

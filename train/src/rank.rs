@@ -1,4 +1,4 @@
-//! [`Trainer`]: the components of one rank wired together in one place —
+//! [`Rank`]: the components of one rank wired together in one place —
 //! the learner (algorithm state), the collector (environments over this
 //! rank's shard), the validation episodes and the schedule — with what the
 //! drivers do with them. The single-process driver ([`crate::train`]) and a
@@ -25,7 +25,7 @@ use crate::warmup::warmup;
 
 /// One rank of a run.
 #[derive(Debug)]
-pub struct Trainer {
+pub struct Rank {
     pub learner: Learner,
     pub collector: Collector,
     pub schedule: Schedule,
@@ -40,7 +40,7 @@ pub struct Trainer {
     builds_before: Vec<BuildInfo>,
 }
 
-impl Trainer {
+impl Rank {
     /// The run's configuration.
     pub fn config(&self) -> &AppConfig {
         &self.cfg
@@ -57,7 +57,7 @@ impl Trainer {
         train_data: Arc<Dataset>,
         val: Arc<Dataset>,
         rank: u64,
-    ) -> Result<Trainer, TrainError> {
+    ) -> Result<Rank, TrainError> {
         cfg.validate()?;
         if train_data.episodes.is_empty() {
             return Err(TrainError::field(
@@ -76,7 +76,7 @@ impl Trainer {
         let learner = Learner::new(&tc.learner(), cfg.obs_shape(), tc.num_envs * robots, rank)?;
         let collector =
             Collector::new(&learner, assets.clone(), train_data, tc.num_envs, tc.seed, rank)?;
-        Ok(Trainer {
+        Ok(Rank {
             learner,
             collector,
             schedule: Schedule::of(tc),
@@ -92,7 +92,7 @@ impl Trainer {
 
     /// Record `build` in every checkpoint this trainer writes, after the
     /// builds that trained the checkpoint it was restored from.
-    pub fn with_build(mut self, build: BuildInfo) -> Trainer {
+    pub fn with_build(mut self, build: BuildInfo) -> Rank {
         self.build = Some(build);
         self
     }
