@@ -25,21 +25,22 @@ fn bytes_of(r: Result<Bytes, impl std::fmt::Display>, what: &str) -> Result<Vec<
         .map_err(|e| LearnerError::config(what, format!("serializing the record: {e}")))
 }
 
-fn module_record(ck: &Checkpoint, name: &str, path: &Path) -> Result<ModuleRecord, LearnerError> {
+/// The checkpoint's record `name`, or an error naming the file.
+fn record_bytes(ck: &Checkpoint, name: &str, path: &Path) -> Result<Bytes, LearnerError> {
     let b = ck
         .records
         .get(name)
         .ok_or_else(|| LearnerError::file(path, format!("checkpoint has no `{name}`")))?;
-    ModuleRecord::from_bytes(Bytes::from_bytes_vec(b.clone()))
+    Ok(Bytes::from_bytes_vec(b.clone()))
+}
+
+fn module_record(ck: &Checkpoint, name: &str, path: &Path) -> Result<ModuleRecord, LearnerError> {
+    ModuleRecord::from_bytes(record_bytes(ck, name, path)?)
         .map_err(|e| LearnerError::file(path, format!("`{name}`: {e}")))
 }
 
 fn optim_record(ck: &Checkpoint, name: &str, path: &Path) -> Result<OptimizerRecord, LearnerError> {
-    let b = ck
-        .records
-        .get(name)
-        .ok_or_else(|| LearnerError::file(path, format!("checkpoint has no `{name}`")))?;
-    OptimizerRecord::from_bytes(Bytes::from_bytes_vec(b.clone()))
+    OptimizerRecord::from_bytes(record_bytes(ck, name, path)?)
         .map_err(|e| LearnerError::file(path, format!("`{name}`: {e}")))
 }
 
